@@ -1,0 +1,83 @@
+"""The ``loopgap`` command line.
+
+Each subcommand lives in its own module here and calls exactly one library function, then renders what it
+returns. Errors loopgap raises on purpose (:class:`~loopgap.errors.LoopgapError`) are printed on one line and
+exit 1; usage errors exit 2 (click's convention); a partial result (for example some logs quarantined) exits 3.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+from loopgap import __version__
+from loopgap.errors import LoopgapError
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_USAGE = 2
+EXIT_PARTIAL = 3
+
+
+class _Group(click.Group):
+    """A group that turns :class:`LoopgapError` into one line on stderr and its exit code."""
+
+    def invoke(self, ctx: click.Context) -> object:
+        try:
+            return super().invoke(ctx)
+        except LoopgapError as exc:
+            click.echo(f"loopgap: error: {exc}", err=True)
+            ctx.exit(exc.exit_code)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="loopgap")
+@click.option(
+    "--config",
+    "config_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Configuration file (default: ./loopgap.toml if present, else the study's defaults).",
+)
+@click.pass_context
+def cli(ctx: click.Context, config_path: str | None) -> None:
+    """loopgap: which offline 3D-detection metric predicts closed-loop driving?
+
+    Record closed-loop episodes as MCAP logs, ingest them into a Parquet store, compute offline
+    detection metrics (KITTI AP/AOS, nuScenes NDS and its TP errors, inverse-distance variants,
+    planner ADE/FDE), and correlate them with driving outcomes (driving score, collisions).
+
+    \b
+    Example:
+      loopgap demo                      # simulate a small study end to end
+      loopgap validate runs/*.mcap      # check logs against the episode-log contract
+      loopgap config show               # effective configuration and where each value came from
+    """
+    ctx.ensure_object(dict)
+    ctx.obj["config_path"] = config_path
+
+
+def _register() -> None:
+    from loopgap.cli import config as config_cmd
+    from loopgap.cli import validate as validate_cmd
+
+    cli.add_command(config_cmd.command)
+    cli.add_command(validate_cmd.command)
+
+
+_register()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``loopgap`` console script."""
+    try:
+        cli.main(args=argv, prog_name="loopgap", standalone_mode=True)
+    except SystemExit as exc:
+        code = exc.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,47 @@
+"""``loopgap validate``: check logs against the episode-log contract."""
+
+from __future__ import annotations
+
+import json
+
+import click
+from rich.console import Console
+
+from loopgap.logs.validate import validate_files
+
+
+@click.command(name="validate")
+@click.argument("paths", nargs=-1, required=True, type=click.Path())
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object per file (a JSON list).")
+@click.option("--quiet", "-q", is_flag=True, help="Print only the files with errors.")
+def command(paths: tuple[str, ...], as_json: bool, quiet: bool) -> None:
+    """Check episode logs against the contract, in the spirit of `mcap doctor`.
+
+    PATHS are MCAP files or directories (searched recursively for *.mcap). Per file it reports
+    missing required topics, unknown schema versions, non-monotonic frame indices, NaNs, impossible
+    boxes, unknown classes, a missing outcome, and truncation. Exits 1 when any file has an error.
+
+    \b
+    Example:
+      loopgap validate runs/                 # every log below runs/
+      loopgap validate ep.mcap --json | jq '.[0].errors'
+    """
+    reports = validate_files(list(paths))
+    if as_json:
+        click.echo(json.dumps([r.to_dict() for r in reports], indent=2))
+    else:
+        console = Console(highlight=False)
+        for r in reports:
+            if r.ok and quiet:
+                continue
+            mark = "[green]ok[/green]" if r.ok else "[red]FAIL[/red]"
+            who = f" {r.model} route {r.route_id}" if r.model is not None else ""
+            console.print(f"{mark}  {r.path}{who}: {r.frames} frames, {r.messages} messages")
+            for e in r.errors:
+                console.print(f"      [red]error[/red]: {e}", markup=True)
+            for w in r.warnings:
+                console.print(f"      [yellow]warning[/yellow]: {w}")
+        bad = sum(not r.ok for r in reports)
+        console.print(f"{len(reports) - bad} of {len(reports)} files valid")
+    if any(not r.ok for r in reports):
+        raise SystemExit(1)

@@ -1,0 +1,302 @@
+"""Configuration: ``loopgap.toml`` parsed into frozen dataclasses.
+
+Every default is the study's value (Schreier et al., ICCV 2023 workshops; ARCHITECTURE.md). A file only
+overrides what it names, section by section::
+
+    [metrics]
+    max_range_m = 40.0
+
+    [sim]
+    routes = 12
+
+Unknown sections or keys, and values of the wrong type, are a :class:`~loopgap.errors.ConfigError` that names
+the key. :func:`load_config` also records where each effective value came from (default, file or
+environment), which ``loopgap config show`` prints.
+
+Sections are owned by the layer that uses them; add a field to your section, with the study's value as its
+default and a ``#:`` comment that says what it is and in which unit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from loopgap.errors import ConfigError
+
+#: Environment variable that overrides ``store.root``.
+STORE_ENV = "LOOPGAP_STORE"
+#: Configuration file looked up in the working directory when none is given.
+DEFAULT_CONFIG_FILE = "loopgap.toml"
+
+
+@dataclass(frozen=True)
+class StoreConfig:
+    """Where the Parquet store lives."""
+
+    #: Store root (local path). ``$LOOPGAP_STORE`` overrides the default.
+    root: str = "./loopgap-store"
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """Ingest of MCAP logs and leaderboard JSON."""
+
+    #: Worker processes for ``loopgap ingest``; 0 means one per core.
+    jobs: int = 0
+    #: Topic table for logs not written by loopgap: table name -> topic in the foreign log.
+    adapter_topics: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """The modular driving stack: post-processing, tracker, planner, controller (the study's settings)."""
+
+    #: Detections below this score are dropped before NMS.
+    score_threshold: float = 0.3
+    #: Class-wise NMS on rotated BEV IoU above this value.
+    nms_iou: float = 0.2
+    #: Only tracks seen in this many consecutive frames reach the planner.
+    min_track_hits: int = 4
+    #: Classes the planner sees (PlanT sees vehicles only).
+    planner_classes: tuple[str, ...] = ("car",)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The closed-loop simulator's default study (Longest6-like)."""
+
+    #: Number of detector profiles (16 = 8 architectures x 2 checkpoints).
+    models: int = 16
+    #: Number of routes (Longest6 has 36: 6 towns x 6 routes).
+    routes: int = 36
+    #: Route length in metres.
+    route_length_m: float = 1000.0
+    #: Simulation and logging rate in Hz.
+    hz: float = 10.0
+    #: Base seed; scenarios are seeded per route from it.
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """Offline detection and planner metrics (see docs/metrics.md)."""
+
+    #: Objects farther than this BEV distance from the ego are not evaluated.
+    max_range_m: float = 50.0
+
+
+@dataclass(frozen=True)
+class CorrelateConfig:
+    """Per-model aggregation and correlation (see docs/report.md)."""
+
+    #: Seed of every bootstrap.
+    seed: int = 0
+    #: Bootstrap resamples (of models) per confidence interval. 2000 is the usual floor for percentile
+    #: intervals (Efron & Tibshirani 1993, ch. 13); the whole study takes well under a second with it.
+    n_resamples: int = 2000
+    #: Coverage of every confidence interval.
+    confidence_level: float = 0.95
+    #: Correlation coefficients computed for every (metric, outcome) pair.
+    methods: tuple[str, ...] = ("pearson", "spearman", "kendall")
+    #: The coefficient of Table 1, the figures and the comparisons (the paper reports Pearson's r).
+    primary_method: typing.Literal["pearson", "spearman", "kendall"] = "pearson"
+    #: Online outcomes correlated against (those present in the data): driving score, #collisions,
+    #: route completion, infraction score.
+    outcomes: tuple[str, ...] = ("DS", "collisions", "RC", "IS")
+    #: Metric pairs (A, B) always compared on every outcome, besides the best metric against all others.
+    comparisons: tuple[tuple[str, str], ...] = (("NDS", "AP"), ("NDS-noTP", "AP"), ("ID-AP", "AP"))
+    #: Routes with fewer models than this are left out of the within-route rank agreement.
+    min_models_per_route: int = 3
+
+    def __post_init__(self) -> None:
+        if self.n_resamples < 0:
+            raise ValueError(f"n_resamples must be >= 0, got {self.n_resamples}")
+        if not 0.0 < self.confidence_level < 1.0:
+            raise ValueError(f"confidence_level must lie in (0, 1), got {self.confidence_level}")
+        unknown = sorted(set(self.methods) - {"pearson", "spearman", "kendall"})
+        if unknown:
+            raise ValueError(f"unknown correlation method {unknown[0]!r} (known: pearson, spearman, kendall)")
+        if self.primary_method not in self.methods:
+            raise ValueError(f"primary_method {self.primary_method!r} must be one of methods {self.methods}")
+        if self.min_models_per_route < 2:
+            raise ValueError(f"min_models_per_route must be >= 2, got {self.min_models_per_route}")
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """The report."""
+
+    #: Output directory of ``loopgap report`` when ``--out`` is not given (relative to the store root).
+    out_dir: str = "report"
+
+
+@dataclass(frozen=True)
+class AppConfig:
+    """The whole configuration; the CLI builds it once and passes slices down."""
+
+    store: StoreConfig = field(default_factory=StoreConfig)
+    ingest: IngestConfig = field(default_factory=IngestConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    correlate: CorrelateConfig = field(default_factory=CorrelateConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
+
+
+@dataclass(frozen=True)
+class LoadedConfig:
+    """An :class:`AppConfig` plus, per dotted key, where its value came from."""
+
+    config: AppConfig
+    sources: dict[str, str]
+    path: Path | None
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(value: Any, hint: Any, key: str, source: str) -> Any:
+    """Check ``value`` against the annotation ``hint``; return it converted (list -> tuple, int -> float)."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(key, f"expected a number, got {type(value).__name__} {value!r}", source)
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(key, f"expected an integer, got {type(value).__name__} {value!r}", source)
+        return value
+    if hint is bool or hint is str:
+        if not isinstance(value, hint):
+            raise ConfigError(key, f"expected {hint.__name__}, got {type(value).__name__} {value!r}", source)
+        return value
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(key, f"expected a list, got {type(value).__name__} {value!r}", source)
+        item = args[0] if args else Any
+        return tuple(_coerce(v, item, f"{key}[{i}]", source) for i, v in enumerate(value))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(key, f"expected a table, got {type(value).__name__} {value!r}", source)
+        kt, vt = args if args else (Any, Any)
+        return {_coerce(k, kt, key, source): _coerce(v, vt, f"{key}.{k}", source) for k, v in value.items()}
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        for option in args:
+            if option is type(None):
+                if value is None:
+                    return None
+                continue
+            try:
+                return _coerce(value, option, key, source)
+            except ConfigError as exc:
+                errors.append(exc.problem)
+        raise ConfigError(key, "; ".join(errors) or f"unexpected value {value!r}", source)
+    if typing.get_origin(hint) is typing.Literal:
+        if value not in args:
+            raise ConfigError(key, f"expected one of {', '.join(map(repr, args))}, got {value!r}", source)
+        return value
+    return value
+
+
+def _build_section(cls: type, data: Any, section: str, source: str, sources: dict[str, str]) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(section, f"expected a table [{section}], got {type(data).__name__}", source)
+    hints = _hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(
+            f"{section}.{unknown[0]}", f"unknown key (known: {', '.join(sorted(names))})", source
+        )
+    values = {}
+    for name, raw in data.items():
+        values[name] = _coerce(raw, hints[name], f"{section}.{name}", source)
+        sources[f"{section}.{name}"] = source
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(section, str(exc), source) from exc
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> LoadedConfig:
+    """Build the configuration from a parsed TOML document.
+
+    Args:
+        data: The document, ``{section: {key: value}}``.
+        source: Name of where it came from, for error messages and ``config show``.
+
+    Returns:
+        The effective configuration and the source of every value.
+
+    Raises:
+        ConfigError: An unknown section or key, or a value of the wrong type.
+    """
+    sources: dict[str, str] = {}
+    sections = {f.name: f for f in dataclasses.fields(AppConfig)}
+    unknown = sorted(set(data) - set(sections))
+    if unknown:
+        raise ConfigError(unknown[0], f"unknown section (known: {', '.join(sections)})", source)
+    hints = _hints(AppConfig)
+    built = {name: _build_section(hints[name], data[name], name, source, sources) for name in data}
+    config = AppConfig(**built)
+    env_root = os.environ.get(STORE_ENV)
+    if env_root:
+        config = dataclasses.replace(config, store=dataclasses.replace(config.store, root=env_root))
+        sources["store.root"] = f"${STORE_ENV}"
+    for section in sections:
+        for f in dataclasses.fields(hints[section]):
+            sources.setdefault(f"{section}.{f.name}", "default")
+    return LoadedConfig(config=config, sources=sources, path=None)
+
+
+def load_config(path: str | Path | None = None) -> LoadedConfig:
+    """Load ``loopgap.toml``.
+
+    Args:
+        path: The file. ``None`` uses ``./loopgap.toml`` if it exists, else the defaults.
+
+    Returns:
+        The effective configuration and the source of every value.
+
+    Raises:
+        ConfigError: The file is missing (when named), is not valid TOML, or has a bad key or value.
+    """
+    if path is None:
+        candidate = Path(DEFAULT_CONFIG_FILE)
+        if not candidate.is_file():
+            return config_from_dict({}, "default")
+        path = candidate
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError as exc:
+        raise ConfigError("-", "file not found", path) from exc
+    except OSError as exc:
+        raise ConfigError("-", f"cannot read ({exc.strerror})", path) from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("-", f"not valid TOML: {exc}", path) from exc
+    loaded = config_from_dict(data, str(path))
+    return dataclasses.replace(loaded, path=path)
+
+
+def iter_effective(loaded: LoadedConfig) -> list[tuple[str, Any, str]]:
+    """Every effective value as ``(dotted key, value, source)``, in declaration order."""
+    rows = []
+    for section in dataclasses.fields(AppConfig):
+        obj = getattr(loaded.config, section.name)
+        for f in dataclasses.fields(obj):
+            key = f"{section.name}.{f.name}"
+            rows.append((key, getattr(obj, f.name), loaded.sources.get(key, "default")))
+    return rows

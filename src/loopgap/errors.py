@@ -1,0 +1,63 @@
+"""The loopgap error tree.
+
+One root, :class:`LoopgapError`, as in mcap's ``McapError``: the CLI catches it, prints its message on one
+line and exits 1. Each layer has its own subclass, and each class builds its message from typed attributes so
+that every message names the file, topic, frame or key that is wrong.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class LoopgapError(Exception):
+    """Root of every error loopgap raises on purpose."""
+
+    #: Process exit code the CLI uses for this error.
+    exit_code: int = 1
+
+
+class Terminal:
+    """Mixin: retrying cannot help (a corrupt log stays corrupt); batch runners skip, not retry."""
+
+
+# --- config -------------------------------------------------------------------------------------------------
+
+
+class ConfigError(LoopgapError):
+    """A bad ``loopgap.toml``: unknown key, wrong type or impossible value."""
+
+    def __init__(self, key: str, problem: str, source: str | Path | None = None) -> None:
+        self.key = key
+        self.problem = problem
+        self.source = str(source) if source is not None else None
+        where = f"{self.source}: " if self.source else ""
+        super().__init__(f"{where}config key '{key}': {problem}")
+
+
+# --- logs (the episode-log contract) ------------------------------------------------------------------------
+
+
+class LogFormatError(LoopgapError, ValueError):
+    """Data handed to the episode writer, or found in a log, violates the contract."""
+
+    def __init__(self, topic: str, frame_idx: int | None, field: str, problem: str) -> None:
+        self.topic = topic
+        self.frame_idx = frame_idx
+        self.field = field
+        self.problem = problem
+        frame = f" frame {frame_idx}" if frame_idx is not None else ""
+        super().__init__(f"{topic}{frame} field '{field}': {problem}")
+
+
+class LogReadError(LoopgapError, Terminal):
+    """A log file cannot be read at all (not MCAP, truncated beyond salvage, corrupt)."""
+
+    def __init__(self, path: str | Path, problem: str) -> None:
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+class LogValidationError(LoopgapError):
+    """``loopgap validate`` found errors in one or more files (the per-file report says which)."""

@@ -1,0 +1,1 @@
+"""Pipeline stages, the runner and the pure metric kernels (``loopgap.pipeline.metrics``)."""
