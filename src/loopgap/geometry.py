@@ -6,24 +6,30 @@ across it; ``yaw`` counter-clockwise from +x in radians; ``z`` is the box *centr
 * BEV box: ``(x, y, l, w, yaw)``, shape ``(N, 5)``.
 * 3D box: ``(x, y, z, l, w, h, yaw)``, shape ``(N, 7)``.
 
-The BEV intersection of two rectangles is the convex polygon obtained by Sutherland–Hodgman clipping of one
-rectangle by the four half-planes of the other (Sutherland & Hodgman, CACM 1974), run for all pairs at once
-on fixed-size vertex buffers (a convex 4-gon clipped by 4 half-planes has at most 8 vertices). A vertex on a
-clip line counts as inside (tolerance ``1e-9`` times the box scale), so coincident and touching boxes need no
-special case: coincident boxes give the whole rectangle (IoU 1) and touching ones a zero-area polygon
-(IoU 0). The classic KITTI kernel (``rotate_iou.py``) instead collects edge intersections plus contained
-corners and sorts them by angle; duplicated points on coincident boxes break that sort, which is why it is
-not used here.
+The BEV intersection of two rectangles is a convex polygon; its area is obtained without building it, by
+Green's theorem: twice the area is the sum, over the boundary pieces, of ``cross(p, q)``; the boundary of
+A ∩ B consists of the pieces of A's edges inside B and of B's edges inside A, each found by Cyrus–Beck
+clipping of the edge against the other rectangle's four half-planes (Cyrus & Beck, 1978). Fixed shapes
+(4 edges x 4 half-planes per pair) make it vectorise over all pairs with no per-pair loop.
+
+Collinear edges are decided once per (edge of A, line of B) pair, with a tolerance of ``1e-9`` times the box
+scale: an edge of A that lies on a line of B is not clipped by it, and the edge of B on that line is then
+dropped if it runs the same way (so the shared piece is counted once) or kept if it runs the opposite way
+(touching boxes: the two pieces cancel). Coincident boxes therefore give exactly the rectangle (IoU 1),
+touching ones 0 and nested ones the inner box. The classic KITTI kernel (``rotate_iou.py``) instead collects
+edge intersections plus contained corners and sorts them by angle; on coincident boxes the duplicated points
+break it, which is why it is not used here.
 
 3D IoU = BEV intersection area x overlap of the z-extents / union volume (the KITTI ``d3_box_overlap``
-definition, in the ego frame instead of the camera frame). Zero-area or zero-volume boxes have IoU 0, never NaN.
+definition, in the ego frame instead of the camera frame). Zero-area or zero-volume boxes have IoU 0, never
+NaN.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from loopgap._typing import NDArrayFloat, NDArrayInt
+from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 __all__ = [
     "bev_area_intersection_pairs",
@@ -36,8 +42,8 @@ __all__ = [
 
 #: Relative tolerance of the inside test (times the pair's largest box dimension, at least 1 m).
 _INSIDE_TOL = 1e-9
-#: Vertex capacity of a clipped polygon: 4 + one per clip half-plane.
-_MAX_VERTS = 8
+#: Pairs per vectorised block (keeps the (P, 4, 4) temporaries in cache).
+_CHUNK = 4096
 # Box-frame corner offsets in counter-clockwise order: front-left, rear-left, rear-right, front-right.
 _CORNER_SX = np.array([0.5, -0.5, -0.5, 0.5])
 _CORNER_SY = np.array([0.5, 0.5, -0.5, -0.5])
@@ -83,84 +89,111 @@ def _corners(b: NDArrayFloat) -> NDArrayFloat:
     return np.stack([cx, cy], axis=-1)
 
 
-def _clip_halfplane(
-    verts: NDArrayFloat, count: NDArrayInt, origin: NDArrayFloat, direction: NDArrayFloat, tol: NDArrayFloat
-) -> tuple[NDArrayFloat, NDArrayInt]:
-    """One Sutherland–Hodgman step: keep the part of each polygon left of its directed line.
+def _corners_in_frame(src: NDArrayFloat, dst: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """Corners of each ``src`` box in its ``dst`` box's frame (origin at its centre, x along its heading).
 
     Args:
-        verts: ``(P, V, 2)`` polygon vertices; only the first ``count[p]`` of row ``p`` are used.
-        count: ``(P,)`` number of vertices per polygon.
-        origin: ``(P, 2)`` a point on each clip line.
-        direction: ``(P, 2)`` unit direction of each clip line; inside is to its left.
-        tol: ``(P,)`` inside tolerance in metres.
+        src: ``(P, 5)`` boxes.
+        dst: ``(P, 5)`` boxes, paired with ``src``.
 
     Returns:
-        ``(P, 8, 2)`` clipped vertices and ``(P,)`` their counts.
+        ``(P, 4)`` x and ``(P, 4)`` y of the corners, in :func:`bev_corners` order.
     """
-    n_poly, n_slots, _ = verts.shape
-    idx = np.arange(n_slots)[None, :]
-    valid = idx < count[:, None]
-    nxt = np.where(valid, (idx + 1) % np.maximum(count, 1)[:, None], 0)
-    start = verts
-    end = np.take_along_axis(verts, nxt[:, :, None], axis=1)
-    rel_s = start - origin[:, None, :]
-    rel_e = end - origin[:, None, :]
-    dxx = direction[:, None, 0]
-    dyy = direction[:, None, 1]
-    sd_s = dxx * rel_s[..., 1] - dyy * rel_s[..., 0]
-    sd_e = dxx * rel_e[..., 1] - dyy * rel_e[..., 0]
-    in_s = sd_s >= -tol[:, None]
-    in_e = sd_e >= -tol[:, None]
-    crossing = valid & (in_s != in_e)
-    denom = np.where(crossing, sd_s - sd_e, 1.0)
-    t = np.clip(np.where(crossing, sd_s / denom, 0.0), 0.0, 1.0)
-    inter = start + t[..., None] * (end - start)
-    # For each input edge emit [intersection, end vertex]: the classic S-H output order.
-    pts = np.stack([inter, end], axis=2).reshape(n_poly, 2 * n_slots, 2)
-    keep = np.stack([crossing, valid & in_e], axis=2).reshape(n_poly, 2 * n_slots)
-    pos = np.cumsum(keep, axis=1) - 1
-    out = np.zeros((n_poly, _MAX_VERTS + 1, 2))
-    rows = np.broadcast_to(np.arange(n_poly)[:, None], keep.shape)
-    # Overflow (only possible through round-off on slivers) lands in a discarded spare slot.
-    dest = np.minimum(pos, _MAX_VERTS)
-    out[rows[keep], dest[keep]] = pts[keep]
-    new_count = np.minimum(keep.sum(axis=1), _MAX_VERTS)
-    return out[:, :_MAX_VERTS], new_count
+    c = np.cos(src[:, 4] - dst[:, 4])[:, None]
+    s = np.sin(src[:, 4] - dst[:, 4])[:, None]
+    cd = np.cos(dst[:, 4])
+    sd = np.sin(dst[:, 4])
+    dx = src[:, 0] - dst[:, 0]
+    dy = src[:, 1] - dst[:, 1]
+    ox = (cd * dx + sd * dy)[:, None]
+    oy = (-sd * dx + cd * dy)[:, None]
+    hx = src[:, 2:3] * _CORNER_SX
+    hy = src[:, 3:4] * _CORNER_SY
+    return ox + c * hx - s * hy, oy + s * hx + c * hy
 
 
-def _polygon_area(verts: NDArrayFloat, count: NDArrayInt) -> NDArrayFloat:
-    """Shoelace area of ``(P, V, 2)`` polygons with ``count`` valid vertices each; ``(P,)``."""
-    n_slots = verts.shape[1]
-    idx = np.arange(n_slots)[None, :]
-    valid = idx < count[:, None]
-    nxt = np.where(valid, (idx + 1) % np.maximum(count, 1)[:, None], 0)
-    end = np.take_along_axis(verts, nxt[:, :, None], axis=1)
-    cross = verts[..., 0] * end[..., 1] - verts[..., 1] * end[..., 0]
-    area = 0.5 * np.abs(np.where(valid, cross, 0.0).sum(axis=1))
-    return np.where(count >= 3, area, 0.0)
+def _line_distances(
+    x: NDArrayFloat, y: NDArrayFloat, dst: NDArrayFloat, tol: NDArrayFloat
+) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayBool]:
+    """Signed distances of the edge endpoints of a polygon to the 4 edge lines of ``dst``.
+
+    Args:
+        x: ``(P, 4)`` corner x in ``dst``'s box frame.
+        y: ``(P, 4)`` corner y in ``dst``'s box frame.
+        dst: ``(P, 5)`` the clipping boxes.
+        tol: ``(P,)`` on-line tolerance in metres.
+
+    Returns:
+        ``s0, s1``: ``(P, edge, line)`` distances (inside positive) of the start and end of each edge
+        (corner ``j`` -> ``j+1``) to each line of ``dst`` (its edge ``k``), and ``on``: ``(P, edge, line)``
+        whether the whole edge lies on that line within ``tol``.
+    """
+    hl = 0.5 * dst[:, 2:3]
+    hw = 0.5 * dst[:, 3:4]
+    # Lines of dst's edges FL->RL (y = hw), RL->RR (x = -hl), RR->FR (y = -hw), FR->FL (x = hl).
+    s0 = np.stack([hw - y, x + hl, y + hw, hl - x], axis=2)
+    s1 = np.roll(s0, -1, axis=1)
+    t = tol[:, None, None]
+    on = (np.abs(s0) <= t) & (np.abs(s1) <= t)
+    return s0, s1, on
+
+
+def _clip_interval(
+    s0: NDArrayFloat, s1: NDArrayFloat, free: NDArrayBool
+) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """Cyrus–Beck: the parameter interval of each edge inside all half-planes not marked ``free``.
+
+    Args:
+        s0: ``(P, E, H)`` signed distance of each edge start to each half-plane line.
+        s1: ``(P, E, H)`` same for each edge end.
+        free: ``(P, E, H)`` half-planes that do not constrain that edge.
+
+    Returns:
+        ``(P, E)`` start and end parameters; the edge piece is empty where end <= start.
+    """
+    ds = s1 - s0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -s0 / ds
+    lo = np.where((ds > 0) & ~free, t, -np.inf)
+    hi = np.where((ds < 0) & ~free, t, np.inf)
+    hi = np.where((ds == 0) & (s0 < 0) & ~free, -np.inf, hi)
+    return np.maximum(lo.max(axis=2), 0.0), np.minimum(hi.min(axis=2), 1.0)
+
+
+def _intersection_area_chunk(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayFloat:
+    """BEV intersection area of aligned pairs of non-degenerate ``(P, 5)`` boxes (no checks)."""
+    scale = np.maximum(1.0, np.maximum(a[:, 2:4].max(axis=1), b[:, 2:4].max(axis=1)))
+    tol = _INSIDE_TOL * scale
+    ax, ay = _corners_in_frame(a, b)
+    bx, by = _corners_in_frame(b, a)
+    sa0, sa1, on = _line_distances(ax, ay, b, tol)  # on[p, j, k]: edge j of a lies on line k of b
+    sb0, sb1, _ = _line_distances(bx, by, a, tol)
+    dax = np.roll(ax, -1, axis=1) - ax
+    day = np.roll(ay, -1, axis=1) - ay
+    # Direction of a's edge j (in b's frame) against the direction of b's edge k: -x, -y, +x, +y.
+    same = on & (np.stack([-dax, -day, dax, day], axis=2) > 0)
+    # Edges of a: a collinear line of b never clips them (closed boundary).
+    tlo, thi = _clip_interval(sa0, sa1, on)
+    # Relative to b's centre the piece [t0, t1] of edge P0 + tD contributes cross(P(t0), P(t1)) =
+    # (t1 - t0) cross(P0, D) to twice the area (Green's theorem).
+    area2 = (np.maximum(thi - tlo, 0.0) * (ax * day - ay * dax)).sum(axis=1)
+    # Edges of b: the same on-line decision, transposed, so a shared boundary piece is counted exactly
+    # once (same direction: a's copy only) or twice with opposite signs (touching boxes: cancels).
+    on_t = np.swapaxes(on, 1, 2)
+    tlo, thi = _clip_interval(sb0, sb1, on_t)
+    thi = np.where(np.swapaxes(same, 1, 2).any(axis=2), -np.inf, thi)
+    # In b's own frame every edge of b has cross(P0, D) = 2 * (l/2) * (w/2); the sum of cross products
+    # around a closed boundary does not depend on the origin, so b's pieces may use b's frame.
+    area2 += 0.5 * b[:, 2] * b[:, 3] * np.maximum(thi - tlo, 0.0).sum(axis=1)
+    return np.clip(0.5 * area2, 0.0, np.minimum(a[:, 2] * a[:, 3], b[:, 2] * b[:, 3]))
 
 
 def _intersection_area(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayFloat:
-    """BEV intersection area of aligned pairs of valid ``(P, 5)`` boxes (no checks, no degenerate boxes)."""
-    n = a.shape[0]
-    if n == 0:
-        return np.zeros(0)
-    # Work relative to b's centre: smaller magnitudes, smaller round-off.
-    shift = b[:, None, 0:2]
-    verts = np.zeros((n, _MAX_VERTS, 2))
-    verts[:, :4] = _corners(a) - shift
-    clip = _corners(b) - shift
-    count = np.full(n, 4, dtype=np.int64)
-    scale = np.maximum(1.0, np.maximum(a[:, 2:4].max(axis=1), b[:, 2:4].max(axis=1)))
-    tol = _INSIDE_TOL * scale
-    # Edge k of b runs from corner k to corner k+1: FL->RL and RR->FR have length l, the other two w.
-    edge_len = np.stack([b[:, 2], b[:, 3], b[:, 2], b[:, 3]], axis=1)
-    for k in range(4):
-        origin = clip[:, k]
-        direction = (clip[:, (k + 1) % 4] - origin) / edge_len[:, k : k + 1]
-        verts, count = _clip_halfplane(verts, count, origin, direction, tol)
-    return _polygon_area(verts, count)
+    """Chunked :func:`_intersection_area_chunk` (chunks that fit in cache are ~1.5x faster)."""
+    out = np.empty(a.shape[0])
+    for i in range(0, a.shape[0], _CHUNK):
+        out[i : i + _CHUNK] = _intersection_area_chunk(a[i : i + _CHUNK], b[i : i + _CHUNK])
+    return out
 
 
 def bev_area_intersection_pairs(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayFloat:
