@@ -1,0 +1,42 @@
+"""``loopgap --help`` and every subcommand's ``--help`` explain themselves with an example."""
+
+from __future__ import annotations
+
+import click
+import pytest
+from click.testing import CliRunner
+
+from loopgap.cli import cli, main
+
+
+def _commands(group: click.Group, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    out = []
+    for name, cmd in sorted(group.commands.items()):
+        out.append((*prefix, name))
+        if isinstance(cmd, click.Group):
+            out.extend(_commands(cmd, (*prefix, name)))
+    return out
+
+
+COMMANDS = _commands(cli)
+
+
+def test_top_level_help() -> None:
+    res = CliRunner().invoke(cli, ["--help"])
+    assert res.exit_code == 0
+    assert "Example:" in res.output
+    for name in cli.commands:
+        assert name in res.output
+
+
+@pytest.mark.parametrize("path", COMMANDS, ids=[" ".join(p) for p in COMMANDS])
+def test_subcommand_help_has_an_example(path: tuple[str, ...]) -> None:
+    res = CliRunner().invoke(cli, [*path, "--help"])
+    assert res.exit_code == 0, res.output
+    assert "Example:" in res.output
+    assert f"loopgap {' '.join(path)}" in res.output, "the example should show the command itself"
+
+
+def test_usage_error_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["no-such-command"]) == 2
+    assert main(["validate"]) == 2

@@ -1,0 +1,88 @@
+"""loopgap.toml parsing: defaults are the study's, and every bad key or value names itself."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from loopgap.cli import cli
+from loopgap.config import AppConfig, config_from_dict, load_config
+from loopgap.errors import ConfigError
+
+
+def test_defaults_are_the_studys() -> None:
+    cfg = AppConfig()
+    assert cfg.agent.score_threshold == 0.3 and cfg.agent.nms_iou == 0.2 and cfg.agent.min_track_hits == 4
+    assert cfg.agent.planner_classes == ("car",)
+    assert cfg.sim.models == 16 and cfg.sim.routes == 36
+    assert cfg.metrics.max_range_m == 50.0
+
+
+def test_file_overrides_and_sources(tmp_path: Path) -> None:
+    path = tmp_path / "loopgap.toml"
+    path.write_text("[sim]\nroutes = 12\nhz = 20\n[agent]\nplanner_classes = ['car', 'pedestrian']\n")
+    loaded = load_config(path)
+    assert loaded.config.sim.routes == 12 and loaded.config.sim.hz == 20.0
+    assert isinstance(loaded.config.sim.hz, float)
+    assert loaded.config.agent.planner_classes == ("car", "pedestrian")
+    assert loaded.sources["sim.routes"] == str(path) and loaded.sources["sim.seed"] == "default"
+
+
+@pytest.mark.parametrize(
+    ("doc", "message"),
+    [
+        ({"simm": {}}, "config key 'simm': unknown section"),
+        ({"sim": {"routs": 3}}, "config key 'sim.routs': unknown key"),
+        ({"sim": {"routes": "many"}}, "config key 'sim.routes': expected an integer, got str 'many'"),
+        ({"sim": {"routes": 1.5}}, "config key 'sim.routes': expected an integer"),
+        ({"sim": {"hz": True}}, "config key 'sim.hz': expected a number, got bool"),
+        ({"agent": {"planner_classes": "car"}}, "config key 'agent.planner_classes': expected a list"),
+        ({"agent": {"planner_classes": [1]}}, "config key 'agent.planner_classes[0]': expected str"),
+        ({"sim": 3}, "config key 'sim': expected a table [sim]"),
+        ({"ingest": {"adapter_topics": {"detections": 5}}}, "config key 'ingest.adapter_topics.detections'"),
+    ],
+)
+def test_errors_name_the_key(doc: dict, message: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        config_from_dict(doc, "x.toml")
+    assert message in str(info.value)
+    assert str(info.value).startswith("x.toml: ")
+
+
+def test_bad_toml_and_missing_file(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sim\nroutes = 3\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match="file not found"):
+        load_config(tmp_path / "missing.toml")
+
+
+def test_env_overrides_store_root(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("LOOPGAP_STORE", "/data/store")
+    loaded = config_from_dict({})
+    assert loaded.config.store.root == "/data/store" and loaded.sources["store.root"] == "$LOOPGAP_STORE"
+
+
+def test_config_show(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text("[sim]\nroutes = 7\n")
+    runner = CliRunner()
+    res = runner.invoke(cli, ["--config", str(path), "config", "show", "--json"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.output)
+    assert doc["sim.routes"] == {"value": 7, "source": str(path)}
+    assert doc["sim.models"]["source"] == "default"
+    table = runner.invoke(cli, ["--config", str(path), "config", "show"])
+    assert table.exit_code == 0 and "sim.routes" in table.output
+
+
+def test_config_error_is_one_line_exit_1(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text("[sim]\nroutes = 'x'\n")
+    res = CliRunner().invoke(cli, ["--config", str(path), "config", "show"])
+    assert res.exit_code == 1
+    assert res.output.strip() == f"loopgap: error: {path}: config key 'sim.routes': expected an integer, got str 'x'"
