@@ -62,3 +62,11 @@ def test_golden_file_decodes_to_its_json() -> None:
 
 def test_two_writes_are_identical(episode_factory, tmp_path: Path) -> None:  # noqa: ANN001
     assert _generate(episode_factory) == _generate(episode_factory)
+
+
+def test_log_format_doc_matches_the_contract() -> None:
+    from loopgap.logs.docs import BEGIN, END, render_topic_tables
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "log-format.md").read_text()
+    generated = doc[doc.index(BEGIN): doc.index(END) + len(END)]
+    assert generated == render_topic_tables(), "regenerate with: python -m loopgap.logs.docs"
