@@ -58,7 +58,8 @@ def _good_messages() -> list[tuple[str, dict[str, Any]]]:
 
 
 def write_raw(path: Path, messages: list[tuple[str, dict[str, Any]]], *, versions: dict[str, int] | None = None,
-              metadata: dict[str, str] | None = None, metadata_name: str = c.METADATA_NAME, schema_names: dict[str, str] | None = None) -> Path:
+              metadata: dict[str, str] | None = None, metadata_name: str = c.METADATA_NAME,
+              schema_names: dict[str, str] | None = None) -> Path:
     """Write messages as-is with the plain mcap writer."""
     versions = versions or {}
     with open(path, "wb") as f:

@@ -156,8 +156,12 @@ def test_integer_class_codes_and_empty_frames(tmp_path: Path) -> None:
 
 def test_exception_inside_context_still_leaves_a_readable_file(tmp_path: Path) -> None:
     path = tmp_path / "e.mcap"
-    with pytest.raises(RuntimeError), EpisodeWriter(path, EpisodeMeta(model="m@1", route_id=0, town="T")) as w:
-        w.write_ego(0, x_m=0, y_m=0, yaw_rad=0, speed_mps=0)
-        raise RuntimeError("simulator crashed")
+    def crash() -> None:
+        with EpisodeWriter(path, EpisodeMeta(model="m@1", route_id=0, town="T")) as w:
+            w.write_ego(0, x_m=0, y_m=0, yaw_rad=0, speed_mps=0)
+            raise RuntimeError("simulator crashed")
+
+    with pytest.raises(RuntimeError, match="simulator crashed"):
+        crash()
     by_topic, _, _ = _read_all(path)
     assert len(by_topic["/ego/state"]) == 1

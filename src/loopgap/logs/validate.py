@@ -134,7 +134,8 @@ def validate_file(path: str | Path) -> FileReport:
         try:
             decoded = orjson.loads(msg.data)
         except orjson.JSONDecodeError as exc:
-            collector.add((msg.topic, "-", "invalid JSON"), f"{msg.topic}: invalid JSON at log_time {msg.log_time}: {exc}")
+            collector.add((msg.topic, "-", "invalid JSON"),
+                          f"{msg.topic}: invalid JSON at log_time {msg.log_time}: {exc}")
             continue
         if not isinstance(decoded, dict):
             collector.add((msg.topic, "-", "not an object"), f"{msg.topic}: message is not a JSON object")

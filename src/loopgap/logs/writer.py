@@ -104,9 +104,10 @@ def _int_column(topic: str, frame: int, field: str, value: Any, n: int) -> list[
     arr = np.asarray(value)
     if arr.shape != (n,):
         raise _fail(topic, frame, field, f"expected {n} values, got shape {arr.shape}")
-    if arr.size and arr.dtype.kind not in "iu":
-        if arr.dtype.kind != "f" or not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
-            raise _fail(topic, frame, field, "expected integers")
+    integral = arr.dtype.kind in "iu" or (
+        arr.dtype.kind == "f" and bool(np.all(np.isfinite(arr))) and not np.any(arr != np.round(arr)))
+    if arr.size and not integral:
+        raise _fail(topic, frame, field, "expected integers")
     ints = arr.astype(np.int64)
     if (ints < 0).any():
         raise _fail(topic, frame, field, f"must be >= 0 {_first(ints < 0)}")
@@ -148,7 +149,9 @@ class EpisodeWriter:
         self.meta = meta
         self._own_stream = not hasattr(path, "write")
         self._path = str(path) if self._own_stream else "<stream>"
-        self._stream: IO[bytes] = open(path, "wb") if self._own_stream else path  # type: ignore[arg-type]  # noqa: SIM115
+        self._stream: IO[bytes] = (
+            open(path, "wb") if self._own_stream else path  # type: ignore[arg-type,assignment]  # noqa: SIM115
+        )
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in comp:
             raise LogFormatError("writer", None, "compression", f"unknown {compression!r} (zstd, lz4, none)")
@@ -182,7 +185,8 @@ class EpisodeWriter:
                     spec.schema_name, c.SCHEMA_ENCODING, orjson.dumps(c.json_schema(spec), option=orjson.OPT_SORT_KEYS)
                 )
                 self._schemas[spec.schema_name] = sid
-            cid = self._writer.register_channel(spec.topic, c.MESSAGE_ENCODING, sid, {"schema_version": str(spec.version)})
+            cid = self._writer.register_channel(
+                spec.topic, c.MESSAGE_ENCODING, sid, {"schema_version": str(spec.version)})
             self._channels[spec.topic] = cid
         return cid
 
@@ -333,9 +337,8 @@ class EpisodeWriter:
         for i, name in enumerate(BOX_FIELDS):
             body[name] = b[:, i].tolist()
         for i, name in enumerate(_VEL_FIELDS):
-            col = vel[:, i]
-            # JSON has no NaN: an unknown velocity is null.
-            body[name] = [None if np.isnan(v) else v for v in col.tolist()] if nan[:, i].any() else col.tolist()
+            # JSON has no NaN; orjson writes NaN as null, which is how the contract spells "unknown".
+            body[name] = vel[:, i].tolist()
         return body, n
 
     def write_ground_truth(self, frame_idx: int, *, ids: Any, classes: Any, boxes: Any, velocities: Any) -> None:
@@ -420,7 +423,8 @@ class EpisodeWriter:
             raise _fail(spec.topic, frame_idx, "x_m", "a plan needs at least one waypoint")
         if not np.isfinite(wp).all():
             col = 0 if not np.isfinite(wp[:, 0]).all() else 1
-            raise _fail(spec.topic, frame_idx, ("x_m", "y_m")[col], f"non-finite value {_first(~np.isfinite(wp[:, col]))}")
+            bad = ~np.isfinite(wp[:, col])
+            raise _fail(spec.topic, frame_idx, ("x_m", "y_m")[col], f"non-finite value {_first(bad)}")
         if not (np.isfinite(dt_s) and dt_s > 0):
             raise _fail(spec.topic, frame_idx, "dt_s", f"must be > 0, got {dt_s}")
         self._emit(spec, frame_idx, {"dt_s": float(dt_s), "x_m": wp[:, 0].tolist(), "y_m": wp[:, 1].tolist()})
