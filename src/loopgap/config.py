@@ -111,7 +111,12 @@ class CorrelateConfig:
     #: route completion, infraction score.
     outcomes: tuple[str, ...] = ("DS", "collisions", "RC", "IS")
     #: Metric pairs (A, B) always compared on every outcome, besides the best metric against all others.
-    comparisons: tuple[tuple[str, str], ...] = (("NDS", "AP"), ("NDS-noTP", "AP"), ("ID-AP", "AP"))
+    comparisons: tuple[tuple[str, str], ...] = (
+        ("NDS", "AP"),
+        ("NDS-noTP", "AP"),
+        ("ID-AP", "AP"),
+        ("ID-NDS", "NDS"),
+    )
     #: Routes with fewer models than this are left out of the within-route rank agreement.
     min_models_per_route: int = 3
 
@@ -135,6 +140,26 @@ class ReportConfig:
 
     #: Output directory of ``loopgap report`` when ``--out`` is not given (relative to the store root).
     out_dir: str = "report"
+    #: Rows of Table 1, the paper's base metrics (those present are shown, sorted by |r| with DS).
+    table1_metrics: tuple[str, ...] = ("NDS", "AP", "ADE", "AOS", "FDE")
+    #: The two outcomes of Table 1 and of the correlation-summary figure (x axis, y axis).
+    table1_outcomes: tuple[str, ...] = ("DS", "collisions")
+    #: Metrics in the correlation-summary figure, the bar chart and the scatter grid (the paper's Figure 2:
+    #: Table 1 plus the inverse-distance variants); those present are shown.
+    summary_metrics: tuple[str, ...] = ("NDS", "AP", "AOS", "ID-AP", "ID-NDS", "ADE", "FDE")
+    #: Resolution of the PNG figures, in dots per inch.
+    figure_dpi: int = 150
+    #: Formats every figure is written in.
+    figure_formats: tuple[str, ...] = ("png", "svg")
+
+    def __post_init__(self) -> None:
+        if len(self.table1_outcomes) != 2:
+            raise ValueError(f"table1_outcomes must name two outcomes, got {self.table1_outcomes}")
+        unknown = sorted(set(self.figure_formats) - {"png", "svg", "pdf"})
+        if unknown:
+            raise ValueError(f"unknown figure format {unknown[0]!r} (known: png, svg, pdf)")
+        if self.figure_dpi < 50:
+            raise ValueError(f"figure_dpi must be >= 50, got {self.figure_dpi}")
 
 
 @dataclass(frozen=True)

@@ -209,9 +209,7 @@ def test_bad_input_raises_value_error() -> None:
 
 # --- properties (hypothesis) --------------------------------------------------------------------------------
 
-_values = arrays(
-    np.float64, st.integers(4, 20), elements=st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
-)
+_values = arrays(np.float64, st.integers(4, 20), elements=st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False))
 
 
 @pytest.mark.hypothesis
@@ -401,9 +399,7 @@ def test_route_correlations_are_pooled_with_cluster_bootstrap() -> None:
     ap_ds = by[("AP", "DS", "pearson")]
     assert ap_ds.n == 30
     assert ap_ds.r == pytest.approx(stats.pearsonr(rt.offline["AP"], rt.online["DS"]).statistic)
-    assert by[("AP", "DS", "kendall")].r == pytest.approx(
-        stats.kendalltau(rt.offline["AP"], rt.online["DS"]).statistic
-    )
+    assert by[("AP", "DS", "kendall")].r == pytest.approx(stats.kendalltau(rt.offline["AP"], rt.online["DS"]).statistic)
     assert ap_ds.ci_low < ap_ds.r < ap_ds.ci_high
     # Resampling 6 models (not 30 pairs) gives a wider interval than an i.i.d. pair bootstrap would.
     iid = correlation(rt.offline["AP"], rt.online["DS"], "pearson", n_resamples=300)
@@ -467,9 +463,7 @@ def test_run_study_and_rows() -> None:
 def test_correlate_table_respects_config() -> None:
     ds, a, b = _study_vectors()
     table = ModelTable(models=tuple(f"m{i}" for i in range(16)), offline={"A": a, "B": b}, online={"DS": ds})
-    res = correlate_table(
-        table, CorrelateConfig(methods=("kendall",), primary_method="kendall", n_resamples=0)
-    )
+    res = correlate_table(table, CorrelateConfig(methods=("kendall",), primary_method="kendall", n_resamples=0))
     assert [(r.metric, r.outcome, r.method) for r in res] == [("A", "DS", "kendall"), ("B", "DS", "kendall")]
 
 

@@ -154,12 +154,8 @@ class ModelTable:
             raise ValueError(f"model names must be unique, got {models}")
         n = len(models)
         object.__setattr__(self, "models", models)
-        object.__setattr__(
-            self, "offline", {k: _as_vector(v, n, f"offline[{k!r}]") for k, v in self.offline.items()}
-        )
-        object.__setattr__(
-            self, "online", {k: _as_vector(v, n, f"online[{k!r}]") for k, v in self.online.items()}
-        )
+        object.__setattr__(self, "offline", {k: _as_vector(v, n, f"offline[{k!r}]") for k, v in self.offline.items()})
+        object.__setattr__(self, "online", {k: _as_vector(v, n, f"online[{k!r}]") for k, v in self.online.items()})
 
     @property
     def n_models(self) -> int:
@@ -203,12 +199,8 @@ class RouteTable:
             raise ValueError("each (model, route) pair must appear once; average repetitions first")
         object.__setattr__(self, "models", models)
         object.__setattr__(self, "routes", routes)
-        object.__setattr__(
-            self, "offline", {k: _as_vector(v, n, f"offline[{k!r}]") for k, v in self.offline.items()}
-        )
-        object.__setattr__(
-            self, "online", {k: _as_vector(v, n, f"online[{k!r}]") for k, v in self.online.items()}
-        )
+        object.__setattr__(self, "offline", {k: _as_vector(v, n, f"offline[{k!r}]") for k, v in self.offline.items()})
+        object.__setattr__(self, "online", {k: _as_vector(v, n, f"online[{k!r}]") for k, v in self.online.items()})
 
 
 @dataclass(frozen=True)
@@ -530,9 +522,7 @@ def _weighted_kendall(x: NDArrayFloat, y: NDArrayFloat, w: NDArrayFloat, block: 
     return np.clip(tau, -1.0, 1.0)
 
 
-def bootstrap_statistic(
-    x: NDArrayFloat, y: NDArrayFloat, method: Method, weights: NDArrayFloat
-) -> NDArrayFloat:
+def bootstrap_statistic(x: NDArrayFloat, y: NDArrayFloat, method: Method, weights: NDArrayFloat) -> NDArrayFloat:
     """The correlation on every bootstrap resample at once.
 
     Args:
@@ -652,9 +642,7 @@ def correlation(
             UndefinedCorrelationWarning,
             stacklevel=2,
         )
-        return CorrelationResult(
-            metric, outcome, method, nan, nan, nan, nan, nan, n, 0, level, confidence_level
-        )
+        return CorrelationResult(metric, outcome, method, nan, nan, nan, nan, nan, n, 0, level, confidence_level)
     r, p = _scipy_correlation(xs, ys, method)
     lo = hi = nan
     n_boot = 0
@@ -668,9 +656,7 @@ def correlation(
             _, cluster_idx = np.unique(labels[ok], return_inverse=True)
             weights = resample_counts(int(cluster_idx.max()) + 1, n_resamples, seed)[:, cluster_idx]
         lo, hi, n_boot = _percentile_ci(bootstrap_statistic(xs, ys, method, weights), confidence_level)
-    return CorrelationResult(
-        metric, outcome, method, r, abs(r), p, lo, hi, n, n_boot, level, confidence_level
-    )
+    return CorrelationResult(metric, outcome, method, r, abs(r), p, lo, hi, n, n_boot, level, confidence_level)
 
 
 def correlate_table(table: ModelTable, cfg: CorrelateConfig | None = None) -> list[CorrelationResult]:
@@ -739,18 +725,14 @@ def williams_test(r12: float, r13: float, r23: float, n: int) -> WilliamsResult:
             raise ValueError(f"{name} must lie in [-1, 1], got {r}")
     det = 1.0 - r12**2 - r13**2 - r23**2 + 2.0 * r12 * r13 * r23
     if det < -1e-12:
-        raise ValueError(
-            f"r12={r12}, r13={r13}, r23={r23} cannot come from one data set (|R| = {det:.3g} < 0)"
-        )
+        raise ValueError(f"r12={r12}, r13={r13}, r23={r23} cannot come from one data set (|R| = {det:.3g} < 0)")
     det = max(det, 0.0)
     rbar = (r12 + r13) / 2.0
     denom = 2.0 * (n - 1) / (n - 3) * det + rbar**2 * (1.0 - r23) ** 3
     df = n - 3
     if denom <= 0.0:
         # Metrics A and B identical (r23 = 1, so r12 = r13): no difference to test.
-        return WilliamsResult(
-            0.0 if r12 == r13 else math.copysign(math.inf, r12 - r13), df, 1.0 if r12 == r13 else 0.0
-        )
+        return WilliamsResult(0.0 if r12 == r13 else math.copysign(math.inf, r12 - r13), df, 1.0 if r12 == r13 else 0.0)
     t = (r12 - r13) * math.sqrt((n - 1) * (1.0 + r23) / denom)
     p = float(2.0 * stats.t.sf(abs(t), df))
     return WilliamsResult(float(t), df, p)
@@ -866,9 +848,7 @@ def compare_correlations(
 # --- leave-one-model-out prediction -------------------------------------------------------------------------
 
 
-def loo_prediction_error(
-    x: Any, y: Any, *, metric: str = "metric", outcome: str = "outcome"
-) -> PredictionResult:
+def loo_prediction_error(x: Any, y: Any, *, metric: str = "metric", outcome: str = "outcome") -> PredictionResult:
     """Leave-one-model-out error of the least-squares line ``y ~ intercept + slope * x``.
 
     For every model i the line is fitted on the other n - 1 models (closed form on leave-one-out sums,
@@ -990,9 +970,7 @@ def rowwise_kendall(x: NDArrayFloat, y: NDArrayFloat, min_items: int = 3) -> NDA
     return tau
 
 
-def within_route_agreement(
-    routes: RouteTable, cfg: CorrelateConfig | None = None
-) -> list[RouteAgreementResult]:
+def within_route_agreement(routes: RouteTable, cfg: CorrelateConfig | None = None) -> list[RouteAgreementResult]:
     """Mean over routes of Kendall's tau-b between the metric and outcome rankings of the models.
 
     Args:
@@ -1011,20 +989,14 @@ def within_route_agreement(
             tau = rowwise_kendall(mx, my, cfg.min_models_per_route)
             tau = tau[np.isfinite(tau)]
             if tau.size == 0:
-                out.append(
-                    RouteAgreementResult(
-                        metric, outcome, math.nan, math.nan, math.nan, 0, cfg.confidence_level
-                    )
-                )
+                out.append(RouteAgreementResult(metric, outcome, math.nan, math.nan, math.nan, 0, cfg.confidence_level))
                 continue
             lo = hi = math.nan
             if cfg.n_resamples > 0:
                 w = resample_counts(tau.size, cfg.n_resamples, cfg.seed)
                 lo, hi, _ = _percentile_ci(w @ tau / tau.size, cfg.confidence_level)
             out.append(
-                RouteAgreementResult(
-                    metric, outcome, float(tau.mean()), lo, hi, int(tau.size), cfg.confidence_level
-                )
+                RouteAgreementResult(metric, outcome, float(tau.mean()), lo, hi, int(tau.size), cfg.confidence_level)
             )
     return out
 
@@ -1076,9 +1048,7 @@ class StudyResult:
     def ranking(self, outcome: str, method: str | None = None) -> list[CorrelationResult]:
         """Defined correlations with ``outcome``, most predictive (largest |r|) first."""
         m = method or self.primary_method
-        rows = [
-            r for r in self.correlations if r.outcome == outcome and r.method == m and np.isfinite(r.abs_r)
-        ]
+        rows = [r for r in self.correlations if r.outcome == outcome and r.method == m and np.isfinite(r.abs_r)]
         return sorted(rows, key=lambda r: (-r.abs_r, r.metric))
 
     def comparison(self, metric_a: str, metric_b: str, outcome: str) -> ComparisonResult | None:
@@ -1096,9 +1066,7 @@ class StudyResult:
         return None
 
 
-def _comparison_pairs(
-    study: StudyResult, table: ModelTable, cfg: CorrelateConfig
-) -> list[tuple[str, str, str]]:
+def _comparison_pairs(study: StudyResult, table: ModelTable, cfg: CorrelateConfig) -> list[tuple[str, str, str]]:
     """(A, B, outcome): the configured pairs, plus the best metric of each outcome against every other."""
     pairs: list[tuple[str, str, str]] = []
     for outcome in _present_outcomes(table.online, cfg):
@@ -1112,9 +1080,7 @@ def _comparison_pairs(
     return list(dict.fromkeys(pairs))
 
 
-def run_study(
-    table: ModelTable, cfg: CorrelateConfig | None = None, routes: RouteTable | None = None
-) -> StudyResult:
+def run_study(table: ModelTable, cfg: CorrelateConfig | None = None, routes: RouteTable | None = None) -> StudyResult:
     """Correlations, comparisons, leave-one-out errors and (with ``routes``) the route-level view.
 
     Comparisons: every pair in ``cfg.comparisons`` and, per outcome, the metric with the largest |r|

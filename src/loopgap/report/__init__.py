@@ -1,0 +1,15 @@
+"""The study's report: Table 1, the NDS ablation and inverse-distance tables, figures, one HTML page.
+
+Everything is rendered from :class:`loopgap.pipeline.correlate.StudyResult` and the per-model table it was
+computed from; no number is typed in. Entry points: :func:`render_report` (write everything into a
+directory) and :func:`table1_rich` (Table 1 for the terminal). docs/report.md explains how to read it.
+"""
+
+from __future__ import annotations
+
+from loopgap.report.findings import findings
+from loopgap.report.render import ReportFiles, render_report
+from loopgap.report.tables import ReportTable, table1
+from loopgap.report.terminal import rich_table, table1_rich
+
+__all__ = ["ReportFiles", "ReportTable", "findings", "render_report", "rich_table", "table1", "table1_rich"]

@@ -1,0 +1,97 @@
+"""Display names and number formats shared by every report output (tables, figures, text)."""
+
+from __future__ import annotations
+
+import math
+
+from loopgap.pipeline.correlate import base_metric, distance_bin
+
+#: Long names of the paper's metrics and outcomes; any other name is shown as it is.
+DISPLAY_NAMES: dict[str, str] = {
+    "NDS": "nuScenes Detection Score",
+    "AP": "Average Precision",
+    "AOS": "Avg. Orientation Similarity",
+    "ADE": "Avg. Displacement Error",
+    "FDE": "Final Displacement Error",
+    "ID-AP": "Inverse-distance AP",
+    "ID-NDS": "Inverse-distance NDS",
+    "ATE": "Avg. Translation Error",
+    "ASE": "Avg. Scale Error",
+    "AOE": "Avg. Orientation Error",
+    "AVE": "Avg. Velocity Error",
+    "NDS-noATE": "NDS without ATE",
+    "NDS-noASE": "NDS without ASE",
+    "NDS-noAOE": "NDS without AOE",
+    "NDS-noAVE": "NDS without AVE",
+    "NDS-noTP": "NDS without TP terms",
+}
+
+#: Outcome labels as the paper's column headers write them.
+OUTCOME_LABELS: dict[str, str] = {
+    "DS": "DS",
+    "collisions": "#Col.",
+    "RC": "RC",
+    "IS": "IS",
+}
+
+#: Long outcome names, for prose.
+OUTCOME_NAMES: dict[str, str] = {
+    "DS": "the driving score (DS)",
+    "collisions": "the number of collisions",
+    "RC": "route completion (RC)",
+    "IS": "the infraction score (IS)",
+}
+
+
+def display_name(metric: str) -> str:
+    """``"nuScenes Detection Score (NDS)"`` for a known metric, ``"AP (0-20m)"`` for a bin, else the name."""
+    base = base_metric(metric)
+    long = DISPLAY_NAMES.get(base)
+    label = f"{long} ({base})" if long else base
+    bin_ = distance_bin(metric)
+    return f"{label} @ {bin_}" if bin_ else label
+
+
+def outcome_label(outcome: str) -> str:
+    """Short column label of an outcome (``#Col.`` for collisions)."""
+    return OUTCOME_LABELS.get(outcome, outcome)
+
+
+def outcome_name(outcome: str) -> str:
+    """Outcome name for prose."""
+    return OUTCOME_NAMES.get(outcome, outcome)
+
+
+def fmt_r(value: float | None) -> str:
+    """A correlation with three decimals as in the paper, an en dash when undefined."""
+    if value is None or not math.isfinite(value):
+        return "–"
+    return f"{value:.3f}"
+
+
+def fmt_ci(low: float | None, high: float | None) -> str:
+    """A confidence interval as ``[0.612, 0.947]``."""
+    if low is None or high is None or not (math.isfinite(low) and math.isfinite(high)):
+        return "–"
+    return f"[{low:.3f}, {high:.3f}]"
+
+
+def fmt_p(value: float | None) -> str:
+    """A p-value: three significant digits, ``<0.001`` below that."""
+    if value is None or not math.isfinite(value):
+        return "–"
+    if value < 0.001:
+        return "<0.001"
+    return f"{value:.3g}" if value < 0.01 else f"{value:.3f}"
+
+
+def fmt_num(value: float | int | None, digits: int = 3) -> str:
+    """A plain number with ``digits`` significant digits (integers as they are)."""
+    if value is None:
+        return "–"
+    if isinstance(value, int):
+        return str(value)
+    if not math.isfinite(value):
+        return "–"
+    # "#" keeps trailing zeros (6.00 beside 6.14); a bare trailing point (123.) is dropped.
+    return f"{value:#.{digits}g}".rstrip(".")

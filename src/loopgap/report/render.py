@@ -1,0 +1,253 @@
+"""Write the whole report into a directory: tables (MD, CSV, JSON, HTML), figures (PNG, SVG), one page.
+
+Layout of ``out_dir``::
+
+    report.html                      self-contained page (figures embedded), findings paragraph
+    table1.{md,csv,json,html}        Table 1 in the study's layout, CIs beside
+    ablation.{md,csv,json,html}      NDS ablation
+    inverse_distance.{...}           ID-X against X
+    comparisons.{...}                Williams' test and the bootstrap CI of the difference in |r|
+    prediction_DS.{...}              leave-one-model-out error of a linear fit of DS
+    correlations.{...}               every metric x outcome x method
+    route_correlations.{...}, route_agreement.{...}   only when the route-level view was computed
+    models.{...}                     the per-model inputs
+    excluded.csv                     episodes left out of the correlations
+    figures/correlation_summary.*, figures/correlation_summary_all.*, figures/summary_bars.*,
+    figures/scatter_grid.*, figures/scatter/<metric>.*
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from matplotlib.figure import Figure
+
+from loopgap.config import CorrelateConfig, ReportConfig
+from loopgap.pipeline.correlate import ExcludedEpisode, ModelTable, StudyResult
+from loopgap.report import figures as figs
+from loopgap.report.findings import findings
+from loopgap.report.html import EmbeddedFigure, render_page
+from loopgap.report.tables import (
+    ReportTable,
+    ablation_table,
+    all_correlations_table,
+    comparisons_table,
+    inverse_distance_table,
+    model_table,
+    prediction_table,
+    route_agreement_table,
+    table1,
+    to_csv,
+    to_html_page,
+    to_json,
+    to_markdown,
+)
+
+
+@dataclass(frozen=True)
+class ReportFiles:
+    """What :func:`render_report` wrote.
+
+    Attributes:
+        out_dir: The output directory.
+        html: The report page.
+        tables: Table name -> its files (md, csv, json, html).
+        figures: Figure name -> its files (one per format).
+        findings: The findings sentences (also on the page).
+    """
+
+    out_dir: Path
+    html: Path
+    tables: dict[str, list[Path]] = field(default_factory=dict)
+    figures: dict[str, list[Path]] = field(default_factory=dict)
+    findings: tuple[str, ...] = ()
+
+
+def _safe_name(metric: str) -> str:
+    """A file name for a metric: ``AP@0-20m`` -> ``AP_at_0-20m``."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", metric.replace("@", "_at_"))
+
+
+def _write_table(t: ReportTable, out_dir: Path) -> list[Path]:
+    paths = []
+    for suffix, content in (
+        (".md", to_markdown(t)),
+        (".csv", to_csv(t)),
+        (".json", to_json(t)),
+        (".html", to_html_page(t)),
+    ):
+        path = out_dir / f"{t.name}{suffix}"
+        if isinstance(content, bytes):
+            path.write_bytes(content)
+        else:
+            path.write_text(content, encoding="utf-8")
+        paths.append(path)
+    return paths
+
+
+def _png_bytes(fig: Figure, dpi: int) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    return buf.getvalue()
+
+
+def _key_comparisons(study: StudyResult, cfg: ReportConfig) -> ReportTable:
+    """The comparisons a reader looks for first: on Table 1's outcomes, against AP and the runner-up."""
+    full = comparisons_table(study)
+    keep = []
+    for row in full.rows:
+        if row["outcome"] not in cfg.table1_outcomes:
+            continue
+        ranked = [r.metric for r in study.ranking(row["outcome"]) if "@" not in r.metric]
+        runner_up = ranked[1] if len(ranked) > 1 else None
+        if "AP" in (row["metric_a"], row["metric_b"]) or row["metric_b"] == runner_up:
+            keep.append(row)
+    return ReportTable(
+        name="key_comparisons",
+        title="Key comparisons: is the difference in |r| real?",
+        caption=full.caption + " All pairs are under 'All numbers'.",
+        columns=full.columns,
+        rows=tuple(keep),
+    )
+
+
+def _excluded_csv(excluded: Sequence[ExcludedEpisode]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["episode_id", "model", "route", "reason"])
+    for e in excluded:
+        w.writerow([e.episode_id, e.model, e.route, e.reason])
+    return buf.getvalue()
+
+
+def _notes(study: StudyResult, ccfg: CorrelateConfig | None) -> list[str]:
+    level = study.correlations[0].confidence_level if study.correlations else 0.95
+    boot = (
+        f"{ccfg.n_resamples} bootstrap resamples of the models (seed {ccfg.seed})"
+        if ccfg
+        else "bootstrap resamples of the models"
+    )
+    return [
+        "Each point is one model: every metric is the mean over the model's routes, DS the mean driving "
+        "score, #collisions the total. |r| is the absolute correlation over models, as the study reports it; "
+        "TP errors, ADE/FDE and #collisions are lower-is-better, so their signed r is negative when they "
+        "agree with DS.",
+        f"Confidence intervals are {level * 100:g} % percentile intervals from {boot}; on the |r| scale they are "
+        "the interval of sign(r)·ρ. With about 16 models they are wide (for r = 0.85 the Fisher-z interval "
+        "is [0.61, 0.95]), so rankings that differ by a few hundredths are not evidence.",
+        "Williams' test (Steiger 1980, eq. 3) asks whether two metrics correlate differently with the same "
+        "outcome, taking into account that the metrics correlate with each other. The 'best' metric is "
+        "chosen on the same data and the p-values are not adjusted for multiple comparisons: treat them "
+        "as screening. See docs/report.md for the full reading guide.",
+    ]
+
+
+def render_report(
+    table: ModelTable,
+    study: StudyResult,
+    out_dir: str | Path,
+    cfg: ReportConfig | None = None,
+    *,
+    excluded: Sequence[ExcludedEpisode] = (),
+    correlate_cfg: CorrelateConfig | None = None,
+) -> ReportFiles:
+    """Write every table, figure and the HTML page.
+
+    Args:
+        table: The per-model table the study was computed from.
+        study: :func:`loopgap.pipeline.correlate.run_study`'s result on ``table``.
+        out_dir: Output directory (created; existing report files are overwritten).
+        cfg: Report configuration.
+        excluded: Episodes left out of the correlations (incomplete, no outcome), for the note.
+        correlate_cfg: The configuration the study ran with, quoted in the page's notes.
+
+    Returns:
+        The paths written.
+    """
+    cfg = cfg or ReportConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    fig_dir = out / "figures"
+    o1, o2 = cfg.table1_outcomes
+
+    t1 = table1(study, cfg)
+    main = [t1, ablation_table(study, cfg), inverse_distance_table(study, cfg), _key_comparisons(study, cfg)]
+    main.append(prediction_table(study, o1))
+    details = [comparisons_table(study), all_correlations_table(study, "model")]
+    if study.route_correlations:
+        details.append(all_correlations_table(study, "route"))
+    if study.route_agreement:
+        details.append(route_agreement_table(study))
+    details.append(model_table(table))
+
+    written_tables = {t.name: _write_table(t, out) for t in (*main, *details)}
+    (out / "excluded.csv").write_text(_excluded_csv(excluded), encoding="utf-8")
+
+    summary = figs.summary_metrics(study, cfg)
+    all_metrics = [m for m in study.metrics() if "@" not in m]
+    figure_specs: list[tuple[str, Figure, str, bool]] = [
+        (
+            "correlation_summary",
+            figs.correlation_summary_figure(study, cfg),
+            f"Correlation summary: |r| with {o1} against |r| with {o2}; circles AP/NDS family, triangles "
+            "inverse-distance weighted, stars planner-centric; whiskers are the bootstrap CIs.",
+            True,
+        ),
+        (
+            "summary_bars",
+            figs.summary_bar_figure(study, cfg),
+            f"|r| with {o1} and {o2} per metric, with bootstrap CIs.",
+            True,
+        ),
+        (
+            "forest",
+            figs.forest_figure(study, all_metrics, cfg.table1_outcomes),
+            "Every metric (ablations, TP errors and inverse-distance variants included): |r| with its "
+            "bootstrap CI, per outcome.",
+            True,
+        ),
+        (
+            "scatter_grid",
+            figs.scatter_grid_figure(table, study, summary, o1),
+            f"Per model, each summary metric against {o1} with the least-squares line.",
+            True,
+        ),
+    ]
+    written_figs: dict[str, list[Path]] = {}
+    embedded = []
+    for name, fig, caption, embed in figure_specs:
+        written_figs[name] = figs.save_figure(fig, fig_dir / name, cfg.figure_formats, cfg.figure_dpi)
+        if embed:
+            embedded.append(EmbeddedFigure(name, _png_bytes(fig, cfg.figure_dpi), caption))
+    for metric in table.offline:
+        if o1 not in table.online:
+            break
+        fig = figs.scatter_figure(table, study, metric, o1)
+        written_figs[f"scatter/{metric}"] = figs.save_figure(
+            fig, fig_dir / "scatter" / _safe_name(metric), cfg.figure_formats, cfg.figure_dpi
+        )
+
+    sentences = findings(study, cfg, excluded)
+    n = max((r.n for r in study.correlations), default=0)
+    level = study.correlations[0].confidence_level if study.correlations else 0.95
+    meta = f"{n} models · {study.primary_method.capitalize()} correlations · {level * 100:g} % bootstrap CIs"
+    if correlate_cfg is not None:
+        meta += f" ({correlate_cfg.n_resamples} resamples, seed {correlate_cfg.seed})"
+    page = render_page(
+        title="Which offline metric predicts driving?",
+        meta=meta,
+        findings=sentences,
+        main_tables=main,
+        figures=embedded,
+        detail_tables=details,
+        excluded=excluded,
+        notes=_notes(study, correlate_cfg),
+    )
+    html_path = out / "report.html"
+    html_path.write_text(page, encoding="utf-8")
+    return ReportFiles(out, html_path, written_tables, written_figs, tuple(sentences))

@@ -1,0 +1,454 @@
+"""The report's tables: built from the study's results, rendered to Markdown, CSV, JSON and HTML.
+
+A :class:`ReportTable` holds machine rows (raw numbers, fixed keys: what CSV and JSON get) and a column
+spec saying how each column is displayed (what Markdown, HTML and the terminal get). Columns flagged
+``highlight`` mark their best value (largest |r|) and their worst (smallest): green and red in HTML and
+the terminal, **bold** and _italic_ in Markdown.
+
+Tables:
+
+* **Table 1** (the study's layout): metric, |r| with DS, |r| with #collisions, with the bootstrap CIs
+  beside them; rows are ``ReportConfig.table1_metrics`` sorted by |r| with DS.
+* **NDS ablation**: NDS, every ``NDS-*`` variant, and AP for reference.
+* **Inverse-distance comparison**: each ``ID-X`` against its ``X``, with the change in |r|.
+* **Comparisons**: Williams' test and the bootstrap CI of the difference in |r|.
+* **Leave-one-model-out prediction** of DS.
+* **All correlations** (every metric, outcome and method) and the route-level view.
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import io
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import orjson
+
+from loopgap.config import ReportConfig
+from loopgap.pipeline.correlate import ModelTable, StudyResult, metric_family
+from loopgap.report.formatting import display_name, fmt_ci, fmt_num, fmt_p, fmt_r, outcome_label
+
+
+@dataclass(frozen=True)
+class Column:
+    """How one displayed column is made from a row.
+
+    Attributes:
+        label: Header text.
+        keys: Row keys the cell reads (two for a CI: low, high).
+        fmt: Formats the values of ``keys`` into the cell text.
+        highlight: Mark the largest value of ``keys[0]`` best and the smallest worst.
+        align: ``"left"`` or ``"right"``.
+    """
+
+    label: str
+    keys: tuple[str, ...]
+    fmt: Callable[..., str]
+    highlight: bool = False
+    align: str = "right"
+
+
+@dataclass(frozen=True)
+class ReportTable:
+    """A table of the report.
+
+    Attributes:
+        name: File stem (``table1`` gives ``table1.md``, ``.csv``, ``.json``, ``.html``).
+        title: Heading.
+        caption: One or two sentences under the table.
+        columns: Display columns.
+        rows: Machine rows; every row has the same keys.
+    """
+
+    name: str
+    title: str
+    caption: str
+    columns: tuple[Column, ...]
+    rows: tuple[dict[str, Any], ...]
+    marks: dict[tuple[int, int], str] = field(default_factory=dict, init=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for j, col in enumerate(self.columns):
+            if not col.highlight:
+                continue
+            vals = [(i, r[col.keys[0]]) for i, r in enumerate(self.rows)]
+            vals = [(i, v) for i, v in vals if v is not None and math.isfinite(v)]
+            if len(vals) < 2:
+                continue
+            best = max(v for _, v in vals)
+            worst = min(v for _, v in vals)
+            if best == worst:
+                continue
+            for i, v in vals:
+                if v == best:
+                    self.marks[(i, j)] = "best"
+                elif v == worst:
+                    self.marks[(i, j)] = "worst"
+
+    def cells(self) -> list[list[str]]:
+        """The displayed text of every cell, row by row."""
+        return [[c.fmt(*(row[k] for k in c.keys)) for c in self.columns] for row in self.rows]
+
+    def mark(self, i: int, j: int) -> str | None:
+        """``"best"``, ``"worst"`` or None for cell (row i, column j)."""
+        return self.marks.get((i, j))
+
+
+# --- builders -----------------------------------------------------------------------------------------------
+
+
+def _corr_cells(study: StudyResult, metric: str, outcome: str, method: str | None = None) -> dict[str, Any]:
+    """Row fields ``abs_r_<o>``, ``r_<o>``, ``ci_low_<o>``, ``ci_high_<o>``, ``p_<o>``, ``n_<o>``."""
+    res = study.get(metric, outcome, method)
+    nan = math.nan
+    if res is None:
+        return {f"abs_r_{outcome}": nan, f"r_{outcome}": nan, f"ci_low_{outcome}": nan,
+                f"ci_high_{outcome}": nan, f"p_{outcome}": nan, f"n_{outcome}": 0}  # fmt: skip
+    return {
+        f"abs_r_{outcome}": res.abs_r,
+        f"r_{outcome}": res.r,
+        f"ci_low_{outcome}": res.abs_ci_low,
+        f"ci_high_{outcome}": res.abs_ci_high,
+        f"p_{outcome}": res.pvalue,
+        f"n_{outcome}": res.n,
+    }
+
+
+def _metric_columns() -> tuple[Column, ...]:
+    return (Column("Metric", ("display",), str, align="left"),)
+
+
+def _outcome_columns(outcome: str, highlight: bool) -> tuple[Column, ...]:
+    label = outcome_label(outcome)
+    return (
+        Column(f"|r| {label}", (f"abs_r_{outcome}",), fmt_r, highlight=highlight),
+        Column(f"95 % CI {label}", (f"ci_low_{outcome}", f"ci_high_{outcome}"), fmt_ci),
+    )
+
+
+def _ci_label(cols: tuple[Column, ...], level: float) -> tuple[Column, ...]:
+    """Relabel CI columns for the configured confidence level."""
+    pct = f"{level * 100:g} % CI"
+    return tuple(Column(c.label.replace("95 % CI", pct), c.keys, c.fmt, c.highlight, c.align) for c in cols)
+
+
+def _level(study: StudyResult) -> float:
+    return study.correlations[0].confidence_level if study.correlations else 0.95
+
+
+def _metric_row(study: StudyResult, metric: str, outcomes: Sequence[str]) -> dict[str, Any]:
+    row: dict[str, Any] = {"metric": metric, "display": display_name(metric), "family": metric_family(metric)}
+    for o in outcomes:
+        row.update(_corr_cells(study, metric, o))
+    return row
+
+
+def table1(study: StudyResult, cfg: ReportConfig | None = None) -> ReportTable:
+    """Table 1 in the study's layout: |r| with DS and with #collisions, CIs beside, sorted by |r| with DS.
+
+    Args:
+        study: The study's results.
+        cfg: Which metrics and outcomes; defaults if None.
+
+    Returns:
+        The table (metrics absent from the study are left out).
+    """
+    cfg = cfg or ReportConfig()
+    o1, o2 = cfg.table1_outcomes
+    present = [m for m in cfg.table1_metrics if study.get(m, o1) is not None]
+    rows = [_metric_row(study, m, (o1, o2)) for m in present]
+    rows.sort(key=lambda r: -r[f"abs_r_{o1}"] if math.isfinite(r[f"abs_r_{o1}"]) else math.inf)
+    method = study.primary_method.capitalize()
+    cols = _metric_columns() + _outcome_columns(o1, True) + _outcome_columns(o2, True)
+    return ReportTable(
+        name="table1",
+        title=f"Table 1: {method} correlation between offline metrics and driving outcomes",
+        caption=(
+            f"Absolute values of {method}'s r over {_n_models(study)} models, as in the study; "
+            "bootstrap percentile CIs (models resampled) on the |r| scale. "
+            "Best in green, worst in red (bold and italic in Markdown)."
+        ),
+        columns=_ci_label(cols, _level(study)),
+        rows=tuple(rows),
+    )
+
+
+def _n_models(study: StudyResult) -> int:
+    return max((r.n for r in study.correlations if r.level == "model"), default=0)
+
+
+def ablation_table(study: StudyResult, cfg: ReportConfig | None = None) -> ReportTable:
+    """The NDS ablation: NDS, each ``NDS-*`` variant (a TP term switched off), and AP for reference."""
+    cfg = cfg or ReportConfig()
+    o1, o2 = cfg.table1_outcomes
+    metrics = study.metrics()
+    names = [m for m in ("NDS",) if m in metrics]
+    names += [m for m in metrics if m.startswith("NDS-") and "@" not in m]
+    names += [m for m in ("AP",) if m in metrics]
+    rows = [_metric_row(study, m, (o1, o2)) for m in names]
+    cols = _metric_columns() + _outcome_columns(o1, True) + _outcome_columns(o2, True)
+    return ReportTable(
+        name="ablation",
+        title="NDS ablation: each TP-error term switched off",
+        caption="NDS with one TP term removed (NDS-noX) or all of them (NDS-noTP); AP for reference.",
+        columns=_ci_label(cols, _level(study)),
+        rows=tuple(rows),
+    )
+
+
+def inverse_distance_table(study: StudyResult, cfg: ReportConfig | None = None) -> ReportTable:
+    """Each inverse-distance metric ``ID-X`` beside ``X``, with the change in |r| (ID minus plain)."""
+    cfg = cfg or ReportConfig()
+    o1, o2 = cfg.table1_outcomes
+    metrics = study.metrics()
+    rows = []
+    for m in metrics:
+        if metric_family(m) != "inverse-distance" or "@" in m:
+            continue
+        plain = m[len("ID-") :]
+        if plain not in metrics:
+            continue
+        row: dict[str, Any] = {"metric": m, "display": display_name(m), "plain": plain}
+        for o in (o1, o2):
+            a = study.get(m, o)
+            b = study.get(plain, o)
+            row[f"abs_r_{o}"] = a.abs_r if a else math.nan
+            row[f"abs_r_plain_{o}"] = b.abs_r if b else math.nan
+            row[f"delta_{o}"] = row[f"abs_r_{o}"] - row[f"abs_r_plain_{o}"]
+            cmp = study.comparison(m, plain, o) or study.comparison(plain, m, o)
+            row[f"p_{o}"] = cmp.pvalue if cmp else math.nan
+        rows.append(row)
+    cols: list[Column] = [Column("Metric", ("display",), str, align="left")]
+    for o in (o1, o2):
+        lab = outcome_label(o)
+        cols += [
+            Column(f"|r| {lab}", (f"abs_r_{o}",), fmt_r),
+            Column(f"|r| {lab} (plain)", (f"abs_r_plain_{o}",), fmt_r),
+            Column(f"Δ|r| {lab}", (f"delta_{o}",), _fmt_delta),
+            Column(f"p {lab}", (f"p_{o}",), fmt_p),
+        ]
+    return ReportTable(
+        name="inverse_distance",
+        title="Inverse-distance weighting",
+        caption=(
+            "Each ID-weighted metric against its unweighted version: Δ|r| = |r(ID)| − |r(plain)|; "
+            "p is Williams' test of the difference (– where the pair was not compared)."
+        ),
+        columns=tuple(cols),
+        rows=tuple(rows),
+    )
+
+
+def _fmt_delta(v: float) -> str:
+    return "–" if not math.isfinite(v) else f"{v:+.3f}"
+
+
+def comparisons_table(study: StudyResult) -> ReportTable:
+    """Every computed comparison: |r_A| − |r_B|, its bootstrap CI, Williams' t and p."""
+    rows = [c.to_row() for c in study.comparisons]
+    cols = (
+        Column("Outcome", ("outcome",), outcome_label, align="left"),
+        Column("Metric A", ("metric_a",), str, align="left"),
+        Column("Metric B", ("metric_b",), str, align="left"),
+        Column("|r| A", ("abs_r_a",), fmt_r),
+        Column("|r| B", ("abs_r_b",), fmt_r),
+        Column("|r| A − |r| B", ("diff_abs_r",), _fmt_delta),
+        Column("95 % CI", ("ci_low", "ci_high"), fmt_ci),
+        Column("r(A, B)", ("r_ab",), fmt_r),
+        Column("Williams t", ("t",), lambda v: fmt_num(v, 3)),
+        Column("p", ("pvalue",), fmt_p),
+    )
+    return ReportTable(
+        name="comparisons",
+        title="Is one metric more predictive than another?",
+        caption=(
+            "Williams' t-test for dependent correlations sharing the outcome (Steiger 1980, eq. 3; df = n − 3) "
+            "and the paired bootstrap CI of the difference in |r|. Unadjusted for multiple comparisons."
+        ),
+        columns=_ci_label(cols, _level(study)),
+        rows=tuple(rows),
+    )
+
+
+def prediction_table(study: StudyResult, outcome: str = "DS") -> ReportTable:
+    """Leave-one-model-out error of a linear fit of the outcome on each metric, best first."""
+    rows = [p.to_row() for p in study.predictions if p.outcome == outcome]
+    rows.sort(key=lambda r: r["rmse"] if math.isfinite(r["rmse"]) else math.inf)
+    cols = (
+        Column("Metric", ("metric",), str, align="left"),
+        Column("LOO RMSE", ("rmse",), fmt_num),
+        Column("LOO MAE", ("mae",), fmt_num),
+        Column("RMSE, no metric", ("rmse_baseline",), fmt_num),
+        Column("Skill", ("rmse_skill",), fmt_r, highlight=True),
+        Column("n", ("n",), fmt_num),
+    )
+    return ReportTable(
+        name=f"prediction_{outcome}",
+        title=f"Predicting {outcome_label(outcome)} for an unseen model",
+        caption=(
+            f"Leave-one-model-out error of the line {outcome_label(outcome)} ~ a + b·metric, against predicting "
+            "the mean of the other models; skill = 1 − RMSE / RMSE(no metric)."
+        ),
+        columns=cols,
+        rows=tuple(rows),
+    )
+
+
+def all_correlations_table(study: StudyResult, level: str = "model") -> ReportTable:
+    """Every correlation of the study (metric, outcome, method) at one level."""
+    src = study.correlations if level == "model" else study.route_correlations
+    rows = [r.to_row() for r in src]
+    cols = (
+        Column("Metric", ("metric",), str, align="left"),
+        Column("Outcome", ("outcome",), outcome_label, align="left"),
+        Column("Method", ("method",), str, align="left"),
+        Column("r", ("r",), fmt_r),
+        Column("|r|", ("abs_r",), fmt_r),
+        Column("95 % CI of r", ("ci_low", "ci_high"), fmt_ci),
+        Column("p", ("pvalue",), fmt_p),
+        Column("n", ("n",), fmt_num),
+    )
+    what = "models" if level == "model" else "(model, route) pairs; p assumes independent pairs"
+    return ReportTable(
+        name="correlations" if level == "model" else "route_correlations",
+        title="All correlations" if level == "model" else "Route-level correlations",
+        caption=f"Signed r over {what}; CIs from the bootstrap over models.",
+        columns=_ci_label(cols, _level(study)),
+        rows=tuple(rows),
+    )
+
+
+def route_agreement_table(study: StudyResult) -> ReportTable:
+    """Within-route rank agreement (mean Kendall tau-b across models, per route)."""
+    rows = [r.to_row() for r in study.route_agreement]
+    cols = (
+        Column("Metric", ("metric",), str, align="left"),
+        Column("Outcome", ("outcome",), outcome_label, align="left"),
+        Column("mean τ", ("mean_tau",), fmt_r),
+        Column("95 % CI", ("ci_low", "ci_high"), fmt_ci),
+        Column("routes", ("n_routes",), fmt_num),
+    )
+    return ReportTable(
+        name="route_agreement",
+        title="Within-route rank agreement",
+        caption="Kendall's τ-b between the metric's and the outcome's ranking of the models on each route, "
+        "averaged over routes; CI from resampling routes.",
+        columns=_ci_label(cols, _level(study)),
+        rows=tuple(rows),
+    )
+
+
+def model_table(table: ModelTable) -> ReportTable:
+    """The per-model inputs of the correlations."""
+    rows = table.to_rows()
+    keys = list(rows[0]) if rows else ["model"]
+    cols = tuple(
+        Column(k, (k,), (str if k == "model" else fmt_num), align="left" if k == "model" else "right") for k in keys
+    )
+    return ReportTable(
+        name="models",
+        title="Per-model values",
+        caption="Offline metrics and outcomes per model (means over routes; #collisions is a total).",
+        columns=cols,
+        rows=tuple(rows),
+    )
+
+
+# --- renderers ----------------------------------------------------------------------------------------------
+
+
+def to_markdown(t: ReportTable) -> str:
+    """GitHub Markdown: title, table (best **bold**, worst _italic_), caption."""
+    cells = t.cells()
+    head = "| " + " | ".join(c.label.replace("|", "\\|") for c in t.columns) + " |"
+    rule = "|" + "|".join(":---" if c.align == "left" else "---:" for c in t.columns) + "|"
+    body = []
+    for i, row in enumerate(cells):
+        out = []
+        for j, text in enumerate(row):
+            mark = t.mark(i, j)
+            out.append(f"**{text}**" if mark == "best" else f"_{text}_" if mark == "worst" else text)
+        body.append("| " + " | ".join(s.replace("|", "\\|") for s in out) + " |")
+    return "\n".join([f"### {t.title}", "", head, rule, *body, "", t.caption, ""])
+
+
+def to_csv(t: ReportTable) -> str:
+    """CSV of the machine rows (raw numbers; NaN as an empty field)."""
+    buf = io.StringIO()
+    keys = list(t.rows[0]) if t.rows else [k for c in t.columns for k in c.keys]
+    writer = csv.DictWriter(buf, fieldnames=keys, lineterminator="\n")
+    writer.writeheader()
+    for row in t.rows:
+        writer.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in row.items()})
+    return buf.getvalue()
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def to_json(t: ReportTable) -> bytes:
+    """JSON: ``{"name", "title", "caption", "columns", "rows"}``; NaN as null, numbers unrounded."""
+    doc = {
+        "name": t.name,
+        "title": t.title,
+        "caption": t.caption,
+        "columns": [{"label": c.label, "keys": list(c.keys)} for c in t.columns],
+        "rows": [{k: _jsonable(v) for k, v in r.items()} for r in t.rows],
+    }
+    return orjson.dumps(doc, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY)
+
+
+def to_html(t: ReportTable, *, caption: bool = True) -> str:
+    """An HTML ``<table>`` fragment; best/worst cells get the classes ``best``/``worst``.
+
+    Args:
+        t: The table.
+        caption: Put the title in a ``<caption>`` (off where a heading already shows it).
+    """
+    cells = t.cells()
+    esc = html.escape
+    head = "".join(f'<th class="{c.align}">{esc(c.label)}</th>' for c in t.columns)
+    body = []
+    for i, row in enumerate(cells):
+        tds = []
+        for j, text in enumerate(row):
+            classes = [t.columns[j].align]
+            mark = t.mark(i, j)
+            if mark:
+                classes.append(mark)
+            tds.append(f'<td class="{" ".join(classes)}">{esc(text)}</td>')
+        body.append("<tr>" + "".join(tds) + "</tr>")
+    return (
+        f'<table id="{esc(t.name)}">'
+        + (f"<caption>{esc(t.title)}</caption>" if caption else "")
+        + f"<thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
+        f'<p class="caption">{esc(t.caption)}</p>'
+    )
+
+
+#: CSS shared by the standalone table files and the report page.
+TABLE_CSS = """
+table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.92em; }
+caption { text-align: left; font-weight: 600; padding-bottom: 0.3em; }
+th, td { padding: 0.25em 0.7em; border-bottom: 1px solid #ddd; }
+th { border-bottom: 2px solid #444; }
+.left { text-align: left; } .right { text-align: right; font-variant-numeric: tabular-nums; }
+td.best { color: #1b7a1b; font-weight: 700; } td.worst { color: #c0262d; font-weight: 700; }
+p.caption { color: #555; font-size: 0.85em; margin-top: 0; max-width: 60em; }
+"""
+
+
+def to_html_page(t: ReportTable) -> str:
+    """A standalone HTML document holding one table."""
+    return (
+        '<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'
+        f"<title>{html.escape(t.title)}</title><style>{TABLE_CSS}</style></head>"
+        f"<body>{to_html(t)}</body></html>\n"
+    )
