@@ -61,3 +61,45 @@ class LogReadError(LoopgapError, Terminal):
 
 class LogValidationError(LoopgapError):
     """``loopgap validate`` found errors in one or more files (the per-file report says which)."""
+
+
+# --- store, ingest and queries (owned by loopgap.store / loopgap.ingest / loopgap.queries) ------------------
+
+
+class SchemaMismatchError(LoopgapError):
+    """Rows handed to the store do not match the table's schema (or the table does not exist)."""
+
+    def __init__(self, table: str, problem: str) -> None:
+        self.table = table
+        self.problem = problem
+        super().__init__(f"table '{table}': {problem}")
+
+
+class StoreError(LoopgapError):
+    """The store cannot be opened or written (missing root, locked catalog, bad layout)."""
+
+    def __init__(self, root: str | Path, problem: str) -> None:
+        self.root = str(root)
+        self.problem = problem
+        super().__init__(f"store {self.root}: {problem}")
+
+
+class IngestError(LoopgapError):
+    """One input file cannot be ingested; the batch quarantines it and goes on."""
+
+    def __init__(self, path: str | Path, problem: str) -> None:
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+class CorruptLogError(IngestError, Terminal):
+    """An input file is damaged or does not follow its format (retrying cannot help)."""
+
+
+class QueryError(LoopgapError):
+    """A SQL query failed (syntax, unknown table or column); the message is DuckDB's first line."""
+
+    def __init__(self, problem: str) -> None:
+        self.problem = problem
+        super().__init__(f"query failed: {problem}")

@@ -1,0 +1,341 @@
+"""One episode log to the rows of every base table (pure in-memory conversion; no store IO here).
+
+Input is the file's bytes; output is an :class:`EpisodeTables` with one Arrow table per base table and the
+episode's identity and status. Problems that make the file unusable raise
+:class:`~loopgap.errors.CorruptLogError` with one line naming the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import orjson
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from loopgap.errors import CorruptLogError
+from loopgap.ingest.adapters import ADAPTERS, adapter_for
+from loopgap.ingest.columns import MessageError, decode_topic, explode, list_lengths
+from loopgap.ingest.mcapread import RawLog, lidar_points_from_size, read_raw
+from loopgap.logs import contract as c
+
+#: Topics decoded into tables (LiDAR is only measured).
+DECODED_TOPICS = (c.EGO_STATE, c.ROUTE, c.GROUND_TRUTH, c.DETECTIONS, c.TRACKS, c.WAYPOINTS, c.WAYPOINTS_GT,
+                  c.EVENTS, c.OUTCOME)
+#: Which base table each adapter-capable table name maps onto, with its native topic.
+ADAPTABLE = {"detections": c.DETECTIONS, "ground_truth": c.GROUND_TRUTH, "tracks": c.TRACKS}
+_BOX_RENAME: dict[str, str] = {}
+_EGO_RENAME = {"x_m": "ego_x_m", "y_m": "ego_y_m", "yaw_rad": "ego_yaw_rad"}
+
+
+@dataclass
+class EpisodeTables:
+    """The rows one log contributes, with its identity and completeness."""
+
+    meta: c.EpisodeMeta
+    contract_version: int
+    tables: dict[str, pa.Table] = field(default_factory=dict)
+    truncated: bool = False
+    has_outcome: bool = False
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def status(self) -> str:
+        """``ok``, or ``incomplete`` for a truncated file or one without an outcome."""
+        return "incomplete" if self.truncated or not self.has_outcome else "ok"
+
+
+def _schema_version(ch_schema_data: bytes, ch_metadata: dict[str, str]) -> int | None:
+    if "schema_version" in ch_metadata:
+        try:
+            return int(ch_metadata["schema_version"])
+        except ValueError:
+            return None
+    try:
+        v = orjson.loads(ch_schema_data).get("version")
+    except (orjson.JSONDecodeError, AttributeError):
+        return None
+    return v if isinstance(v, int) else None
+
+
+_ROUTE_IN_NAME = re.compile(r"(\d+)(?!.*\d)")
+
+
+def _foreign_meta(path: str) -> c.EpisodeMeta:
+    """Identity of a log without a ``loopgap.episode`` record: model from its directory, route from its name."""
+    p = Path(path)
+    m = _ROUTE_IN_NAME.search(p.stem)
+    return c.EpisodeMeta(model=p.parent.name or "unknown", route_id=int(m.group(1)) if m else 0, town="",
+                         hz=10.0, planner="", source="foreign")
+
+
+def _const(value: object, n: int, t: pa.DataType) -> pa.Array:
+    """A column holding one value ``n`` times, without a Python list of ``n`` items."""
+    return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([value], t)).cast(t)
+
+
+def _with_keys(table: pa.Table, episode_id: str, meta: c.EpisodeMeta) -> pa.Table:
+    n = table.num_rows
+    keys = {"episode_id": _const(episode_id, n, pa.string()), "model": _const(meta.model, n, pa.string()),
+            "route_id": pa.array(np.full(n, meta.route_id, dtype=np.int32))}
+    cols = {**keys, **{name: table.column(name) for name in table.schema.names if name not in keys}}
+    return pa.table(cols)
+
+
+def _frame_map(frames: np.ndarray, stamps: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Frame index of each log time (exact timestamp match), -1 where none."""
+    if frames.size == 0 or times.size == 0:
+        return np.full(times.size, -1, dtype=np.int64)
+    order = np.argsort(stamps, kind="stable")
+    s = stamps[order]
+    pos = np.clip(np.searchsorted(s, times), 0, s.size - 1)
+    hit = s[pos] == times
+    return np.where(hit, frames[order][pos], -1)
+
+
+def _counts_on(frames: np.ndarray, msg_frames: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    out = np.zeros(frames.size, dtype=np.int32)
+    if msg_frames.size and frames.size:
+        pos = np.searchsorted(frames, msg_frames)
+        ok = (pos < frames.size) & (frames[np.minimum(pos, frames.size - 1)] == msg_frames)
+        np.add.at(out, pos[ok], lengths[ok].astype(np.int32))
+    return out
+
+
+def convert(buf: bytes, path: str, episode_id: str, adapter_topics: dict[str, str] | None = None) -> EpisodeTables:
+    """Convert one MCAP episode log into base-table rows.
+
+    Args:
+        buf: The file's bytes.
+        path: The file's path (error messages; identity of foreign logs).
+        episode_id: The content hash.
+        adapter_topics: ``[ingest] adapter_topics``: table name -> topic of a foreign encoding.
+
+    Returns:
+        The rows per table, identity and status.
+
+    Raises:
+        CorruptLogError: Not MCAP, corrupt, unknown versions, missing required topics, a bad message.
+    """
+    adapter_topics = dict(adapter_topics or {})
+    unknown = sorted(set(adapter_topics) - set(ADAPTABLE))
+    if unknown:
+        raise CorruptLogError(path, f"[ingest] adapter_topics: unknown table {unknown[0]!r} "
+                              f"(adaptable: {', '.join(ADAPTABLE)})")
+    wanted = {s.topic for s in DECODED_TOPICS} | set(adapter_topics.values())
+    raw = read_raw(buf, path, wanted, {c.LIDAR.topic})
+    if raw.truncated and not any(raw.payloads.values()):
+        raise CorruptLogError(path, "truncated before the first complete chunk; nothing to salvage"
+                              + (f" ({raw.stop_reason})" if raw.stop_reason else ""))
+    # Adapters replace a native topic only where the native topic is absent.
+    adapted = {table: topic for table, topic in adapter_topics.items()
+               if topic in raw.channels and ADAPTABLE[table].topic not in raw.channels}
+    native = raw.metadata is not None
+    if native:
+        try:
+            meta = c.EpisodeMeta.from_metadata(raw.metadata)  # type: ignore[arg-type]
+            contract_version = int(raw.metadata.get("contract_version", str(c.CONTRACT_VERSION)))  # type: ignore[union-attr]
+        except (KeyError, ValueError) as exc:
+            raise CorruptLogError(path, f"metadata record {c.METADATA_NAME!r}: bad or missing key {exc}") from None
+        if contract_version > c.CONTRACT_VERSION:
+            raise CorruptLogError(path, f"unknown contract version {contract_version} "
+                                  f"(this loopgap reads up to {c.CONTRACT_VERSION})")
+    elif adapted:
+        meta, contract_version = _foreign_meta(path), 0
+    else:
+        raise CorruptLogError(path, f"no {c.METADATA_NAME!r} metadata record: not a loopgap episode log "
+                              "(map a foreign log's topics with [ingest] adapter_topics)")
+    _check_versions(raw, path)
+    if native:
+        adapted_native = {ADAPTABLE[t].topic for t in adapted}
+        missing = [t for t in c.REQUIRED_TOPICS
+                   if t not in raw.channels and t != c.OUTCOME.topic and t not in adapted_native]
+        if missing:
+            raise CorruptLogError(path, f"required topics missing: {', '.join(missing)}")
+    out = EpisodeTables(meta=meta, contract_version=contract_version, truncated=raw.truncated)
+    if raw.truncated:
+        out.notes.append(f"truncated, salvaged complete chunks ({raw.stop_reason or 'no summary'})")
+    try:
+        _build(raw, out, episode_id, adapted, path)
+    except MessageError as exc:
+        raise CorruptLogError(path, f"message does not match its schema: {exc}") from None
+    return out
+
+
+def _check_versions(raw: RawLog, path: str) -> None:
+    for spec in DECODED_TOPICS:
+        ch = raw.channels.get(spec.topic)
+        if ch is None:
+            continue
+        if ch.message_encoding != c.MESSAGE_ENCODING:
+            raise CorruptLogError(path, f"topic {spec.topic}: message encoding {ch.message_encoding!r}, "
+                                  f"expected {c.MESSAGE_ENCODING!r}")
+        if ch.schema_name != spec.schema_name:
+            raise CorruptLogError(path, f"topic {spec.topic}: schema {ch.schema_name!r}, expected {spec.schema_name!r}")
+        version = _schema_version(ch.schema_data, ch.metadata)
+        supported = c.SCHEMA_VERSIONS[spec.schema_name]
+        if version not in supported:
+            raise CorruptLogError(path, f"topic {spec.topic}: unknown schema version {version} of "
+                                  f"{spec.schema_name} (supported: {', '.join(map(str, supported))})")
+
+
+def _sorted_payloads(raw: RawLog, topic: str) -> list[bytes]:
+    payloads, times = raw.payloads.get(topic, []), raw.log_times.get(topic, [])
+    if raw.truncated and times and any(b < a for a, b in zip(times, times[1:], strict=False)):
+        order = np.argsort(np.asarray(times), kind="stable")
+        return [payloads[i] for i in order]
+    return payloads
+
+
+def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, str], path: str) -> None:
+    meta = out.meta
+    decoded = {spec.topic: decode_topic(spec, _sorted_payloads(raw, spec.topic)) for spec in DECODED_TOPICS}
+    ego = decoded[c.EGO_STATE.topic]
+    ego_frames = ego.column("frame_idx").to_numpy()
+    ego_stamps = ego.column("timestamp_ns").to_numpy()
+
+    boxes: dict[str, pa.Table] = {}
+    per_msg: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for table, spec in ADAPTABLE.items():
+        if table in adapted:
+            topic = adapted[table]
+            ch = raw.channels[topic]
+            adapter = adapter_for(ch.schema_name, ch.message_encoding, path, topic)
+            times = np.asarray(raw.log_times[topic], dtype=np.int64)
+            order = np.argsort(times, kind="stable")
+            frames = _frame_map(ego_frames, ego_stamps, times[order])
+            if ego_frames.size == 0:
+                frames = np.arange(times.size, dtype=np.int64)  # a foreign log: frames are messages
+            exploded, lengths = ADAPTERS[adapter](
+                [raw.payloads[topic][i] for i in order], ch.schema_data, ch.schema_name, times[order], frames, table)
+            boxes[table] = exploded
+            per_msg[table] = (frames, lengths)
+            out.notes.append(f"{table} from {topic} via the {adapter} adapter")
+        else:
+            t = decoded[spec.topic]
+            boxes[table] = explode(t, spec)
+            per_msg[table] = (t.column("frame_idx").to_numpy(),
+                              list_lengths(t, "x_m") if t.num_rows else np.zeros(0, np.int64))
+
+    # frames: one per ego frame; a foreign log without ego state gets one per box-topic frame.
+    if ego.num_rows:
+        frames_t = ego.rename_columns([_EGO_RENAME.get(n, n) for n in ego.schema.names])
+    else:
+        fr = np.unique(np.concatenate([per_msg[t][0] for t in per_msg] + [np.zeros(0, np.int64)]))
+        stamps = np.full(fr.size, 0, dtype=np.int64)
+        for table in per_msg:
+            if boxes[table].num_rows:
+                bf = boxes[table].column("frame_idx").to_numpy()
+                bt = boxes[table].column("timestamp_ns").to_numpy()
+                stamps[np.searchsorted(fr, bf)] = bt
+        frames_t = pa.table({"frame_idx": pa.array(fr), "timestamp_ns": pa.array(stamps)})
+    fidx = frames_t.column("frame_idx").to_numpy()
+    cols = {name: frames_t.column(name) for name in frames_t.schema.names}
+    cols["n_ground_truth"] = pa.array(_counts_on(fidx, *per_msg["ground_truth"]))
+    cols["n_detections"] = pa.array(_counts_on(fidx, *per_msg["detections"]))
+    cols["n_tracks"] = pa.array(_counts_on(fidx, *per_msg["tracks"]))
+    points, sizes = _lidar(raw, fidx, frames_t.column("timestamp_ns").to_numpy(), path)
+    cols["lidar_points"], cols["lidar_bytes"] = points, sizes
+    frames_table = pa.table(cols)
+
+    wps = []
+    for spec, given in ((c.WAYPOINTS, "perception"), (c.WAYPOINTS_GT, "ground_truth")):
+        t = decoded[spec.topic]
+        if not t.num_rows:
+            continue
+        lengths = list_lengths(t, "x_m")
+        flat = explode(t, spec)
+        starts = np.repeat(np.cumsum(lengths) - lengths, lengths)
+        flat = flat.append_column("given", _const(given, flat.num_rows, pa.string()))
+        flat = flat.append_column("waypoint_idx", pa.array((np.arange(flat.num_rows) - starts).astype(np.int32)))
+        wps.append(flat)
+    waypoints = pa.concat_tables(wps) if wps else None
+
+    outcome = decoded[c.OUTCOME.topic]
+    if outcome.num_rows > 1:
+        raise MessageError(c.OUTCOME.topic, outcome.column("frame_idx")[1].as_py(), "status",
+                           "more than one outcome in the episode")
+    out.has_outcome = outcome.num_rows == 1
+    tables: dict[str, pa.Table] = {
+        "frames": frames_table,
+        "ground_truth": boxes["ground_truth"],
+        "detections": boxes["detections"],
+        "tracks": boxes["tracks"],
+        "events": decoded[c.EVENTS.topic],
+    }
+    if waypoints is not None:
+        tables["waypoints"] = waypoints
+    for name, t in list(tables.items()):
+        tables[name] = _with_keys(t, episode_id, meta)
+    if out.has_outcome:
+        tables["outcomes"] = _outcome_row(outcome, episode_id, meta)
+    route = decoded[c.ROUTE.topic]
+    tables["episodes"] = _episode_row(raw, out, episode_id, frames_table.num_rows, route)
+    out.tables = tables
+
+
+def _lidar(raw: RawLog, frames: np.ndarray, stamps: np.ndarray, path: str) -> tuple[pa.Array, pa.Array]:
+    """Per-frame point count and message size of the clouds, without decoding them."""
+    n = frames.size
+    times, sizes = raw.sizes.get(c.LIDAR.topic, ([], []))
+    if not times:
+        return pa.nulls(n, pa.int64()), pa.nulls(n, pa.int64())
+    t = np.asarray(times, dtype=np.int64)
+    s = np.asarray(sizes, dtype=np.int64)
+    f = _frame_map(frames, stamps, t)
+    inferred = np.array([lidar_points_from_size(int(b), int(k), int(ts)) if k >= 0 else None
+                         for b, k, ts in zip(s, f, t, strict=True)], dtype=object)
+    # The size rule holds for the loopgap writer's encoding; one decoded cloud per file checks it.
+    sample = raw.heavy_sample.get(c.LIDAR.topic)
+    trusted = False
+    if sample is not None:
+        try:
+            msg = orjson.loads(sample)
+            trusted = lidar_points_from_size(len(sample), int(msg["frame_idx"]), int(msg["timestamp_ns"])) \
+                == int(msg["num_points"])
+        except (orjson.JSONDecodeError, KeyError, TypeError, ValueError):
+            trusted = False
+    pos = np.searchsorted(frames, f)
+    ok = (f >= 0) & (pos < n)
+    pts = np.full(n, -1, dtype=np.int64)
+    byt = np.full(n, -1, dtype=np.int64)
+    byt[pos[ok]] = s[ok]
+    if trusted:
+        vals = np.array([-1 if v is None else v for v in inferred], dtype=np.int64)
+        pts[pos[ok]] = vals[ok]
+    return (pa.array(pts, mask=pts < 0), pa.array(byt, mask=byt < 0))
+
+
+_OUTCOME_COLS = ("status", "driving_score", "route_completion", "infraction_penalty", "collisions_vehicle",
+                 "collisions_pedestrian", "collisions_static", "red_light", "stop_sign", "route_deviation",
+                 "blocked", "timeout", "route_length_m", "duration_s")
+
+
+def _outcome_row(outcome: pa.Table, episode_id: str, meta: c.EpisodeMeta) -> pa.Table:
+    row = {name: outcome.column(name) for name in _OUTCOME_COLS}
+    collisions = pc.add(pc.add(row["collisions_vehicle"], row["collisions_pedestrian"]), row["collisions_static"])
+    return pa.table({
+        "episode_id": [episode_id], "model": [meta.model], "route_id": pa.array([meta.route_id], pa.int32()),
+        "repetition": pa.array([meta.repetition], pa.int32()), "origin": ["log"], "source_id": [episode_id],
+        **row, "collisions": collisions, "outside_route_lanes": pa.array([0], pa.int64()),
+    })
+
+
+def _episode_row(raw: RawLog, out: EpisodeTables, episode_id: str, n_frames: int, route: pa.Table) -> pa.Table:
+    m = out.meta
+    lidar_frames = len(raw.sizes.get(c.LIDAR.topic, ([], []))[0])
+    route_len = route.column("length_m")[0].as_py() if route.num_rows else None
+    vertices = int(list_lengths(route, "x_m")[0]) if route.num_rows else 0
+    return pa.table({
+        "episode_id": [episode_id], "model": [m.model], "route_id": pa.array([m.route_id], pa.int32()),
+        "town": [m.town], "repetition": pa.array([m.repetition], pa.int32()), "hz": [float(m.hz)],
+        "detector": [m.detector], "planner": [m.planner], "source": [m.source], "seed": [m.seed],
+        "contract_version": pa.array([out.contract_version], pa.int32()), "status": [out.status],
+        "truncated": [out.truncated], "has_outcome": [out.has_outcome], "n_frames": [n_frames],
+        "start_ns": pa.array([raw.start_ns], pa.int64()), "end_ns": pa.array([raw.end_ns], pa.int64()),
+        "route_length_m": pa.array([route_len], pa.float64()), "route_vertices": [vertices],
+        "lidar_frames": [lidar_frames],
+    })

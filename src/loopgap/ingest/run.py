@@ -1,0 +1,480 @@
+"""``ingest_paths``: walk, convert in parallel processes, commit atomically, report.
+
+Order of a run, each step safe to interrupt with ``kill -9``:
+
+1. Take ``<root>/.lock`` (one writer at a time) and :func:`heal` what a killed run left: temporary files,
+   parts without a manifest entry (a run killed between its renames and its manifest write), and the old
+   episode of a ``--replace`` that did not finish.
+2. Walk the paths for ``*.mcap`` and ``*.json``. A file whose path, size and mtime match a manifest entry is
+   skipped without being read; any other file is hashed (SHA-256 of its bytes = ``episode_id``), and
+   skipped if that content is already stored.
+3. Workers convert each file and write its parts under temporary names (nothing visible yet).
+4. The parent commits results in path order: identity check ((model, route, repetition) stored with other
+   content is refused unless ``--replace``), rename the parts into place (``episodes`` last), then write the
+   manifest entry. A file that fails anywhere is quarantined: its manifest entry records the reason and the
+   batch goes on.
+5. Refresh ``catalog.duckdb``.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import os
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from multiprocessing import get_context
+from pathlib import Path
+
+import pyarrow as pa
+
+from loopgap.errors import LoopgapError, StoreError
+from loopgap.ingest.episode import convert
+from loopgap.ingest.leaderboard import LeaderboardSummary, is_leaderboard, load_json, model_from_location, \
+    parse_leaderboard
+from loopgap.store.catalog import refresh_catalog
+from loopgap.store.io import StagedPart, commit, discard, stage, sweep_temporaries
+from loopgap.store.layout import LOCK_FILE, TMP_SUFFIX, manifest_dir, part_path, table_files
+from loopgap.store.manifest import Manifest, ManifestEntry
+from loopgap.store.schemas import BASE_TABLES, SCHEMA_VERSION
+
+#: What happened to one input file.
+Action = str  # "ingested" | "replaced" | "skipped" | "quarantined" | "ignored"
+
+
+@dataclass(frozen=True)
+class FileOutcome:
+    """One input file's result.
+
+    Attributes:
+        path: The file.
+        action: ``ingested``, ``replaced``, ``skipped`` (already stored), ``quarantined`` or ``ignored``
+            (a JSON file that is not a leaderboard results file).
+        kind: ``mcap`` or ``leaderboard``.
+        status: Stored status: ``ok``, ``incomplete`` or ``quarantined`` (empty when ignored).
+        source_id: SHA-256 of the content (empty when skipped by the stat check... it is the stored one).
+        error: One line: why it was quarantined or is incomplete.
+        rows: Rows written per table.
+        size_bytes: File size.
+        model: Episode or leaderboard model.
+        route_id: Episode route.
+        notes: Further remarks (adapters used, salvage, leaderboard global figures).
+    """
+
+    path: str
+    action: Action
+    kind: str
+    status: str = ""
+    source_id: str = ""
+    error: str = ""
+    rows: dict[str, int] = field(default_factory=dict)
+    size_bytes: int = 0
+    model: str | None = None
+    route_id: int | None = None
+    notes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class IngestReport:
+    """The result of :func:`ingest_paths`."""
+
+    files: tuple[FileOutcome, ...]
+    empty: tuple[str, ...]
+    seconds: float
+    bytes_read: int
+    root: str
+    healed: int = 0
+
+    def count(self, action: str) -> int:
+        """Files with that action."""
+        return sum(f.action == action for f in self.files)
+
+    @property
+    def incomplete(self) -> int:
+        """Files stored as incomplete in this run."""
+        return sum(f.action in ("ingested", "replaced") and f.status == "incomplete" for f in self.files)
+
+    @property
+    def quarantined(self) -> int:
+        """Files quarantined in this run."""
+        return self.count("quarantined")
+
+    @property
+    def rows(self) -> dict[str, int]:
+        """Rows written per table in this run."""
+        out = dict.fromkeys(BASE_TABLES, 0)
+        for f in self.files:
+            for t, n in f.rows.items():
+                out[t] = out.get(t, 0) + n
+        return out
+
+    @property
+    def mb_per_s(self) -> float:
+        """Bytes of the files read and converted in this run, per second of wall time (MB = 1e6 B)."""
+        return self.bytes_read / 1e6 / self.seconds if self.seconds > 0 else 0.0
+
+    @property
+    def exit_code(self) -> int:
+        """3 when any file was quarantined (a partial result), else 0."""
+        return 3 if self.quarantined else 0
+
+
+ProgressFn = Callable[[int, int, FileOutcome], None]
+
+
+# --- walking ------------------------------------------------------------------------------------------------
+
+
+def walk(paths: list[str | Path]) -> tuple[list[Path], list[str], list[Path]]:
+    """Input files under the paths (sorted, de-duplicated), paths with none, and paths that do not exist."""
+    files: dict[str, Path] = {}
+    empty: list[str] = []
+    missing: list[Path] = []
+    for raw in paths:
+        p = Path(raw)
+        if p.is_file():
+            files[str(p.resolve())] = p.resolve()
+        elif p.is_dir():
+            found = [q for q in p.rglob("*") if q.suffix in (".mcap", ".json") and q.is_file()
+                     and not q.name.startswith(".")]
+            if not found:
+                empty.append(str(p))
+            for q in found:
+                files[str(q.resolve())] = q.resolve()
+        else:
+            missing.append(p)
+    return [files[k] for k in sorted(files)], empty, missing
+
+
+# --- worker side --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Work:
+    """What a worker hands back to the parent (parts are staged, not committed)."""
+
+    path: str
+    size: int
+    mtime_ns: int
+    source_id: str = ""
+    kind: str = "mcap"
+    skipped: bool = False
+    error: str = ""
+    status: str = ""
+    model: str | None = None
+    route_id: int | None = None
+    repetition: int | None = None
+    parts: list[StagedPart] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def _now() -> datetime:
+    return datetime.now(UTC)
+
+
+def _episode_provenance(t: pa.Table, path: str, size: int) -> pa.Table:
+    return t.append_column("source_path", pa.array([path])).append_column(
+        "file_size_bytes", pa.array([size], pa.int64())).append_column(
+        "ingested_at", pa.array([_now()], pa.timestamp("us", tz="UTC")))
+
+
+def _process(path: str, root: str, known: frozenset[str], adapter_topics: dict[str, str]) -> _Work:
+    """Worker: hash, convert and stage one log (leaderboard files are handled by the parent)."""
+    st = os.stat(path)
+    work = _Work(path=path, size=st.st_size, mtime_ns=st.st_mtime_ns)
+    try:
+        with open(path, "rb") as fh:
+            buf = fh.read()
+    except OSError as exc:
+        work.error = f"{path}: cannot read ({exc.strerror})"
+        return work
+    work.source_id = hashlib.sha256(buf).hexdigest()
+    if work.source_id in known:
+        work.skipped = True
+        return work
+    try:
+        ep = convert(buf, path, work.source_id, adapter_topics)
+        work.model, work.route_id, work.repetition = ep.meta.model, ep.meta.route_id, ep.meta.repetition
+        work.status = ep.status
+        work.notes = list(ep.notes)
+        if not ep.has_outcome and not ep.truncated:
+            work.notes.append("no /episode/outcome message")
+        partition = {"model": ep.meta.model}
+        order = [t for t in BASE_TABLES if t != "episodes" and t in ep.tables] + ["episodes"]
+        for table in order:
+            data = ep.tables[table]
+            if table == "episodes":
+                data = _episode_provenance(data, path, st.st_size)
+            work.parts.append(stage(root, table, data, name=work.source_id, partition=partition))
+    except LoopgapError as exc:
+        discard(work.parts)
+        work.parts = []
+        work.error = str(exc)
+    except Exception as exc:  # noqa: BLE001 - one bad file must not stop the batch; its line says what broke
+        discard(work.parts)
+        work.parts = []
+        work.error = f"{path}: cannot ingest ({type(exc).__name__}: {exc})"
+    return work
+
+
+# --- parent side --------------------------------------------------------------------------------------------
+
+
+@contextmanager
+def store_lock(root: Path) -> Iterator[None]:
+    """Hold ``<root>/.lock`` exclusively.
+
+    Raises:
+        StoreError: Another process holds it.
+    """
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / LOCK_FILE, "a+b") as fh:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise StoreError(root, "another loopgap process is writing this store (lock held)") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def _remove_parts(root: Path, entry: ManifestEntry) -> None:
+    for table, model in entry.parts:
+        part_path(root, table, entry.source_id, {"model": model}).unlink(missing_ok=True)
+
+
+def heal(root: str | Path) -> int:
+    """Repair what a killed run left behind; returns how many files were removed.
+
+    Removes temporary files, parts of base tables that no manifest entry owns, and the superseded episode of
+    an unfinished ``--replace``. Call it with the store lock held.
+    """
+    root = Path(root)
+    n = sweep_temporaries(root)
+    mdir = manifest_dir(root)
+    if mdir.is_dir():
+        for tmp in mdir.glob(f".*{TMP_SUFFIX}"):
+            tmp.unlink(missing_ok=True)
+            n += 1
+    manifest = Manifest(root)
+    for entry in list(manifest.entries.values()):
+        old = manifest.entries.get(entry.replaces or "")
+        if old is not None and old.source_id != entry.source_id:
+            _remove_parts(root, old)
+            manifest.remove(old.source_id)
+            n += 1
+    owned = {e.source_id for e in manifest.entries.values() if e.status != "quarantined"}
+    for table in BASE_TABLES:
+        for part in table_files(root, table):
+            if part.stem not in owned:
+                part.unlink(missing_ok=True)
+                n += 1
+    return n
+
+
+def _entry(work: _Work, status: str, error: str, rows: dict[str, int], parts: list[list[str]],
+           replaces: str | None = None) -> ManifestEntry:
+    return ManifestEntry(
+        source_id=work.source_id or hashlib.sha256(work.path.encode()).hexdigest(), kind=work.kind,  # type: ignore[arg-type]
+        path=work.path, size_bytes=work.size, mtime_ns=work.mtime_ns, schema_version=SCHEMA_VERSION,
+        status=status, error=error, ingested_at=_now().isoformat(), model=work.model,  # type: ignore[arg-type]
+        route_id=work.route_id, repetition=work.repetition, rows=rows, parts=parts, replaces=replaces)
+
+
+class _Committer:
+    """Commits worker results into the store, one at a time, in the parent process."""
+
+    def __init__(self, root: Path, manifest: Manifest, replace: bool) -> None:
+        self.root = root
+        self.manifest = manifest
+        self.replace = replace
+        self.changed = False
+
+    def quarantine(self, work: _Work, error: str) -> FileOutcome:
+        discard(work.parts)
+        if work.source_id:
+            # A quarantined file is recorded under its content hash unless that content is stored already.
+            existing = self.manifest.entries.get(work.source_id)
+            if existing is None or existing.status == "quarantined":
+                self.manifest.put(_entry(work, "quarantined", error, {}, []))
+                self.changed = True
+        return FileOutcome(work.path, "quarantined", work.kind, "quarantined", work.source_id, error,
+                           size_bytes=work.size, model=work.model, route_id=work.route_id, notes=tuple(work.notes))
+
+    def skip(self, work: _Work) -> FileOutcome:
+        entry = self.manifest.entries[work.source_id]
+        if entry.path == work.path and entry.mtime_ns != work.mtime_ns:
+            # Same content, touched file: remember the new mtime so the next run skips it without reading.
+            self.manifest.put(ManifestEntry(**{**entry.__dict__, "mtime_ns": work.mtime_ns, "size_bytes": work.size}))
+        return FileOutcome(work.path, "skipped", entry.kind, entry.status, entry.source_id, entry.error,
+                           size_bytes=work.size, model=entry.model, route_id=entry.route_id)
+
+    def commit_episode(self, work: _Work) -> FileOutcome:
+        if work.error:
+            return self.quarantine(work, work.error)
+        if work.skipped:
+            return self.skip(work)
+        ident = (work.model, work.route_id, work.repetition)
+        old = self.manifest.by_identity().get(ident)  # type: ignore[arg-type]
+        if old is not None and old.source_id != work.source_id and not self.replace:
+            return self.quarantine(work, f"{work.path}: same episode identity (model {work.model}, route "
+                                   f"{work.route_id}, repetition {work.repetition}) as the stored {old.path} but "
+                                   "different content; kept the stored one (use --replace to replace it)")
+        commit(work.parts)
+        rows = {p.table: p.rows for p in work.parts}
+        parts = [[p.table, work.model or ""] for p in work.parts]
+        replaces = old.source_id if old is not None and old.source_id != work.source_id else None
+        error = "; ".join(work.notes) if work.status == "incomplete" else ""
+        self.manifest.put(_entry(work, work.status, error, rows, parts, replaces))
+        if replaces is not None and old is not None:
+            _remove_parts(self.root, old)
+            self.manifest.remove(old.source_id)
+        self.changed = True
+        return FileOutcome(work.path, "replaced" if replaces else "ingested", "mcap", work.status, work.source_id,
+                           error, rows, work.size, work.model, work.route_id, tuple(work.notes))
+
+    def commit_leaderboard(self, path: Path, model: str | None) -> tuple[FileOutcome, int]:
+        st = path.stat()
+        work = _Work(path=str(path), size=st.st_size, mtime_ns=st.st_mtime_ns, kind="leaderboard")
+        try:
+            buf = path.read_bytes()
+        except OSError as exc:
+            return self.quarantine(work, f"{path}: cannot read ({exc.strerror})"), 0
+        work.source_id = hashlib.sha256(buf).hexdigest()
+        known = self.manifest.entries.get(work.source_id)
+        if known is not None and known.status != "quarantined":
+            return self.skip(work), len(buf)
+        try:
+            doc = load_json(buf, str(path))
+            if not is_leaderboard(doc):
+                return FileOutcome(str(path), "ignored", "json", size_bytes=st.st_size,
+                                   notes=("not a CARLA leaderboard results file (no _checkpoint.records)",)), 0
+            work.model = model or model_from_location(str(path))
+            table, summary = parse_leaderboard(doc, str(path), work.model, work.source_id)
+        except LoopgapError as exc:
+            return self.quarantine(work, str(exc)), len(buf)
+        table = self._match(table, work.model)
+        staged = stage(self.root, "outcomes", table, name=work.source_id, partition={"model": work.model})
+        commit([staged])
+        work.notes = [_summary_note(summary), f"{int(table.column('episode_id').is_valid().to_numpy().sum())} "
+                      f"of {table.num_rows} records matched an ingested episode"]
+        self.manifest.put(_entry(work, "ok", "", {"outcomes": staged.rows}, [["outcomes", work.model]]))
+        self.changed = True
+        return FileOutcome(str(path), "ingested", "leaderboard", "ok", work.source_id, "",
+                           {"outcomes": staged.rows}, st.st_size, work.model, None, tuple(work.notes)), len(buf)
+
+    def _match(self, table: pa.Table, model: str) -> pa.Table:
+        ids = self.manifest.by_identity()
+        routes = table.column("route_id").to_pylist()
+        reps = table.column("repetition").to_pylist()
+        matched = [ids[(model, r, k)].source_id if (model, r, k) in ids else None
+                   for r, k in zip(routes, reps, strict=True)]
+        return table.set_column(0, "episode_id", pa.array(matched, pa.string()))
+
+
+def _summary_note(s: LeaderboardSummary) -> str:
+    return (f"{s.n_records} records: DS {s.driving_score:.3f}, RC {s.route_completion:.3f}, "
+            f"IS {s.infraction_penalty:.3f}, {s.collisions} collisions over {s.km_driven:.3f} km "
+            f"({s.collisions_per_km:.3f}/km), recomputed from the records")
+
+
+def ingest_paths(
+    paths: list[str | Path],
+    root: str | Path,
+    *,
+    jobs: int = 1,
+    replace: bool = False,
+    model: str | None = None,
+    adapter_topics: dict[str, str] | None = None,
+    progress: ProgressFn | None = None,
+) -> IngestReport:
+    """Ingest MCAP episode logs and CARLA leaderboard results into a store.
+
+    Args:
+        paths: Files or directories (searched recursively for ``*.mcap`` and ``*.json``).
+        root: Store root (created if missing).
+        jobs: Worker processes; 0 means one per core.
+        replace: Replace a stored episode whose identity (model, route, repetition) arrives with new content.
+        model: Model of leaderboard results files (default: each file's directory name).
+        adapter_topics: ``[ingest] adapter_topics``.
+        progress: Called after each file as ``progress(done, total, outcome)``.
+
+    Returns:
+        What happened to every file.
+
+    Raises:
+        StoreError: Another process holds the store's lock.
+    """
+    t0 = time.perf_counter()
+    root = Path(root)
+    files, empty, missing = walk(paths)
+    outcomes: list[FileOutcome] = []
+    total = len(files) + len(missing)
+    bytes_read = 0
+    with store_lock(root):
+        healed = heal(root)
+        manifest = Manifest(root)
+        committer = _Committer(root, manifest, replace)
+        committer.changed = healed > 0
+
+        def done(outcome: FileOutcome) -> None:
+            outcomes.append(outcome)
+            if progress is not None:
+                progress(len(outcomes), total, outcome)
+
+        for p in missing:
+            done(FileOutcome(str(p), "quarantined", "", "quarantined", error=f"{p}: no such file or directory"))
+        by_path = manifest.by_path()
+        logs, boards = [], []
+        for f in files:
+            entry = by_path.get(str(f))
+            st = f.stat()
+            if entry is not None and entry.status != "quarantined" and entry.schema_version == SCHEMA_VERSION \
+                    and entry.size_bytes == st.st_size and entry.mtime_ns == st.st_mtime_ns:
+                done(FileOutcome(str(f), "skipped", entry.kind, entry.status, entry.source_id, entry.error,
+                                 size_bytes=st.st_size, model=entry.model, route_id=entry.route_id))
+            elif f.suffix == ".json":
+                boards.append(f)
+            else:
+                logs.append(f)
+        known = frozenset(e.source_id for e in manifest.entries.values() if e.status != "quarantined")
+        for work in _run_workers(logs, root, known, dict(adapter_topics or {}), jobs):
+            if not work.skipped:
+                bytes_read += work.size
+            done(committer.commit_episode(work))
+        # Leaderboard files come after the logs of the same run, so that their records can match them.
+        for f in boards:
+            outcome, n = committer.commit_leaderboard(f, model)
+            bytes_read += n
+            done(outcome)
+        if committer.changed or not (root / "catalog.duckdb").is_file():
+            refresh_catalog(root)
+    return IngestReport(tuple(outcomes), tuple(empty), time.perf_counter() - t0,
+                        bytes_read, str(root), healed)
+
+
+def _run_workers(logs: list[Path], root: Path, known: frozenset[str], adapter_topics: dict[str, str],
+                 jobs: int) -> Iterator[_Work]:
+    """Results in path order; at most ``jobs`` files in flight, so memory is bounded per file."""
+    jobs = jobs or (os.cpu_count() or 1)
+    if jobs <= 1 or len(logs) <= 1:
+        for p in logs:
+            yield _process(str(p), str(root), known, adapter_topics)
+        return
+    # spawn, not fork: the parent may hold polars/duckdb thread pools, which do not survive a fork.
+    with ProcessPoolExecutor(max_workers=min(jobs, len(logs)), mp_context=get_context("spawn")) as pool:
+        pending: dict[int, Future[_Work]] = {}
+        nxt = 0
+        window = 2 * jobs
+        for i in range(len(logs)):
+            while len(pending) < window and nxt < len(logs):
+                pending[nxt] = pool.submit(_process, str(logs[nxt]), str(root), known, adapter_topics)
+                nxt += 1
+            yield pending.pop(i).result()
+
+

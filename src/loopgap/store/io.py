@@ -1,0 +1,142 @@
+"""Atomic Parquet writes with the store's writer settings.
+
+A part is written to a hidden temporary name in its final directory and renamed into place (``os.replace``
+is atomic on POSIX), so a reader sees either nothing or the whole file, and a process killed mid-write leaves
+only a ``.tmp`` file that :func:`sweep_temporaries` removes. Writer settings (measured best for these tables):
+zstd, byte-stream-split for floats, delta encoding for integers, dictionaries only on categorical columns,
+large row groups.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from loopgap.store.layout import TMP_SUFFIX, part_path, table_dir
+from loopgap.store.schemas import TABLES, conform, spec
+
+#: Rows per Parquet row group: one group per episode file in practice.
+ROW_GROUP_SIZE = 1 << 20
+COMPRESSION_LEVEL = 3
+
+
+def _encodings(table: str) -> tuple[list[str], dict[str, str]]:
+    s = spec(table)
+    categorical = set(s.categorical)
+    encodings: dict[str, str] = {}
+    for f in s.schema:
+        if f.name in categorical:
+            continue
+        if pa.types.is_floating(f.type):
+            encodings[f.name] = "BYTE_STREAM_SPLIT"
+        elif pa.types.is_integer(f.type) or pa.types.is_timestamp(f.type):
+            encodings[f.name] = "DELTA_BINARY_PACKED"
+    return sorted(categorical), encodings
+
+
+_SETTINGS = {name: _encodings(name) for name in TABLES}
+
+
+def write_parquet(data: pa.Table, path: Path, table: str) -> None:
+    """Write a conformed table to ``path`` with the store's settings (not atomic; see :func:`write_table`)."""
+    dictionary, encodings = _SETTINGS[table]
+    pq.write_table(data, path, compression="zstd", compression_level=COMPRESSION_LEVEL,
+                   use_dictionary=dictionary, column_encoding=encodings, row_group_size=ROW_GROUP_SIZE,
+                   write_statistics=True)
+
+
+@dataclass(frozen=True)
+class StagedPart:
+    """A part written under a temporary name, waiting for :func:`commit`."""
+
+    table: str
+    tmp: Path
+    final: Path
+    rows: int
+
+
+def stage(root: str | Path, table: str, data: pa.Table, *, name: str,
+          partition: Mapping[str, str] | None = None) -> StagedPart:
+    """Conform and write a part under a temporary name next to its final place.
+
+    Args:
+        root: Store root.
+        table: Table name.
+        data: The rows.
+        name: Part name (file stem), e.g. the episode id.
+        partition: Partition values, e.g. ``{"model": "pointpillars@80h"}``.
+
+    Returns:
+        The staged part; nothing is visible until :func:`commit`.
+
+    Raises:
+        SchemaMismatchError: The rows do not match the table's schema.
+    """
+    conformed = conform(data, table)
+    final = part_path(root, table, name, partition)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(f".{final.name}.{os.getpid()}{TMP_SUFFIX}")
+    try:
+        write_parquet(conformed, tmp, table)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return StagedPart(table, tmp, final, conformed.num_rows)
+
+
+def commit(parts: Iterable[StagedPart]) -> list[Path]:
+    """Rename staged parts into place, in the given order."""
+    out = []
+    for p in parts:
+        os.replace(p.tmp, p.final)
+        out.append(p.final)
+    return out
+
+
+def discard(parts: Iterable[StagedPart]) -> None:
+    """Remove staged parts that will not be committed."""
+    for p in parts:
+        p.tmp.unlink(missing_ok=True)
+
+
+def write_table(root: str | Path, table: str, data: pa.Table, *, name: str,
+                partition: Mapping[str, str] | None = None) -> Path:
+    """Atomically write one part of a table (used by ingest and by every later stage).
+
+    Args:
+        root: Store root.
+        table: Table name from :data:`~loopgap.store.schemas.TABLES`.
+        data: The rows; checked by :func:`~loopgap.store.schemas.conform`.
+        name: Part name (file stem): an episode id for per-episode parts, any stable key otherwise.
+        partition: Partition values for the table's ``partition_by`` columns.
+
+    Returns:
+        The final path of the part.
+
+    Raises:
+        SchemaMismatchError: The rows do not match the schema.
+    """
+    return commit([stage(root, table, data, name=name, partition=partition)])[0]
+
+
+def read_table(path: str | Path) -> pa.Table:
+    """Read one part."""
+    return pq.read_table(path)
+
+
+def sweep_temporaries(root: str | Path) -> int:
+    """Remove temporary files left by killed writers; returns how many."""
+    n = 0
+    for name in TABLES:
+        d = table_dir(root, name)
+        if not d.is_dir():
+            continue
+        for tmp in d.rglob(f".*{TMP_SUFFIX}"):
+            tmp.unlink(missing_ok=True)
+            n += 1
+    return n

@@ -1,0 +1,73 @@
+"""Where things live under a store root.
+
+::
+
+    <root>/tables/<table>/model=<m>/<part>.parquet     base tables, one part per ingested file
+    <root>/derived/<table>/[model=<m>/]<part>.parquet  derived tables (pipeline stages)
+    <root>/manifest/<source_id>.json                   one entry per ingested (or quarantined) file
+    <root>/catalog.duckdb                              a view per table, for any DuckDB client
+
+Partition values are percent-encoded (``/`` and ``=`` cannot appear in a directory name), but every Parquet
+file also holds its partition columns, so readers never parse directory names (``hive_partitioning=false``).
+Temporary files start with ``.`` and end in ``.tmp``; no reader's glob matches them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from urllib.parse import quote
+
+from loopgap.store.schemas import spec
+
+MANIFEST_DIR = "manifest"
+CATALOG_FILE = "catalog.duckdb"
+LOCK_FILE = ".lock"
+TMP_SUFFIX = ".tmp"
+
+
+def table_dir(root: str | Path, table: str) -> Path:
+    """The directory of a table."""
+    s = spec(table)
+    return Path(root) / ("tables" if s.kind == "base" else "derived") / table
+
+
+def partition_dir(root: str | Path, table: str, partition: Mapping[str, str] | None = None) -> Path:
+    """The directory of one partition: ``<table dir>/k=v/...`` in the table's ``partition_by`` order.
+
+    Raises:
+        SchemaMismatchError: Unknown table.
+        ValueError: The partition keys are not the table's ``partition_by``.
+    """
+    s = spec(table)
+    partition = dict(partition or {})
+    if tuple(partition) != s.partition_by and set(partition) != set(s.partition_by):
+        raise ValueError(f"table {table} is partitioned by {s.partition_by}, got {tuple(partition)}")
+    d = table_dir(root, table)
+    for key in s.partition_by:
+        d = d / f"{key}={quote(str(partition[key]), safe='@+-_.,~ ')}"
+    return d
+
+
+def part_path(root: str | Path, table: str, name: str, partition: Mapping[str, str] | None = None) -> Path:
+    """The file of one part (``name`` is usually an episode or source id)."""
+    if not name or "/" in name or name.startswith("."):
+        raise ValueError(f"bad part name {name!r}")
+    return partition_dir(root, table, partition) / f"{name}.parquet"
+
+
+def table_glob(root: str | Path, table: str) -> str:
+    """Glob matching every part of a table (absolute)."""
+    depth = len(spec(table).partition_by)
+    return str(Path(root).resolve() / table_dir("", table) / "/".join(["*"] * depth + ["*.parquet"]))
+
+
+def table_files(root: str | Path, table: str) -> list[Path]:
+    """Every part of a table, sorted."""
+    depth = len(spec(table).partition_by)
+    return sorted(table_dir(root, table).glob("/".join(["*"] * depth + ["*.parquet"])))
+
+
+def manifest_dir(root: str | Path) -> Path:
+    """The manifest directory."""
+    return Path(root) / MANIFEST_DIR

@@ -1,0 +1,127 @@
+"""The manifest: one JSON entry per ingested (or quarantined) input file.
+
+An entry says what was ingested (kind, episode identity), from where (path, size, mtime), its content hash
+(``source_id``: SHA-256 of the bytes, which is also the ``episode_id`` of a log), the store schema version,
+the status (``ok``, ``incomplete`` or ``quarantined``) with the error, when, and which parts it wrote. Each
+entry is its own file, ``<root>/manifest/<source_id>.json``, written atomically *after* the parts it
+describes, so the manifest is the commit record: parts without an entry are orphans of a killed run, which
+:func:`loopgap.ingest.heal` removes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import orjson
+
+from loopgap.store.layout import TMP_SUFFIX, manifest_dir
+
+Status = Literal["ok", "incomplete", "quarantined"]
+Kind = Literal["mcap", "leaderboard"]
+
+
+@dataclass(frozen=True)
+class ManifestEntry:
+    """One ingested input file.
+
+    Attributes:
+        source_id: SHA-256 (hex) of the file's bytes; the ``episode_id`` of a log.
+        kind: ``mcap`` or ``leaderboard``.
+        path: Absolute path when it was ingested.
+        size_bytes: File size.
+        mtime_ns: Modification time, for the fast unchanged-file check.
+        schema_version: Store schema version it was written with.
+        status: ``ok``, ``incomplete`` (truncated or no outcome) or ``quarantined`` (nothing written).
+        error: Why it is incomplete or quarantined (one line), else empty.
+        ingested_at: ISO-8601 UTC time.
+        model: Episode model (or leaderboard model).
+        route_id: Episode route (None for a leaderboard file).
+        repetition: Episode repetition (None for a leaderboard file).
+        rows: Rows written per table.
+        parts: ``[table, model]`` of every part written, so the entry's data can be found and removed.
+        replaces: ``source_id`` of an entry this one replaced (``--replace``).
+    """
+
+    source_id: str
+    kind: Kind
+    path: str
+    size_bytes: int
+    mtime_ns: int
+    schema_version: int
+    status: Status
+    error: str = ""
+    ingested_at: str = ""
+    model: str | None = None
+    route_id: int | None = None
+    repetition: int | None = None
+    rows: dict[str, int] = field(default_factory=dict)
+    parts: list[list[str]] = field(default_factory=list)
+    replaces: str | None = None
+
+    @property
+    def identity(self) -> tuple[str, int, int] | None:
+        """(model, route_id, repetition) of an episode, else None."""
+        if self.kind != "mcap" or self.model is None or self.route_id is None or self.repetition is None:
+            return None
+        return (self.model, self.route_id, self.repetition)
+
+    def to_json(self) -> bytes:
+        """The entry's file content."""
+        return orjson.dumps(dataclasses.asdict(self), option=orjson.OPT_INDENT_2 | orjson.OPT_SORT_KEYS)
+
+    @classmethod
+    def from_json(cls, data: bytes) -> ManifestEntry:
+        """Parse an entry file (unknown keys are ignored, for forward compatibility)."""
+        raw: dict[str, Any] = orjson.loads(data)
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in raw.items() if k in names})
+
+
+class Manifest:
+    """The manifest of one store, loaded into memory.
+
+    Args:
+        root: Store root.
+    """
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self.dir = manifest_dir(root)
+        self.entries: dict[str, ManifestEntry] = {}
+        if self.dir.is_dir():
+            for p in self.dir.glob("*.json"):
+                try:
+                    entry = ManifestEntry.from_json(p.read_bytes())
+                except (orjson.JSONDecodeError, TypeError):
+                    continue  # a hand-damaged entry is as good as none: its file gets re-ingested
+                self.entries[entry.source_id] = entry
+
+    def by_path(self) -> dict[str, ManifestEntry]:
+        """Entries by the path they were ingested from (the newest wins)."""
+        out: dict[str, ManifestEntry] = {}
+        for e in sorted(self.entries.values(), key=lambda e: e.ingested_at):
+            out[e.path] = e
+        return out
+
+    def by_identity(self) -> dict[tuple[str, int, int], ManifestEntry]:
+        """Stored (not quarantined) episodes by (model, route_id, repetition)."""
+        return {e.identity: e for e in self.entries.values()
+                if e.identity is not None and e.status != "quarantined"}
+
+    def put(self, entry: ManifestEntry) -> None:
+        """Write an entry atomically (temporary name, then rename)."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        final = self.dir / f"{entry.source_id}.json"
+        tmp = self.dir / f".{entry.source_id}.{os.getpid()}{TMP_SUFFIX}"
+        tmp.write_bytes(entry.to_json())
+        os.replace(tmp, final)
+        self.entries[entry.source_id] = entry
+
+    def remove(self, source_id: str) -> None:
+        """Drop an entry (its parts must already be gone)."""
+        (self.dir / f"{source_id}.json").unlink(missing_ok=True)
+        self.entries.pop(source_id, None)

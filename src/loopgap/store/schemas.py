@@ -1,0 +1,393 @@
+"""The one source of truth for every table of the store.
+
+Each table is one Arrow schema. Every field carries its ``unit``, ``frame`` (``ego``, ``world`` or empty) and a
+one-line ``doc`` in its field metadata, and whether it is ``categorical`` (few distinct values: Parquet keeps a
+dictionary for it). The schema metadata carries ``schema_version`` and the table's description. Everything else
+is derived from :data:`TABLES`: the polars dtypes (:func:`polars_schema`), the DuckDB views
+(:mod:`loopgap.store.catalog`), the ``loopgap schema`` output and ``docs/tables.md`` (:func:`tables_markdown`).
+Data is checked against it once, when it is written (:func:`conform`).
+
+Conventions (ARCHITECTURE.md): units are suffixes of the column names (``_m``, ``_rad``, ``_mps``, ``_ns``,
+``_s``); boxes and velocities are in the ego frame of their frame, poses in the world frame; ``episode_id`` is
+the SHA-256 of the MCAP file's bytes; ``timestamp_ns`` is the MCAP log time. Every base table carries
+``episode_id``, ``model`` and ``route_id`` so that any table can be grouped without a join.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final, Literal
+
+import polars as pl
+import pyarrow as pa
+
+from loopgap.errors import SchemaMismatchError
+
+#: Version of the store's table layout. Bump it when a column changes meaning or type.
+SCHEMA_VERSION: Final = 1
+
+Kind = Literal["base", "derived"]
+
+
+def _f(name: str, dtype: pa.DataType, unit: str, doc: str, *, frame: str = "", categorical: bool = False,
+       nullable: bool = False) -> pa.Field:
+    meta = {"unit": unit, "frame": frame, "doc": doc, "categorical": "1" if categorical else "0"}
+    return pa.field(name, dtype, nullable=nullable, metadata=meta)
+
+
+_STR = pa.string()
+_F64 = pa.float64()
+_I64 = pa.int64()
+_I32 = pa.int32()
+
+
+def _keys() -> list[pa.Field]:
+    return [
+        _f("episode_id", _STR, "", "SHA-256 (hex) of the MCAP file's bytes.", categorical=True),
+        _f("model", _STR, "", "Detector profile, '<architecture>@<checkpoint>'.", categorical=True),
+        _f("route_id", _I32, "1", "Route index (Longest6: 0-35)."),
+    ]
+
+
+def _frame_keys() -> list[pa.Field]:
+    return [*_keys(),
+            _f("frame_idx", _I64, "1", "Frame index, from 0."),
+            _f("timestamp_ns", _I64, "ns", "Simulation time of the frame (MCAP log time).")]
+
+
+def _box(nullable_velocity: bool) -> list[pa.Field]:
+    return [
+        _f("class", _STR, "", "Object class: car or pedestrian.", categorical=True),
+        _f("x_m", _F64, "m", "Box centre, forward.", frame="ego"),
+        _f("y_m", _F64, "m", "Box centre, left.", frame="ego"),
+        _f("z_m", _F64, "m", "Box centre, up.", frame="ego"),
+        _f("length_m", _F64, "m", "Extent along the heading.", frame="ego"),
+        _f("width_m", _F64, "m", "Extent across the heading.", frame="ego"),
+        _f("height_m", _F64, "m", "Vertical extent.", frame="ego"),
+        _f("yaw_rad", _F64, "rad", "Heading, counter-clockwise from +x, in (-pi, pi].", frame="ego"),
+        _f("vx_mps", _F64, "m/s", "Velocity over ground, forward component" +
+           ("; null when the detector gives none." if nullable_velocity else "."), frame="ego",
+           nullable=nullable_velocity),
+        _f("vy_mps", _F64, "m/s", "Velocity over ground, left component" +
+           ("; null when the detector gives none." if nullable_velocity else "."), frame="ego",
+           nullable=nullable_velocity),
+    ]
+
+
+def _schema(doc: str, fields: list[pa.Field]) -> pa.Schema:
+    return pa.schema(fields, metadata={"schema_version": str(SCHEMA_VERSION), "doc": doc})
+
+
+_COUNTS = [
+    ("collisions_vehicle", "Collisions with vehicles."),
+    ("collisions_pedestrian", "Collisions with pedestrians."),
+    ("collisions_static", "Collisions with static objects (leaderboard: collisions_layout)."),
+    ("collisions", "collisions_vehicle + collisions_pedestrian + collisions_static (the study's #collisions)."),
+    ("red_light", "Red-light infractions."),
+    ("stop_sign", "Stop-sign infractions."),
+    ("outside_route_lanes", "Outside-route-lanes infractions (leaderboard only; 0 in loopgap logs)."),
+    ("route_deviation", "Route deviations (terminating)."),
+    ("blocked", "Agent blocked (terminating)."),
+    ("timeout", "Route timeout (terminating)."),
+]
+
+EPISODES = _schema("One row per ingested episode log: its identity, provenance and completeness.", [
+    *_keys(),
+    _f("town", _STR, "", "Town (map) name.", categorical=True),
+    _f("repetition", _I32, "1", "Repetition index of this (model, route)."),
+    _f("hz", _F64, "Hz", "Frame rate."),
+    _f("detector", _STR, "", "Detector architecture name.", categorical=True),
+    _f("planner", _STR, "", "Planner name.", categorical=True),
+    _f("source", _STR, "", "Who wrote the log (loopgap-sim, carla, foreign).", categorical=True),
+    _f("seed", _I64, "1", "Scenario seed (-1 if not applicable)."),
+    _f("contract_version", _I32, "1", "Episode-log contract version of the file (0 for foreign logs)."),
+    _f("status", _STR, "", "ok, or incomplete (truncated file or no outcome).", categorical=True),
+    _f("truncated", pa.bool_(), "", "The file had no summary and was salvaged chunk by chunk."),
+    _f("has_outcome", pa.bool_(), "", "An /episode/outcome message was read."),
+    _f("n_frames", _I64, "1", "Rows in frames."),
+    _f("start_ns", _I64, "ns", "First message log time.", nullable=True),
+    _f("end_ns", _I64, "ns", "Last message log time.", nullable=True),
+    _f("route_length_m", _F64, "m", "Route length from /route.", nullable=True),
+    _f("route_vertices", _I64, "1", "Vertices of the route polyline."),
+    _f("lidar_frames", _I64, "1", "Frames with a point cloud (never decoded by ingest)."),
+    _f("source_path", _STR, "", "Path of the log when it was ingested."),
+    _f("file_size_bytes", _I64, "B", "Size of the log file."),
+    _f("ingested_at", pa.timestamp("us", tz="UTC"), "", "When it was ingested."),
+])
+
+FRAMES = _schema("One row per ego frame (/ego/state), with per-frame object counts and LiDAR size.", [
+    *_frame_keys(),
+    _f("ego_x_m", _F64, "m", "Ego position (rear-axle centre), world x.", frame="world", nullable=True),
+    _f("ego_y_m", _F64, "m", "Ego position, world y.", frame="world", nullable=True),
+    _f("ego_yaw_rad", _F64, "rad", "Ego heading, counter-clockwise from world +x.", frame="world", nullable=True),
+    _f("speed_mps", _F64, "m/s", "Ego speed over ground.", nullable=True),
+    _f("steer", _F64, "1", "Steering command in [-1, 1], positive to the left.", nullable=True),
+    _f("throttle", _F64, "1", "Throttle command in [0, 1].", nullable=True),
+    _f("brake", _F64, "1", "Brake command in [0, 1].", nullable=True),
+    _f("n_ground_truth", _I32, "1", "Ground-truth objects in the frame."),
+    _f("n_detections", _I32, "1", "Detections in the frame."),
+    _f("n_tracks", _I32, "1", "Tracks in the frame."),
+    _f("lidar_points", _I64, "1", "Points of the frame's cloud; null without one.", nullable=True),
+    _f("lidar_bytes", _I64, "B", "Size of the frame's cloud message; null without one.", nullable=True),
+])
+
+GROUND_TRUTH = _schema("One row per ground-truth object per frame (/ground_truth/objects).", [
+    *_frame_keys(),
+    _f("id", _I64, "1", "Actor id, stable over the episode."),
+    *_box(nullable_velocity=False),
+])
+
+DETECTIONS = _schema("One row per detection per frame (/perception/detections), after score threshold and NMS.", [
+    *_frame_keys(),
+    *_box(nullable_velocity=True),
+    _f("score", _F64, "1", "Confidence in [0, 1]."),
+])
+
+TRACKS = _schema("One row per track per frame (/perception/tracks): what the planner saw.", [
+    *_frame_keys(),
+    _f("track_id", _I64, "1", "Track id, stable while the track lives."),
+    *_box(nullable_velocity=False),
+    _f("age", _I64, "1", "Frames since the track was born."),
+    _f("hits", _I64, "1", "Consecutive frames with a matched detection."),
+])
+
+WAYPOINTS = _schema("One row per planned waypoint per frame, given perception and given ground truth.", [
+    *_frame_keys(),
+    _f("given", _STR, "", "perception (/planner/waypoints) or ground_truth (/planner/waypoints_gt).",
+       categorical=True),
+    _f("waypoint_idx", _I32, "1", "Index of the waypoint in the plan, from 0."),
+    _f("dt_s", _F64, "s", "Time between waypoints."),
+    _f("x_m", _F64, "m", "Waypoint, forward.", frame="ego"),
+    _f("y_m", _F64, "m", "Waypoint, left.", frame="ego"),
+])
+
+EVENTS = _schema("One row per infraction or termination event (/events).", [
+    *_frame_keys(),
+    _f("type", _STR, "", "Event type (collision_vehicle, red_light, ...).", categorical=True),
+    _f("actor_id", _I64, "1", "Other actor's id for collisions, -1 otherwise."),
+    _f("x_m", _F64, "m", "Where it happened, world x.", frame="world"),
+    _f("y_m", _F64, "m", "Where it happened, world y.", frame="world"),
+    _f("penalty", _F64, "1", "Multiplier applied to the infraction penalty (1 = none)."),
+    _f("description", _STR, "", "Human-readable message."),
+])
+
+OUTCOMES = _schema(
+    "One row per driving outcome: from a log's /episode/outcome or a CARLA leaderboard record. "
+    "Join on (model, route_id, repetition); episode_id is null for a leaderboard record that matched no "
+    "ingested episode when it was imported.", [
+        _f("episode_id", _STR, "", "The episode's id; null for an unmatched leaderboard record.", categorical=True,
+           nullable=True),
+        _f("model", _STR, "", "Detector profile, '<architecture>@<checkpoint>'.", categorical=True),
+        _f("route_id", _I32, "1", "Route index (Longest6: 0-35)."),
+        _f("repetition", _I32, "1", "Repetition index of this (model, route)."),
+        _f("origin", _STR, "", "log (/episode/outcome) or leaderboard (results JSON).", categorical=True),
+        _f("source_id", _STR, "", "SHA-256 of the file the row came from.", categorical=True),
+        _f("status", _STR, "", "Leaderboard status string.", categorical=True),
+        _f("driving_score", _F64, "1", "Driving score DS = RC x IS, in [0, 100]."),
+        _f("route_completion", _F64, "1", "Route completion RC, percent in [0, 100]."),
+        _f("infraction_penalty", _F64, "1", "Infraction score IS, product of the penalty multipliers, [0, 1]."),
+        *[_f(name, _I64, "1", doc) for name, doc in _COUNTS],
+        _f("route_length_m", _F64, "m", "Route length."),
+        _f("duration_s", _F64, "s", "Simulated (game) time of the episode."),
+    ])
+
+EPISODE_METRICS = _schema("Offline metrics per episode, long format (written by the pipeline).", [
+    _f("episode_id", _STR, "", "SHA-256 (hex) of the MCAP file's bytes.", categorical=True),
+    _f("model", _STR, "", "Detector profile.", categorical=True),
+    _f("route_id", _I32, "1", "Route index."),
+    _f("metric", _STR, "", "Metric name (AP, AOS, NDS, ID-AP, ATE, ADE, ...).", categorical=True),
+    _f("class", _STR, "", "Object class, or 'all' for the class mean.", categorical=True),
+    _f("distance_bin", _STR, "", "Range bin such as '0-20m', or 'all'.", categorical=True),
+    _f("value", _F64, "", "Metric value (unit per metric; see docs/metrics.md).", nullable=True),
+    _f("config_hash", _STR, "", "Hash of the metric configuration that produced the value.", categorical=True),
+])
+
+MODEL_METRICS = _schema("Per-model aggregates: a metric or outcome averaged over the model's routes.", [
+    _f("model", _STR, "", "Detector profile.", categorical=True),
+    _f("metric", _STR, "", "Metric or outcome name.", categorical=True),
+    _f("class", _STR, "", "Object class, or 'all'.", categorical=True),
+    _f("distance_bin", _STR, "", "Range bin, or 'all'.", categorical=True),
+    _f("value", _F64, "", "Mean over the model's routes.", nullable=True),
+    _f("n_routes", _I64, "1", "Routes averaged over."),
+    _f("n_episodes", _I64, "1", "Episodes behind those routes."),
+    _f("config_hash", _STR, "", "Hash of the configuration that produced the value.", categorical=True),
+])
+
+CORRELATIONS = _schema("Correlation of each offline metric with each online outcome over models.", [
+    _f("metric", _STR, "", "Offline metric name.", categorical=True),
+    _f("outcome", _STR, "", "Online outcome name (DS, collisions, RC, IS).", categorical=True),
+    _f("method", _STR, "", "pearson, spearman or kendall.", categorical=True),
+    _f("level", _STR, "", "model (one point per model) or route (one per model and route).", categorical=True),
+    _f("r", _F64, "1", "Signed coefficient; null when undefined.", nullable=True),
+    _f("abs_r", _F64, "1", "|r|, as the paper reports it.", nullable=True),
+    _f("pvalue", _F64, "1", "Two-sided p-value.", nullable=True),
+    _f("ci_low", _F64, "1", "Lower bound of the bootstrap CI of r.", nullable=True),
+    _f("ci_high", _F64, "1", "Upper bound of the bootstrap CI of r.", nullable=True),
+    _f("n", _I64, "1", "Points (models or model-route pairs) used."),
+    _f("n_boot", _I64, "1", "Valid bootstrap resamples behind the CI."),
+    _f("config_hash", _STR, "", "Hash of the configuration that produced the value.", categorical=True),
+])
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """One table of the store.
+
+    Attributes:
+        name: Table name (directory name and DuckDB view name).
+        schema: The Arrow schema (with field and schema metadata).
+        kind: ``base`` (under ``tables/``, one file per episode) or ``derived`` (under ``derived/``).
+        partition_by: Hive partition columns of the directory layout.
+        primary_key: Columns that identify a row.
+    """
+
+    name: str
+    schema: pa.Schema
+    kind: Kind
+    partition_by: tuple[str, ...]
+    primary_key: tuple[str, ...]
+
+    @property
+    def doc(self) -> str:
+        """The table's one-line description."""
+        return (self.schema.metadata or {}).get(b"doc", b"").decode()
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """Column names in order."""
+        return tuple(self.schema.names)
+
+    @property
+    def categorical(self) -> tuple[str, ...]:
+        """Columns Parquet keeps a dictionary for."""
+        return tuple(f.name for f in self.schema if _meta(f, "categorical") == "1")
+
+
+def _meta(f: pa.Field, key: str) -> str:
+    return (f.metadata or {}).get(key.encode(), b"").decode()
+
+
+_FK = ("episode_id", "frame_idx")
+#: Every table, base tables first, in the order the docs list them.
+TABLES: Final[dict[str, TableSpec]] = {s.name: s for s in (
+    TableSpec("episodes", EPISODES, "base", ("model",), ("episode_id",)),
+    TableSpec("frames", FRAMES, "base", ("model",), _FK),
+    TableSpec("ground_truth", GROUND_TRUTH, "base", ("model",), (*_FK, "id")),
+    TableSpec("detections", DETECTIONS, "base", ("model",), _FK),
+    TableSpec("tracks", TRACKS, "base", ("model",), (*_FK, "track_id")),
+    TableSpec("waypoints", WAYPOINTS, "base", ("model",), (*_FK, "given", "waypoint_idx")),
+    TableSpec("events", EVENTS, "base", ("model",), (*_FK, "type")),
+    TableSpec("outcomes", OUTCOMES, "base", ("model",), ("source_id", "model", "route_id", "repetition")),
+    TableSpec("episode_metrics", EPISODE_METRICS, "derived", ("model",),
+              ("episode_id", "metric", "class", "distance_bin", "config_hash")),
+    TableSpec("model_metrics", MODEL_METRICS, "derived", (),
+              ("model", "metric", "class", "distance_bin", "config_hash")),
+    TableSpec("correlations", CORRELATIONS, "derived", (), ("metric", "outcome", "method", "level", "config_hash")),
+)}
+#: Tables filled by ``loopgap ingest``.
+BASE_TABLES: Final = tuple(n for n, s in TABLES.items() if s.kind == "base")
+#: Tables filled by later pipeline stages.
+DERIVED_TABLES: Final = tuple(n for n, s in TABLES.items() if s.kind == "derived")
+
+
+def spec(name: str) -> TableSpec:
+    """The spec of a table.
+
+    Raises:
+        SchemaMismatchError: No such table.
+    """
+    try:
+        return TABLES[name]
+    except KeyError:
+        raise SchemaMismatchError(name, f"unknown table (known: {', '.join(TABLES)})") from None
+
+
+def polars_schema(name: str) -> pl.Schema:
+    """The polars dtypes of a table, derived from its Arrow schema."""
+    return pl.DataFrame(spec(name).schema.empty_table()).schema
+
+
+def conform(data: pa.Table, name: str) -> pa.Table:
+    """Check a table against its schema and return it in the schema's column order, types and metadata.
+
+    Safe casts (int32 -> int64, null-typed columns, float literals that are integers) are applied; anything
+    else is an error. Missing columns that are nullable are filled with nulls.
+
+    Args:
+        data: The rows to write.
+        name: The table name.
+
+    Returns:
+        The same rows with exactly the table's schema.
+
+    Raises:
+        SchemaMismatchError: A column is missing, extra, of an incompatible type, or null where it may not be.
+    """
+    target = spec(name).schema
+    have = set(data.schema.names)
+    missing = [f.name for f in target if f.name not in have and not f.nullable]
+    extra = [n for n in data.schema.names if n not in target.names]
+    if missing or extra:
+        parts = ([f"missing columns {', '.join(missing)}"] if missing else []) + (
+            [f"unexpected columns {', '.join(extra)}"] if extra else [])
+        raise SchemaMismatchError(name, "; ".join(parts))
+    arrays = []
+    for f in target:
+        if f.name not in have:
+            arrays.append(pa.nulls(data.num_rows, f.type))
+            continue
+        col = data.column(f.name)
+        if col.type != f.type:
+            try:
+                col = col.cast(f.type, safe=True)
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
+                raise SchemaMismatchError(name, f"column {f.name}: cannot cast {col.type} to {f.type} ({exc})") \
+                    from None
+        if not f.nullable and col.null_count:
+            raise SchemaMismatchError(name, f"column {f.name}: {col.null_count} nulls in a non-nullable column")
+        arrays.append(col)
+    return pa.Table.from_arrays(arrays, schema=target)
+
+
+_TYPE_NAMES = {pa.string(): "string", pa.float64(): "float64", pa.int64(): "int64", pa.int32(): "int32",
+               pa.bool_(): "bool", pa.timestamp("us", tz="UTC"): "timestamp[us, UTC]"}
+
+
+def type_name(t: pa.DataType) -> str:
+    """Short name of an Arrow type for docs."""
+    return _TYPE_NAMES.get(t, str(t))
+
+
+def describe(name: str) -> list[dict[str, str]]:
+    """One dict per column: name, type, unit, frame, nullable, doc (what ``loopgap schema`` prints)."""
+    s = spec(name)
+    return [{"column": f.name, "type": type_name(f.type), "unit": _meta(f, "unit"), "frame": _meta(f, "frame"),
+             "nullable": "yes" if f.nullable else "", "doc": _meta(f, "doc")} for f in s.schema]
+
+
+def tables_markdown() -> str:
+    """``docs/tables.md``: every table with its columns, generated from :data:`TABLES`."""
+    lines = [
+        "# Store tables",
+        "",
+        "Generated from `src/loopgap/store/schemas.py` by `loopgap schema --markdown`; do not edit by hand "
+        "(a test regenerates it and compares).",
+        "",
+        f"Schema version: {SCHEMA_VERSION}. Base tables live under `<root>/tables/<table>/model=<m>/"
+        "<episode_id>.parquet`, derived tables under `<root>/derived/<table>/`. Every table is a view of the same "
+        "name in `<root>/catalog.duckdb`.",
+        "",
+    ]
+    for name, s in TABLES.items():
+        layout = "tables" if s.kind == "base" else "derived"
+        part = "/".join(f"{p}=<{p}>" for p in s.partition_by)
+        lines += [f"## `{name}` ({s.kind})", "", s.doc, "",
+                  f"Path: `<root>/{layout}/{name}/{part + '/' if part else ''}<part>.parquet`. "
+                  f"Key: {', '.join(f'`{k}`' for k in s.primary_key)}.", "",
+                  "| column | type | unit | frame | nullable | description |",
+                  "|---|---|---|---|---|---|"]
+        for row in describe(name):
+            lines.append(f"| `{row['column']}` | {row['type']} | {row['unit']} | {row['frame']} | "
+                         f"{row['nullable']} | {row['doc']} |")
+        lines.append("")
+    return "\n".join(lines)
