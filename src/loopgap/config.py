@@ -88,8 +88,65 @@ class SimConfig:
 class MetricsConfig:
     """Offline detection and planner metrics (see docs/metrics.md)."""
 
-    #: Objects farther than this BEV distance from the ego are not evaluated.
+    #: Objects farther than this BEV distance from the ego are not evaluated (kept: d < max_range_m).
     max_range_m: float = 50.0
+    #: Evaluated classes, in order; a box's class code is its index here (ARCHITECTURE.md: car, pedestrian).
+    classes: tuple[str, ...] = ("car", "pedestrian")
+    #: Source class name (CARLA or ours) -> evaluated class; names not listed are not evaluated.
+    class_aliases: dict[str, str] = field(
+        default_factory=lambda: {
+            "car": "car",
+            "vehicle": "car",
+            "pedestrian": "pedestrian",
+            "walker": "pedestrian",
+        }
+    )
+    #: Edges of the distance bins in metres (0-20, 20-40, 40-50 m); each bin keeps lo <= d < hi.
+    distance_bins_m: tuple[float, ...] = (0.0, 20.0, 40.0, 50.0)
+    #: KITTI protocol: 3D IoU a true positive must exceed, per class (KITTI's strict setting).
+    kitti_min_overlap: dict[str, float] = field(default_factory=lambda: {"car": 0.7, "pedestrian": 0.5})
+    #: KITTI protocol: number of score thresholds (41 -> R40 averages points 1..40).
+    kitti_num_sample_pts: int = 41
+    #: nuScenes protocol: BEV centre distance a match must stay strictly below, in metres (the study: 1 m).
+    nusc_dist_th_m: float = 1.0
+    #: nuScenes protocol: recall below which precision and TP errors are not averaged.
+    nusc_min_recall: float = 0.1
+    #: nuScenes protocol: precision subtracted before averaging (AP = mean(max(0, p - 0.1)) / 0.9).
+    nusc_min_precision: float = 0.1
+    #: TP error terms of NDS, out of "ATE", "ASE", "AOE", "AVE" (the study drops AAE).
+    nds_tp_metrics: tuple[str, ...] = ("ATE", "ASE", "AOE", "AVE")
+    #: "study": NDS = AP/2 + mean(TP scores)/2; "devkit": (w * AP + sum(TP scores)) / (w + n).
+    nds_weighting: str = "study"
+    #: The devkit's ``mean_ap_weight`` w, used when ``nds_weighting = "devkit"``.
+    nds_mean_ap_weight: float = 5.0
+    #: Inverse-distance weighting: w = 1 / max(d, id_min_distance_m) ** id_power (d = BEV distance to ego, m).
+    id_min_distance_m: float = 1.0
+    #: Exponent of the inverse-distance weight (1 = the study's 1 / d).
+    id_power: float = 1.0
+    #: A class without ground truth: "devkit" = AP 0 and TP errors 1, counted in class means (nuScenes and
+    #: KITTI); "skip" = left out of class means (its own values are NaN).
+    absent_class: str = "devkit"
+
+    def __post_init__(self) -> None:
+        if self.nds_weighting not in ("study", "devkit"):
+            raise ValueError(f"nds_weighting must be 'study' or 'devkit', got {self.nds_weighting!r}")
+        if self.absent_class not in ("devkit", "skip"):
+            raise ValueError(f"absent_class must be 'devkit' or 'skip', got {self.absent_class!r}")
+        unknown = sorted(set(self.nds_tp_metrics) - {"ATE", "ASE", "AOE", "AVE"})
+        if unknown:
+            raise ValueError(f"unknown NDS TP metric {unknown[0]!r} (known: ATE, ASE, AOE, AVE)")
+        missing = sorted(set(self.classes) - set(self.kitti_min_overlap))
+        if missing:
+            raise ValueError(f"kitti_min_overlap has no value for class {missing[0]!r}")
+        edges = self.distance_bins_m
+        if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:], strict=False)) or edges[0] < 0:
+            raise ValueError(f"distance_bins_m must be >= 2 increasing edges from >= 0, got {edges}")
+        if self.id_min_distance_m <= 0:
+            raise ValueError(f"id_min_distance_m must be > 0, got {self.id_min_distance_m}")
+        if not 0 <= self.nusc_min_precision < 1 or not 0 <= self.nusc_min_recall <= 1:
+            raise ValueError("nusc_min_precision must be in [0, 1) and nusc_min_recall in [0, 1]")
+        if self.kitti_num_sample_pts < 2:
+            raise ValueError(f"kitti_num_sample_pts must be >= 2, got {self.kitti_num_sample_pts}")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,135 @@
+"""KITTI AP (R40) and AOS of one group of matches.
+
+Source: the KITTI object eval as ported in OpenPCDet ``pcdet/datasets/kitti/kitti_object_eval_python/eval.py``
+(``get_thresholds``, ``eval_class``, ``get_mAP_R40``), metric 2 (3D):
+
+* thresholds: the scores of the first-pass true positives, sorted descending, thinned by ``get_thresholds`` to at
+  most 41 values approximating recall 0, 1/40, ..., 1;
+* at each threshold t (detections with score >= t): ``recall = tp / n_gt``, ``precision = tp / (tp + fp)``,
+  ``aos = sum((1 + cos dyaw) / 2 over tp) / (tp + fp)``; slots past the last threshold stay 0;
+* envelope ``p[i] = max(p[i:])`` (also for aos);
+* ``AP_R40 = sum(p[1:41]) / 40`` (recall 0 excluded, Simonelli et al. 2019), in [0, 1] (KITTI prints x 100).
+
+No ground truth: no threshold, AP = AOS = 0 (what ``eval_class`` yields).
+
+Deliberate differences: AOS uses the yaw difference of the 3D matches (KITTI's uses the observation angle
+alpha on 2D image boxes, meaningless without a camera); no difficulty levels (no ignored boxes).
+
+Inverse-distance variant (ID-AP, ours): the same matches; a true positive counts its ground truth's weight,
+a false positive its own, ``n_gt`` becomes the summed ground-truth weight, and the thresholds are chosen by
+``get_thresholds`` on the weighted recall. With equal weights it is exactly AP.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from loopgap._typing import NDArrayBool, NDArrayFloat
+
+__all__ = ["KittiResult", "get_thresholds", "kitti_ap"]
+
+
+@dataclass(frozen=True)
+class KittiResult:
+    """R40 AP and AOS of one group.
+
+    Attributes:
+        ap: AP_R40 in [0, 1].
+        aos: AOS_R40 in [0, 1] (0 for the weighted variant, which has no AOS).
+        precision: ``(n_pts,)`` enveloped precision at the thresholds.
+        thresholds: ``(T,)`` score thresholds, ``T <= n_pts``.
+        has_gt: Whether the group had any ground truth.
+    """
+
+    ap: float
+    aos: float
+    precision: NDArrayFloat
+    thresholds: NDArrayFloat
+    has_gt: bool
+
+
+def get_thresholds(scores: NDArrayFloat, recall: NDArrayFloat, num_sample_pts: int = 41) -> NDArrayFloat:
+    """KITTI's ``get_thresholds``: score thresholds approximating evenly spaced recall levels.
+
+    Args:
+        scores: ``(N,)`` true-positive scores sorted descending.
+        recall: ``(N,)`` recall after each of them (KITTI: ``(i + 1) / num_gt``).
+        num_sample_pts: Number of recall levels (41).
+
+    Returns:
+        ``(T,)`` thresholds, ``T <= num_sample_pts``.
+    """
+    n = len(scores)
+    if n == 0:
+        return np.zeros(0)
+    right = np.r_[recall[1:], recall[-1]]
+    step = 1 / (num_sample_pts - 1.0)
+    thresholds: list[float] = []
+    current = 0.0
+    i = 0
+    # A loop over recall levels (at most num_sample_pts), not over boxes: each step finds, vectorised, the
+    # first score KITTI's per-score loop would keep.
+    while i < n and len(thresholds) < num_sample_pts:
+        keep = ~((right[i:] - current) < (current - recall[i:]))
+        keep[-1] = True
+        i += int(np.argmax(keep))
+        thresholds.append(float(scores[i]))
+        current += step
+        i += 1
+    return np.asarray(thresholds, dtype=np.float64)
+
+
+def kitti_ap(
+    score: NDArrayFloat,
+    d_tp: NDArrayFloat,
+    d_fp: NDArrayFloat,
+    d_sim: NDArrayFloat,
+    pass1_tp: NDArrayBool,
+    num_gt: float,
+    *,
+    pass1_weight: NDArrayFloat | None = None,
+    num_sample_pts: int = 41,
+) -> KittiResult:
+    """AP_R40 and AOS_R40 of one class (and slice) from its KITTI matches.
+
+    Args:
+        score: ``(N,)`` detection scores.
+        d_tp: ``(N,)`` change of the true-positive count (or weight) once the threshold reaches the score.
+        d_fp: ``(N,)`` same for false positives.
+        d_sim: ``(N,)`` same for the orientation similarity (pass zeros when no AOS is wanted).
+        pass1_tp: ``(N,)`` first-pass true positives (their scores define the thresholds).
+        num_gt: Number of ground truths (weighted variant: their summed weight).
+        pass1_weight: ``(N,)`` weight of each first-pass true positive's ground truth (weighted variant);
+            ``None`` = KITTI's unweighted recall ``(i + 1) / num_gt``.
+        num_sample_pts: 41 for R40.
+
+    Returns:
+        AP and AOS with the precision curve and thresholds.
+    """
+    zeros = np.zeros(num_sample_pts)
+    if num_gt == 0:
+        return KittiResult(0.0, 0.0, zeros, np.zeros(0), has_gt=False)
+    tp_idx = np.flatnonzero(pass1_tp)
+    order = tp_idx[np.argsort(-score[tp_idx], kind="stable")]
+    w = np.ones(len(order)) if pass1_weight is None else pass1_weight[order]
+    recall = np.cumsum(w) / num_gt
+    thresholds = get_thresholds(score[order], recall, num_sample_pts)
+    if len(thresholds) == 0:
+        return KittiResult(0.0, 0.0, zeros, thresholds, has_gt=True)
+    by_score = np.argsort(score, kind="stable")
+    s_sorted = score[by_score]
+    # Totals over the detections with score >= t: suffix sums of the deltas in ascending score order.
+    start = np.searchsorted(s_sorted, thresholds, side="left")
+    stats = np.stack([d_tp[by_score], d_fp[by_score], d_sim[by_score]], axis=1)
+    suffix = np.vstack([np.cumsum(stats[::-1], axis=0)[::-1], np.zeros((1, 3))])
+    tp, fp, sim = suffix[start].T
+    precision = zeros.copy()
+    aos = zeros.copy()
+    precision[: len(thresholds)] = tp / (tp + fp)
+    aos[: len(thresholds)] = sim / (tp + fp)
+    precision = np.maximum.accumulate(precision[::-1])[::-1]
+    aos = np.maximum.accumulate(aos[::-1])[::-1]
+    ap = float(precision[1:].sum() / (num_sample_pts - 1))
+    return KittiResult(ap, float(aos[1:].sum() / (num_sample_pts - 1)), precision, thresholds, has_gt=True)

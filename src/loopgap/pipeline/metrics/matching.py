@@ -1,0 +1,423 @@
+"""Matching step: per frame and class, ground truth against detections, for both protocols at once.
+
+The output, :class:`Matches`, is the sufficient statistic of every detection metric (STYLE.md §2.3): one row
+per detection and one per ground truth, per *evaluation slice* (slice 0 = the whole range ``d < max_range_m``,
+then one slice per distance bin ``lo <= d < hi``). Boxes are filtered by slice before matching, as the devkit
+filters by ``class_range`` (``filter_eval_boxes``); a distance bin is thus exactly "the devkit run with only
+the boxes of that bin" (the answer given in nuscenes-devkit#865 and mmdet3d#1943). :func:`concat_matches`
+concatenates the matches of many episodes; :func:`loopgap.pipeline.metrics.summary.summarize` turns any such
+concatenation into metrics.
+
+nuScenes protocol (nuscenes-devkit ``eval/detection/algo.py: accumulate``): detections in descending score
+(ties: the later detection first, as ``sorted((v, i))[::-1]``), each takes the closest not-yet-taken ground
+truth of its frame and class (ties: the first ground truth); a match needs BEV centre distance
+``< nusc_dist_th_m`` (strict). TP errors as ``eval/common/utils.py``: ATE = centre distance, ASE = 1 - IoU of
+the sizes aligned at a common centre and yaw, AOE = |smallest yaw difference| (period 2 pi), AVE = L2 of the
+velocity difference (NaN if either velocity is NaN).
+
+KITTI protocol (``kitti_object_eval_python/eval.py: compute_statistics_jit``, 3D metric): ground-truth
+driven; each ground truth, in array order, takes the free detection of its frame and class with the largest
+3D IoU ``> min_overlap`` (strict; ties: the first detection). The match depends on the score threshold
+(detections below it are ignored) and KITTI reruns it for each of its 41 thresholds. Here the exact
+dependence is captured once: per connected component of candidate pairs, the matching is solved for every
+distinct score level, and the *change* of the counts (tp, fp, orientation similarity and their
+inverse-distance-weighted versions) from one level to the next is stored on the detection that opens the
+level. For any threshold t, ``sum(delta[score >= t])`` is exactly KITTI's count at t, for any grouping.
+KITTI's first pass (threshold 0, each ground truth takes the highest-scoring candidate) gives the true
+positive scores from which the thresholds are chosen (``get_thresholds``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
+from loopgap.config import MetricsConfig
+from loopgap.geometry import _iou3d_pairs_unchecked
+from loopgap.pipeline.metrics._greedy import (
+    components,
+    greedy_rounds,
+    group_keys,
+    rank_within,
+    same_key_pairs,
+)
+from loopgap.pipeline.metrics.boxes import BoxSet
+
+__all__ = [
+    "DetMatches",
+    "GtMatches",
+    "Matches",
+    "concat_matches",
+    "id_weight",
+    "match_episode",
+    "slice_labels",
+    "slice_ranges_m",
+]
+
+
+@dataclass(frozen=True)
+class DetMatches:
+    """One row per detection and evaluation slice (canonical order: slice, frame, input order).
+
+    Attributes:
+        slice_id: ``(N,)`` evaluation slice (0 = whole range, k = distance bin k).
+        frame_idx: ``(N,)`` frame of the detection.
+        class_id: ``(N,)`` class code.
+        score: ``(N,)`` confidence.
+        dist_m: ``(N,)`` BEV distance to the ego.
+        weight: ``(N,)`` inverse-distance weight of the detection itself (used when it is a false positive).
+        nusc_tp: ``(N,)`` matched under the nuScenes protocol.
+        nusc_gt: ``(N,)`` row of the matched ground truth in :class:`GtMatches` (-1: none).
+        nusc_gt_weight: ``(N,)`` inverse-distance weight of the matched ground truth (NaN: none).
+        trans_err_m: ``(N,)`` ATE term of the match (NaN: no match).
+        scale_err: ``(N,)`` ASE term (NaN: no match).
+        orient_err_rad: ``(N,)`` AOE term (NaN: no match).
+        vel_err_mps: ``(N,)`` AVE term (NaN: no match or unknown velocity).
+        kitti_tp: ``(N,)`` matched under the KITTI protocol with every detection admitted (threshold = min).
+        kitti_gt: ``(N,)`` row of that ground truth (-1: none).
+        kitti_iou: ``(N,)`` its 3D IoU (NaN: none).
+        kitti_pass1_tp: ``(N,)`` true positive of KITTI's first pass (threshold discovery).
+        kitti_pass1_gt_weight: ``(N,)`` weight of the first-pass ground truth (NaN: none).
+        kitti_d_tp: ``(N,)`` change of the KITTI true-positive count when the threshold reaches this score.
+        kitti_d_fp: ``(N,)`` same for false positives.
+        kitti_d_sim: ``(N,)`` same for the summed orientation similarity (1 + cos dyaw) / 2.
+        kitti_d_tp_w: ``(N,)`` same for the summed weight of the matched ground truths.
+        kitti_d_fp_w: ``(N,)`` same for the summed weight of the false positives.
+    """
+
+    slice_id: NDArrayInt
+    frame_idx: NDArrayInt
+    class_id: NDArrayInt
+    score: NDArrayFloat
+    dist_m: NDArrayFloat
+    weight: NDArrayFloat
+    nusc_tp: NDArrayBool
+    nusc_gt: NDArrayInt
+    nusc_gt_weight: NDArrayFloat
+    trans_err_m: NDArrayFloat
+    scale_err: NDArrayFloat
+    orient_err_rad: NDArrayFloat
+    vel_err_mps: NDArrayFloat
+    kitti_tp: NDArrayBool
+    kitti_gt: NDArrayInt
+    kitti_iou: NDArrayFloat
+    kitti_pass1_tp: NDArrayBool
+    kitti_pass1_gt_weight: NDArrayFloat
+    kitti_d_tp: NDArrayFloat
+    kitti_d_fp: NDArrayFloat
+    kitti_d_sim: NDArrayFloat
+    kitti_d_tp_w: NDArrayFloat
+    kitti_d_fp_w: NDArrayFloat
+
+    def __len__(self) -> int:
+        return int(self.score.shape[0])
+
+
+@dataclass(frozen=True)
+class GtMatches:
+    """One row per ground truth and evaluation slice (canonical order: slice, frame, input order).
+
+    Attributes:
+        slice_id: ``(M,)`` evaluation slice.
+        frame_idx: ``(M,)`` frame.
+        class_id: ``(M,)`` class code.
+        dist_m: ``(M,)`` BEV distance to the ego.
+        weight: ``(M,)`` inverse-distance weight.
+        nusc_matched: ``(M,)`` taken by a detection under the nuScenes protocol.
+        kitti_matched: ``(M,)`` matched under the KITTI protocol with every detection admitted.
+    """
+
+    slice_id: NDArrayInt
+    frame_idx: NDArrayInt
+    class_id: NDArrayInt
+    dist_m: NDArrayFloat
+    weight: NDArrayFloat
+    nusc_matched: NDArrayBool
+    kitti_matched: NDArrayBool
+
+    def __len__(self) -> int:
+        return int(self.dist_m.shape[0])
+
+
+@dataclass(frozen=True)
+class Matches:
+    """Matches of one or more episodes: detection rows, ground-truth rows and the slice labels.
+
+    Attributes:
+        det: Per-detection rows.
+        gt: Per-ground-truth rows.
+        slices: Label of each slice id, e.g. ``("all", "0-20", "20-40", "40-50")``.
+        classes: Class name of each class code.
+    """
+
+    det: DetMatches
+    gt: GtMatches
+    slices: tuple[str, ...]
+    classes: tuple[str, ...]
+
+
+def id_weight(dist_m: NDArrayFloat, cfg: MetricsConfig) -> NDArrayFloat:
+    """Inverse-distance weight ``1 / max(d, id_min_distance_m) ** id_power``; ``(N,)`` -> ``(N,)``."""
+    return 1.0 / np.maximum(np.asarray(dist_m, dtype=np.float64), cfg.id_min_distance_m) ** cfg.id_power
+
+
+def slice_ranges_m(cfg: MetricsConfig) -> list[tuple[float, float]]:
+    """``[lo, hi)`` distance range of every slice: the whole range first, then the bins (capped at range)."""
+    edges = cfg.distance_bins_m
+    bins = [(lo, min(hi, cfg.max_range_m)) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+    return [(0.0, cfg.max_range_m), *bins]
+
+
+def slice_labels(cfg: MetricsConfig) -> tuple[str, ...]:
+    """Labels of the slices: ``"all"`` then ``"lo-hi"`` per distance bin (metres, as in the config)."""
+    edges = cfg.distance_bins_m
+    return ("all", *(f"{lo:g}-{hi:g}" for lo, hi in zip(edges[:-1], edges[1:], strict=True)))
+
+
+def concat_matches(parts: Sequence[Matches]) -> Matches:
+    """Concatenate matches (of several episodes), keeping their order; ground-truth rows are re-indexed.
+
+    Args:
+        parts: Matches computed with the same slices and classes.
+
+    Returns:
+        One :class:`Matches` holding every row.
+
+    Raises:
+        ValueError: No parts, or parts with different slices or classes.
+    """
+    if not parts:
+        raise ValueError("concat_matches needs at least one Matches")
+    slices, classes = parts[0].slices, parts[0].classes
+    if any(p.slices != slices or p.classes != classes for p in parts):
+        raise ValueError("cannot concatenate matches computed with different slices or classes")
+    offsets = np.cumsum([0] + [len(p.gt) for p in parts[:-1]])
+    det_cols = {}
+    for f in fields(DetMatches):
+        cols = []
+        for off, p in zip(offsets, parts, strict=True):
+            col = getattr(p.det, f.name)
+            if f.name in ("nusc_gt", "kitti_gt"):
+                col = np.where(col >= 0, col + off, -1)
+            cols.append(col)
+        det_cols[f.name] = np.concatenate(cols)
+    gt_cols = {f.name: np.concatenate([getattr(p.gt, f.name) for p in parts]) for f in fields(GtMatches)}
+    return Matches(det=DetMatches(**det_cols), gt=GtMatches(**gt_cols), slices=slices, classes=classes)
+
+
+def _canonical(boxes: BoxSet, keep: NDArrayBool) -> BoxSet:
+    """The kept boxes sorted by frame (stable: input order inside a frame)."""
+    idx = np.flatnonzero(keep)
+    return boxes.take(idx[np.argsort(boxes.frame_idx[idx], kind="stable")])
+
+
+def _nusc_match(gt: BoxSet, det: BoxSet, gi: NDArrayInt, di: NDArrayInt, cfg: MetricsConfig) -> NDArrayInt:
+    """nuScenes greedy matching of one slice; returns ``(D,)`` matched ground-truth index or -1."""
+    dx = gt.boxes[gi, 0] - det.boxes[di, 0]
+    dy = gt.boxes[gi, 1] - det.boxes[di, 1]
+    # sqrt of the sum of squares, as np.linalg.norm in the devkit's center_distance.
+    dist = np.sqrt(dx * dx + dy * dy)
+    cand = dist < cfg.nusc_dist_th_m
+    cgi, cdi, cdist = gi[cand], di[cand], dist[cand]
+    matched = np.full(len(det), -1, dtype=np.int64)
+    if len(cgi) == 0:
+        return matched
+    _, comp_d = components(len(gt), len(det), cgi, cdi)
+    # Score descending, ties: larger index first (the devkit's sorted((v, i))[::-1]).
+    rank = rank_within(comp_d, -np.arange(len(det)), -det.score)
+    chosen = greedy_rounds(comp_d[cdi], rank[cdi], cdist, cgi)
+    matched[cdi[chosen]] = cgi[chosen]
+    return matched
+
+
+def _nusc_errors(gt: BoxSet, det: BoxSet, matched: NDArrayInt) -> dict[str, NDArrayFloat]:
+    """TP error terms of the matched detections (NaN elsewhere), as the devkit's eval/common/utils.py."""
+    n = len(det)
+    out = {k: np.full(n, np.nan) for k in ("trans_err_m", "scale_err", "orient_err_rad", "vel_err_mps")}
+    m = np.flatnonzero(matched >= 0)
+    if len(m) == 0:
+        return out
+    g = gt.boxes[matched[m]]
+    d = det.boxes[m]
+    dx, dy = d[:, 0] - g[:, 0], d[:, 1] - g[:, 1]
+    out["trans_err_m"][m] = np.sqrt(dx * dx + dy * dy)
+    inter = np.prod(np.minimum(g[:, 3:6], d[:, 3:6]), axis=1)
+    union = np.prod(g[:, 3:6], axis=1) + np.prod(d[:, 3:6], axis=1) - inter
+    # The devkit asserts sizes > 0; a degenerate size here gives IoU 0 (error 1) instead of a crash.
+    iou = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+    out["scale_err"][m] = 1.0 - iou
+    period = 2 * np.pi
+    diff = (g[:, 6] - d[:, 6] + period / 2) % period - period / 2
+    out["orient_err_rad"][m] = np.abs(diff)
+    dv = det.velocity_mps[m] - gt.velocity_mps[matched[m]]
+    out["vel_err_mps"][m] = np.sqrt(dv[:, 0] ** 2 + dv[:, 1] ** 2)
+    return out
+
+
+def _kitti_match(
+    gt: BoxSet, det: BoxSet, gi: NDArrayInt, di: NDArrayInt, wg: NDArrayFloat, wd: NDArrayFloat, cfg: MetricsConfig
+) -> dict[str, NDArrayFloat | NDArrayInt | NDArrayBool]:
+    """KITTI matching of one slice: first pass, lowest-threshold match and per-level count deltas."""
+    n_gt, n_det = len(gt), len(det)
+    thr_of_class = np.array([cfg.kitti_min_overlap[c] for c in cfg.classes])
+    out: dict[str, NDArrayFloat | NDArrayInt | NDArrayBool] = {
+        "kitti_tp": np.zeros(n_det, dtype=bool),
+        "kitti_gt": np.full(n_det, -1, dtype=np.int64),
+        "kitti_iou": np.full(n_det, np.nan),
+        "kitti_pass1_tp": np.zeros(n_det, dtype=bool),
+        "kitti_pass1_gt_weight": np.full(n_det, np.nan),
+        "kitti_d_tp": np.zeros(n_det),
+        "kitti_d_fp": np.ones(n_det),
+        "kitti_d_sim": np.zeros(n_det),
+        "kitti_d_tp_w": np.zeros(n_det),
+        "kitti_d_fp_w": wd.copy(),
+    }
+    # Defaults hold when there is no candidate pair: each detection is a false positive from its score down.
+    if len(gi) == 0:
+        return out
+    iou = _iou3d_pairs_unchecked(gt.boxes[gi], det.boxes[di])
+    cand = iou > thr_of_class[det.class_id[di]]
+    kgi, kdi, kiou = gi[cand], di[cand], iou[cand]
+    if len(kgi) == 0:
+        return out
+    comp_g, comp_d = components(n_gt, n_det, kgi, kdi)
+    gt_rank = rank_within(comp_g, np.arange(n_gt))
+    sim_pair = (1.0 + np.cos(gt.boxes[kgi, 6] - det.boxes[kdi, 6])) / 2.0
+
+    # First pass: every detection admitted, each ground truth takes its highest-scoring free candidate.
+    ch1 = greedy_rounds(comp_d[kdi], gt_rank[kgi], -det.score[kdi], kdi)
+    out["kitti_pass1_tp"][kdi[ch1]] = True
+    out["kitti_pass1_gt_weight"][kdi[ch1]] = wg[kgi[ch1]]
+
+    # Score levels: within each component, the distinct detection scores in descending order. Instance
+    # (component, level) admits the component's detections with score >= that level's score.
+    order = np.lexsort((-det.score, comp_d))
+    c_sorted, s_sorted = comp_d[order], det.score[order]
+    new_comp = np.r_[True, c_sorted[1:] != c_sorted[:-1]]
+    new_level = new_comp | np.r_[True, s_sorted[1:] != s_sorted[:-1]]
+    inst_sorted = np.cumsum(new_level) - 1
+    n_inst = int(inst_sorted[-1]) + 1
+    inst_of_det = np.empty(n_det, dtype=np.int64)
+    inst_of_det[order] = inst_sorted
+    comp_of_inst = c_sorted[new_level]
+    first_inst_of_comp = np.full(int(comp_d.max()) + 1, -1, dtype=np.int64)
+    first_inst_of_comp[c_sorted[new_comp]] = inst_sorted[new_comp]
+    last_inst = np.r_[inst_sorted[np.flatnonzero(new_comp)[1:] - 1], inst_sorted[-1]]
+    last_inst_of_comp = np.full_like(first_inst_of_comp, -1)
+    last_inst_of_comp[c_sorted[new_comp]] = last_inst
+
+    # A candidate pair takes part in its detection's level and every lower one.
+    p_first = inst_of_det[kdi]
+    p_last = last_inst_of_comp[comp_d[kdi]]
+    counts = p_last - p_first + 1
+    row_pair = np.repeat(np.arange(len(kgi)), counts)
+    row_inst = np.repeat(p_first, counts) + (
+        np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+    )
+    ch = greedy_rounds(row_inst, gt_rank[kgi[row_pair]], -kiou[row_pair], kdi[row_pair])
+    ci, cp = row_inst[ch], row_pair[ch]
+    tp = np.bincount(ci, minlength=n_inst).astype(np.float64)
+    sim = np.bincount(ci, weights=sim_pair[cp], minlength=n_inst)
+    tp_w = np.bincount(ci, weights=wg[kgi[cp]], minlength=n_inst)
+    assigned_w = np.bincount(ci, weights=wd[kdi[cp]], minlength=n_inst)
+    # Admitted detections per instance: cumulative over the component's levels.
+    n_at = np.bincount(inst_of_det, minlength=n_inst).astype(np.float64)
+    w_at = np.bincount(inst_of_det, weights=wd, minlength=n_inst)
+    base = first_inst_of_comp[comp_of_inst]
+    cum_n, cum_w = np.cumsum(n_at), np.cumsum(w_at)
+    valid_n = cum_n - np.where(base > 0, cum_n[np.maximum(base - 1, 0)], 0.0)
+    valid_w = cum_w - np.where(base > 0, cum_w[np.maximum(base - 1, 0)], 0.0)
+    stats = np.stack([tp, valid_n - tp, sim, tp_w, valid_w - assigned_w], axis=1)
+    prev = np.vstack([np.zeros((1, 5)), stats[:-1]])
+    prev[np.r_[True, comp_of_inst[1:] != comp_of_inst[:-1]]] = 0.0
+    delta = stats - prev
+    rep = order[new_level]  # the first detection (canonical order) of each level carries its delta
+    for k, name in enumerate(("kitti_d_tp", "kitti_d_fp", "kitti_d_sim", "kitti_d_tp_w", "kitti_d_fp_w")):
+        col = np.zeros(n_det)
+        col[rep] = delta[:, k]
+        out[name] = col
+
+    # The lowest level of each component admits every detection: the inspectable match.
+    lowest = ch & (row_inst == last_inst_of_comp[comp_d[kdi[row_pair]]])
+    mp = row_pair[lowest]
+    out["kitti_tp"][kdi[mp]] = True
+    out["kitti_gt"][kdi[mp]] = kgi[mp]
+    out["kitti_iou"][kdi[mp]] = kiou[mp]
+    return out
+
+
+def _match_slice(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Both protocols on one slice of canonical-order boxes; returns detection and ground-truth columns."""
+    wg, wd = id_weight(gt.dist_m, cfg), id_weight(det.dist_m, cfg)
+    keys = group_keys(np.r_[gt.frame_idx, det.frame_idx], np.r_[gt.class_id, det.class_id])
+    gi, di = same_key_pairs(keys[: len(gt)], keys[len(gt) :])
+    nusc_gt = _nusc_match(gt, det, gi, di, cfg)
+    errors = _nusc_errors(gt, det, nusc_gt)
+    kitti = _kitti_match(gt, det, gi, di, wg, wd, cfg)
+    det_cols: dict[str, np.ndarray] = {
+        "frame_idx": det.frame_idx,
+        "class_id": det.class_id,
+        "score": det.score,
+        "dist_m": det.dist_m,
+        "weight": wd,
+        "nusc_tp": nusc_gt >= 0,
+        "nusc_gt": nusc_gt,
+        "nusc_gt_weight": np.where(nusc_gt >= 0, wg[np.maximum(nusc_gt, 0)] if len(gt) else np.nan, np.nan),
+        **errors,
+        **kitti,
+    }
+    nusc_matched = np.zeros(len(gt), dtype=bool)
+    nusc_matched[nusc_gt[nusc_gt >= 0]] = True
+    kitti_gt = np.asarray(kitti["kitti_gt"], dtype=np.int64)
+    kitti_matched = np.zeros(len(gt), dtype=bool)
+    kitti_matched[kitti_gt[kitti_gt >= 0]] = True
+    gt_cols: dict[str, np.ndarray] = {
+        "frame_idx": gt.frame_idx,
+        "class_id": gt.class_id,
+        "dist_m": gt.dist_m,
+        "weight": wg,
+        "nusc_matched": nusc_matched,
+        "kitti_matched": kitti_matched,
+    }
+    return det_cols, gt_cols
+
+
+def match_episode(gt: BoxSet, det: BoxSet, *, cfg: MetricsConfig) -> Matches:
+    """Match the detections of one episode against its ground truth, for every slice and both protocols.
+
+    Args:
+        gt: Ground-truth boxes of every frame of the episode.
+        det: Detections of every frame of the episode.
+        cfg: Metrics configuration (range, bins, classes, thresholds, inverse-distance weights).
+
+    Returns:
+        The per-detection and per-ground-truth rows of every slice (see :class:`DetMatches`).
+
+    Raises:
+        ValueError: A class code outside ``cfg.classes`` (other than -1).
+    """
+    n_cls = len(cfg.classes)
+    for name, boxes in (("gt", gt), ("det", det)):
+        bad = (boxes.class_id < -1) | (boxes.class_id >= n_cls)
+        if bad.any():
+            raise ValueError(f"{name}: class code {int(boxes.class_id[bad][0])} outside 0..{n_cls - 1} (or -1)")
+    det_parts, gt_parts = [], []
+    gt_offset = 0
+    gd, dd = gt.dist_m, det.dist_m
+    for sid, (lo, hi) in enumerate(slice_ranges_m(cfg)):
+        g = _canonical(gt, (gt.class_id >= 0) & (gd >= lo) & (gd < hi))
+        d = _canonical(det, (det.class_id >= 0) & (dd >= lo) & (dd < hi))
+        det_cols, gt_cols = _match_slice(g, d, cfg)
+        for key in ("nusc_gt", "kitti_gt"):
+            det_cols[key] = np.where(det_cols[key] >= 0, det_cols[key] + gt_offset, -1)
+        det_cols["slice_id"] = np.full(len(d), sid, dtype=np.int64)
+        gt_cols["slice_id"] = np.full(len(g), sid, dtype=np.int64)
+        det_parts.append(det_cols)
+        gt_parts.append(gt_cols)
+        gt_offset += len(g)
+    det_m = DetMatches(**{f.name: np.concatenate([p[f.name] for p in det_parts]) for f in fields(DetMatches)})
+    gt_m = GtMatches(**{f.name: np.concatenate([p[f.name] for p in gt_parts]) for f in fields(GtMatches)})
+    return Matches(det=det_m, gt=gt_m, slices=slice_labels(cfg), classes=tuple(cfg.classes))

@@ -1,0 +1,136 @@
+"""nuScenes AP and TP errors of one group of matches (the devkit's ``accumulate`` tail, ``calc_ap``, ``calc_tp``).
+
+Source: nuscenes-devkit ``python-sdk/nuscenes/eval/detection/algo.py`` and ``eval/common/utils.py: cummean``.
+With ``tp`` and ``fp`` the cumulative counts in descending score order (ties: later detection first):
+
+* ``precision = tp / (tp + fp)``, ``recall = tp / npos``, both resampled on 101 recall points with
+  ``np.interp(..., right=0)`` -- no precision envelope;
+* ``AP = mean(max(0, p - min_precision)) / (1 - min_precision)`` over the bins strictly above ``min_recall``
+  (indices 11..100);
+* each TP error: the NaN-aware cumulative mean over the true positives in score order, resampled on the 101
+  bins by interpolating on confidence, averaged over bins 11..max-recall bin; 1.0 when the max recall bin is
+  below 11; an all-NaN error (e.g. no detector velocities) is 1 everywhere (devkit ``cummean``);
+* no ground truth of the class, or no true positive: AP 0 and every error 1 (``no_predictions``).
+
+Inverse-distance variant (ours, documented in docs/metrics.md): the cumulative counts become cumulative
+weights -- a true positive adds its ground truth's weight to ``tp``, a false positive its own weight to
+``fp``, ``npos`` is the summed ground-truth weight -- and the cumulative mean of each error becomes the
+weighted cumulative mean ``sum(w * err) / sum(w)``. With equal weights it reduces to the devkit exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from loopgap._typing import NDArrayBool, NDArrayFloat
+
+__all__ = ["NuscResult", "cummean", "nusc_ap_and_errors"]
+
+#: Recall sampling of the devkit (``DetectionMetricData.nelem``).
+_NELEM = 101
+#: Names of the TP errors in the order of the ``errors`` argument.
+TP_ERRORS = ("ATE", "ASE", "AOE", "AVE")
+
+
+@dataclass(frozen=True)
+class NuscResult:
+    """AP and TP errors of one group.
+
+    Attributes:
+        ap: nuScenes AP in [0, 1].
+        errors: TP error by name (``ATE`` m, ``ASE`` 1, ``AOE`` rad, ``AVE`` m/s).
+        has_gt: Whether the group had any ground truth.
+    """
+
+    ap: float
+    errors: dict[str, float]
+    has_gt: bool
+
+
+def cummean(x: NDArrayFloat, weights: NDArrayFloat | None = None) -> NDArrayFloat:
+    """NaN-aware cumulative (weighted) mean; all-NaN input gives ones (devkit ``cummean``).
+
+    Args:
+        x: ``(N,)`` values, NaN = skip.
+        weights: ``(N,)`` weights, or ``None`` for the devkit's unweighted mean.
+
+    Returns:
+        ``(N,)`` cumulative mean (0 before the first non-NaN value, as the devkit).
+    """
+    nan = np.isnan(x)
+    if nan.sum() == len(x):
+        return np.ones(len(x))
+    if weights is None:
+        sum_vals = np.nancumsum(x.astype(float))
+        count_vals = np.cumsum(~nan)
+    else:
+        sum_vals = np.cumsum(np.where(nan, 0.0, weights * np.where(nan, 0.0, x)))
+        count_vals = np.cumsum(np.where(nan, 0.0, weights))
+    return np.divide(sum_vals, count_vals, out=np.zeros_like(sum_vals, dtype=float), where=count_vals != 0)
+
+
+def _no_predictions(has_gt: bool) -> NuscResult:
+    return NuscResult(ap=0.0, errors=dict.fromkeys(TP_ERRORS, 1.0), has_gt=has_gt)
+
+
+def nusc_ap_and_errors(
+    score: NDArrayFloat,
+    is_tp: NDArrayBool,
+    errors: NDArrayFloat,
+    npos: float,
+    *,
+    tp_weight: NDArrayFloat | None = None,
+    fp_weight: NDArrayFloat | None = None,
+    min_recall: float = 0.1,
+    min_precision: float = 0.1,
+) -> NuscResult:
+    """AP and TP errors of one class (and slice), from its matches.
+
+    Args:
+        score: ``(N,)`` detection scores, in canonical order (the tie order depends on it).
+        is_tp: ``(N,)`` matched flags.
+        errors: ``(4, N)`` ATE, ASE, AOE, AVE of each detection (ignored where not a true positive).
+        npos: Number of ground truths (or their summed weight).
+        tp_weight: ``(N,)`` weight a true positive adds (its ground truth's); ``None`` = 1 (devkit).
+        fp_weight: ``(N,)`` weight a false positive adds (its own); ``None`` = 1 (devkit).
+        min_recall: Recall below which nothing is averaged.
+        min_precision: Precision subtracted before averaging.
+
+    Returns:
+        The AP and the four TP errors.
+    """
+    if npos == 0:
+        return _no_predictions(False)
+    n = len(score)
+    order = np.lexsort((np.arange(n), score))[::-1]
+    tp_sorted = is_tp[order]
+    if not tp_sorted.any():
+        return _no_predictions(True)
+    conf = score[order]
+    tp_w = np.ones(n) if tp_weight is None else tp_weight[order]
+    fp_w = np.ones(n) if fp_weight is None else fp_weight[order]
+    tp = np.cumsum(np.where(tp_sorted, tp_w, 0.0)).astype(float)
+    fp = np.cumsum(np.where(tp_sorted, 0.0, fp_w)).astype(float)
+    prec = tp / (fp + tp)
+    rec = tp / float(npos)
+    rec_interp = np.linspace(0, 1, _NELEM)
+    prec = np.interp(rec_interp, rec, prec, right=0)
+    conf_interp = np.interp(rec_interp, rec, conf, right=0)
+
+    match_conf = conf[tp_sorted]
+    weights = None if tp_weight is None else tp_w[tp_sorted]
+    first_ind = round(100 * min_recall) + 1
+    nonzero = np.nonzero(conf_interp)[0]
+    last_ind = int(nonzero[-1]) if len(nonzero) else 0
+    out = {}
+    for k, name in enumerate(TP_ERRORS):
+        tmp = cummean(errors[k][order][tp_sorted], weights)
+        curve = np.interp(conf_interp[::-1], match_conf[::-1], tmp[::-1])[::-1]
+        out[name] = 1.0 if last_ind < first_ind else float(np.mean(curve[first_ind : last_ind + 1]))
+
+    clipped = prec[round(100 * min_recall) + 1 :] - min_precision
+    clipped[clipped < 0] = 0
+    ap = float(np.mean(clipped)) / (1.0 - min_precision)
+    return NuscResult(ap=ap, errors=out, has_gt=True)

@@ -1,0 +1,215 @@
+"""Summarise step: every detection metric, per class and distance slice, from (concatenated) matches.
+
+For each slice (``"all"`` = whole range, then each distance bin) and each class, and for the class mean
+(class ``"all"``):
+
+KITTI family (``kitti.py``): ``AP`` (3D IoU, R40), ``AOS``, ``ID-AP``. Class mean: the plain mean of the
+per-class values (KITTI reports per class; a class without ground truth scores 0, as in ``eval_class``).
+
+nuScenes family (``nuscenes.py``, centre distance ``nusc_dist_th_m``): ``nuScenes-AP``, ``ATE`` (m),
+``ASE``, ``AOE`` (rad), ``AVE`` (m/s), ``NDS`` and its ablations ``NDS-noATE`` ... ``NDS-noTP``; the
+inverse-distance versions ``ID-nuScenes-AP``, ``ID-ATE``, ..., ``ID-NDS``. Class mean as the devkit's
+``DetectionMetrics``: mean AP over classes, ``nanmean`` of each TP error over classes, NDS from those means.
+A class without ground truth counts with AP 0 and errors 1 (devkit ``no_predictions``), unless
+``absent_class = "skip"``.
+
+NDS (study weighting, the default): ``NDS = AP / 2 + mean_{enabled TP terms} max(0, 1 - err) / 2``; with no
+TP term enabled it is AP. Devkit weighting: ``(w * AP + sum max(0, 1 - err)) / (w + n)`` (w = 5,
+nuscenes-devkit ``data_classes.py: nd_score``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from loopgap.config import MetricsConfig
+from loopgap.pipeline.metrics.kitti import kitti_ap
+from loopgap.pipeline.metrics.matching import Matches
+from loopgap.pipeline.metrics.nuscenes import TP_ERRORS, nusc_ap_and_errors
+
+__all__ = ["METRICS", "DetectionSummary", "MetricRow", "nds_score", "summarize"]
+
+#: Every detection metric: name -> (higher is better, unit).
+METRICS: dict[str, tuple[bool, str]] = {
+    "AP": (True, "1"),
+    "AOS": (True, "1"),
+    "ID-AP": (True, "1"),
+    "nuScenes-AP": (True, "1"),
+    "ATE": (False, "m"),
+    "ASE": (False, "1"),
+    "AOE": (False, "rad"),
+    "AVE": (False, "m/s"),
+    "NDS": (True, "1"),
+    "NDS-noATE": (True, "1"),
+    "NDS-noASE": (True, "1"),
+    "NDS-noAOE": (True, "1"),
+    "NDS-noAVE": (True, "1"),
+    "NDS-noTP": (True, "1"),
+    "ID-nuScenes-AP": (True, "1"),
+    "ID-ATE": (False, "m"),
+    "ID-ASE": (False, "1"),
+    "ID-AOE": (False, "rad"),
+    "ID-AVE": (False, "m/s"),
+    "ID-NDS": (True, "1"),
+}
+
+
+@dataclass(frozen=True)
+class MetricRow:
+    """One value of the long-format metrics table.
+
+    Attributes:
+        metric: Metric name (a key of :data:`METRICS`, or ``ADE`` / ``FDE``).
+        class_name: Class name, or ``"all"`` for the class mean.
+        distance_bin: ``"all"`` (whole range) or ``"lo-hi"`` in metres.
+        value: The value (NaN where undefined, e.g. a skipped absent class).
+    """
+
+    metric: str
+    class_name: str
+    distance_bin: str
+    value: float
+
+
+@dataclass(frozen=True)
+class DetectionSummary:
+    """All detection metrics of one grouping of matches.
+
+    Attributes:
+        rows: Long-format values, one per (metric, class, distance bin).
+    """
+
+    rows: tuple[MetricRow, ...]
+
+    def as_dict(self) -> dict[tuple[str, str, str], float]:
+        """``{(metric, class, distance_bin): value}``."""
+        return {(r.metric, r.class_name, r.distance_bin): r.value for r in self.rows}
+
+    def value(self, metric: str, class_name: str = "all", distance_bin: str = "all") -> float:
+        """One value; raises ``KeyError`` if absent."""
+        return self.as_dict()[(metric, class_name, distance_bin)]
+
+
+def nds_score(ap: float, errors: dict[str, float], terms: tuple[str, ...], cfg: MetricsConfig) -> float:
+    """NDS from an AP and TP errors.
+
+    Args:
+        ap: nuScenes AP.
+        errors: TP errors by name.
+        terms: The TP terms that count.
+        cfg: ``nds_weighting`` ("study" or "devkit") and ``nds_mean_ap_weight``.
+
+    Returns:
+        The NDS; NaN if the AP or an included error is NaN.
+    """
+    tp_scores = [max(0.0, 1.0 - errors[t]) if np.isfinite(errors[t]) else np.nan for t in terms]
+    if cfg.nds_weighting == "devkit":
+        w = cfg.nds_mean_ap_weight
+        return float((w * ap + sum(tp_scores)) / (w + len(tp_scores)))
+    if not tp_scores:
+        return float(ap)
+    return float(0.5 * ap + 0.5 * np.mean(tp_scores))
+
+
+def _nds_family(prefix: str, ap: float, errors: dict[str, float], cfg: MetricsConfig) -> dict[str, float]:
+    """NDS (or ID-NDS) and, for the unweighted one, its ablations."""
+    terms = tuple(cfg.nds_tp_metrics)
+    out = {f"{prefix}NDS": nds_score(ap, errors, terms, cfg)}
+    if not prefix:
+        for t in TP_ERRORS:
+            if t in terms:
+                out[f"NDS-no{t}"] = nds_score(ap, errors, tuple(x for x in terms if x != t), cfg)
+        out["NDS-noTP"] = nds_score(ap, errors, (), cfg)
+    return out
+
+
+def _class_values(m: Matches, det_sel: np.ndarray, gt_sel: np.ndarray, cfg: MetricsConfig) -> dict[str, float]:
+    """Every metric of one (slice, class) group, plus whether it has ground truth under key ``_has_gt``."""
+    d, g = m.det, m.gt
+    score = d.score[det_sel]
+    n_gt = float(gt_sel.sum())
+    w_gt = float(g.weight[gt_sel].sum())
+    kit = kitti_ap(
+        score, d.kitti_d_tp[det_sel], d.kitti_d_fp[det_sel], d.kitti_d_sim[det_sel],
+        d.kitti_pass1_tp[det_sel], n_gt, num_sample_pts=cfg.kitti_num_sample_pts,
+    )  # fmt: skip
+    kit_w = kitti_ap(
+        score, d.kitti_d_tp_w[det_sel], d.kitti_d_fp_w[det_sel], np.zeros(len(score)),
+        d.kitti_pass1_tp[det_sel], w_gt, pass1_weight=d.kitti_pass1_gt_weight[det_sel],
+        num_sample_pts=cfg.kitti_num_sample_pts,
+    )  # fmt: skip
+    errors = np.stack([d.trans_err_m[det_sel], d.scale_err[det_sel], d.orient_err_rad[det_sel], d.vel_err_mps[det_sel]])
+    tp = d.nusc_tp[det_sel]
+    mr, mp = cfg.nusc_min_recall, cfg.nusc_min_precision
+    nus = nusc_ap_and_errors(score, tp, errors, n_gt, min_recall=mr, min_precision=mp)
+    nus_w = nusc_ap_and_errors(
+        score, tp, errors, w_gt, tp_weight=d.nusc_gt_weight[det_sel], fp_weight=d.weight[det_sel],
+        min_recall=mr, min_precision=mp,
+    )  # fmt: skip
+    out = {"AP": kit.ap, "AOS": kit.aos, "ID-AP": kit_w.ap, "nuScenes-AP": nus.ap, "ID-nuScenes-AP": nus_w.ap}
+    for t in TP_ERRORS:
+        out[t] = nus.errors[t]
+        out[f"ID-{t}"] = nus_w.errors[t]
+    out.update(_nds_family("", nus.ap, nus.errors, cfg))
+    out.update(_nds_family("ID-", nus_w.ap, nus_w.errors, cfg))
+    out["_has_gt"] = float(n_gt > 0)
+    return out
+
+
+def _class_mean(per_class: list[dict[str, float]], cfg: MetricsConfig) -> dict[str, float]:
+    """Class means following each family's convention (see module docstring)."""
+    if cfg.absent_class == "skip":
+        per_class = [v for v in per_class if v["_has_gt"] > 0]
+    if not per_class:
+        return {}
+
+    def mean(key: str) -> float:
+        return float(np.mean([v[key] for v in per_class]))
+
+    def nanmean(key: str) -> float:
+        vals = np.array([v[key] for v in per_class])
+        return float(np.mean(vals[~np.isnan(vals)])) if (~np.isnan(vals)).any() else float("nan")
+
+    out = {k: mean(k) for k in ("AP", "AOS", "ID-AP", "nuScenes-AP", "ID-nuScenes-AP")}
+    errors = {t: nanmean(t) for t in TP_ERRORS}
+    errors_w = {t: nanmean(f"ID-{t}") for t in TP_ERRORS}
+    out.update(errors)
+    out.update({f"ID-{t}": v for t, v in errors_w.items()})
+    out.update(_nds_family("", out["nuScenes-AP"], errors, cfg))
+    out.update(_nds_family("ID-", out["ID-nuScenes-AP"], errors_w, cfg))
+    return out
+
+
+def summarize(matches: Matches, *, cfg: MetricsConfig) -> DetectionSummary:
+    """Every detection metric of the given matches, per slice and class and as the class mean.
+
+    Pass the matches of one episode for per-episode metrics, or :func:`concat_matches` of several for
+    pooled ones: the result of summarising a concatenation does not depend on how it was split.
+
+    Args:
+        matches: Output of :func:`match_episode`, possibly concatenated.
+        cfg: Metrics configuration (thresholds of the summary, NDS weighting, absent-class rule).
+
+    Returns:
+        The long-format values.
+    """
+    d, g = matches.det, matches.gt
+    rows: list[MetricRow] = []
+    for sid, label in enumerate(matches.slices):
+        per_class = []
+        for cid, cname in enumerate(matches.classes):
+            values = _class_values(
+                matches, (d.slice_id == sid) & (d.class_id == cid), (g.slice_id == sid) & (g.class_id == cid), cfg
+            )
+            per_class.append(values)
+            absent = cfg.absent_class == "skip" and values["_has_gt"] == 0
+            for name in METRICS:
+                if name in values:
+                    rows.append(MetricRow(name, cname, label, float("nan") if absent else values[name]))
+        means = _class_mean(per_class, cfg)
+        for name in METRICS:
+            if name in per_class[0]:
+                rows.append(MetricRow(name, "all", label, means.get(name, float("nan"))))
+    return DetectionSummary(rows=tuple(rows))
