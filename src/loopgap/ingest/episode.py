@@ -193,6 +193,8 @@ def _sorted_payloads(raw: RawLog, topic: str) -> list[bytes]:
 def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, str], path: str) -> None:
     meta = out.meta
     decoded = {spec.topic: decode_topic(spec, _sorted_payloads(raw, spec.topic)) for spec in DECODED_TOPICS}
+    if raw.truncated:
+        decoded = _cut_at_last_whole_frame(decoded, adapted)
     ego = decoded[c.EGO_STATE.topic]
     ego_frames = ego.column("frame_idx").to_numpy()
     ego_stamps = ego.column("timestamp_ns").to_numpy()
@@ -275,6 +277,22 @@ def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, 
     route = decoded[c.ROUTE.topic]
     tables["episodes"] = _episode_row(raw, out, episode_id, frames_table.num_rows, route)
     out.tables = tables
+
+
+def _cut_at_last_whole_frame(decoded: dict[str, pa.Table], adapted: dict[str, str]) -> dict[str, pa.Table]:
+    """Drop the frames after the last one every required per-frame topic reached.
+
+    The recorder writes a frame's topics one after another, so the last salvaged chunk can end inside a
+    frame (its ego state present, its detections lost); such a frame would look like one without objects.
+    """
+    required = [c.EGO_STATE, c.GROUND_TRUTH, c.DETECTIONS]
+    required = [s for s in required if s.topic not in {ADAPTABLE[t].topic for t in adapted}]
+    lasts = [decoded[s.topic].column("frame_idx").to_numpy().max() for s in required if decoded[s.topic].num_rows]
+    if len(lasts) < len(required):
+        return decoded
+    cut = int(min(lasts))
+    return {topic: t.filter(pc.less_equal(t.column("frame_idx"), cut)) if t.num_rows else t
+            for topic, t in decoded.items()}
 
 
 def _lidar(raw: RawLog, frames: np.ndarray, stamps: np.ndarray, path: str) -> tuple[pa.Array, pa.Array]:

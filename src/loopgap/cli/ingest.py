@@ -1,0 +1,78 @@
+"""``loopgap ingest``: episode logs and leaderboard results into the Parquet store."""
+
+from __future__ import annotations
+
+import click
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from loopgap.cli._common import loaded_config
+from loopgap.errors import IngestError
+from loopgap.ingest import FileOutcome, ingest_paths
+
+
+@click.command(name="ingest")
+@click.argument("paths", nargs=-1, required=True, type=click.Path())
+@click.option("--store", "store", default=None, help="Store root (default: store.root, $LOOPGAP_STORE).")
+@click.option("--jobs", "-j", type=int, default=None, help="Worker processes (default: ingest.jobs; 0 = one per core).")
+@click.option("--replace", is_flag=True,
+              help="Replace a stored episode whose (model, route, repetition) arrives with different content.")
+@click.option("--model", default=None,
+              help="Model of CARLA leaderboard results files (default: the file's directory name).")
+@click.pass_context
+def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs: int | None, replace: bool,
+            model: str | None) -> None:
+    """Ingest MCAP episode logs (and CARLA leaderboard results JSON) into the Parquet store.
+
+    PATHS are files or directories, searched recursively for *.mcap and *.json. Files already in the
+    store (same content hash) are skipped. A bad file gets one line saying what is wrong and is
+    quarantined; the batch goes on. Exits 3 when any file was quarantined.
+
+    \b
+    Example:
+      loopgap ingest runs/ --store loopgap-store --jobs 2
+      loopgap ingest results/pointpillars@36h/results.json      # leaderboard outcomes
+      loopgap ingest runs/ --replace                             # re-recorded episodes win
+    """
+    cfg = loaded_config(ctx).config
+    root = store or cfg.store.root
+    console = Console(stderr=True, highlight=False)
+    problems: list[FileOutcome] = []
+    with Progress(TextColumn("ingest"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[name]}"),
+                  TimeRemainingColumn(), console=console, transient=True) as bar:
+        task = bar.add_task("ingest", total=None, name="")
+
+        def progress(done: int, total: int, outcome: FileOutcome) -> None:
+            bar.update(task, completed=done, total=total, name=outcome.path.rsplit("/", 1)[-1])
+            if outcome.action == "quarantined":
+                bar.console.print(f"[red]quarantined[/red] {outcome.error}", markup=True, soft_wrap=True)
+                problems.append(outcome)
+            elif outcome.status == "incomplete" and outcome.action != "skipped":
+                bar.console.print(f"[yellow]incomplete[/yellow] {outcome.path}: {outcome.error}", soft_wrap=True)
+
+        report = ingest_paths(list(paths), root, jobs=cfg.ingest.jobs if jobs is None else jobs, replace=replace,
+                              model=model, adapter_topics=cfg.ingest.adapter_topics, progress=progress)
+    for d in report.empty:
+        console.print(f"[yellow]empty[/yellow] {d}: no *.mcap or *.json files found")
+    for f in report.files:
+        if f.action == "ignored":
+            console.print(f"ignored {f.path}: {f.notes[0]}")
+        elif f.kind == "leaderboard" and f.action == "ingested":
+            console.print(f"leaderboard {f.path} (model {f.model}): " + "; ".join(f.notes))
+    if not report.files:
+        raise IngestError(", ".join(paths), "nothing to ingest (no *.mcap or *.json files)")
+    out = Console(highlight=False)
+    summary = Table("files", "n", title=f"store {report.root}", title_justify="left")
+    for label, n in (("ingested", report.count("ingested") + report.count("replaced")),
+                     ("  of which replaced", report.count("replaced")), ("skipped (unchanged)", report.count("skipped")),
+                     ("incomplete", report.incomplete), ("quarantined", report.quarantined),
+                     ("ignored", report.count("ignored"))):
+        summary.add_row(label, str(n))
+    rows = Table("table", "rows written", title_justify="left")
+    for name, n in report.rows.items():
+        rows.add_row(name, f"{n:,}")
+    out.print(summary)
+    out.print(rows)
+    out.print(f"{report.bytes_read / 1e6:.1f} MB read in {report.seconds:.2f} s ({report.mb_per_s:.1f} MB/s)")
+    ctx.exit(report.exit_code)
