@@ -66,6 +66,14 @@ class AgentConfig:
     min_track_hits: int = 4
     #: Classes the planner sees (PlanT sees vehicles only).
     planner_classes: tuple[str, ...] = ("car",)
+    #: Tracker gate: largest BEV centre distance of a track-detection association for cars, in m.
+    tracker_gate_car_m: float = 3.0
+    #: Tracker gate for pedestrians, in m.
+    tracker_gate_pedestrian_m: float = 1.5
+    #: A track missed in more consecutive frames than this dies (it coasts until then).
+    tracker_max_misses: int = 2
+    #: The planner: ``rule`` (the built-in IDM planner) or the path of a TorchScript planner file.
+    planner: str = "rule"
 
 
 @dataclass(frozen=True)
@@ -82,6 +90,23 @@ class SimConfig:
     hz: float = 10.0
     #: Base seed; scenarios are seeded per route from it.
     seed: int = 0
+    #: Repetitions of every (model, route) (Longest6 evaluations commonly use 1 or 3).
+    repetitions: int = 1
+    #: Ground truth is logged (and detectable) within this BEV radius of the ego, in m.
+    gt_radius_m: float = 60.0
+    #: Leaderboard 1.0 "blocked" standstill time (speed < 0.1 m/s), in s, for a route of
+    #: ``blocked_reference_m``; scaled linearly to the route length (at least 15 s).
+    blocked_time_s: float = 180.0
+    #: Route length at which ``blocked_time_s`` applies unscaled (Longest6's mean route, ~1.5 km), in m.
+    blocked_reference_m: float = 1500.0
+    #: Route timeout = ``timeout_s_per_m`` x length + ``timeout_offset_s`` (leaderboard 1.0).
+    timeout_s_per_m: float = 0.8
+    #: Route timeout offset, in s.
+    timeout_offset_s: float = 5.0
+    #: Multiplier on every traffic density.
+    traffic_density: float = 1.0
+    #: Worker processes of ``loopgap simulate``; 0 means one per core.
+    jobs: int = 0
 
 
 @dataclass(frozen=True)

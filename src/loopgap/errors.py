@@ -103,3 +103,15 @@ class QueryError(LoopgapError):
     def __init__(self, problem: str) -> None:
         self.problem = problem
         super().__init__(f"query failed: {problem}")
+
+
+# --- sim (the closed-loop simulator) ------------------------------------------------------------------------
+
+
+class SimError(LoopgapError):
+    """A simulator request that cannot run: an unknown detector profile, an impossible route or planner."""
+
+    def __init__(self, what: str, problem: str) -> None:
+        self.what = what
+        self.problem = problem
+        super().__init__(f"simulate {what}: {problem}")

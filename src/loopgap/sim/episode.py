@@ -1,0 +1,439 @@
+"""The closed loop: many episodes of one route stepped in lockstep, each recorded through ``EpisodeWriter``.
+
+Every frame, for every running episode:
+
+    world (GT) -> detector profile -> score threshold + NMS -> tracker -> planner -> PID -> bicycle model
+
+The world, the detector, NMS, the planner (one torch call for all episodes, plus the same planner on ground
+truth, logged only) and the controller are vectorised over the episodes of the batch; the tracker and the
+writers are per episode. Collisions are checked on ground-truth boxes at every frame, before the ego moves.
+An episode ends when its route is completed, or it deviates (> 30 m), is blocked (standstill) or times out;
+its outcome is scored from what happened (:mod:`loopgap.sim.scoring`).
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from loopgap.agent.controller import BicycleModel, ControllerConfig, PlantController, VehicleConfig
+from loopgap.agent.planner import ROUTE_POINTS, ROUTE_SPACING_M, WAYPOINT_DT_S, Planner
+from loopgap.agent.postprocess import PostprocessConfig, postprocess
+from loopgap.agent.tracker import Tracker, TrackerConfig
+from loopgap.config import AgentConfig, SimConfig
+from loopgap.geometry import bev_area_intersection_pairs
+from loopgap.logs import EpisodeMeta, EpisodeWriter
+from loopgap.logs.contract import CLASSES
+from loopgap.sim import foxglove as fox
+from loopgap.sim.detector import DetectorState, detect, get_profile
+from loopgap.sim.lidar import synth_cloud
+from loopgap.sim.routes import Route
+from loopgap.sim.scoring import EpisodeScore, Event
+from loopgap.sim.traffic import PEDESTRIAN, Traffic
+
+__all__ = ["EGO_LENGTH_M", "EGO_WIDTH_M", "EpisodeOutcome", "EpisodeSpec", "run_route_batch"]
+
+EGO_LENGTH_M = 4.9
+EGO_WIDTH_M = 2.1
+EGO_HEIGHT_M = 1.5
+#: Rear axle (the ego frame's origin) to the box centre.
+EGO_CENTRE_X_M = 1.4
+ROUTE_DEVIATION_M = 30.0
+#: Beyond this lateral offset the ego is on the kerb (a static collision).
+KERB_OFFSET_M = 5.0
+BLOCKED_SPEED_MPS = 0.1
+MIN_BLOCKED_S = 15.0
+#: Route points logged on ``/route`` (every n-th of the 1 m samples).
+ROUTE_LOG_STEP = 2
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One episode to run: a model on the batch's route."""
+
+    model: str
+    repetition: int
+    path: Path
+
+
+@dataclass(frozen=True)
+class EpisodeOutcome:
+    """What an episode produced (also written as ``/episode/outcome``)."""
+
+    model: str
+    route_id: int
+    town: str
+    repetition: int
+    path: str
+    status: str
+    driving_score: float
+    route_completion: float
+    infraction_penalty: float
+    collisions_vehicle: int
+    collisions_pedestrian: int
+    collisions_static: int
+    frames: int
+    duration_s: float
+
+    @property
+    def collisions(self) -> int:
+        """All collisions."""
+        return self.collisions_vehicle + self.collisions_pedestrian + self.collisions_static
+
+
+def episode_seed(seed: int, route_id: int, model: str, repetition: int, stream: int = 0) -> np.random.SeedSequence:
+    """The seed of one episode's random stream (detector noise, or ``stream=1``: the LiDAR cloud)."""
+    return np.random.SeedSequence([int(seed), int(route_id), zlib.crc32(model.encode()), int(repetition), stream])
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    w = np.mod(a + np.pi, 2 * np.pi) - np.pi
+    return np.where(w <= -np.pi, np.pi, w)
+
+
+def _to_ego(xy: np.ndarray, yaw: np.ndarray, pose: tuple[np.ndarray, np.ndarray, np.ndarray]
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """World ``(B, A, 2)`` points and ``(B, A)`` yaws into each episode's ego frame."""
+    ex, ey, eyaw = pose
+    c, s = np.cos(eyaw)[:, None], np.sin(eyaw)[:, None]
+    dx, dy = xy[..., 0] - ex[:, None], xy[..., 1] - ey[:, None]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1), _wrap(yaw - eyaw[:, None])
+
+
+def _rotate_to_ego(v: np.ndarray, eyaw: np.ndarray) -> np.ndarray:
+    c, s = np.cos(eyaw)[:, None], np.sin(eyaw)[:, None]
+    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
+
+
+class _Projector:
+    """Arc length and lateral offset of ego positions on the route (windowed search, monotone)."""
+
+    def __init__(self, route: Route) -> None:
+        self.route = route
+        self.xy = route.xy
+        self.tan = np.stack([np.cos(route.heading), np.sin(route.heading)], axis=1)
+
+    def project(self, x: np.ndarray, y: np.ndarray, s_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = self.xy.shape[0]
+        base = np.clip(np.round(s_prev).astype(np.int64) - 3, 0, n - 1)
+        win = np.clip(base[:, None] + np.arange(20)[None, :], 0, n - 1)
+        d2 = (self.xy[win, 0] - x[:, None]) ** 2 + (self.xy[win, 1] - y[:, None]) ** 2
+        i = win[np.arange(win.shape[0]), np.argmin(d2, axis=1)]
+        rx, ry = x - self.xy[i, 0], y - self.xy[i, 1]
+        along = self.route.s[i] + rx * self.tan[i, 0] + ry * self.tan[i, 1]
+        lat = self.tan[i, 0] * ry - self.tan[i, 1] * rx
+        return np.clip(along, 0.0, self.route.length_m), lat
+
+    def ahead(self, s: np.ndarray, pose: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+        """``(B, ROUTE_POINTS, 3)`` route ahead in each ego frame (straight extension past the end)."""
+        route = self.route
+        ss = s[:, None] + ROUTE_SPACING_M * np.arange(ROUTE_POINTS)[None, :]
+        inside = np.minimum(ss, route.length_m)
+        x, y, h = route.at(inside)
+        extra = ss - inside
+        x = x + np.cos(h) * extra
+        y = y + np.sin(h) * extra
+        v = np.interp(inside, route.s, route.target_speed)
+        rel, _ = _to_ego(np.stack([x, y], axis=-1), h, pose)
+        return np.concatenate([rel, v[..., None]], axis=-1)
+
+
+def _pack(objs: Sequence[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pad per-scene ``(n_i, 8)`` object arrays to ``(S, N, 8)`` plus a mask."""
+    n = max(1, max((o.shape[0] for o in objs), default=1))
+    out = np.zeros((len(objs), n, 8), dtype=np.float32)
+    mask = np.zeros((len(objs), n), dtype=bool)
+    for i, o in enumerate(objs):
+        out[i, : o.shape[0]] = o
+        mask[i, : o.shape[0]] = True
+    return torch.from_numpy(out), torch.from_numpy(mask)
+
+
+def _planner_rows(boxes: np.ndarray, vel: np.ndarray, cls: np.ndarray) -> np.ndarray:
+    """``(N, 8)`` planner object rows from boxes ``(N, 7)``, velocities and classes."""
+    return np.concatenate([boxes[:, [0, 1, 6, 3, 4]], vel, cls[:, None].astype(np.float64)], axis=1)
+
+
+def run_route_batch(
+    route: Route,
+    traffic: Traffic,
+    specs: Sequence[EpisodeSpec],
+    *,
+    seed: int,
+    sim: SimConfig,
+    agent: AgentConfig,
+    planner: Planner,
+    planner_name: str = "loopgap-rule",
+    lidar: bool = False,
+    foxglove: bool = False,
+    on_episode_done: Callable[[EpisodeOutcome], None] | None = None,
+) -> list[EpisodeOutcome]:
+    """Run every episode of ``specs`` on ``route`` in lockstep, writing one MCAP file each.
+
+    Args:
+        route: The route.
+        traffic: Its traffic (timetable at least as long as the timeout).
+        specs: The episodes (model, repetition, output path).
+        seed: Base seed (episode streams derive from it).
+        sim: Simulator settings (frame rate, blocked and timeout rules, GT radius).
+        agent: Agent settings (post-processing, tracker, visible classes).
+        planner: Planner implementing the tensor interface.
+        planner_name: Written into the episode metadata.
+        lidar: Also write a synthetic point cloud per frame.
+        foxglove: Also write a Foxglove SceneUpdate per frame.
+        on_episode_done: Called with each outcome as soon as its episode ends.
+
+    Returns:
+        The outcomes, in ``specs`` order.
+    """
+    b = len(specs)
+    dt = 1.0 / sim.hz
+    length = route.length_m
+    timeout_s = sim.timeout_s_per_m * length + sim.timeout_offset_s
+    blocked_s = max(MIN_BLOCKED_S, sim.blocked_time_s * length / sim.blocked_reference_m)
+    max_frames = int(np.ceil(timeout_s * sim.hz)) + 1
+    post_cfg = PostprocessConfig(agent.score_threshold, agent.nms_iou)
+    trk_cfg = TrackerConfig((agent.tracker_gate_car_m, agent.tracker_gate_pedestrian_m), agent.tracker_max_misses,
+                            agent.min_track_hits)
+    visible = np.zeros(len(CLASSES), dtype=bool)
+    for name in agent.planner_classes:
+        visible[CLASSES.index(name)] = True
+    profiles = [get_profile(sp.model) for sp in specs]
+    rngs = [np.random.default_rng(episode_seed(seed, route.route_id, sp.model, sp.repetition)) for sp in specs]
+    lidar_rngs = [np.random.default_rng(episode_seed(seed, route.route_id, sp.model, sp.repetition, 1))
+                  for sp in specs]
+    n_act, n_ghost = traffic.num_actors, traffic.ghost_xy.shape[0]
+    det_state = DetectorState(profiles, rngs, n_act, n_ghost)
+    trackers = [Tracker(trk_cfg, dt) for _ in specs]
+    controller = PlantController(ControllerConfig(), b)
+    ego = BicycleModel(VehicleConfig(), np.full(b, route.xy[0, 0]), np.full(b, route.xy[0, 1]),
+                       np.full(b, route.heading[0]), np.zeros(b))
+    projector = _Projector(route)
+    scores = [EpisodeScore() for _ in specs]
+    writers = []
+    for sp in specs:
+        sp.path.parent.mkdir(parents=True, exist_ok=True)
+        w = EpisodeWriter(sp.path, EpisodeMeta(model=sp.model, route_id=route.route_id, town=route.town.name,
+                                               repetition=sp.repetition, hz=sim.hz,
+                                               detector=get_profile(sp.model).architecture,
+                                               planner=planner_name, seed=seed))
+        step = ROUTE_LOG_STEP
+        keep = np.unique(np.append(np.arange(0, route.s.size, step), route.s.size - 1))
+        w.write_route(0, route_id=route.route_id, town=route.town.name, x_m=route.xy[keep, 0],
+                      y_m=route.xy[keep, 1], target_speed_mps=route.target_speed[keep], length_m=length)
+        writers.append(w)
+
+    n_path = traffic.n_path
+    m = n_act - n_path
+    t_start = np.full((b, m), np.inf)
+    removed = np.zeros((b, n_act), dtype=bool)
+    s_ego = np.zeros(b)
+    best_s = np.zeros(b)
+    still_s = np.zeros(b)
+    running = np.ones(b, dtype=bool)
+    outcomes: list[EpisodeOutcome | None] = [None] * b
+    mover_yaw = np.arctan2(traffic.u[:, 1], traffic.u[:, 0]) if m else np.zeros(0)
+    size = traffic.size
+    ego_box = np.array([[EGO_CENTRE_X_M, 0.0, EGO_LENGTH_M, EGO_WIDTH_M, 0.0]])
+
+    try:
+        for k in range(max_frames):
+            ia = np.flatnonzero(running)
+            if ia.size == 0:
+                break
+            na = ia.size
+            t = k * dt
+            pose = (ego.x[ia], ego.y[ia], ego.yaw[ia])
+            s_ego[ia], lat = projector.project(ego.x[ia], ego.y[ia], s_ego[ia])
+            best_s[ia] = np.maximum(best_s[ia], s_ego[ia])
+            speed = ego.speed[ia]
+
+            # --- world at this frame ---
+            pb, pv, pp = traffic.path_state(route, k)
+            if m:
+                s_front = s_ego[ia] + EGO_CENTRE_X_M + 0.5 * EGO_LENGTH_M
+                waiting = ~np.isfinite(t_start[ia])
+                dist = traffic.conflict_s[None, :] - s_front[:, None]
+                tta = dist / np.maximum(speed, 0.1)[:, None]
+                gap_ok = ((dist > 0) & (dist <= 45.0) & (tta > traffic.clear_s[None, :] + 1.5)) | (dist < -3.0)
+                go = np.where(traffic.gap_accept[None, :], gap_ok, s_front[:, None] >= traffic.trigger_s[None, :])
+                ts = t_start[ia]
+                ts[waiting & go] = t
+                t_start[ia] = ts
+                travelled = np.clip(traffic.speed[None, :] * (t - ts), 0.0, traffic.path_len[None, :])
+                travelled = np.where(np.isfinite(ts), travelled, 0.0)
+                moving = np.isfinite(ts) & (travelled < traffic.path_len[None, :])
+                mxy = traffic.p0[None] + traffic.u[None] * travelled[..., None]
+                mvel = np.where(moving[..., None], traffic.u[None] * traffic.speed[None, :, None], 0.0)
+                m_present = travelled < traffic.path_len[None, :]
+            else:
+                mxy = np.zeros((na, 0, 2))
+                mvel = np.zeros((na, 0, 2))
+                m_present = np.zeros((na, 0), dtype=bool)
+            wxy = np.concatenate([np.broadcast_to(pb[None, :, :2], (na, n_path, 2)), mxy], axis=1)
+            wyaw = np.concatenate([np.broadcast_to(pb[None, :, 6], (na, n_path)),
+                                   np.broadcast_to(mover_yaw[None, :], (na, m))], axis=1)
+            wvel = np.concatenate([np.broadcast_to(pv[None], (na, n_path, 2)), mvel], axis=1)
+            present = np.concatenate([np.broadcast_to(pp[None], (na, n_path)), m_present], axis=1) & ~removed[ia]
+            rel, ryaw = _to_ego(wxy, wyaw, pose)
+            rvel = _rotate_to_ego(wvel, pose[2])
+            gt = np.zeros((na, n_act, 7))
+            gt[..., :2] = rel
+            gt[..., 2] = 0.5 * size[None, :, 2]
+            gt[..., 3:6] = size[None]
+            gt[..., 6] = ryaw
+            near = present & (np.hypot(rel[..., 0], rel[..., 1]) <= sim.gt_radius_m)
+
+            # --- collisions (ground truth), before anything moves ---
+            pinned = np.zeros(na, dtype=bool)
+            close = near & (np.hypot(rel[..., 0] - EGO_CENTRE_X_M, rel[..., 1]) < 8.0)
+            new_events: list[list[Event]] = [[] for _ in range(na)]
+            if close.any():
+                bi, ai = np.nonzero(close)
+                other = gt[bi, ai][:, [0, 1, 3, 4, 6]]
+                area = bev_area_intersection_pairs(np.repeat(ego_box, bi.size, axis=0), other)
+                hit = area > 1e-3
+                for j, a_id in zip(bi[hit].tolist(), ai[hit].tolist(), strict=True):
+                    e = ia[j]
+                    is_ped = traffic.cls[a_id] == PEDESTRIAN
+                    kind = "collision_pedestrian" if is_ped else "collision_vehicle"
+                    ev = scores[e].collision(k, t, kind, a_id, float(wxy[j, a_id, 0]), float(wxy[j, a_id, 1]))
+                    if ev is not None:
+                        new_events[j].append(ev)
+                    if is_ped:
+                        removed[e, a_id] = True  # knocked over: out of the scene
+                    elif rel[j, a_id, 0] > EGO_CENTRE_X_M:
+                        pinned[j] = True  # the ego cannot drive through a car
+            kerb = np.abs(lat) > KERB_OFFSET_M
+            for j in np.flatnonzero(kerb).tolist():
+                e = ia[j]
+                scores[e].forget_far(float(pose[0][j]), float(pose[1][j]))
+                ev = scores[e].collision(k, t, "collision_static", -1, float(pose[0][j]), float(pose[1][j]))
+                if ev is not None:
+                    new_events[j].append(ev)
+            for j in range(na):
+                if scores[ia[j]]._registered:
+                    scores[ia[j]].forget_far(float(pose[0][j]), float(pose[1][j]))
+
+            # --- perception ---
+            gh = np.zeros((na, n_ghost, 7))
+            grel, gyaw = _to_ego(np.broadcast_to(traffic.ghost_xy[None], (na, n_ghost, 2)),
+                                 np.broadcast_to(traffic.ghost_yaw[None], (na, n_ghost)), pose)
+            gh[..., :2] = grel
+            gh[..., 2] = 0.5 * traffic.ghost_size[None, :, 2]
+            gh[..., 3:6] = traffic.ghost_size[None]
+            gh[..., 6] = gyaw
+            raw_boxes, raw_cls, raw_scores, raw_ep = detect(det_state, ia, gt, traffic.cls, near, gh, traffic.ghost_cls)
+            keep = postprocess(raw_boxes, raw_scores, raw_cls, post_cfg, groups=raw_ep)
+            d_boxes, d_cls, d_scores, d_ep = raw_boxes[keep], raw_cls[keep], raw_scores[keep], raw_ep[keep]
+            bounds = np.searchsorted(d_ep, np.arange(na + 1))
+            tracks = []
+            perc_rows = []
+            gt_rows = []
+            for j in range(na):
+                lo, hi = bounds[j], bounds[j + 1]
+                e = ia[j]
+                tr = trackers[e].update(d_boxes[lo:hi], d_cls[lo:hi], (pose[0][j], pose[1][j], pose[2][j]))
+                tr = tr.select(tr.confirmed)
+                tracks.append(tr)
+                vis = visible[tr.classes]
+                perc_rows.append(_planner_rows(tr.boxes[vis], tr.velocities[vis], tr.classes[vis]))
+                gsel = near[j] & visible[traffic.cls]
+                gt_rows.append(_planner_rows(gt[j, gsel], rvel[j, gsel], traffic.cls[gsel]))
+
+            # --- planning (perception drives; ground truth is logged only) ---
+            route_ahead = torch.from_numpy(projector.ahead(s_ego[ia], pose).astype(np.float32))
+            objs, mask = _pack(perc_rows + gt_rows)
+            with torch.no_grad():
+                wps = planner(torch.cat([route_ahead, route_ahead]), objs, mask,
+                              torch.from_numpy(np.concatenate([speed, speed]).astype(np.float32)))
+            wps = wps.double().numpy()
+            wp_perc, wp_gt = wps[:na], wps[na:]
+
+            # --- control ---
+            steer_all = np.zeros(b)
+            thr_all = np.zeros(b)
+            brk_all = np.zeros(b)
+            steer, throttle, brake = controller.step(wp_perc, speed, idx=ia)
+            steer_all[ia], thr_all[ia], brk_all[ia] = steer, throttle, brake
+
+            # --- log this frame ---
+            for j in range(na):
+                e = ia[j]
+                w = writers[e]
+                w.write_ego(k, x_m=pose[0][j], y_m=pose[1][j], yaw_rad=pose[2][j], speed_mps=speed[j],
+                            steer=steer[j], throttle=throttle[j], brake=brake[j])
+                sel = near[j]
+                w.write_ground_truth(k, ids=np.flatnonzero(sel), classes=traffic.cls[sel], boxes=gt[j, sel],
+                                     velocities=rvel[j, sel])
+                lo, hi = bounds[j], bounds[j + 1]
+                w.write_detections(k, classes=d_cls[lo:hi], boxes=d_boxes[lo:hi], scores=d_scores[lo:hi])
+                tr = tracks[j]
+                w.write_tracks(k, track_ids=tr.track_ids, classes=tr.classes, boxes=tr.boxes,
+                               velocities=tr.velocities, ages=tr.ages, hits=tr.hits)
+                w.write_waypoints(k, wp_perc[j], dt_s=WAYPOINT_DT_S, given="perception")
+                w.write_waypoints(k, wp_gt[j], dt_s=WAYPOINT_DT_S, given="ground_truth")
+                if lidar:
+                    w.write_lidar(k, synth_cloud(gt[j, sel], lidar_rngs[e]))
+                if foxglove:
+                    w.write_foxglove(k, fox.scene_update(w.timestamp_ns(k), gt[j, sel], d_boxes[lo:hi],
+                                                         EGO_CENTRE_X_M, EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M))
+                for ev in new_events[j]:
+                    w.write_event(k, ev.type, x_m=ev.x_m, y_m=ev.y_m, actor_id=ev.actor_id, penalty=ev.penalty,
+                                  description=ev.description)
+
+            # --- termination ---
+            still_s[ia] = np.where(speed < BLOCKED_SPEED_MPS, still_s[ia] + dt, 0.0)
+            for j in range(na):
+                e = ia[j]
+                status = None
+                kind = None
+                if best_s[e] >= length - 2.0:
+                    status, kind, desc = "Completed", "route_completed", "Route completed"
+                elif abs(lat[j]) > ROUTE_DEVIATION_M:
+                    status, kind = "Failed - Agent deviated from the route", "route_deviation"
+                    desc = f"Agent deviated from the route at (x={pose[0][j]:.1f}, y={pose[1][j]:.1f})"
+                elif still_s[e] >= blocked_s:
+                    status, kind = "Failed - Agent got blocked", "blocked"
+                    desc = f"Agent got blocked at (x={pose[0][j]:.1f}, y={pose[1][j]:.1f})"
+                elif t + dt > timeout_s or k == max_frames - 1:
+                    status, kind, desc = "Failed - Agent timed out", "timeout", "Agent timed out"
+                if status is None:
+                    continue
+                ev = scores[e].termination(k, kind, float(pose[0][j]), float(pose[1][j]), desc)
+                outcomes[e] = _finish(writers[e], specs[e], route, scores[e], ev, status, best_s[e], k, t)
+                running[e] = False
+                if on_episode_done is not None:
+                    on_episode_done(outcomes[e])
+
+            # --- move ---
+            active = running.copy()
+            ego.step(steer_all, thr_all, brk_all, dt, active=active)
+            pin_all = np.zeros(b, dtype=bool)
+            pin_all[ia] = pinned
+            ego.speed = np.where(pin_all & active, 0.0, ego.speed)
+    finally:
+        for w in writers:
+            w.close()
+    return [o for o in outcomes if o is not None]
+
+
+def _finish(writer: EpisodeWriter, spec: EpisodeSpec, route: Route, score: EpisodeScore, ev: Event, status: str,
+            best_s: float, frame: int, t: float) -> EpisodeOutcome:
+    writer.write_event(frame, ev.type, x_m=ev.x_m, y_m=ev.y_m, description=ev.description)
+    rc = 100.0 if status == "Completed" else float(np.clip(100.0 * best_s / route.length_m, 0.0, 100.0))
+    ds = score.driving_score(rc)
+    c = score.counts
+    writer.write_outcome(frame, status=status, driving_score=ds, route_completion=rc,
+                         infraction_penalty=score.penalty, route_length_m=route.length_m, duration_s=t,
+                         **{key: int(v) for key, v in c.items()})
+    writer.close()
+    return EpisodeOutcome(spec.model, route.route_id, route.town.name, spec.repetition, str(spec.path), status, ds, rc,
+                          score.penalty, c["collisions_vehicle"], c["collisions_pedestrian"], c["collisions_static"],
+                          frame + 1, t)
+

@@ -1,0 +1,33 @@
+"""Rendering a study's per-model summary, and the parameters of the demo study."""
+
+from __future__ import annotations
+
+from typing import Final
+
+from rich.table import Table
+
+from loopgap.sim.study import StudyResult
+
+__all__ = ["DEMO_STUDY", "summary_table"]
+
+#: The demo study (``loopgap demo``): all 16 models on 12 short routes (2 per town), well under a minute.
+DEMO_STUDY: Final[dict[str, float | int]] = {"routes": 12, "route_length_m": 250.0, "hz": 10.0, "seed": 0}
+
+
+def summary_table(result: StudyResult) -> Table:
+    """A rich table: per model, episodes, mean DS, mean RC, mean IS, collisions (vehicle/pedestrian/static),
+    routes completed."""
+    p = result.params
+    title = (f"{len(result.episodes)} episodes: {p.get('models')} models x {p.get('routes')} routes x "
+             f"{p.get('route_length_m')} m at {p.get('hz')} Hz, seed {p.get('seed')}")
+    table = Table(title=title)
+    table.add_column("model")
+    for name in ("episodes", "mean DS", "mean RC", "mean IS", "collisions", "veh/ped/static", "completed"):
+        table.add_column(name, justify="right")
+    for s in result.by_model():
+        table.add_row(s.model, str(s.episodes), f"{s.mean_ds:.1f}", f"{s.mean_rc:.1f}", f"{s.mean_is:.3f}",
+                      str(s.collisions), f"{s.collisions_vehicle}/{s.collisions_pedestrian}/{s.collisions_static}",
+                      f"{s.completed}/{s.episodes}")
+    table.caption = (f"{result.frames} frames in {result.wall_s:.1f} s "
+                     f"({result.frames / max(result.wall_s, 1e-9):.0f} frames/s)")
+    return table
