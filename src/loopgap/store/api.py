@@ -11,7 +11,7 @@ import pyarrow as pa
 
 from loopgap.errors import QueryError, StoreError
 from loopgap.store.catalog import ensure_catalog
-from loopgap.store.layout import manifest_dir, table_files, table_glob
+from loopgap.store.layout import CATALOG_FILE, manifest_dir, table_files, table_glob
 from loopgap.store.manifest import Manifest
 from loopgap.store.schemas import TABLES, polars_schema, spec
 
@@ -110,6 +110,7 @@ def open_store(path: str | Path | None = None) -> Store:
         StoreError: No store at that path.
     """
     root = Path(path if path is not None else default_root())
-    if not (root.is_dir() and (manifest_dir(root).is_dir() or (root / "tables").is_dir())):
+    markers = (manifest_dir(root), root / "tables", root / "derived", root / CATALOG_FILE)
+    if not (root.is_dir() and any(m.exists() for m in markers)):
         raise StoreError(root, "no store here (run `loopgap ingest LOGS --store PATH` first)")
     return Store(root)
