@@ -126,6 +126,24 @@ def test_bootstrap_batch_equals_scipy_on_expanded_resamples(method: str) -> None
         assert got[b] == pytest.approx(SCIPY[method](a[idx], ds[idx]).statistic, abs=1e-12)
 
 
+@pytest.mark.parametrize("method", METHODS)
+def test_cluster_bootstrap_equals_scipy_on_expanded_resamples(method: str) -> None:
+    # Route level: 4 models (clusters) x 3 routes; a resample draws whole models, so the expanded sample
+    # repeats all three routes of a model as often as the model was drawn.
+    rng = np.random.default_rng(8)
+    clusters = np.repeat(np.arange(4), 3)
+    x = rng.normal(size=12)
+    y = np.round(x + rng.normal(size=12), 0)  # ties in y
+    w = resample_counts(4, 15, seed=2)
+    got = bootstrap_statistic(x, y, method, w, clusters)  # type: ignore[arg-type]
+    for b in range(w.shape[0]):
+        idx = np.concatenate([np.tile(np.flatnonzero(clusters == c), int(w[b, c])) for c in range(4)])
+        if np.all(x[idx] == x[idx][0]) or np.all(y[idx] == y[idx][0]):
+            assert np.isnan(got[b])
+        else:
+            assert got[b] == pytest.approx(SCIPY[method](x[idx], y[idx]).statistic, abs=1e-12)
+
+
 def test_resample_counts_shape_and_seed() -> None:
     w = resample_counts(16, 500, seed=0)
     assert w.shape == (500, 16)

@@ -468,68 +468,138 @@ def resample_counts(n: int, n_resamples: int, seed: int) -> NDArrayFloat:
     return counts
 
 
-def _distinct_present(values: NDArrayFloat, weights: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayInt]:
-    """Per resample, the weight of each distinct value (ascending) and the group index of each item."""
-    uniq, group = np.unique(values, return_inverse=True)
-    onehot = np.zeros((values.shape[0], uniq.shape[0]))
-    onehot[np.arange(values.shape[0]), group] = 1.0
-    return weights @ onehot, group.astype(np.int64)
+def _constant_in_resample(v: NDArrayFloat, cl: NDArrayInt, w: NDArrayFloat) -> NDArrayBool:
+    """(B,) whether the items of the drawn clusters all share one value of ``v``."""
+    n_clusters = w.shape[1]
+    cmin = np.full(n_clusters, np.inf)
+    cmax = np.full(n_clusters, -np.inf)
+    np.minimum.at(cmin, cl, v)
+    np.maximum.at(cmax, cl, v)
+    drawn = w > 0
+    return np.where(drawn, cmin, np.inf).min(axis=1) == np.where(drawn, cmax, -np.inf).max(axis=1)
 
 
-def _weighted_pearson(x: NDArrayFloat, y: NDArrayFloat, w: NDArrayFloat) -> NDArrayFloat:
-    """Weighted Pearson r per row; ``x``, ``y`` are (n,) or (B, n), ``w`` is (B, n)."""
+def _weighted_pearson(x: NDArrayFloat, y: NDArrayFloat, w: NDArrayFloat, rescale: bool = True) -> NDArrayFloat:
+    """Weighted Pearson r per row (two-pass); ``x``, ``y`` are (n,) or (B, n), ``w`` is (B, n).
+
+    ``rescale=False`` skips the per-row scaling, for inputs (ranks) whose squares cannot under- or overflow.
+    """
     sw = w.sum(axis=1, keepdims=True)
     dx = x - (w * x).sum(axis=1, keepdims=True) / sw
     dy = y - (w * y).sum(axis=1, keepdims=True) / sw
-    sxy = (w * dx * dy).sum(axis=1)
-    sxx = (w * dx * dx).sum(axis=1)
+    if rescale:
+        dx, dy = _row_unit_range(dx, w), _row_unit_range(dy, w)
+    wdx = w * dx
+    sxy = (wdx * dy).sum(axis=1)
+    sxx = (wdx * dx).sum(axis=1)
     syy = (w * dy * dy).sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         r = sxy / np.sqrt(sxx * syy)
     return np.clip(r, -1.0, 1.0)
 
 
-def _weighted_ranks(values: NDArrayFloat, w: NDArrayFloat) -> NDArrayFloat:
-    """Average ranks (ties share the mean rank) of each item within the expanded resample, (B, n)."""
-    group_w, group = _distinct_present(values, w)
-    # Items of one value occupy ranks before+1 .. before+count in the expanded sample; their mean rank is
-    # before + (count + 1) / 2, which is scipy.stats.rankdata's "average" rule.
-    before = np.cumsum(group_w, axis=1) - group_w
-    return (before + (group_w + 1.0) / 2.0)[:, group]
+def _row_unit_range(d: NDArrayFloat, w: NDArrayFloat) -> NDArrayFloat:
+    """Deviations divided by their largest drawn magnitude, per row.
 
-
-def _weighted_kendall(x: NDArrayFloat, y: NDArrayFloat, w: NDArrayFloat, block: int = 512) -> NDArrayFloat:
-    """Kendall tau-b per resample from integer weights, (B,).
-
-    Copies of one item tie in both variables, so they add to no sum; copies of items i != j form
-    w_i * w_j pairs of sign s_x(i, j) * s_y(i, j). Hence tau-b = w'(Sx.Sy)w / sqrt(w'|Sx|w * w'|Sy|w),
-    the scipy tau-b of the expanded sample. Rows are processed in blocks to bound memory at block * n.
+    r is scale-invariant; the division keeps the squares of tiny (subnormal) or huge spreads representable.
     """
-    n = x.shape[0]
-    num = np.zeros(w.shape[0])
-    den_x = np.zeros(w.shape[0])
-    den_y = np.zeros(w.shape[0])
-    for start in range(0, n, block):
-        stop = min(start + block, n)
+    top = np.where(w > 0, np.abs(d), 0.0).max(axis=1, keepdims=True)
+    return np.divide(d, top, out=np.zeros_like(d), where=top > 0)
+
+
+def _pearson_by_moments(x: NDArrayFloat, y: NDArrayFloat, cl: NDArrayInt, w: NDArrayFloat) -> NDArrayFloat:
+    """Pearson r per resample from per-cluster sums of 1, x, y, x^2, y^2, xy: O(n + B * C).
+
+    The one-pass variance E[x^2] - E[x]^2 loses about log10(E[x^2] / var) digits. Data are centred and
+    scaled on the full sample first, so for almost every resample var ~ E[x^2]; the few resamples where
+    var < 1e-4 * E[x^2] (values that nearly coincide) are recomputed two-pass on item weights, keeping
+    every r within ~1e-12 of scipy on the expanded sample.
+    """
+    xc = x - x.mean()
+    yc = y - y.mean()
+    xc = xc / max(float(np.abs(xc).max()), np.finfo(np.float64).tiny)
+    yc = yc / max(float(np.abs(yc).max()), np.finfo(np.float64).tiny)
+    n_clusters = w.shape[1]
+    cols = (np.ones_like(xc), xc, yc, xc * xc, yc * yc, xc * yc)
+    sums = np.stack([np.bincount(cl, weights=c, minlength=n_clusters) for c in cols], axis=1)
+    m: NDArrayFloat = (w @ sums) / (w @ sums[:, :1])
+    ex2, ey2 = m[:, 3], m[:, 4]
+    sxx = ex2 - m[:, 1] ** 2
+    syy = ey2 - m[:, 2] ** 2
+    sxy = m[:, 5] - m[:, 1] * m[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.clip(sxy / np.sqrt(sxx * syy), -1.0, 1.0)
+    redo = ~((sxx > 1e-4 * ex2) & (syy > 1e-4 * ey2))
+    if redo.any():
+        r[redo] = _weighted_pearson(x, y, w[redo][:, cl])
+    return r
+
+
+def _resample_ranks(v: NDArrayFloat, cl: NDArrayInt, w: NDArrayFloat) -> NDArrayFloat:
+    """Average ranks (ties share the mean rank) of every item within each expanded resample, (B, n).
+
+    rank_i = sum_c w_c * less_c(i) + (sum_c w_c * equal_c(i) + 1) / 2, where less_c(i) and equal_c(i)
+    count the items of cluster c below and equal to v_i: scipy.stats.rankdata's "average" rule on the
+    expanded sample, as one (B, C) @ (C, n) product.
+    """
+    n_clusters = w.shape[1]
+    less = np.zeros((n_clusters, v.shape[0]))
+    equal = np.zeros((n_clusters, v.shape[0]))
+    for c in range(n_clusters):  # one pass per cluster (model), not per item
+        members = np.sort(v[cl == c])
+        lo = np.searchsorted(members, v, side="left")
+        less[c] = lo
+        equal[c] = np.searchsorted(members, v, side="right") - lo
+    return w @ (less + equal / 2.0) + 0.5
+
+
+def _kendall_by_clusters(
+    x: NDArrayFloat, y: NDArrayFloat, cl: NDArrayInt, w: NDArrayFloat, block: int = 512
+) -> NDArrayFloat:
+    """Kendall tau-b per resample from cluster weights, (B,).
+
+    Copies of one item tie in both variables and add to no sum; copies of items i != j form
+    w_c(i) * w_c(j) pairs of sign s_x(i, j) * s_y(i, j). So with K_cd = sum over i in c, j in d of
+    s_x s_y (and likewise |s_x|, |s_y|), tau-b = w'Kw / sqrt(w'|K_x|w * w'|K_y|w): scipy's tau-b of the
+    expanded sample. The C x C sums are built once, in row blocks to bound memory at block * n.
+    """
+    n_clusters = w.shape[1]
+    onehot = np.zeros((x.shape[0], n_clusters))
+    onehot[np.arange(x.shape[0]), cl] = 1.0
+    k_num = np.zeros((n_clusters, n_clusters))
+    k_x = np.zeros((n_clusters, n_clusters))
+    k_y = np.zeros((n_clusters, n_clusters))
+    for start in range(0, x.shape[0], block):
+        stop = min(start + block, x.shape[0])
         sx = np.sign(x[start:stop, None] - x[None, :])
         sy = np.sign(y[start:stop, None] - y[None, :])
-        wb = w[:, start:stop]
-        num += ((w @ (sx * sy).T) * wb).sum(axis=1)
-        den_x += ((w @ np.abs(sx).T) * wb).sum(axis=1)
-        den_y += ((w @ np.abs(sy).T) * wb).sum(axis=1)
+        rows = onehot[start:stop].T
+        k_num += rows @ (sx * sy) @ onehot
+        k_x += rows @ np.abs(sx) @ onehot
+        k_y += rows @ np.abs(sy) @ onehot
+    num = np.einsum("bc,cd,bd->b", w, k_num, w)
+    den = np.einsum("bc,cd,bd->b", w, k_x, w) * np.einsum("bc,cd,bd->b", w, k_y, w)
     with np.errstate(invalid="ignore", divide="ignore"):
-        tau = num / np.sqrt(den_x * den_y)
+        tau = num / np.sqrt(den)
     return np.clip(tau, -1.0, 1.0)
 
 
-def bootstrap_statistic(x: NDArrayFloat, y: NDArrayFloat, method: Method, weights: NDArrayFloat) -> NDArrayFloat:
+def bootstrap_statistic(
+    x: NDArrayFloat,
+    y: NDArrayFloat,
+    method: Method,
+    weights: NDArrayFloat,
+    clusters: NDArrayInt | None = None,
+) -> NDArrayFloat:
     """The correlation on every bootstrap resample at once.
 
     Args:
         x: Metric values, (n,), finite.
         y: Outcome values, (n,), finite.
         method: ``"pearson"``, ``"spearman"`` or ``"kendall"``.
-        weights: (B, n) integer counts from :func:`resample_counts` (or per-item weights derived from them).
+        weights: (B, C) integer counts from :func:`resample_counts`: how often each cluster was drawn.
+        clusters: (n,) cluster index in [0, C) of each item; None means every item is its own cluster
+            (C = n), the model-level bootstrap.
 
     Returns:
         (B,) coefficients; NaN for a degenerate resample (metric or outcome with a single distinct value).
@@ -537,17 +607,20 @@ def bootstrap_statistic(x: NDArrayFloat, y: NDArrayFloat, method: Method, weight
     Raises:
         ValueError: Unknown method or mismatched shapes.
     """
-    if x.shape != y.shape or x.ndim != 1 or weights.ndim != 2 or weights.shape[1] != x.shape[0]:
-        raise ValueError(f"bad shapes: x {x.shape}, y {y.shape}, weights {weights.shape}")
-    gx, _ = _distinct_present(x, weights)
-    gy, _ = _distinct_present(y, weights)
-    degenerate = ((gx > 0).sum(axis=1) < 2) | ((gy > 0).sum(axis=1) < 2)
+    n = x.shape[0]
+    cl = np.arange(n, dtype=np.int64) if clusters is None else np.asarray(clusters, dtype=np.int64)
+    if x.shape != y.shape or x.ndim != 1 or weights.ndim != 2 or cl.shape != (n,):
+        raise ValueError(f"bad shapes: x {x.shape}, y {y.shape}, weights {weights.shape}, clusters {cl.shape}")
+    if n and (cl.min() < 0 or cl.max() >= weights.shape[1]):
+        raise ValueError(f"cluster indices must lie in [0, {weights.shape[1]}), got [{cl.min()}, {cl.max()}]")
+    degenerate = _constant_in_resample(x, cl, weights) | _constant_in_resample(y, cl, weights)
     if method == "pearson":
-        out = _weighted_pearson(x, y, weights)
+        out = _pearson_by_moments(x, y, cl, weights)
     elif method == "spearman":
-        out = _weighted_pearson(_weighted_ranks(x, weights), _weighted_ranks(y, weights), weights)
+        rx, ry = _resample_ranks(x, cl, weights), _resample_ranks(y, cl, weights)
+        out = _weighted_pearson(rx, ry, weights[:, cl], rescale=False)
     elif method == "kendall":
-        out = _weighted_kendall(x, y, weights)
+        out = _kendall_by_clusters(x, y, cl, weights)
     else:
         raise ValueError(f"unknown correlation method {method!r} (known: {', '.join(METHODS)})")
     out[degenerate] = np.nan
@@ -647,15 +720,18 @@ def correlation(
     lo = hi = nan
     n_boot = 0
     if n_resamples > 0:
+        cluster_idx: NDArrayInt | None = None
         if clusters is None:
             weights = resample_counts(n, n_resamples, seed)
         else:
             labels = np.asarray(clusters)
             if labels.shape != ok.shape:
                 raise ValueError(f"clusters: expected shape {ok.shape}, got {labels.shape}")
-            _, cluster_idx = np.unique(labels[ok], return_inverse=True)
-            weights = resample_counts(int(cluster_idx.max()) + 1, n_resamples, seed)[:, cluster_idx]
-        lo, hi, n_boot = _percentile_ci(bootstrap_statistic(xs, ys, method, weights), confidence_level)
+            _, inverse = np.unique(labels[ok], return_inverse=True)
+            cluster_idx = inverse.astype(np.int64)
+            weights = resample_counts(int(cluster_idx.max()) + 1, n_resamples, seed)
+        boot = bootstrap_statistic(xs, ys, method, weights, cluster_idx)
+        lo, hi, n_boot = _percentile_ci(boot, confidence_level)
     return CorrelationResult(metric, outcome, method, r, abs(r), p, lo, hi, n, n_boot, level, confidence_level)
 
 
@@ -1179,4 +1255,5 @@ __all__ = [
     "run_study",
     "to_rows",
     "williams_test",
+    "within_route_agreement",
 ]
