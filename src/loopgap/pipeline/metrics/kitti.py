@@ -89,6 +89,7 @@ def kitti_ap(
     pass1_tp: NDArrayBool,
     num_gt: float,
     *,
+    gt_weight: NDArrayFloat | None = None,
     pass1_weight: NDArrayFloat | None = None,
     num_sample_pts: int = 41,
 ) -> KittiResult:
@@ -100,20 +101,29 @@ def kitti_ap(
         d_fp: ``(N,)`` same for false positives.
         d_sim: ``(N,)`` same for the orientation similarity (pass zeros when no AOS is wanted).
         pass1_tp: ``(N,)`` first-pass true positives (their scores define the thresholds).
-        num_gt: Number of ground truths (weighted variant: their summed weight).
-        pass1_weight: ``(N,)`` weight of each first-pass true positive's ground truth (weighted variant);
-            ``None`` = KITTI's unweighted recall ``(i + 1) / num_gt``.
+        num_gt: Number of ground truths (ignored when ``gt_weight`` is given).
+        gt_weight: ``(M,)`` ground-truth weights (weighted variant); ``None`` = KITTI's unweighted recall
+            ``(i + 1) / num_gt`` for the thresholds.
+        pass1_weight: ``(N,)`` weight of each first-pass true positive's ground truth; needed with
+            ``gt_weight``.
         num_sample_pts: 41 for R40.
 
     Returns:
         AP and AOS with the precision curve and thresholds.
     """
     zeros = np.zeros(num_sample_pts)
+    scale = 1.0
+    if gt_weight is not None:
+        if pass1_weight is None:
+            raise ValueError("gt_weight needs pass1_weight")
+        # Normalised so that equal weights are exactly 1.0 and the thresholds equal KITTI's.
+        scale = float(np.max(gt_weight, initial=0.0))
+        num_gt = float(np.sum(gt_weight / scale)) if scale > 0 else 0.0
     if num_gt == 0:
         return KittiResult(0.0, 0.0, zeros, np.zeros(0), has_gt=False)
     tp_idx = np.flatnonzero(pass1_tp)
     order = tp_idx[np.argsort(-score[tp_idx], kind="stable")]
-    w = np.ones(len(order)) if pass1_weight is None else pass1_weight[order]
+    w = np.ones(len(order)) if gt_weight is None or pass1_weight is None else pass1_weight[order] / scale
     recall = np.cumsum(w) / num_gt
     thresholds = get_thresholds(score[order], recall, num_sample_pts)
     if len(thresholds) == 0:
@@ -125,6 +135,8 @@ def kitti_ap(
     stats = np.stack([d_tp[by_score], d_fp[by_score], d_sim[by_score]], axis=1)
     suffix = np.vstack([np.cumsum(stats[::-1], axis=0)[::-1], np.zeros((1, 3))])
     tp, fp, sim = suffix[start].T
+    # Sums of weight deltas can leave -1e-17 where the exact value is 0.
+    fp = np.maximum(fp, 0.0)
     precision = zeros.copy()
     aos = zeros.copy()
     precision[: len(thresholds)] = tp / (tp + fp)

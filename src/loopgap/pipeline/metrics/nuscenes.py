@@ -81,6 +81,7 @@ def nusc_ap_and_errors(
     errors: NDArrayFloat,
     npos: float,
     *,
+    gt_weight: NDArrayFloat | None = None,
     tp_weight: NDArrayFloat | None = None,
     fp_weight: NDArrayFloat | None = None,
     min_recall: float = 0.1,
@@ -92,35 +93,50 @@ def nusc_ap_and_errors(
         score: ``(N,)`` detection scores, in canonical order (the tie order depends on it).
         is_tp: ``(N,)`` matched flags.
         errors: ``(4, N)`` ATE, ASE, AOE, AVE of each detection (ignored where not a true positive).
-        npos: Number of ground truths (or their summed weight).
-        tp_weight: ``(N,)`` weight a true positive adds (its ground truth's); ``None`` = 1 (devkit).
-        fp_weight: ``(N,)`` weight a false positive adds (its own); ``None`` = 1 (devkit).
+        npos: Number of ground truths (ignored when ``gt_weight`` is given).
+        gt_weight: ``(M,)`` weights of the ground truths (inverse-distance variant); ``None`` = devkit.
+        tp_weight: ``(N,)`` weight a true positive adds (its ground truth's); needed with ``gt_weight``.
+        fp_weight: ``(N,)`` weight a false positive adds (its own); needed with ``gt_weight``.
         min_recall: Recall below which nothing is averaged.
         min_precision: Precision subtracted before averaging.
 
     Returns:
         The AP and the four TP errors.
     """
+    n = len(score)
+    weighted = gt_weight is not None
+    tp_w_in, fp_w_in = np.ones(n), np.ones(n)
+    if gt_weight is not None:
+        if tp_weight is None or fp_weight is None:
+            raise ValueError("gt_weight needs tp_weight and fp_weight")
+        # Dividing by the largest weight makes equal weights exactly 1.0, so that uniform weights reproduce
+        # the devkit's arithmetic bit for bit (np.interp is discontinuous at repeated recall values).
+        scale = max(float(np.max(gt_weight, initial=0.0)), float(np.max(fp_weight, initial=0.0)))
+        npos = float(np.sum(gt_weight / scale)) if scale > 0 else 0.0
+        tp_w_in = np.where(is_tp, tp_weight, 0.0) / scale if scale > 0 else tp_w_in
+        fp_w_in = fp_weight / scale if scale > 0 else fp_w_in
     if npos == 0:
         return _no_predictions(False)
-    n = len(score)
     order = np.lexsort((np.arange(n), score))[::-1]
     tp_sorted = is_tp[order]
     if not tp_sorted.any():
         return _no_predictions(True)
     conf = score[order]
-    tp_w = np.ones(n) if tp_weight is None else tp_weight[order]
-    fp_w = np.ones(n) if fp_weight is None else fp_weight[order]
+    tp_w = tp_w_in[order]
+    fp_w = fp_w_in[order]
     tp = np.cumsum(np.where(tp_sorted, tp_w, 0.0)).astype(float)
     fp = np.cumsum(np.where(tp_sorted, 0.0, fp_w)).astype(float)
     prec = tp / (fp + tp)
     rec = tp / float(npos)
+    if weighted:
+        # Summed in another order, the weights of all ground truths can miss 1 by an ulp; recall 1 must stay 1.
+        rec[np.abs(rec - 1.0) <= 1e-12] = 1.0
     rec_interp = np.linspace(0, 1, _NELEM)
     prec = np.interp(rec_interp, rec, prec, right=0)
     conf_interp = np.interp(rec_interp, rec, conf, right=0)
 
     match_conf = conf[tp_sorted]
-    weights = None if tp_weight is None else tp_w[tp_sorted]
+    weights = tp_w[tp_sorted] if weighted else None
     first_ind = round(100 * min_recall) + 1
     nonzero = np.nonzero(conf_interp)[0]
     last_ind = int(nonzero[-1]) if len(nonzero) else 0

@@ -130,23 +130,22 @@ def _class_values(m: Matches, det_sel: np.ndarray, gt_sel: np.ndarray, cfg: Metr
     d, g = m.det, m.gt
     score = d.score[det_sel]
     n_gt = float(gt_sel.sum())
-    w_gt = float(g.weight[gt_sel].sum())
     kit = kitti_ap(
         score, d.kitti_d_tp[det_sel], d.kitti_d_fp[det_sel], d.kitti_d_sim[det_sel],
         d.kitti_pass1_tp[det_sel], n_gt, num_sample_pts=cfg.kitti_num_sample_pts,
     )  # fmt: skip
     kit_w = kitti_ap(
         score, d.kitti_d_tp_w[det_sel], d.kitti_d_fp_w[det_sel], np.zeros(len(score)),
-        d.kitti_pass1_tp[det_sel], w_gt, pass1_weight=d.kitti_pass1_gt_weight[det_sel],
-        num_sample_pts=cfg.kitti_num_sample_pts,
+        d.kitti_pass1_tp[det_sel], n_gt, gt_weight=g.weight[gt_sel],
+        pass1_weight=d.kitti_pass1_gt_weight[det_sel], num_sample_pts=cfg.kitti_num_sample_pts,
     )  # fmt: skip
     errors = np.stack([d.trans_err_m[det_sel], d.scale_err[det_sel], d.orient_err_rad[det_sel], d.vel_err_mps[det_sel]])
     tp = d.nusc_tp[det_sel]
     mr, mp = cfg.nusc_min_recall, cfg.nusc_min_precision
     nus = nusc_ap_and_errors(score, tp, errors, n_gt, min_recall=mr, min_precision=mp)
     nus_w = nusc_ap_and_errors(
-        score, tp, errors, w_gt, tp_weight=d.nusc_gt_weight[det_sel], fp_weight=d.weight[det_sel],
-        min_recall=mr, min_precision=mp,
+        score, tp, errors, n_gt, gt_weight=g.weight[gt_sel], tp_weight=d.nusc_gt_weight[det_sel],
+        fp_weight=d.weight[det_sel], min_recall=mr, min_precision=mp,
     )  # fmt: skip
     out = {"AP": kit.ap, "AOS": kit.aos, "ID-AP": kit_w.ap, "nuScenes-AP": nus.ap, "ID-nuScenes-AP": nus_w.ap}
     for t in TP_ERRORS:
