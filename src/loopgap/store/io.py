@@ -22,7 +22,7 @@ from loopgap.store.schemas import TABLES, conform, spec
 
 #: Rows per Parquet row group: one group per episode file in practice.
 ROW_GROUP_SIZE = 1 << 20
-COMPRESSION_LEVEL = 3
+COMPRESSION_LEVEL = 1
 
 
 def _encodings(table: str) -> tuple[list[str], dict[str, str]]:

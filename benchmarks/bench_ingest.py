@@ -1,0 +1,155 @@
+"""Ingest throughput against the limit measured in the same run on the same files.
+
+Limit: mcap's own reader iterating the box topics (``iter_messages(topics=...)``) plus ``orjson.loads`` of
+each box message, i.e. the least any JSON ingest must do. Ingest: ``_process`` on one core (read, hash,
+decode, check, build every table, write Parquet), then ``ingest_paths`` with ``--jobs 1`` and ``--jobs 2``.
+Also: the same episodes with LiDAR against without; peak memory with 1 file against many; and a re-run over
+an unchanged directory of 500 logs. Logs are generated with EpisodeWriter (seeded).
+
+Run: ``.venv/bin/python benchmarks/bench_ingest.py`` (about a minute on two cores).
+"""
+
+from __future__ import annotations
+
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import orjson
+from mcap.reader import make_reader
+
+from loopgap.ingest import ingest_paths
+from loopgap.ingest.run import _process
+from loopgap.logs import EpisodeMeta, EpisodeWriter
+
+BOX_TOPICS = ["/ground_truth/objects", "/perception/detections", "/perception/tracks"]
+
+
+def write_log(path: Path, seed: int, frames: int, boxes: int, lidar_points: int = 0, route: int = 0) -> int:
+    rng = np.random.default_rng(seed)
+    meta = EpisodeMeta(model=f"bench@{seed % 4}", route_id=route, town="Town01", repetition=seed // 4)
+    n = 0
+    with EpisodeWriter(path, meta) as w:
+        w.write_route(0, route_id=route, town="Town01", x_m=[0, 500.0], y_m=[0, 0.0], target_speed_mps=[8, 8])
+        for k in range(frames):
+            w.write_ego(k, x_m=0.8 * k, y_m=0.0, yaw_rad=0.0, speed_mps=8.0)
+            b = np.column_stack([rng.uniform(-50, 50, (boxes, 3)), rng.uniform(1, 5, (boxes, 3)),
+                                 rng.uniform(-3, 3, boxes)])
+            w.write_ground_truth(k, ids=np.arange(boxes), classes=rng.integers(0, 2, boxes), boxes=b,
+                                 velocities=rng.normal(size=(boxes, 2)))
+            w.write_detections(k, classes=rng.integers(0, 2, boxes), boxes=b + 0.1, scores=rng.uniform(0, 1, boxes),
+                               velocities=rng.normal(size=(boxes, 2)))
+            w.write_tracks(k, track_ids=np.arange(boxes // 2), classes=["car"] * (boxes // 2), boxes=b[: boxes // 2],
+                           velocities=np.zeros((boxes // 2, 2)), ages=[k] * (boxes // 2), hits=[4] * (boxes // 2))
+            w.write_waypoints(k, np.column_stack([np.arange(1, 11) * 2.0, np.zeros(10)]))
+            w.write_waypoints(k, np.column_stack([np.arange(1, 11) * 2.0, np.zeros(10)]), given="ground_truth")
+            if lidar_points:
+                w.write_lidar(k, rng.normal(size=(lidar_points, 4)).astype(np.float32))
+            n += 2 * boxes + boxes // 2
+        w.write_outcome(frames - 1, status="Completed", driving_score=80.0, route_completion=100.0,
+                        infraction_penalty=0.8, route_length_m=500.0, duration_s=frames / 10)
+    return n
+
+
+def limit_seconds(files: list[Path]) -> float:
+    t = time.perf_counter()
+    for f in files:
+        with f.open("rb") as fh:
+            for _s, _c, m in make_reader(fh).iter_messages(topics=BOX_TOPICS, log_time_order=False):
+                orjson.loads(m.data)
+    return time.perf_counter() - t
+
+
+def ingest_seconds(files: list[Path], root: Path) -> float:
+    t = time.perf_counter()
+    for f in files:
+        work = _process(str(f), str(root), frozenset(), {})
+        if work.error:
+            raise RuntimeError(work.error)
+    return time.perf_counter() - t
+
+
+def best(fn, reps: int = 3) -> float:  # noqa: ANN001
+    return min(fn() for _ in range(reps))
+
+
+def peak_rss_mb(paths: list[Path], root: Path) -> float:
+    code = ("import sys, resource; from loopgap.ingest import ingest_paths; "
+            "ingest_paths(sys.argv[2:], sys.argv[1], jobs=1); "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    out = subprocess.run([sys.executable, "-c", code, str(root), *map(str, paths)], check=True,
+                         capture_output=True, text=True).stdout
+    return int(out.strip().splitlines()[-1]) / 1024
+
+
+def main() -> None:
+    tmp = Path(tempfile.mkdtemp(prefix="bench_ingest_"))
+    try:
+        plain, heavy = tmp / "plain", tmp / "lidar"
+        plain.mkdir()
+        heavy.mkdir()
+        n_files, frames, boxes, points = 6, 400, 30, 4096
+        total_boxes = 0
+        for i in range(n_files):
+            total_boxes += write_log(plain / f"e{i}.mcap", i, frames, boxes, route=i)
+            write_log(heavy / f"e{i}.mcap", i, frames, boxes, lidar_points=points, route=i)
+        pf = sorted(plain.glob("*.mcap"))
+        hf = sorted(heavy.glob("*.mcap"))
+        mb = sum(f.stat().st_size for f in pf) / 1e6
+        mb_l = sum(f.stat().st_size for f in hf) / 1e6
+        print(f"logs: {n_files} x {frames} frames x {boxes} GT + {boxes} det + {boxes // 2} tracks per frame "
+              f"= {total_boxes:,} boxes, {mb:.1f} MB ({mb_l:.1f} MB with {points}-point LiDAR per frame)")
+
+        lim = best(lambda: limit_seconds(pf))
+        k = [0]
+
+        def run(files: list[Path]) -> float:
+            k[0] += 1
+            return ingest_seconds(files, tmp / f"s{k[0]}")
+
+        ing = best(lambda: run(pf))
+        ing_l = best(lambda: run(hf))
+        print(f"limit (mcap iter_messages + orjson, box topics): {lim:.3f} s = {mb / lim:.1f} MB/s, "
+              f"{total_boxes / lim / 1e6:.3f} M boxes/s")
+        print(f"ingest, one core: {ing:.3f} s = {mb / ing:.1f} MB/s, {total_boxes / ing / 1e6:.3f} M boxes/s "
+              f"-> {lim / ing * 100:.0f} % of the limit (target >= 70 %)")
+        print(f"ingest with LiDAR: {ing_l:.3f} s = {ing_l / ing:.2f}x the no-LiDAR time (target <= 1.3x); "
+              f"{mb_l / ing_l:.1f} MB/s of file")
+
+        def jobs(n: int) -> float:
+            k[0] += 1
+            r = ingest_paths([plain], tmp / f"j{k[0]}", jobs=n)
+            return r.seconds
+
+        j1, j2 = best(lambda: jobs(1), 2), best(lambda: jobs(2), 2)
+        print(f"ingest_paths --jobs 1: {j1:.3f} s, --jobs 2: {j2:.3f} s -> speed-up {j1 / j2:.2f}x "
+              "(2 cores shared with other work; includes process start-up)")
+
+        one = peak_rss_mb(pf[:1], tmp / "m1")
+        many = peak_rss_mb(pf, tmp / "m6")
+        print(f"peak RSS: {one:.0f} MB ingesting 1 file, {many:.0f} MB ingesting {len(pf)} files (bounded per file)")
+
+        many_dir = tmp / "many"
+        many_dir.mkdir()
+        for i in range(500):
+            write_log(many_dir / f"e{i:03d}.mcap", i, 3, 2, route=i)
+        root = tmp / "many_store"
+        first = ingest_paths([many_dir], root, jobs=2)
+        t = time.perf_counter()
+        again = ingest_paths([many_dir], root, jobs=2)
+        rerun = time.perf_counter() - t
+        assert again.count("skipped") == 500, again.count("skipped")
+        print(f"500 logs: first ingest {first.seconds:.2f} s; re-run over the unchanged directory {rerun:.3f} s "
+              "(target < 2 s)")
+        print(f"(this process peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
