@@ -65,7 +65,8 @@ def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs:
     out = Console(highlight=False)
     summary = Table("files", "n", title=f"store {report.root}", title_justify="left")
     for label, n in (("ingested", report.count("ingested") + report.count("replaced")),
-                     ("  of which replaced", report.count("replaced")), ("skipped (unchanged)", report.count("skipped")),
+                     ("  of which replaced", report.count("replaced")),
+                     ("skipped (unchanged)", report.count("skipped")),
                      ("incomplete", report.incomplete), ("quarantined", report.quarantined),
                      ("ignored", report.count("ignored"))):
         summary.add_row(label, str(n))

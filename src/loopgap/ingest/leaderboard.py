@@ -65,7 +65,8 @@ def _num(rec: dict[str, Any], where: str, key: str, path: str, i: int) -> float:
         raise CorruptLogError(path, f"record {i}: missing or non-numeric {where}.{key}") from None
 
 
-def parse_leaderboard(doc: dict[str, Any], path: str, model: str, source_id: str) -> tuple[pa.Table, LeaderboardSummary]:
+def parse_leaderboard(doc: dict[str, Any], path: str, model: str,
+                      source_id: str) -> tuple[pa.Table, LeaderboardSummary]:
     """Outcome rows and recomputed global figures of a results file.
 
     Args:

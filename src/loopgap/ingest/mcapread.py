@@ -23,8 +23,8 @@ import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.records import ChunkIndex
-from mcap.summary import Summary
 from mcap.stream_reader import CRCValidationError
+from mcap.summary import Summary
 
 from loopgap.errors import CorruptLogError
 from loopgap.logs.contract import METADATA_NAME

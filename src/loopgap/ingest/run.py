@@ -34,8 +34,13 @@ import pyarrow as pa
 
 from loopgap.errors import LoopgapError, StoreError
 from loopgap.ingest.episode import convert
-from loopgap.ingest.leaderboard import LeaderboardSummary, is_leaderboard, load_json, model_from_location, \
-    parse_leaderboard
+from loopgap.ingest.leaderboard import (
+    LeaderboardSummary,
+    is_leaderboard,
+    load_json,
+    model_from_location,
+    parse_leaderboard,
+)
 from loopgap.store.catalog import refresh_catalog
 from loopgap.store.io import StagedPart, commit, discard, stage, sweep_temporaries
 from loopgap.store.layout import LOCK_FILE, TMP_SUFFIX, manifest_dir, part_path, table_files
@@ -184,7 +189,7 @@ def _episode_provenance(t: pa.Table, path: str, size: int) -> pa.Table:
 
 def _process(path: str, root: str, known: frozenset[str], adapter_topics: dict[str, str]) -> _Work:
     """Worker: hash, convert and stage one log (leaderboard files are handled by the parent)."""
-    st = os.stat(path)
+    st = Path(path).stat()
     work = _Work(path=path, size=st.st_size, mtime_ns=st.st_mtime_ns)
     try:
         with open(path, "rb") as fh:

@@ -101,7 +101,7 @@ def refresh_catalog(root: str | Path) -> Path:
     finally:
         con.close()
     Path(str(tmp) + ".wal").unlink(missing_ok=True)
-    os.replace(tmp, final)
+    tmp.replace(final)
     (root / _STATE_FILE).write_bytes(orjson.dumps(state))
     return final
 

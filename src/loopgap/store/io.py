@@ -93,7 +93,7 @@ def commit(parts: Iterable[StagedPart]) -> list[Path]:
     """Rename staged parts into place, in the given order."""
     out = []
     for p in parts:
-        os.replace(p.tmp, p.final)
+        p.tmp.replace(p.final)
         out.append(p.final)
     return out
 

@@ -118,7 +118,7 @@ class Manifest:
         final = self.dir / f"{entry.source_id}.json"
         tmp = self.dir / f".{entry.source_id}.{os.getpid()}{TMP_SUFFIX}"
         tmp.write_bytes(entry.to_json())
-        os.replace(tmp, final)
+        tmp.replace(final)
         self.entries[entry.source_id] = entry
 
     def remove(self, source_id: str) -> None:
