@@ -8,6 +8,7 @@ import json
 import math
 import re
 from collections.abc import Callable
+from html.parser import HTMLParser
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,9 @@ def rendered(
     excluded: tuple[ExcludedEpisode, ...],
 ) -> ReportFiles:
     out = tmp_path_factory.mktemp("report")
-    return render_report(table, study, out, excluded=excluded, correlate_cfg=CorrelateConfig(n_resamples=500))
+    # Both formats (the default) at a low resolution: every file is produced, in a fraction of the time.
+    cfg = ReportConfig(figure_dpi=60)
+    return render_report(table, study, out, cfg, excluded=excluded, correlate_cfg=CorrelateConfig(n_resamples=500))
 
 
 def _csv_rows(path: Path) -> list[dict[str, str]]:
@@ -279,3 +282,33 @@ def test_fmt_helpers() -> None:
     assert fmt_num(6.0) == "6.00"
     assert fmt_num(123.4) == "123"
     assert fmt_num(16) == "16"
+
+
+class _TagBalance(HTMLParser):
+    """Tracks open elements; records any end tag that does not close the innermost open one."""
+
+    VOID = frozenset({"meta", "img", "br", "hr", "link", "input"})
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.stack: list[str] = []
+        self.errors: list[str] = []
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        if tag not in self.VOID:
+            self.stack.append(tag)
+
+    def handle_endtag(self, tag: str) -> None:
+        if not self.stack or self.stack[-1] != tag:
+            self.errors.append(f"</{tag}> closes {self.stack[-1:] or 'nothing'}")
+        else:
+            self.stack.pop()
+
+
+@pytest.mark.parametrize("name", ["report.html", "table1.html", "ablation.html", "models.html"])
+def test_html_is_well_formed(rendered: ReportFiles, name: str) -> None:
+    parser = _TagBalance()
+    parser.feed((rendered.out_dir / name).read_text())
+    parser.close()
+    assert parser.errors == []
+    assert parser.stack == []
