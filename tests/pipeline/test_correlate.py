@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -476,6 +477,24 @@ def test_run_study_and_rows() -> None:
     assert "rmse_skill" in to_rows(study.predictions)[0]
     assert "abs_mean_tau" in to_rows(study.route_agreement)[0]
     assert table.to_rows()[0]["model"] == "m0"
+
+
+def test_rows_become_arrow_tables() -> None:
+    # The store integration writes these rows with pyarrow.Table.from_pylist: one type per column.
+    rt = _route_table(n_models=6)
+    study = run_study(aggregate_models(rt), CorrelateConfig(n_resamples=50), routes=rt)
+    tables = {
+        "correlations": pa.Table.from_pylist(to_rows(study.correlations + study.route_correlations)),
+        "comparisons": pa.Table.from_pylist(to_rows(study.comparisons)),
+        "predictions": pa.Table.from_pylist(to_rows(study.predictions)),
+        "agreement": pa.Table.from_pylist(to_rows(study.route_agreement)),
+    }
+    corr = tables["correlations"].schema
+    assert corr.field("r").type == pa.float64()
+    assert corr.field("n").type == pa.int64()
+    assert corr.field("metric").type == pa.string()
+    assert tables["comparisons"].schema.field("df").type == pa.int64()
+    assert all(t.num_rows > 0 for t in tables.values())
 
 
 def test_correlate_table_respects_config() -> None:

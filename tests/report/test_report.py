@@ -20,12 +20,12 @@ from loopgap.config import CorrelateConfig, ReportConfig
 from loopgap.pipeline.correlate import ExcludedEpisode, ModelTable, StudyResult, run_study
 from loopgap.report import ReportFiles, findings, render_report, table1, table1_rich
 from loopgap.report.formatting import display_name, fmt_ci, fmt_num, fmt_p, fmt_r
-from loopgap.report.tables import ablation_table, inverse_distance_table, to_markdown
+from loopgap.report.tables import ablation_table, distance_table, inverse_distance_table, to_markdown
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TABLES = (
-    "table1", "ablation", "inverse_distance", "key_comparisons", "prediction_DS", "comparisons",
-    "correlations", "models",
+    "table1", "ablation", "inverse_distance", "distance_bins", "key_comparisons", "prediction_DS",
+    "comparisons", "correlations", "models",
 )  # fmt: skip
 FIGURES = ("correlation_summary", "summary_bars", "forest", "scatter_grid")
 
@@ -172,6 +172,22 @@ def test_ablation_and_inverse_distance_tables(study: StudyResult) -> None:
         cmp = study.comparison(m, plain, "DS")
         assert cmp is not None
         assert inv[m]["p_DS"] == cmp.pvalue
+
+
+def test_distance_table_orders_bins_and_shows_study_values(study: StudyResult) -> None:
+    t = distance_table(study)
+    assert [r["metric"] for r in t.rows] == ["AP"]
+    row = t.rows[0]
+    for b in ("0-20m", "20-40m"):
+        res = study.get(f"AP@{b}", "DS")
+        assert res is not None
+        assert row[f"abs_r_{b}"] == res.abs_r
+        assert row[f"ci_low_{b}"] == res.abs_ci_low
+    ap = study.get("AP", "DS")
+    assert ap is not None
+    assert row["abs_r_all"] == ap.abs_r
+    labels = [c.label for c in t.columns]
+    assert labels.index("|r| DS, 0-20m") < labels.index("|r| DS, 20-40m")
 
 
 # --- the page -----------------------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ Layout of ``out_dir``::
     table1.{md,csv,json,html}        Table 1 in the study's layout, CIs beside
     ablation.{md,csv,json,html}      NDS ablation
     inverse_distance.{...}           ID-X against X
+    distance_bins.{...}              |r| per distance bin (only when @bin metrics exist)
     comparisons.{...}                Williams' test and the bootstrap CI of the difference in |r|
     prediction_DS.{...}              leave-one-model-out error of a linear fit of DS
     correlations.{...}               every metric x outcome x method
@@ -37,6 +38,7 @@ from loopgap.report.tables import (
     ablation_table,
     all_correlations_table,
     comparisons_table,
+    distance_table,
     inverse_distance_table,
     model_table,
     prediction_table,
@@ -176,8 +178,11 @@ def render_report(
     o1, o2 = cfg.table1_outcomes
 
     t1 = table1(study, cfg)
-    main = [t1, ablation_table(study, cfg), inverse_distance_table(study, cfg), _key_comparisons(study, cfg)]
-    main.append(prediction_table(study, o1))
+    main = [t1, ablation_table(study, cfg), inverse_distance_table(study, cfg)]
+    distance = distance_table(study, cfg)
+    if distance.rows:
+        main.append(distance)
+    main += [_key_comparisons(study, cfg), prediction_table(study, o1)]
     details = [comparisons_table(study), all_correlations_table(study, "model")]
     if study.route_correlations:
         details.append(all_correlations_table(study, "route"))

@@ -11,6 +11,7 @@ Tables:
   beside them; rows are ``ReportConfig.table1_metrics`` sorted by |r| with DS.
 * **NDS ablation**: NDS, every ``NDS-*`` variant, and AP for reference.
 * **Inverse-distance comparison**: each ``ID-X`` against its ``X``, with the change in |r|.
+* **Distance bins**: |r| per ``@bin`` variant (``AP@0-20m``) beside the metric over all distances.
 * **Comparisons**: Williams' test and the bootstrap CI of the difference in |r|.
 * **Leave-one-model-out prediction** of DS.
 * **All correlations** (every metric, outcome and method) and the route-level view.
@@ -29,7 +30,7 @@ from typing import Any
 import orjson
 
 from loopgap.config import ReportConfig
-from loopgap.pipeline.correlate import ModelTable, StudyResult, metric_family
+from loopgap.pipeline.correlate import ModelTable, StudyResult, base_metric, distance_bin, metric_family
 from loopgap.report.formatting import display_name, fmt_ci, fmt_num, fmt_p, fmt_r, outcome_label
 
 
@@ -245,6 +246,56 @@ def inverse_distance_table(study: StudyResult, cfg: ReportConfig | None = None) 
 
 def _fmt_delta(v: float) -> str:
     return "–" if not math.isfinite(v) else f"{v:+.3f}"
+
+
+def _bin_start(label: str) -> float:
+    """Numeric start of a distance-bin label such as ``"20-40m"`` (labels that do not parse sort last)."""
+    head = label.split("-", 1)[0].rstrip("m")
+    try:
+        return float(head)
+    except ValueError:
+        return math.inf
+
+
+def distance_table(study: StudyResult, cfg: ReportConfig | None = None) -> ReportTable:
+    """|r| with the first Table 1 outcome per distance bin: one row per metric that has ``@bin`` variants."""
+    cfg = cfg or ReportConfig()
+    outcome = cfg.table1_outcomes[0]
+    metrics = study.metrics()
+    bins: dict[str, list[str]] = {}
+    for m in metrics:
+        bin_ = distance_bin(m)
+        if bin_ is not None:
+            bins.setdefault(base_metric(m), []).append(bin_)
+    labels = sorted({b for bs in bins.values() for b in bs}, key=lambda b: (_bin_start(b), b))
+    rows = []
+    for base in bins:
+        row: dict[str, Any] = {"metric": base, "display": display_name(base)}
+        res = study.get(base, outcome)
+        row["abs_r_all"] = res.abs_r if res else math.nan
+        for b in labels:
+            res = study.get(f"{base}@{b}", outcome)
+            row[f"abs_r_{b}"] = res.abs_r if res else math.nan
+            row[f"ci_low_{b}"] = res.abs_ci_low if res else math.nan
+            row[f"ci_high_{b}"] = res.abs_ci_high if res else math.nan
+        rows.append(row)
+    lab = outcome_label(outcome)
+    cols: list[Column] = [
+        Column("Metric", ("display",), str, align="left"),
+        Column(f"|r| {lab}, all", ("abs_r_all",), fmt_r),
+    ]
+    for b in labels:
+        cols += [
+            Column(f"|r| {lab}, {b}", (f"abs_r_{b}",), fmt_r),
+            Column(f"95 % CI, {b}", (f"ci_low_{b}", f"ci_high_{b}"), fmt_ci),
+        ]
+    return ReportTable(
+        name="distance_bins",
+        title=f"By distance from the ego: |r| with {lab}",
+        caption="Each metric computed only on objects in one distance bin (e.g. AP@0-20m), against the outcome.",
+        columns=_ci_label(tuple(cols), _level(study)),
+        rows=tuple(rows),
+    )
 
 
 def comparisons_table(study: StudyResult) -> ReportTable:
