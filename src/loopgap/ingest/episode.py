@@ -19,7 +19,7 @@ import pyarrow.compute as pc
 from loopgap.errors import CorruptLogError
 from loopgap.ingest.adapters import ADAPTERS, adapter_for
 from loopgap.ingest.columns import MessageError, decode_topic, explode, list_lengths
-from loopgap.ingest.mcapread import RawLog, lidar_points_from_size, read_raw
+from loopgap.ingest.mcapread import LogFile, RawLog, lidar_points_from_size, read_raw
 from loopgap.logs import contract as c
 
 #: Topics decoded into tables (LiDAR is only measured).
@@ -105,11 +105,16 @@ def _counts_on(frames: np.ndarray, msg_frames: np.ndarray, lengths: np.ndarray) 
     return out
 
 
-def convert(buf: bytes, path: str, episode_id: str, adapter_topics: dict[str, str] | None = None) -> EpisodeTables:
+#: Topics only measured, never decoded.
+HEAVY_TOPICS = frozenset({c.LIDAR.topic})
+
+
+def convert(log: LogFile | bytes, path: str, episode_id: str,
+            adapter_topics: dict[str, str] | None = None) -> EpisodeTables:
     """Convert one MCAP episode log into base-table rows.
 
     Args:
-        buf: The file's bytes.
+        log: The opened file (:class:`~loopgap.ingest.mcapread.LogFile`), or its bytes.
         path: The file's path (error messages; identity of foreign logs).
         episode_id: The content hash.
         adapter_topics: ``[ingest] adapter_topics``: table name -> topic of a foreign encoding.
@@ -126,7 +131,10 @@ def convert(buf: bytes, path: str, episode_id: str, adapter_topics: dict[str, st
         raise CorruptLogError(path, f"[ingest] adapter_topics: unknown table {unknown[0]!r} "
                               f"(adaptable: {', '.join(ADAPTABLE)})")
     wanted = {s.topic for s in DECODED_TOPICS} | set(adapter_topics.values())
-    raw = read_raw(buf, path, wanted, {c.LIDAR.topic})
+    if isinstance(log, LogFile):
+        raw = log.read(wanted)
+    else:
+        raw = read_raw(log, path, wanted, set(HEAVY_TOPICS))
     if raw.truncated and not any(raw.payloads.values()):
         raise CorruptLogError(path, "truncated before the first complete chunk; nothing to salvage"
                               + (f" ({raw.stop_reason})" if raw.stop_reason else ""))

@@ -14,7 +14,10 @@ sorts. A CRC mismatch or a chunk that does not decompress is an error, not a sal
 
 from __future__ import annotations
 
+import hashlib
 import io
+import mmap
+import os
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -185,6 +188,107 @@ def _index_sizes(buf: memoryview, ci: ChunkIndex, cid: int, times: list[int], si
         sizes.append(ends[o] - o - _MESSAGE_HEADER)
 
 
+class LogFile:
+    """An MCAP file opened for ingest: memory-mapped, its summary parsed, its content hash computed.
+
+    The hash is SHA-256 over the file's bytes, except that the compressed records of a chunk holding only
+    heavy (LiDAR) messages are stood for by that chunk's header, which carries the CRC-32 of the
+    uncompressed records; so a LiDAR log is identified without reading its clouds. A file without a summary
+    (or a heavy chunk without a CRC) is hashed byte for byte.
+
+    Args:
+        path: The file.
+        heavy: Topics whose chunks are not read when they hold nothing else.
+
+    Raises:
+        CorruptLogError: Cannot open, empty, or not MCAP.
+    """
+
+    def __init__(self, path: str, heavy: set[str]) -> None:
+        self.path = path
+        self.heavy = heavy
+        try:
+            self._fh = open(path, "rb")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise CorruptLogError(path, f"cannot open ({exc.strerror})") from None
+        self._mm: mmap.mmap | None = None
+        try:
+            size = os.fstat(self._fh.fileno()).st_size
+            if size == 0:
+                raise CorruptLogError(path, "empty file")
+            self._mm = mmap.mmap(self._fh.fileno(), 0, access=mmap.ACCESS_READ)
+            if self._mm[:len(MCAP_MAGIC)] != MCAP_MAGIC:
+                raise CorruptLogError(path, "not an MCAP file (bad magic bytes)")
+            self._reader = SeekingReader(self._fh)
+            try:
+                summary = self._reader.get_summary()
+            except (McapError, CRCValidationError, ValueError, EOFError, MemoryError, struct.error):
+                summary = None
+            self.summary = summary if summary is not None and summary.chunk_indexes else None
+            self.source_id = self._hash()
+        except BaseException:
+            self.close()
+            raise
+
+    def _heavy_chunks(self) -> list[ChunkIndex]:
+        if self.summary is None:
+            return []
+        ids = {cid for cid, ch in self.summary.channels.items() if ch.topic in self.heavy}
+        return [ci for ci in self.summary.chunk_indexes
+                if ci.message_index_offsets and set(ci.message_index_offsets) <= ids]
+
+    def _hash(self) -> str:
+        assert self._mm is not None  # noqa: S101 - set in __init__ before hashing
+        h = hashlib.sha256()
+        with memoryview(self._mm) as mv:
+            pos = 0
+            for ci in sorted(self._heavy_chunks(), key=lambda c: c.chunk_start_offset):
+                off = ci.chunk_start_offset
+                _op, length = _REC.unpack_from(mv, off)
+                _s, _e, _u, crc = _CHUNK_HEAD.unpack_from(mv, off + 9)
+                p = off + 9 + _CHUNK_HEAD.size
+                (clen,) = _U32.unpack_from(mv, p)
+                data_start = p + 4 + clen + 8
+                if crc == 0 or off < pos:
+                    continue
+                h.update(mv[pos:data_start])
+                pos = off + 9 + length
+            h.update(mv[pos:])
+        return h.hexdigest()
+
+    def read(self, topics: set[str], *, validate_crcs: bool = True) -> RawLog:
+        """The messages of ``topics`` and the sizes of the heavy topics (see :func:`read_raw`)."""
+        assert self._mm is not None  # noqa: S101 - set in __init__
+        if self.summary is None:
+            return _salvage(self._mm[:], self.path, topics, self.heavy, validate_crcs)
+        metadata = None
+        try:
+            for record in self._reader.iter_metadata():
+                if record.name == METADATA_NAME:
+                    metadata = dict(record.metadata)
+                    break
+        except (McapError, ValueError, EOFError, struct.error):
+            metadata = None
+        with memoryview(self._mm) as mv:
+            return _read_indexed(mv, self.summary, metadata, self.path, topics, self.heavy, validate_crcs)
+
+    def close(self) -> None:
+        """Release the mapping and the file."""
+        if self._mm is not None:
+            try:
+                self._mm.close()
+            except BufferError:  # a view is still alive; the mapping goes with it
+                pass
+            self._mm = None
+        self._fh.close()
+
+    def __enter__(self) -> LogFile:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def read_raw(buf: bytes, path: str, topics: set[str], heavy: set[str], *, validate_crcs: bool = True) -> RawLog:
     """Read the messages of ``topics`` and the sizes of ``heavy`` topics from an MCAP file in memory.
 
@@ -207,7 +311,12 @@ def read_raw(buf: bytes, path: str, topics: set[str], heavy: set[str], *, valida
     summary = _summary(buf, path)
     if summary is None:
         return _salvage(buf, path, topics, heavy, validate_crcs)
-    raw = RawLog(metadata=_metadata(buf))
+    return _read_indexed(memoryview(buf), summary, _metadata(buf), path, topics, heavy, validate_crcs)
+
+
+def _read_indexed(mv: memoryview, summary: Summary, metadata: dict[str, str] | None, path: str, topics: set[str],
+                  heavy: set[str], validate_crcs: bool) -> RawLog:
+    raw = RawLog(metadata=metadata)
     by_id = _channels(summary)
     raw.channels = {ch.topic: ch for ch in by_id.values()}
     wanted = {cid: ch.topic for cid, ch in by_id.items() if ch.topic in topics}
@@ -220,7 +329,6 @@ def read_raw(buf: bytes, path: str, topics: set[str], heavy: set[str], *, valida
     stats = summary.statistics
     if stats is not None and stats.message_count:
         raw.start_ns, raw.end_ns = stats.message_start_time, stats.message_end_time
-    mv = memoryview(buf)
     try:
         for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
             cids = set(ci.message_index_offsets)

@@ -33,7 +33,8 @@ from pathlib import Path
 import pyarrow as pa
 
 from loopgap.errors import LoopgapError, StoreError
-from loopgap.ingest.episode import convert
+from loopgap.ingest.episode import HEAVY_TOPICS, convert
+from loopgap.ingest.mcapread import LogFile
 from loopgap.ingest.leaderboard import (
     LeaderboardSummary,
     is_leaderboard,
@@ -192,17 +193,12 @@ def _process(path: str, root: str, known: frozenset[str], adapter_topics: dict[s
     st = Path(path).stat()
     work = _Work(path=path, size=st.st_size, mtime_ns=st.st_mtime_ns)
     try:
-        with open(path, "rb") as fh:
-            buf = fh.read()
-    except OSError as exc:
-        work.error = f"{path}: cannot read ({exc.strerror})"
-        return work
-    work.source_id = hashlib.sha256(buf).hexdigest()
-    if work.source_id in known:
-        work.skipped = True
-        return work
-    try:
-        ep = convert(buf, path, work.source_id, adapter_topics)
+        with LogFile(path, set(HEAVY_TOPICS)) as log:
+            work.source_id = log.source_id
+            if work.source_id in known:
+                work.skipped = True
+                return work
+            ep = convert(log, path, work.source_id, adapter_topics)
         work.model, work.route_id, work.repetition = ep.meta.model, ep.meta.route_id, ep.meta.repetition
         work.status = ep.status
         work.notes = list(ep.notes)
@@ -223,6 +219,12 @@ def _process(path: str, root: str, known: frozenset[str], adapter_topics: dict[s
         discard(work.parts)
         work.parts = []
         work.error = f"{path}: cannot ingest ({type(exc).__name__}: {exc})"
+    if work.error and not work.source_id:
+        # Not even MCAP: the manifest still records it, under the hash of its bytes.
+        try:
+            work.source_id = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+        except OSError:
+            work.source_id = ""
     return work
 
 
