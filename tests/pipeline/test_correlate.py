@@ -21,6 +21,7 @@ from loopgap.pipeline.correlate import (
     aggregate_models,
     base_metric,
     bootstrap_statistic,
+    class_of,
     compare_correlations,
     correlate_table,
     correlation,
@@ -85,6 +86,12 @@ def test_name_helpers() -> None:
     assert not lower_is_better("AP")
     assert not lower_is_better("NDS-noATE")
     assert not lower_is_better("ID-NDS")
+    # Per-class names as the metrics stage writes them: AP[car], ATE[car]@0-20m.
+    assert lower_is_better("ATE[car]@0-20m")
+    assert not lower_is_better("AP[pedestrian]")
+    assert class_of("ATE[car]@0-20m") == "car"
+    assert class_of("AP@0-20m") is None
+    assert metric_family("ID-nuScenes-AP") == "inverse-distance"
 
 
 # --- equal to scipy -----------------------------------------------------------------------------------------

@@ -289,6 +289,12 @@ def test_nan_metric_and_missing_metrics(tmp_path: Path, make_table: Callable[...
     assert json.loads((tmp_path / "table1.json").read_text())["rows"][-1]["abs_r_DS"] is None  # NaN -> null
 
 
+def test_display_names() -> None:
+    assert display_name("NDS") == "nuScenes Detection Score (NDS)"
+    assert display_name("AP[car]@0-20m") == "Average Precision (AP) [car] @ 0-20m"
+    assert display_name("my-metric") == "my-metric"
+
+
 def test_fmt_helpers() -> None:
     assert fmt_r(0.8523) == "0.852"
     assert fmt_r(math.nan) == "–"

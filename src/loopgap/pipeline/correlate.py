@@ -111,12 +111,21 @@ def metric_family(name: str) -> Family:
     return "detection"
 
 
+def class_of(name: str) -> str | None:
+    """The class of a per-class metric name, or None: ``"ATE[car]@0-20m"`` -> ``"car"``."""
+    base = base_metric(name)
+    if base.endswith("]") and "[" in base:
+        return base[base.index("[") + 1 : -1]
+    return None
+
+
 def lower_is_better(name: str) -> bool:
     """Whether a smaller value of this metric or outcome is better (TP errors, ADE/FDE, collisions).
 
-    ``ID-`` and ``@bin`` decorations are ignored: ``"ID-ATE@0-20m"`` is lower-is-better like ``"ATE"``.
+    ``ID-``, ``[class]`` and ``@bin`` decorations are ignored: ``"ID-ATE[car]@0-20m"`` is lower-is-better
+    like ``"ATE"``.
     """
-    base = base_metric(name)
+    base = base_metric(name).split("[", 1)[0]
     if base.startswith(INVERSE_DISTANCE_PREFIX):
         base = base[len(INVERSE_DISTANCE_PREFIX) :]
     return base in LOWER_IS_BETTER
@@ -1241,6 +1250,7 @@ __all__ = [
     "aggregate_models",
     "base_metric",
     "bootstrap_statistic",
+    "class_of",
     "compare_correlations",
     "correlate_table",
     "correlation",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from loopgap.pipeline.correlate import base_metric, distance_bin
+from loopgap.pipeline.correlate import base_metric, class_of, distance_bin
 
 #: Long names of the paper's metrics and outcomes; any other name is shown as it is.
 DISPLAY_NAMES: dict[str, str] = {
@@ -24,6 +24,8 @@ DISPLAY_NAMES: dict[str, str] = {
     "NDS-noAOE": "NDS without AOE",
     "NDS-noAVE": "NDS without AVE",
     "NDS-noTP": "NDS without TP terms",
+    "nuScenes-AP": "nuScenes AP (centre distance)",
+    "ID-nuScenes-AP": "Inverse-distance nuScenes AP",
 }
 
 #: Outcome labels as the paper's column headers write them.
@@ -44,10 +46,13 @@ OUTCOME_NAMES: dict[str, str] = {
 
 
 def display_name(metric: str) -> str:
-    """``"nuScenes Detection Score (NDS)"`` for a known metric, ``"AP (0-20m)"`` for a bin, else the name."""
-    base = base_metric(metric)
-    long = DISPLAY_NAMES.get(base)
-    label = f"{long} ({base})" if long else base
+    """``"nuScenes Detection Score (NDS)"`` for a known metric; class and bin appended: ``"... (AP) [car] @ 0-20m"``."""
+    cls = class_of(metric)
+    core = base_metric(metric).split("[", 1)[0]
+    long = DISPLAY_NAMES.get(core)
+    label = f"{long} ({core})" if long else core
+    if cls:
+        label += f" [{cls}]"
     bin_ = distance_bin(metric)
     return f"{label} @ {bin_}" if bin_ else label
 
