@@ -26,6 +26,7 @@ results.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -118,6 +119,7 @@ class RulePlanner(torch.nn.Module):
         self.substeps = int(cfg.rollout_substeps)
         self.num_waypoints = NUM_WAYPOINTS
         self.waypoint_dt = WAYPOINT_DT_S
+        self.no_gap_m = NO_GAP_M
 
     def forward(self, route: Tensor, objects: Tensor, object_mask: Tensor, ego_speed: Tensor) -> Tensor:
         """Plan waypoints; see the module docstring for the tensor interface."""
@@ -191,7 +193,7 @@ class RulePlanner(torch.nn.Module):
         free = torch.isinf(gap)
         lead_v = torch.where(free, torch.zeros_like(lead_v), lead_v)
         # A far virtual leader at the free speed makes the IDM interaction term vanish (< 1e-4 of a_max).
-        return torch.where(free, torch.full_like(gap, NO_GAP_M), gap), lead_v
+        return torch.where(free, torch.full_like(gap, self.no_gap_m), gap), lead_v
 
     def desired_speed(self, route: Tensor, s: Tensor) -> Tensor:
         """``(B,)`` the highest speed from which every target speed ahead is reachable at comfortable braking."""
@@ -263,4 +265,9 @@ def load_torchscript_planner(path: str) -> TorchScriptPlanner:
     Returns:
         The planner.
     """
-    return TorchScriptPlanner(torch.jit.load(path, map_location="cpu"))
+    # torch 2.13 deprecates TorchScript in favour of torch.export, but TorchScript files are what PlanT-era
+    # planners ship as; loading them still works, so the warning is not passed on to every simulate run.
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"`torch\.jit\.\w+` is deprecated", category=DeprecationWarning)
+        module = torch.jit.load(path, map_location="cpu")
+    return TorchScriptPlanner(module)

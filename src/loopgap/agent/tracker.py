@@ -114,35 +114,38 @@ class Tracks:
                       self.ages[mask], self.hits[mask], self.confirmed[mask])
 
 
+# Columns of the tracker's state matrix (one row per live track; world frame).
+_ID, _CLS, _BOX, _LAST, _GAP, _VEL, _AGE, _HITS, _CONF, _SCENE = 0, 1, 2, 9, 11, 12, 14, 15, 16, 17
+_NCOL = 18
+_EMPTY_INT = np.zeros(0, dtype=np.int64)
+
+
 class Tracker:
-    """Tracks of one scene (one episode); call :meth:`update` once per frame.
+    """Tracks of one or many independent scenes (episodes); call :meth:`update` (one scene) or
+    :meth:`update_batch` (many) once per frame.
+
+    The state is one float matrix, a row per live track (id, class, world box, last observed centre, frames
+    since that observation, world velocity, age, consecutive hits, confirmed, scene), sorted by scene and
+    id. A frame is a handful of array operations over every track of every scene; only the Hungarian
+    assignment runs per scene, on that scene's block, so a scene's tracks do not depend on the other scenes.
 
     Args:
         cfg: Settings.
         dt_s: Time between frames.
+        n_scenes: Number of independent scenes.
     """
 
-    def __init__(self, cfg: TrackerConfig, dt_s: float) -> None:
+    def __init__(self, cfg: TrackerConfig, dt_s: float, n_scenes: int = 1) -> None:
         if not dt_s > 0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
         self.cfg = cfg
         self.dt_s = float(dt_s)
         self._gate = np.asarray(cfg.gate_m, dtype=np.float64)
-        self._next_id = 0
-        self._ids = np.zeros(0, dtype=np.int64)
-        self._cls = np.zeros(0, dtype=np.int64)
-        self._box = np.zeros((0, 7))  # world frame, last observation (or prediction while coasting)
-        self._last_xy = np.zeros((0, 2))  # last observed centre
-        self._gap = np.zeros(0, dtype=np.int64)  # frames since the last observation
-        self._vel = np.zeros((0, 2))  # world axes
-        self._age = np.zeros(0, dtype=np.int64)
-        self._hits = np.zeros(0, dtype=np.int64)
-        self._confirmed = np.zeros(0, dtype=bool)
+        self._next_id = np.zeros(n_scenes, dtype=np.int64)
+        self._s = np.zeros((0, _NCOL))
 
-    def update(
-        self, boxes: NDArrayFloat, classes: NDArrayInt, pose: tuple[float, float, float]
-    ) -> Tracks:
-        """Advance one frame with this frame's detections.
+    def update(self, boxes: NDArrayFloat, classes: NDArrayInt, pose: tuple[float, float, float]) -> Tracks:
+        """Advance scene 0 by one frame.
 
         Args:
             boxes: ``(N, 7)`` detections in the ego frame (after post-processing).
@@ -154,69 +157,132 @@ class Tracker:
         """
         boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
         classes = np.asarray(classes, dtype=np.int64).reshape(-1)
-        det = ego_to_world(boxes, pose)
-        n_trk, n_det = self._ids.size, det.shape[0]
+        poses = np.asarray(pose, dtype=np.float64).reshape(1, 3)
+        return self.update_batch(boxes, classes, np.zeros(boxes.shape[0], dtype=np.int64),
+                                 np.zeros(1, dtype=np.int64), poses)[0]
+
+    def drop(self, scene: int) -> None:
+        """Forget every track of a scene (its episode ended)."""
+        self._s = self._s[self._s[:, _SCENE] != scene]
+
+    def update_batch(self, boxes: NDArrayFloat, classes: NDArrayInt, scene: NDArrayInt, scenes: NDArrayInt,
+                     poses: NDArrayFloat) -> list[Tracks]:
+        """Advance the scenes ``scenes`` by one frame.
+
+        Args:
+            boxes: ``(D, 7)`` detections of those scenes, each in its own ego frame, sorted by scene.
+            classes: ``(D,)`` class codes.
+            scene: ``(D,)`` scene of each detection (a value of ``scenes``).
+            scenes: ``(S,)`` the scenes that advance, ascending; the others are left alone.
+            poses: ``(S, 3)`` ego pose ``(x, y, yaw)`` of each of them in the world frame.
+
+        Returns:
+            Per scene of ``scenes``, every live track after the update, sorted by id.
+        """
+        scenes = np.asarray(scenes, dtype=np.int64)
+        slot = np.full(self._next_id.size, -1, dtype=np.int64)
+        slot[scenes] = np.arange(scenes.size)
+        d_slot = slot[scene]
+        det = _to_world(boxes, poses[d_slot])
+        st = self._s
+        r_slot = slot[st[:, _SCENE].astype(np.int64)]
+        upd = r_slot >= 0
+        n_det = det.shape[0]
         # Constant-velocity prediction from the last observation to this frame.
-        pred_xy = self._last_xy + self._vel * ((self._gap + 1) * self.dt_s)[:, None]
-        rows = np.zeros(0, dtype=np.int64)
-        cols = np.zeros(0, dtype=np.int64)
-        if n_trk and n_det:
+        elapsed = (st[:, _GAP] + 1.0) * self.dt_s
+        pred_xy = st[:, _LAST:_LAST + 2] + st[:, _VEL:_VEL + 2] * elapsed[:, None]
+        rows, cols = _EMPTY_INT, _EMPTY_INT
+        if upd.any() and n_det:
             dist = np.hypot(pred_xy[:, None, 0] - det[None, :, 0], pred_xy[:, None, 1] - det[None, :, 1])
-            same = self._cls[:, None] == classes[None, :]
-            gate = self._gate[np.clip(classes, 0, self._gate.size - 1)][None, :]
-            allowed = same & (dist <= gate)
-            cost = np.where(allowed, dist, _FORBIDDEN)
-            r, c = linear_sum_assignment(cost)
-            ok = allowed[r, c]
-            rows, cols = r[ok], c[ok]
-        matched_trk = np.zeros(n_trk, dtype=bool)
-        matched_trk[rows] = True
+            gate = self._gate[np.clip(classes, 0, self._gate.size - 1)]
+            allowed = ((r_slot[:, None] == d_slot[None, :]) & (st[:, _CLS, None] == classes[None, :])
+                       & (dist <= gate[None, :]))
+            r_all, c_all = [], []
+            # Rows and detections are sorted by scene, so each scene is one block of the matrix.
+            scene_col = st[:, _SCENE]
+            r0s, r1s = np.searchsorted(scene_col, scenes, "left"), np.searchsorted(scene_col, scenes, "right")
+            c0s, c1s = np.searchsorted(scene, scenes, "left"), np.searchsorted(scene, scenes, "right")
+            has = np.zeros(scenes.size, dtype=bool)
+            has[d_slot[allowed.any(axis=0)]] = True
+            for k in np.flatnonzero(has).tolist():
+                r0, r1, c0, c1 = r0s[k], r1s[k], c0s[k], c1s[k]
+                block = allowed[r0:r1, c0:c1]
+                r, c = linear_sum_assignment(np.where(block, dist[r0:r1, c0:c1], _FORBIDDEN))
+                ok = block[r, c]
+                r_all.append(r[ok] + r0)
+                c_all.append(c[ok] + c0)
+            if r_all:
+                rows, cols = np.concatenate(r_all), np.concatenate(c_all)
         matched_det = np.zeros(n_det, dtype=bool)
         matched_det[cols] = True
-
+        miss = upd.copy()
+        miss[rows] = False
         # Matched tracks: the speed heuristic over the last two observed centres.
-        new_xy = det[cols, :2]
-        elapsed = (self._gap[rows] + 1) * self.dt_s
-        self._vel[rows] = (new_xy - self._last_xy[rows]) / elapsed[:, None]
-        self._last_xy[rows] = new_xy
-        self._box[rows] = det[cols]
-        self._gap[rows] = 0
-        self._hits[rows] += 1
-        # Unmatched tracks coast.
-        miss = ~matched_trk
-        self._gap[miss] += 1
-        self._hits[miss] = 0
-        self._box[miss, :2] = pred_xy[miss]
-        self._age += 1
-        self._confirmed |= self._hits >= self.cfg.min_hits
-        alive = self._gap <= self.cfg.max_misses
-        self._keep(alive)
-
-        # Births.
+        st[rows, _VEL:_VEL + 2] = (det[cols, :2] - st[rows, _LAST:_LAST + 2]) / elapsed[rows, None]
+        st[rows, _LAST:_LAST + 2] = det[cols, :2]
+        st[rows, _BOX:_BOX + 7] = det[cols]
+        st[upd, _GAP] += 1.0
+        st[rows, _GAP] = 0.0
+        st[rows, _HITS] += 1.0
+        # Unmatched tracks coast on their prediction.
+        st[miss, _HITS] = 0.0
+        st[miss, _BOX:_BOX + 2] = pred_xy[miss]
+        st[upd, _AGE] += 1.0
+        st[:, _CONF] = np.maximum(st[:, _CONF], st[:, _HITS] >= self.cfg.min_hits)
+        st = st[st[:, _GAP] <= self.cfg.max_misses]
         born = np.flatnonzero(~matched_det)
-        k = born.size
-        if k:
-            self._ids = np.concatenate([self._ids, self._next_id + np.arange(k, dtype=np.int64)])
-            self._next_id += k
-            self._cls = np.concatenate([self._cls, classes[born]])
-            self._box = np.concatenate([self._box, det[born]])
-            self._last_xy = np.concatenate([self._last_xy, det[born, :2]])
-            self._gap = np.concatenate([self._gap, np.zeros(k, dtype=np.int64)])
-            self._vel = np.concatenate([self._vel, np.zeros((k, 2))])
-            self._age = np.concatenate([self._age, np.zeros(k, dtype=np.int64)])
-            self._hits = np.concatenate([self._hits, np.ones(k, dtype=np.int64)])
-            self._confirmed = np.concatenate([self._confirmed, np.full(k, self.cfg.min_hits <= 1)])
-        return self._current(pose)
+        if born.size:
+            b_scene = np.asarray(scene)[born]
+            rank = np.arange(born.size) - np.searchsorted(b_scene, b_scene, side="left")
+            new = np.zeros((born.size, _NCOL))
+            new[:, _ID] = self._next_id[b_scene] + rank
+            np.add.at(self._next_id, b_scene, 1)
+            new[:, _CLS] = classes[born]
+            new[:, _BOX:_BOX + 7] = det[born]
+            new[:, _LAST:_LAST + 2] = det[born, :2]
+            new[:, _HITS] = 1.0
+            new[:, _CONF] = float(self.cfg.min_hits <= 1)
+            new[:, _SCENE] = b_scene
+            st = np.concatenate([st, new])
+            st = st[np.argsort(st[:, _SCENE], kind="stable")]
+        self._s = st
+        return self._current(scenes, poses)
 
-    def _keep(self, mask: NDArrayBool) -> None:
-        self._ids, self._cls, self._box = self._ids[mask], self._cls[mask], self._box[mask]
-        self._last_xy, self._gap, self._vel = self._last_xy[mask], self._gap[mask], self._vel[mask]
-        self._age, self._hits, self._confirmed = self._age[mask], self._hits[mask], self._confirmed[mask]
+    def _current(self, scenes: NDArrayInt, poses: NDArrayFloat) -> list[Tracks]:
+        st = self._s
+        slot = np.full(self._next_id.size, -1, dtype=np.int64)
+        slot[scenes] = np.arange(scenes.size)
+        r_slot = slot[st[:, _SCENE].astype(np.int64)]
+        sel = r_slot >= 0
+        st, r_slot = st[sel], r_slot[sel]
+        pose = poses[r_slot]
+        boxes = _to_ego(st[:, _BOX:_BOX + 7], pose)
+        c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+        vx, vy = st[:, _VEL], st[:, _VEL + 1]
+        vel = np.stack([c * vx + s * vy, -s * vx + c * vy], axis=1)
+        ids, cls = st[:, _ID].astype(np.int64), st[:, _CLS].astype(np.int64)
+        age, hits, conf = st[:, _AGE].astype(np.int64), st[:, _HITS].astype(np.int64), st[:, _CONF] > 0
+        bounds = np.searchsorted(r_slot, np.arange(scenes.size + 1))
+        return [Tracks(ids[a:b], cls[a:b], boxes[a:b], vel[a:b], age[a:b], hits[a:b], conf[a:b])
+                for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True)]
 
-    def _current(self, pose: tuple[float, float, float]) -> Tracks:
-        boxes = world_to_ego(self._box, pose)
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        vel = np.stack([c * self._vel[:, 0] + s * self._vel[:, 1], -s * self._vel[:, 0] + c * self._vel[:, 1]],
-                       axis=1) if self._ids.size else np.zeros((0, 2))
-        return Tracks(self._ids.copy(), self._cls.copy(), boxes, vel, self._age.copy(), self._hits.copy(),
-                      self._confirmed.copy())
+
+def _to_world(boxes: NDArrayFloat, pose: NDArrayFloat) -> NDArrayFloat:
+    """``(N, 7)`` ego-frame boxes to the world, each with its own ``(N, 3)`` pose."""
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    out = boxes.copy()
+    out[:, 0] = pose[:, 0] + c * boxes[:, 0] - s * boxes[:, 1]
+    out[:, 1] = pose[:, 1] + s * boxes[:, 0] + c * boxes[:, 1]
+    out[:, 6] = wrap_angle(boxes[:, 6] + pose[:, 2])
+    return out
+
+
+def _to_ego(boxes: NDArrayFloat, pose: NDArrayFloat) -> NDArrayFloat:
+    """Inverse of :func:`_to_world`."""
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    dx, dy = boxes[:, 0] - pose[:, 0], boxes[:, 1] - pose[:, 1]
+    out = boxes.copy()
+    out[:, 0] = c * dx + s * dy
+    out[:, 1] = -s * dx + c * dy
+    out[:, 6] = wrap_angle(boxes[:, 6] - pose[:, 2])
+    return out

@@ -243,6 +243,8 @@ def detect(
     gt_valid: NDArrayBool,
     ghost_boxes: NDArrayFloat,
     ghost_cls: NDArrayInt,
+    actor_cols: NDArrayInt,
+    ghost_cols: NDArrayInt,
 ) -> tuple[NDArrayFloat, NDArrayInt, NDArrayFloat, NDArrayInt]:
     """Raw detections of ``B`` episodes for one frame.
 
@@ -254,15 +256,22 @@ def detect(
         gt_valid: ``(B, A)`` present objects.
         ghost_boxes: ``(B, G, 7)`` ghost sites in each ego frame.
         ghost_cls: ``(G,)`` ghost class codes.
+        actor_cols: ``(A,)`` which of the route's actors these are (the others are out of range for every
+            episode; their latents still advance, so an episode's stream does not depend on the others).
+        ghost_cols: ``(G,)`` which of the route's ghost sites these are.
 
     Returns:
         ``(boxes (D, 7), classes (D,), scores (D,), episode (D,))`` of every episode, concatenated, sorted by
         episode (an index into ``idx``).
     """
     p = {k: v[idx] for k, v in state.p.items()}
-    latent, uni = state.draw(idx)
+    lat_all, uni_all = state.draw(idx)
     b, a = gt_valid.shape
     g = ghost_boxes.shape[1]
+    na = state.n_actors
+    latent = np.concatenate([lat_all[:, actor_cols], lat_all[:, na + ghost_cols]], axis=1)
+    uni = np.concatenate([uni_all[:, actor_cols], uni_all[:, na + ghost_cols],
+                          uni_all[:, na + state.n_ghosts:]], axis=1)
     d = np.hypot(gt_boxes[..., 0], gt_boxes[..., 1])
     ped = gt_cls[None, :] == 1
     # Recall: range fall-off, pedestrians, occlusion.

@@ -209,7 +209,7 @@ def run_route_batch(
                   for sp in specs]
     n_act, n_ghost = traffic.num_actors, traffic.ghost_xy.shape[0]
     det_state = DetectorState(profiles, rngs, n_act, n_ghost)
-    trackers = [Tracker(trk_cfg, dt) for _ in specs]
+    tracker = Tracker(trk_cfg, dt, n_scenes=b)
     controller = PlantController(ControllerConfig(), b)
     ego = BicycleModel(VehicleConfig(), np.full(b, route.xy[0, 0]), np.full(b, route.xy[0, 1]),
                        np.full(b, route.heading[0]), np.zeros(b))
@@ -321,24 +321,28 @@ def run_route_batch(
                     scores[ia[j]].forget_far(float(pose[0][j]), float(pose[1][j]))
 
             # --- perception ---
-            gh = np.zeros((na, n_ghost, 7))
-            grel, gyaw = _to_ego(np.broadcast_to(traffic.ghost_xy[None], (na, n_ghost, 2)),
-                                 np.broadcast_to(traffic.ghost_yaw[None], (na, n_ghost)), pose)
-            gh[..., :2] = grel
-            gh[..., 2] = 0.5 * traffic.ghost_size[None, :, 2]
-            gh[..., 3:6] = traffic.ghost_size[None]
-            gh[..., 6] = gyaw
-            raw_boxes, raw_cls, raw_scores, raw_ep = detect(det_state, ia, gt, traffic.cls, near, gh, traffic.ghost_cls)
+            # Only actors and ghost sites in range of some episode are handed to the detector.
+            acols = np.flatnonzero(near.any(axis=0))
+            grel_all, gyaw_all = _to_ego(np.broadcast_to(traffic.ghost_xy[None], (na, n_ghost, 2)),
+                                         np.broadcast_to(traffic.ghost_yaw[None], (na, n_ghost)), pose)
+            gcols = np.flatnonzero((np.hypot(grel_all[..., 0], grel_all[..., 1]) <= sim.gt_radius_m).any(axis=0))
+            gh = np.zeros((na, gcols.size, 7))
+            gh[..., :2] = grel_all[:, gcols]
+            gh[..., 2] = 0.5 * traffic.ghost_size[None, gcols, 2]
+            gh[..., 3:6] = traffic.ghost_size[None, gcols]
+            gh[..., 6] = gyaw_all[:, gcols]
+            raw_boxes, raw_cls, raw_scores, raw_ep = detect(det_state, ia, gt[:, acols], traffic.cls[acols],
+                                                            near[:, acols], gh, traffic.ghost_cls[gcols], acols,
+                                                            gcols)
             keep = postprocess(raw_boxes, raw_scores, raw_cls, post_cfg, groups=raw_ep)
             d_boxes, d_cls, d_scores, d_ep = raw_boxes[keep], raw_cls[keep], raw_scores[keep], raw_ep[keep]
             bounds = np.searchsorted(d_ep, np.arange(na + 1))
             tracks = []
             perc_rows = []
             gt_rows = []
+            all_tracks = tracker.update_batch(d_boxes, d_cls, ia[d_ep], ia, np.stack(pose, axis=1))
             for j in range(na):
-                lo, hi = bounds[j], bounds[j + 1]
-                e = ia[j]
-                tr = trackers[e].update(d_boxes[lo:hi], d_cls[lo:hi], (pose[0][j], pose[1][j], pose[2][j]))
+                tr = all_tracks[j]
                 tr = tr.select(tr.confirmed)
                 tracks.append(tr)
                 vis = visible[tr.classes]
@@ -408,6 +412,7 @@ def run_route_batch(
                 ev = scores[e].termination(k, kind, float(pose[0][j]), float(pose[1][j]), desc)
                 outcomes[e] = _finish(writers[e], specs[e], route, scores[e], ev, status, best_s[e], k, t)
                 running[e] = False
+                tracker.drop(e)
                 if on_episode_done is not None:
                     on_episode_done(outcomes[e])
 

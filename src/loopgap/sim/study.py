@@ -124,7 +124,7 @@ def _make_planner(agent: AgentConfig) -> tuple[Planner, str]:
     if agent.planner == "rule":
         return RulePlanner(PlannerConfig()), "loopgap-rule"
     try:
-        return load_torchscript_planner(agent.planner), f"torchscript:{os.path.basename(agent.planner)}"
+        return load_torchscript_planner(agent.planner), f"torchscript:{Path(agent.planner).name}"
     except (RuntimeError, ValueError, OSError) as exc:
         raise SimError("planner", f"cannot load TorchScript planner {agent.planner}: {exc}") from exc
 
@@ -231,7 +231,9 @@ def simulate_study(
         finally:
             torch.set_num_threads(threads)
     else:
-        ctx = mp.get_context("spawn")
+        # fork: workers inherit the imported modules (fast start, works from any __main__); the parent has run
+        # no torch op, so no OpenMP pool exists to be broken by the fork.
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         with cf.ProcessPoolExecutor(n_jobs, mp_context=ctx, initializer=_worker_init) as pool:
             futures = [pool.submit(_run_unit, u) for u in units]
             for fut in cf.as_completed(futures):
