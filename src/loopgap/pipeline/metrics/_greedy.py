@@ -32,6 +32,20 @@ def group_keys(*columns: NDArrayInt) -> NDArrayInt:
     return key
 
 
+def frame_class_keys(
+    frame_gt: NDArrayInt, class_gt: NDArrayInt, frame_det: NDArrayInt, class_det: NDArrayInt, n_classes: int
+) -> tuple[NDArrayInt, NDArrayInt]:
+    """Integer key of (frame, class) for ground truths and detections (equal pairs -> equal keys, >= 0)."""
+    if len(frame_gt) + len(frame_det) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    lo = min(int(frame_gt.min(initial=2**62)), int(frame_det.min(initial=2**62)))
+    hi = max(int(frame_gt.max(initial=-(2**62))), int(frame_det.max(initial=-(2**62))))
+    if (hi - lo + 1) * n_classes < 2**40:
+        return (frame_gt - lo) * n_classes + class_gt, (frame_det - lo) * n_classes + class_det
+    keys = group_keys(np.r_[frame_gt, frame_det], np.r_[class_gt, class_det])
+    return keys[: len(frame_gt)], keys[len(frame_gt) :]
+
+
 def same_key_pairs(key_gt: NDArrayInt, key_det: NDArrayInt) -> tuple[NDArrayInt, NDArrayInt]:
     """Every (ground truth, detection) pair with equal keys.
 
@@ -133,3 +147,52 @@ def greedy_rounds(
         chosen[first] = True
         taken[slot[first]] = True
     return chosen
+
+
+def near_pairs(
+    key_gt: NDArrayInt, x_gt: NDArrayFloat, key_det: NDArrayInt, x_det: NDArrayFloat, radius: float
+) -> tuple[NDArrayInt, NDArrayInt]:
+    """Pairs with equal keys whose x differ by less than ``radius`` (a superset of those closer than it).
+
+    The ground truths are sorted by (key, x-cell of size ``radius``); each detection's candidates are then the
+    contiguous run of its own and the two neighbouring cells, found by binary search. The caller applies the
+    exact distance or overlap test to the pairs.
+
+    Args:
+        key_gt: ``(G,)`` group keys (frame and class) of the ground truths.
+        x_gt: ``(G,)`` x of the ground truths.
+        key_det: ``(D,)`` group keys of the detections.
+        x_det: ``(D,)`` x of the detections.
+        radius: Search radius in the units of x (> 0).
+
+    Returns:
+        ``(P,)`` ground-truth and ``(P,)`` detection indices.
+    """
+    if len(key_gt) == 0 or len(key_det) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    lo = min(float(x_gt.min()), float(x_det.min()))
+    hi = max(float(x_gt.max()), float(x_det.max()))
+    span = int(np.floor((hi - lo) / radius)) + 3 if radius > 0 and np.isfinite(radius) else -1
+    n_keys = int(max(key_gt.max(), key_det.max())) + 1
+    if span <= 0 or span * n_keys >= 2**62:
+        return same_key_pairs(key_gt, key_det)
+    cell_gt = np.floor((x_gt - lo) / radius).astype(np.int64) + 1
+    cell_det = np.floor((x_det - lo) / radius).astype(np.int64) + 1
+    comp_gt = key_gt * span + cell_gt
+    # The order of candidates inside a cell does not matter (the matchers sort their rows), so no stable sort.
+    order = np.argsort(comp_gt)
+    sorted_comp = comp_gt[order]
+    start = np.searchsorted(sorted_comp, key_det * span + cell_det - 1, side="left")
+    end = np.searchsorted(sorted_comp, key_det * span + cell_det + 1, side="right")
+    counts = end - start
+    det = np.repeat(np.arange(len(key_det), dtype=np.int64), counts)
+    offset = np.arange(int(counts.sum()), dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
+    gt = order[np.repeat(start, counts) + offset]
+    return gt.astype(np.int64), det
+
+
+def trivial_pairs(gt: NDArrayInt, det: NDArrayInt, n_gt: int, n_det: int) -> NDArrayBool:
+    """``(P,)`` whether each candidate pair is a whole component (its two boxes have no other candidate)."""
+    deg_gt = np.bincount(gt, minlength=n_gt)
+    deg_det = np.bincount(det, minlength=n_det)
+    return (deg_gt[gt] == 1) & (deg_det[det] == 1)

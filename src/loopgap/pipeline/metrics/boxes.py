@@ -2,7 +2,7 @@
 
 Conventions (ARCHITECTURE.md): ego (LiDAR) frame of the box's own frame, x forward, y left, z up; box
 ``(x, y, z, l, w, h, yaw)`` with z the box centre, l along the heading and yaw counter-clockwise from +x;
-velocity over ground in ego axes. The distance to the ego is therefore ``hypot(x, y)`` (BEV), as the
+velocity over ground in ego axes. The distance to the ego is therefore ``sqrt(x² + y²)`` (BEV), as the
 nuScenes devkit's ``ego_dist``.
 
 Classes are small integer codes: the index of the class in ``MetricsConfig.classes`` (default 0 = car,
@@ -131,8 +131,9 @@ class BoxSet:
 
     @property
     def dist_m(self) -> NDArrayFloat:
-        """``(N,)`` BEV distance of each box centre to the ego, in metres."""
-        return np.hypot(self.boxes[:, 0], self.boxes[:, 1])
+        """``(N,)`` BEV distance of each box centre to the ego, in metres (the devkit's ``ego_dist``)."""
+        x, y = self.boxes[:, 0], self.boxes[:, 1]
+        return np.sqrt(x * x + y * y)
 
     def take(self, index: NDArrayInt | NDArrayBool) -> BoxSet:
         """The boxes selected by an index array or boolean mask."""

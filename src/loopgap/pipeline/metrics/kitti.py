@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from loopgap._typing import NDArrayBool, NDArrayFloat
+from loopgap.pipeline.metrics.nuscenes import devkit_order
 
 __all__ = ["KittiResult", "get_thresholds", "kitti_ap"]
 
@@ -122,13 +123,14 @@ def kitti_ap(
     if num_gt == 0:
         return KittiResult(0.0, 0.0, zeros, np.zeros(0), has_gt=False)
     tp_idx = np.flatnonzero(pass1_tp)
-    order = tp_idx[np.argsort(-score[tp_idx], kind="stable")]
+    # Tie order only matters for the weighted recall; the devkit-style order keeps it deterministic.
+    order = tp_idx[devkit_order(score[tp_idx])]
     w = np.ones(len(order)) if gt_weight is None or pass1_weight is None else pass1_weight[order] / scale
     recall = np.cumsum(w) / num_gt
     thresholds = get_thresholds(score[order], recall, num_sample_pts)
     if len(thresholds) == 0:
         return KittiResult(0.0, 0.0, zeros, thresholds, has_gt=True)
-    by_score = np.argsort(score, kind="stable")
+    by_score = np.argsort(score)  # sums over score >= t: the order among equal scores is irrelevant
     s_sorted = score[by_score]
     # Totals over the detections with score >= t: suffix sums of the deltas in ascending score order.
     start = np.searchsorted(s_sorted, thresholds, side="left")

@@ -39,10 +39,11 @@ from loopgap.config import MetricsConfig
 from loopgap.geometry import _iou3d_pairs_unchecked
 from loopgap.pipeline.metrics._greedy import (
     components,
+    frame_class_keys,
     greedy_rounds,
-    group_keys,
+    near_pairs,
     rank_within,
-    same_key_pairs,
+    trivial_pairs,
 )
 from loopgap.pipeline.metrics.boxes import BoxSet
 
@@ -210,26 +211,39 @@ def concat_matches(parts: Sequence[Matches]) -> Matches:
 
 def _canonical(boxes: BoxSet, keep: NDArrayBool) -> BoxSet:
     """The kept boxes sorted by frame (stable: input order inside a frame)."""
+    in_order = bool((np.diff(boxes.frame_idx) >= 0).all())
+    if in_order and keep.all():
+        return boxes
     idx = np.flatnonzero(keep)
-    return boxes.take(idx[np.argsort(boxes.frame_idx[idx], kind="stable")])
+    return boxes.take(idx if in_order else idx[np.argsort(boxes.frame_idx[idx], kind="stable")])
 
 
-def _nusc_match(gt: BoxSet, det: BoxSet, gi: NDArrayInt, di: NDArrayInt, cfg: MetricsConfig) -> NDArrayInt:
+def _nusc_match(gt: BoxSet, det: BoxSet, keys_gt: NDArrayInt, keys_det: NDArrayInt, cfg: MetricsConfig) -> NDArrayInt:
     """nuScenes greedy matching of one slice; returns ``(D,)`` matched ground-truth index or -1."""
+    th = cfg.nusc_dist_th_m
+    gi, di = near_pairs(keys_gt, gt.boxes[:, 0], keys_det, det.boxes[:, 0], th)
     dx = gt.boxes[gi, 0] - det.boxes[di, 0]
     dy = gt.boxes[gi, 1] - det.boxes[di, 1]
     # sqrt of the sum of squares, as np.linalg.norm in the devkit's center_distance.
     dist = np.sqrt(dx * dx + dy * dy)
-    cand = dist < cfg.nusc_dist_th_m
+    cand = dist < th
     cgi, cdi, cdist = gi[cand], di[cand], dist[cand]
     matched = np.full(len(det), -1, dtype=np.int64)
-    if len(cgi) == 0:
+    # A pair that is a whole component matches whatever the order.
+    triv = trivial_pairs(cgi, cdi, len(gt), len(det))
+    matched[cdi[triv]] = cgi[triv]
+    rgi, rdi, rdist = cgi[~triv], cdi[~triv], cdist[~triv]
+    if len(rgi) == 0:
         return matched
-    _, comp_d = components(len(gt), len(det), cgi, cdi)
-    # Score descending, ties: larger index first (the devkit's sorted((v, i))[::-1]).
-    rank = rank_within(comp_d, -np.arange(len(det)), -det.score)
-    chosen = greedy_rounds(comp_d[cdi], rank[cdi], cdist, cgi)
-    matched[cdi[chosen]] = cgi[chosen]
+    ug, lg = np.unique(rgi, return_inverse=True)
+    ud, ld = np.unique(rdi, return_inverse=True)
+    lg, ld = lg.reshape(-1), ld.reshape(-1)
+    _, comp_d = components(len(ug), len(ud), lg, ld)
+    # Score descending, ties: larger index first (the devkit's sorted((v, i))[::-1]); ud is ascending, so
+    # local order is canonical order.
+    rank = rank_within(comp_d, -np.arange(len(ud)), -det.score[ud])
+    chosen = greedy_rounds(comp_d[ld], rank[ld], rdist, lg)
+    matched[ud[ld[chosen]]] = ug[lg[chosen]]
     return matched
 
 
@@ -240,25 +254,33 @@ def _nusc_errors(gt: BoxSet, det: BoxSet, matched: NDArrayInt) -> dict[str, NDAr
     m = np.flatnonzero(matched >= 0)
     if len(m) == 0:
         return out
-    g = gt.boxes[matched[m]]
+    mg = matched[m]
+    g = gt.boxes[mg]
     d = det.boxes[m]
     dx, dy = d[:, 0] - g[:, 0], d[:, 1] - g[:, 1]
     out["trans_err_m"][m] = np.sqrt(dx * dx + dy * dy)
-    inter = np.prod(np.minimum(g[:, 3:6], d[:, 3:6]), axis=1)
-    union = np.prod(g[:, 3:6], axis=1) + np.prod(d[:, 3:6], axis=1) - inter
+    mn = np.minimum(g[:, 3:6], d[:, 3:6])
+    inter = mn[:, 0] * mn[:, 1] * mn[:, 2]
+    union = g[:, 3] * g[:, 4] * g[:, 5] + d[:, 3] * d[:, 4] * d[:, 5] - inter
     # The devkit asserts sizes > 0; a degenerate size here gives IoU 0 (error 1) instead of a crash.
     iou = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
     out["scale_err"][m] = 1.0 - iou
     period = 2 * np.pi
     diff = (g[:, 6] - d[:, 6] + period / 2) % period - period / 2
     out["orient_err_rad"][m] = np.abs(diff)
-    dv = det.velocity_mps[m] - gt.velocity_mps[matched[m]]
-    out["vel_err_mps"][m] = np.sqrt(dv[:, 0] ** 2 + dv[:, 1] ** 2)
+    dv = det.velocity_mps[m] - gt.velocity_mps[mg]
+    out["vel_err_mps"][m] = np.sqrt(dv[:, 0] * dv[:, 0] + dv[:, 1] * dv[:, 1])
     return out
 
 
 def _kitti_match(
-    gt: BoxSet, det: BoxSet, gi: NDArrayInt, di: NDArrayInt, wg: NDArrayFloat, wd: NDArrayFloat, cfg: MetricsConfig
+    gt: BoxSet,
+    det: BoxSet,
+    keys_gt: NDArrayInt,
+    keys_det: NDArrayInt,
+    wg: NDArrayFloat,
+    wd: NDArrayFloat,
+    cfg: MetricsConfig,
 ) -> dict[str, NDArrayFloat | NDArrayInt | NDArrayBool]:
     """KITTI matching of one slice: first pass, lowest-threshold match and per-level count deltas."""
     n_gt, n_det = len(gt), len(det)
@@ -269,33 +291,83 @@ def _kitti_match(
         "kitti_iou": np.full(n_det, np.nan),
         "kitti_pass1_tp": np.zeros(n_det, dtype=bool),
         "kitti_pass1_gt_weight": np.full(n_det, np.nan),
+        # Defaults = a detection with no candidate: a false positive from its own score down.
         "kitti_d_tp": np.zeros(n_det),
         "kitti_d_fp": np.ones(n_det),
         "kitti_d_sim": np.zeros(n_det),
         "kitti_d_tp_w": np.zeros(n_det),
         "kitti_d_fp_w": wd.copy(),
     }
-    # Defaults hold when there is no candidate pair: each detection is a false positive from its score down.
-    if len(gi) == 0:
+    if n_gt == 0 or n_det == 0:
         return out
+    # Overlapping boxes have centres closer than the sum of their circumradii.
+    radius = 0.5 * (np.hypot(gt.boxes[:, 3], gt.boxes[:, 4]).max() + np.hypot(det.boxes[:, 3], det.boxes[:, 4]).max())
+    gi, di = near_pairs(keys_gt, gt.boxes[:, 0], keys_det, det.boxes[:, 0], float(radius) * (1 + 1e-9) + 1e-9)
     iou = _iou3d_pairs_unchecked(gt.boxes[gi], det.boxes[di])
     cand = iou > thr_of_class[det.class_id[di]]
     kgi, kdi, kiou = gi[cand], di[cand], iou[cand]
-    if len(kgi) == 0:
-        return out
-    comp_g, comp_d = components(n_gt, n_det, kgi, kdi)
-    gt_rank = rank_within(comp_g, np.arange(n_gt))
-    sim_pair = (1.0 + np.cos(gt.boxes[kgi, 6] - det.boxes[kdi, 6])) / 2.0
+    sim = (1.0 + np.cos(gt.boxes[kgi, 6] - det.boxes[kdi, 6])) / 2.0
 
+    # A pair that is a whole component: a true positive at every threshold up to the detection's score.
+    triv = trivial_pairs(kgi, kdi, n_gt, n_det)
+    tg, td = kgi[triv], kdi[triv]
+    for name in ("kitti_tp", "kitti_pass1_tp"):
+        np.asarray(out[name])[td] = True
+    np.asarray(out["kitti_gt"])[td] = tg
+    np.asarray(out["kitti_iou"])[td] = kiou[triv]
+    np.asarray(out["kitti_pass1_gt_weight"])[td] = wg[tg]
+    np.asarray(out["kitti_d_tp"])[td] = 1.0
+    np.asarray(out["kitti_d_fp"])[td] = 0.0
+    np.asarray(out["kitti_d_sim"])[td] = sim[triv]
+    np.asarray(out["kitti_d_tp_w"])[td] = wg[tg]
+    np.asarray(out["kitti_d_fp_w"])[td] = 0.0
+
+    rest = ~triv
+    if rest.any():
+        ug, lg = np.unique(kgi[rest], return_inverse=True)
+        ud, ld = np.unique(kdi[rest], return_inverse=True)
+        local = _kitti_components(
+            lg.reshape(-1), ld.reshape(-1), kiou[rest], sim[rest], det.score[ud], wg[ug], wd[ud], len(ug), len(ud)
+        )
+        for name, col in local.items():
+            arr = np.asarray(out[name])
+            if name == "kitti_gt":
+                arr[ud] = np.where(col >= 0, ug[np.maximum(col, 0)], -1)
+            else:
+                arr[ud] = col
+    return out
+
+
+def _kitti_components(
+    gi: NDArrayInt,
+    di: NDArrayInt,
+    iou: NDArrayFloat,
+    sim_pair: NDArrayFloat,
+    score: NDArrayFloat,
+    wg: NDArrayFloat,
+    wd: NDArrayFloat,
+    n_gt: int,
+    n_det: int,
+) -> dict[str, np.ndarray]:
+    """KITTI matching of the non-trivial components (local indices, canonical order preserved)."""
+    comp_g, comp_d = components(n_gt, n_det, gi, di)
+    gt_rank = rank_within(comp_g, np.arange(n_gt))
+    out: dict[str, np.ndarray] = {
+        "kitti_tp": np.zeros(n_det, dtype=bool),
+        "kitti_gt": np.full(n_det, -1, dtype=np.int64),
+        "kitti_iou": np.full(n_det, np.nan),
+        "kitti_pass1_tp": np.zeros(n_det, dtype=bool),
+        "kitti_pass1_gt_weight": np.full(n_det, np.nan),
+    }
     # First pass: every detection admitted, each ground truth takes its highest-scoring free candidate.
-    ch1 = greedy_rounds(comp_d[kdi], gt_rank[kgi], -det.score[kdi], kdi)
-    out["kitti_pass1_tp"][kdi[ch1]] = True
-    out["kitti_pass1_gt_weight"][kdi[ch1]] = wg[kgi[ch1]]
+    ch1 = greedy_rounds(comp_d[di], gt_rank[gi], -score[di], di)
+    out["kitti_pass1_tp"][di[ch1]] = True
+    out["kitti_pass1_gt_weight"][di[ch1]] = wg[gi[ch1]]
 
     # Score levels: within each component, the distinct detection scores in descending order. Instance
     # (component, level) admits the component's detections with score >= that level's score.
-    order = np.lexsort((-det.score, comp_d))
-    c_sorted, s_sorted = comp_d[order], det.score[order]
+    order = np.lexsort((-score, comp_d))
+    c_sorted, s_sorted = comp_d[order], score[order]
     new_comp = np.r_[True, c_sorted[1:] != c_sorted[:-1]]
     new_level = new_comp | np.r_[True, s_sorted[1:] != s_sorted[:-1]]
     inst_sorted = np.cumsum(new_level) - 1
@@ -303,26 +375,26 @@ def _kitti_match(
     inst_of_det = np.empty(n_det, dtype=np.int64)
     inst_of_det[order] = inst_sorted
     comp_of_inst = c_sorted[new_level]
-    first_inst_of_comp = np.full(int(comp_d.max()) + 1, -1, dtype=np.int64)
+    n_comp = int(comp_d.max()) + 1
+    first_inst_of_comp = np.full(n_comp, -1, dtype=np.int64)
     first_inst_of_comp[c_sorted[new_comp]] = inst_sorted[new_comp]
-    last_inst = np.r_[inst_sorted[np.flatnonzero(new_comp)[1:] - 1], inst_sorted[-1]]
-    last_inst_of_comp = np.full_like(first_inst_of_comp, -1)
-    last_inst_of_comp[c_sorted[new_comp]] = last_inst
+    last_inst_of_comp = np.full(n_comp, -1, dtype=np.int64)
+    last_inst_of_comp[c_sorted[new_comp]] = np.r_[inst_sorted[np.flatnonzero(new_comp)[1:] - 1], inst_sorted[-1]]
 
     # A candidate pair takes part in its detection's level and every lower one.
-    p_first = inst_of_det[kdi]
-    p_last = last_inst_of_comp[comp_d[kdi]]
+    p_first = inst_of_det[di]
+    p_last = last_inst_of_comp[comp_d[di]]
     counts = p_last - p_first + 1
-    row_pair = np.repeat(np.arange(len(kgi)), counts)
+    row_pair = np.repeat(np.arange(len(gi)), counts)
     row_inst = np.repeat(p_first, counts) + (
         np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
     )
-    ch = greedy_rounds(row_inst, gt_rank[kgi[row_pair]], -kiou[row_pair], kdi[row_pair])
+    ch = greedy_rounds(row_inst, gt_rank[gi[row_pair]], -iou[row_pair], di[row_pair])
     ci, cp = row_inst[ch], row_pair[ch]
     tp = np.bincount(ci, minlength=n_inst).astype(np.float64)
     sim = np.bincount(ci, weights=sim_pair[cp], minlength=n_inst)
-    tp_w = np.bincount(ci, weights=wg[kgi[cp]], minlength=n_inst)
-    assigned_w = np.bincount(ci, weights=wd[kdi[cp]], minlength=n_inst)
+    tp_w = np.bincount(ci, weights=wg[gi[cp]], minlength=n_inst)
+    assigned_w = np.bincount(ci, weights=wd[di[cp]], minlength=n_inst)
     # Admitted detections per instance: cumulative over the component's levels.
     n_at = np.bincount(inst_of_det, minlength=n_inst).astype(np.float64)
     w_at = np.bincount(inst_of_det, weights=wd, minlength=n_inst)
@@ -341,22 +413,21 @@ def _kitti_match(
         out[name] = col
 
     # The lowest level of each component admits every detection: the inspectable match.
-    lowest = ch & (row_inst == last_inst_of_comp[comp_d[kdi[row_pair]]])
+    lowest = ch & (row_inst == last_inst_of_comp[comp_d[di[row_pair]]])
     mp = row_pair[lowest]
-    out["kitti_tp"][kdi[mp]] = True
-    out["kitti_gt"][kdi[mp]] = kgi[mp]
-    out["kitti_iou"][kdi[mp]] = kiou[mp]
+    out["kitti_tp"][di[mp]] = True
+    out["kitti_gt"][di[mp]] = gi[mp]
+    out["kitti_iou"][di[mp]] = iou[mp]
     return out
 
 
 def _match_slice(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Both protocols on one slice of canonical-order boxes; returns detection and ground-truth columns."""
     wg, wd = id_weight(gt.dist_m, cfg), id_weight(det.dist_m, cfg)
-    keys = group_keys(np.r_[gt.frame_idx, det.frame_idx], np.r_[gt.class_id, det.class_id])
-    gi, di = same_key_pairs(keys[: len(gt)], keys[len(gt) :])
-    nusc_gt = _nusc_match(gt, det, gi, di, cfg)
+    keys_gt, keys_det = frame_class_keys(gt.frame_idx, gt.class_id, det.frame_idx, det.class_id, len(cfg.classes))
+    nusc_gt = _nusc_match(gt, det, keys_gt, keys_det, cfg)
     errors = _nusc_errors(gt, det, nusc_gt)
-    kitti = _kitti_match(gt, det, gi, di, wg, wd, cfg)
+    kitti = _kitti_match(gt, det, keys_gt, keys_det, wg, wd, cfg)
     det_cols: dict[str, np.ndarray] = {
         "frame_idx": det.frame_idx,
         "class_id": det.class_id,

@@ -24,9 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from loopgap._typing import NDArrayBool, NDArrayFloat
+from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
-__all__ = ["NuscResult", "cummean", "nusc_ap_and_errors"]
+__all__ = ["NuscResult", "cummean", "devkit_order", "nusc_ap_and_errors"]
 
 #: Recall sampling of the devkit (``DetectionMetricData.nelem``).
 _NELEM = 101
@@ -69,6 +69,23 @@ def cummean(x: NDArrayFloat, weights: NDArrayFloat | None = None) -> NDArrayFloa
         sum_vals = np.cumsum(np.where(nan, 0.0, weights * np.where(nan, 0.0, x)))
         count_vals = np.cumsum(np.where(nan, 0.0, weights))
     return np.divide(sum_vals, count_vals, out=np.zeros_like(sum_vals, dtype=float), where=count_vals != 0)
+
+
+def devkit_order(score: NDArrayFloat) -> NDArrayInt:
+    """Descending score, ties: larger index first -- the devkit's ``sorted((v, i))[::-1]``.
+
+    Args:
+        score: ``(N,)`` scores.
+
+    Returns:
+        ``(N,)`` permutation.
+    """
+    order = np.argsort(-score)
+    s = score[order]
+    if len(s) > 1 and (s[1:] == s[:-1]).any():
+        # Ties: a stable sort of the reversed array puts the later of equal scores first (slower, so only here).
+        order = (len(score) - 1) - np.argsort(-score[::-1], kind="stable")
+    return order
 
 
 def _no_predictions(has_gt: bool) -> NuscResult:
@@ -117,7 +134,7 @@ def nusc_ap_and_errors(
         fp_w_in = fp_weight / scale if scale > 0 else fp_w_in
     if npos == 0:
         return _no_predictions(False)
-    order = np.lexsort((np.arange(n), score))[::-1]
+    order = devkit_order(score)
     tp_sorted = is_tp[order]
     if not tp_sorted.any():
         return _no_predictions(True)
@@ -141,8 +158,9 @@ def nusc_ap_and_errors(
     nonzero = np.nonzero(conf_interp)[0]
     last_ind = int(nonzero[-1]) if len(nonzero) else 0
     out = {}
+    matched_errors = errors[:, order[tp_sorted]]
     for k, name in enumerate(TP_ERRORS):
-        tmp = cummean(errors[k][order][tp_sorted], weights)
+        tmp = cummean(matched_errors[k], weights)
         curve = np.interp(conf_interp[::-1], match_conf[::-1], tmp[::-1])[::-1]
         out[name] = 1.0 if last_ind < first_ind else float(np.mean(curve[first_ind : last_ind + 1]))
 

@@ -1,0 +1,190 @@
+"""Benchmark of the metric kernels against nuscenes-devkit on the same boxes.
+
+Run: ``python benchmarks/bench_metrics.py [--frames 10000] [--objects 25] [--devkit-frames 1000]``
+
+Prints, for one synthetic episode of ``--frames`` frames with ``--objects`` ground-truth objects per frame
+(80 % cars, 20 % pedestrians, detections = 85 % of them with 0.3 m noise plus 3 false positives per frame,
+in frame order):
+
+* the nuScenes family (AP, ATE, ASE, AOE, AVE at 1 m, NDS) with loopgap, whole range only;
+* the same with nuscenes-devkit ``accumulate`` + ``calc_ap`` + ``calc_tp`` per class, timed on the first
+  ``--devkit-frames`` frames and scaled linearly to ``--frames`` when fewer (its cost is linear in the frames:
+  the loop over predictions scans one sample's ground truth each);
+* the KITTI family (AP R40 and AOS, 3D IoU), whole range only;
+* everything ``evaluate_episode`` computes (both families, ID variants, ablations, the 3 distance bins).
+
+The two families are checked to agree with the devkit on the timed subset. Single-threaded: set
+``OMP_NUM_THREADS=1`` etc. for a one-core figure (the kernels are NumPy without threads anyway).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from loopgap.config import MetricsConfig
+from loopgap.pipeline.metrics import BoxSet, evaluate_episode
+from loopgap.pipeline.metrics._greedy import frame_class_keys
+from loopgap.pipeline.metrics.kitti import kitti_ap
+from loopgap.pipeline.metrics.matching import _canonical, _kitti_match, _nusc_errors, _nusc_match, id_weight
+from loopgap.pipeline.metrics.nuscenes import nusc_ap_and_errors
+from loopgap.pipeline.metrics.summary import nds_score
+
+_SIZES = np.array([[4.5, 1.9, 1.6], [0.6, 0.6, 1.8]])
+_NAMES = ("car", "pedestrian")
+
+
+def make_episode(frames: int, objects: int, seed: int = 0) -> tuple[BoxSet, BoxSet]:
+    """One synthetic episode: ground truth and noisy detections with false positives (all within 50 m)."""
+    rng = np.random.default_rng(seed)
+    n = frames * objects
+    frame = np.repeat(np.arange(frames), objects)
+    cls = (rng.random(n) < 0.2).astype(np.int64)
+    size = _SIZES[cls] * rng.uniform(0.85, 1.15, (n, 3))
+    xy = rng.uniform(-35, 35, (n, 2))
+    boxes = np.c_[xy, rng.uniform(-0.3, 0.3, n), size, rng.uniform(-np.pi, np.pi, n)]
+    vel = rng.normal(0, 3, (n, 2))
+    gt = BoxSet.create(frame, cls, boxes, vel)
+    keep = rng.random(n) < 0.85
+    k = int(keep.sum())
+    det_boxes = boxes[keep].copy()
+    det_boxes[:, :2] += rng.normal(0, 0.3, (k, 2))
+    det_boxes[:, 2] += rng.normal(0, 0.1, k)
+    det_boxes[:, 3:6] *= rng.uniform(0.9, 1.1, (k, 3))
+    det_boxes[:, 6] += rng.normal(0, 0.1, k)
+    n_fp = 3 * frames
+    fp_cls = (rng.random(n_fp) < 0.2).astype(np.int64)
+    fp_boxes = np.c_[rng.uniform(-35, 35, (n_fp, 2)), np.zeros(n_fp), _SIZES[fp_cls], rng.uniform(-3, 3, n_fp)]
+    det = BoxSet.create(
+        np.r_[frame[keep], np.repeat(np.arange(frames), 3)],
+        np.r_[cls[keep], fp_cls],
+        np.r_[det_boxes, fp_boxes],
+        np.r_[vel[keep] + rng.normal(0, 0.5, (k, 2)), rng.normal(0, 3, (n_fp, 2))],
+        rng.random(k + n_fp),
+    )
+    # Detections arrive frame by frame (as the store holds them): false positives inside their frame.
+    return gt, det.take(np.argsort(det.frame_idx, kind="stable"))
+
+
+def _keys(gt: BoxSet, det: BoxSet) -> tuple[np.ndarray, np.ndarray]:
+    return frame_class_keys(gt.frame_idx, gt.class_id, det.frame_idx, det.class_id, len(_NAMES))
+
+
+def nuscenes_family(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> dict[str, float]:
+    """The nuScenes family over the whole range (range filter included), per class and NDS."""
+    g = _canonical(gt, gt.dist_m < cfg.max_range_m)
+    d = _canonical(det, det.dist_m < cfg.max_range_m)
+    matched = _nusc_match(g, d, *_keys(g, d), cfg)
+    errors = _nusc_errors(g, d, matched)
+    out = {}
+    err = np.stack([errors[k] for k in ("trans_err_m", "scale_err", "orient_err_rad", "vel_err_mps")])
+    for c, name in enumerate(cfg.classes):
+        sel = d.class_id == c
+        r = nusc_ap_and_errors(d.score[sel], matched[sel] >= 0, err[:, sel], float((g.class_id == c).sum()))
+        out[f"{name}/AP"] = r.ap
+        out.update({f"{name}/{k}": v for k, v in r.errors.items()})
+        out[f"{name}/NDS"] = nds_score(r.ap, r.errors, cfg.nds_tp_metrics, cfg)
+    return out
+
+
+def kitti_family(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> dict[str, float]:
+    """KITTI AP R40 and AOS over the whole range, per class."""
+    g = _canonical(gt, gt.dist_m < cfg.max_range_m)
+    d = _canonical(det, det.dist_m < cfg.max_range_m)
+    k = _kitti_match(g, d, *_keys(g, d), id_weight(g.dist_m, cfg), id_weight(d.dist_m, cfg), cfg)
+    out = {}
+    for c, name in enumerate(cfg.classes):
+        sel = d.class_id == c
+        r = kitti_ap(
+            d.score[sel], np.asarray(k["kitti_d_tp"])[sel], np.asarray(k["kitti_d_fp"])[sel],
+            np.asarray(k["kitti_d_sim"])[sel], np.asarray(k["kitti_pass1_tp"])[sel], float((g.class_id == c).sum()),
+        )  # fmt: skip
+        out[f"{name}/AP"], out[f"{name}/AOS"] = r.ap, r.aos
+    return out
+
+
+def devkit_family(gt: BoxSet, det: BoxSet) -> tuple[dict[str, float], float]:
+    """nuscenes-devkit accumulate + calc_ap + calc_tp per class at 1 m; returns values and seconds."""
+    from nuscenes.eval.common.data_classes import EvalBoxes
+    from nuscenes.eval.common.utils import center_distance
+    from nuscenes.eval.detection.algo import accumulate, calc_ap, calc_tp
+    from nuscenes.eval.detection.data_classes import DetectionBox
+
+    def to_eval(b: BoxSet, is_gt: bool) -> EvalBoxes:
+        eb = EvalBoxes()
+        order = np.argsort(b.frame_idx, kind="stable")
+        frames = np.unique(np.r_[gt.frame_idx, det.frame_idx])
+        starts = np.searchsorted(b.frame_idx[order], frames, side="left")
+        ends = np.searchsorted(b.frame_idx[order], frames, side="right")
+        half = b.boxes[:, 6] / 2
+        for f, s, e in zip(frames, starts, ends, strict=True):
+            items = []
+            for i in order[s:e]:
+                x, y, z, length, width, height, _ = b.boxes[i]
+                items.append(
+                    DetectionBox(
+                        sample_token=str(f), translation=(x, y, z), size=(width, length, height),
+                        rotation=(float(np.cos(half[i])), 0.0, 0.0, float(np.sin(half[i]))),
+                        velocity=tuple(b.velocity_mps[i]), detection_name=_NAMES[int(b.class_id[i])],
+                        detection_score=-1.0 if is_gt else float(b.score[i]),
+                    )
+                )  # fmt: skip
+            eb.add_boxes(str(f), items)
+        return eb
+
+    egt, edet = to_eval(gt, True), to_eval(det, False)
+    out = {}
+    t0 = time.perf_counter()
+    for name in _NAMES:
+        md = accumulate(egt, edet, name, center_distance, 1.0)
+        out[f"{name}/AP"] = calc_ap(md, 0.1, 0.1)
+        for ours, theirs in (("ATE", "trans_err"), ("ASE", "scale_err"), ("AOE", "orient_err"), ("AVE", "vel_err")):
+            out[f"{name}/{ours}"] = calc_tp(md, 0.1, theirs)
+    return out, time.perf_counter() - t0
+
+
+def _best(fn, repeat: int) -> tuple[float, object]:  # type: ignore[no-untyped-def]
+    best, result = float("inf"), None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        result = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=10_000)
+    parser.add_argument("--objects", type=int, default=25)
+    parser.add_argument("--devkit-frames", type=int, default=1000, help="frames the devkit is timed on")
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args()
+    cfg = MetricsConfig()
+    gt, det = make_episode(args.frames, args.objects)
+    print(f"episode: {args.frames} frames x {args.objects} objects: {len(gt)} ground truths, {len(det)} detections")
+
+    t_nus, _ = _best(lambda: nuscenes_family(gt, det, cfg), args.repeat)
+    t_kit, _ = _best(lambda: kitti_family(gt, det, cfg), args.repeat)
+    t_all, _ = _best(lambda: evaluate_episode(gt, det, cfg=cfg), 1)
+
+    sub = min(args.devkit_frames, args.frames)
+    g_sub, d_sub = gt.take(gt.frame_idx < sub), det.take(det.frame_idx < sub)
+    ref, t_dev_sub = devkit_family(g_sub, d_sub)
+    mine_sub = nuscenes_family(g_sub, d_sub, cfg)
+    worst = max(abs(ref[k] - mine_sub[k]) for k in ref)
+    t_dev = t_dev_sub * args.frames / sub
+    scaled = "" if sub == args.frames else f" (timed on {sub} frames: {t_dev_sub:.2f} s, scaled x{args.frames / sub:g})"
+    print(f"nuScenes family (AP, ATE, ASE, AOE, AVE @1 m, NDS), loopgap : {t_nus:8.3f} s")
+    print(f"nuScenes devkit accumulate + calc_ap + calc_tp        : {t_dev:8.3f} s{scaled}")
+    print(f"speed-up vs devkit                                     : {t_dev / t_nus:8.1f} x")
+    print(f"max |loopgap - devkit| on the timed subset             : {worst:.2e}")
+    print(f"KITTI AP R40 + AOS (3D IoU), loopgap                   : {t_kit:8.3f} s")
+    print(f"evaluate_episode (both families, ID, ablations, 4 slices): {t_all:8.3f} s")
+    rate = len(gt) / t_all
+    print(f"throughput of evaluate_episode                         : {rate:,.0f} ground truths / s")
+
+
+if __name__ == "__main__":
+    main()
