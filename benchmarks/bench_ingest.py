@@ -11,6 +11,7 @@ Run: ``.venv/bin/python benchmarks/bench_ingest.py`` (about a minute on two core
 
 from __future__ import annotations
 
+import os
 import resource
 import shutil
 import subprocess
@@ -93,15 +94,18 @@ def main() -> None:
         plain, heavy = tmp / "plain", tmp / "lidar"
         plain.mkdir()
         heavy.mkdir()
-        n_files, frames, boxes, points = 6, 400, 30, 4096
+        n_files, n_jobs_files, frames, boxes, points = 6, 16, 400, 30, 4096
         total_boxes = 0
-        for i in range(n_files):
-            total_boxes += write_log(plain / f"e{i}.mcap", i, frames, boxes, route=i)
-            write_log(heavy / f"e{i}.mcap", i, frames, boxes, lidar_points=points, route=i)
-        pf = sorted(plain.glob("*.mcap"))
+        for i in range(n_jobs_files):
+            nb = write_log(plain / f"e{i:02d}.mcap", i, frames, boxes, route=i)
+            if i < n_files:
+                total_boxes += nb
+                write_log(heavy / f"e{i:02d}.mcap", i, frames, boxes, lidar_points=points, route=i)
+        pf = sorted(plain.glob("*.mcap"))[:n_files]
         hf = sorted(heavy.glob("*.mcap"))
         mb = sum(f.stat().st_size for f in pf) / 1e6
         mb_l = sum(f.stat().st_size for f in hf) / 1e6
+        print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
         print(f"logs: {n_files} x {frames} frames x {boxes} GT + {boxes} det + {boxes // 2} tracks per frame "
               f"= {total_boxes:,} boxes, {mb:.1f} MB ({mb_l:.1f} MB with {points}-point LiDAR per frame)")
 
@@ -127,8 +131,8 @@ def main() -> None:
             return r.seconds
 
         j1, j2 = best(lambda: jobs(1), 2), best(lambda: jobs(2), 2)
-        print(f"ingest_paths --jobs 1: {j1:.3f} s, --jobs 2: {j2:.3f} s -> speed-up {j1 / j2:.2f}x "
-              "(2 cores shared with other work; includes process start-up)")
+        print(f"ingest_paths over {n_jobs_files} logs: --jobs 1 {j1:.3f} s, --jobs 2 {j2:.3f} s -> speed-up "
+              f"{j1 / j2:.2f}x (includes worker start-up; the machine's 2 cores may be shared)")
 
         one = peak_rss_mb(pf[:1], tmp / "m1")
         many = peak_rss_mb(pf, tmp / "m6")

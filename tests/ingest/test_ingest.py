@@ -170,3 +170,12 @@ def test_lidar_point_count_from_size(n: int) -> None:
         msg = orjson.dumps({"frame_idx": frame, "timestamp_ns": ts, "num_points": n, "point_format": "xyzi-f32le",
                             "data": base64.b64encode(b"\0" * (16 * n)).decode()})
         assert lidar_points_from_size(len(msg), frame, ts) == n
+
+
+def test_parallel_jobs_give_the_same_store(tmp_path: Path, logs_dir: tuple[Path, list[Any]]) -> None:
+    d, _ = logs_dir
+    one = ingest_paths([d], tmp_path / "one", jobs=1)
+    two = ingest_paths([d], tmp_path / "two", jobs=2)
+    assert [f.action for f in two.files] == ["ingested"] * 3
+    assert [f.path for f in two.files] == [f.path for f in one.files]  # committed in path order
+    assert open_store(tmp_path / "one").row_counts() == open_store(tmp_path / "two").row_counts()

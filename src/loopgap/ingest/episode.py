@@ -18,7 +18,7 @@ import pyarrow.compute as pc
 
 from loopgap.errors import CorruptLogError
 from loopgap.ingest.adapters import ADAPTERS, adapter_for
-from loopgap.ingest.columns import MessageError, decode_topic, explode, list_lengths
+from loopgap.ingest.columns import Decoded, MessageError, decode_topic
 from loopgap.ingest.mcapread import LogFile, RawLog, lidar_points_from_size, read_raw
 from loopgap.logs import contract as c
 
@@ -203,7 +203,7 @@ def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, 
     decoded = {spec.topic: decode_topic(spec, _sorted_payloads(raw, spec.topic)) for spec in DECODED_TOPICS}
     if raw.truncated:
         decoded = _cut_at_last_whole_frame(decoded, adapted)
-    ego = decoded[c.EGO_STATE.topic]
+    ego = decoded[c.EGO_STATE.topic].messages
     ego_frames = ego.column("frame_idx").to_numpy()
     ego_stamps = ego.column("timestamp_ns").to_numpy()
 
@@ -225,10 +225,9 @@ def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, 
             per_msg[table] = (frames, lengths)
             out.notes.append(f"{table} from {topic} via the {adapter} adapter")
         else:
-            t = decoded[spec.topic]
-            boxes[table] = explode(t, spec)
-            per_msg[table] = (t.column("frame_idx").to_numpy(),
-                              list_lengths(t, "x_m") if t.num_rows else np.zeros(0, np.int64))
+            d = decoded[spec.topic]
+            boxes[table] = d.flat  # type: ignore[assignment]  # box topics always have list fields
+            per_msg[table] = (d.frames, d.lengths)
 
     # frames: one per ego frame; a foreign log without ego state gets one per box-topic frame.
     if ego.num_rows:
@@ -253,18 +252,19 @@ def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, 
 
     wps = []
     for spec, given in ((c.WAYPOINTS, "perception"), (c.WAYPOINTS_GT, "ground_truth")):
-        t = decoded[spec.topic]
-        if not t.num_rows:
+        d = decoded[spec.topic]
+        if not d.num_messages or d.flat is None:
             continue
-        lengths = list_lengths(t, "x_m")
-        flat = explode(t, spec)
+        lengths = d.lengths
+        flat = d.flat
         starts = np.repeat(np.cumsum(lengths) - lengths, lengths)
+        flat = flat.append_column("dt_s", pa.array(np.repeat(d.messages.column("dt_s").to_numpy(), lengths)))
         flat = flat.append_column("given", _const(given, flat.num_rows, pa.string()))
         flat = flat.append_column("waypoint_idx", pa.array((np.arange(flat.num_rows) - starts).astype(np.int32)))
         wps.append(flat)
     waypoints = pa.concat_tables(wps) if wps else None
 
-    outcome = decoded[c.OUTCOME.topic]
+    outcome = decoded[c.OUTCOME.topic].messages
     if outcome.num_rows > 1:
         raise MessageError(c.OUTCOME.topic, outcome.column("frame_idx")[1].as_py(), "status",
                            "more than one outcome in the episode")
@@ -274,7 +274,7 @@ def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, 
         "ground_truth": boxes["ground_truth"],
         "detections": boxes["detections"],
         "tracks": boxes["tracks"],
-        "events": decoded[c.EVENTS.topic],
+        "events": decoded[c.EVENTS.topic].messages,
     }
     if waypoints is not None:
         tables["waypoints"] = waypoints
@@ -287,7 +287,7 @@ def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, 
     out.tables = tables
 
 
-def _cut_at_last_whole_frame(decoded: dict[str, pa.Table], adapted: dict[str, str]) -> dict[str, pa.Table]:
+def _cut_at_last_whole_frame(decoded: dict[str, Decoded], adapted: dict[str, str]) -> dict[str, Decoded]:
     """Drop the frames after the last one every required per-frame topic reached.
 
     The recorder writes a frame's topics one after another, so the last salvaged chunk can end inside a
@@ -295,12 +295,11 @@ def _cut_at_last_whole_frame(decoded: dict[str, pa.Table], adapted: dict[str, st
     """
     required = [c.EGO_STATE, c.GROUND_TRUTH, c.DETECTIONS]
     required = [s for s in required if s.topic not in {ADAPTABLE[t].topic for t in adapted}]
-    lasts = [decoded[s.topic].column("frame_idx").to_numpy().max() for s in required if decoded[s.topic].num_rows]
+    lasts = [decoded[s.topic].frames.max() for s in required if decoded[s.topic].num_messages]
     if len(lasts) < len(required):
         return decoded
     cut = int(min(lasts))
-    return {topic: t.filter(pc.less_equal(t.column("frame_idx"), cut)) if t.num_rows else t
-            for topic, t in decoded.items()}
+    return {topic: d.up_to_frame(cut) for topic, d in decoded.items()}
 
 
 def _lidar(raw: RawLog, frames: np.ndarray, stamps: np.ndarray, path: str) -> tuple[pa.Array, pa.Array]:
@@ -350,11 +349,11 @@ def _outcome_row(outcome: pa.Table, episode_id: str, meta: c.EpisodeMeta) -> pa.
     })
 
 
-def _episode_row(raw: RawLog, out: EpisodeTables, episode_id: str, n_frames: int, route: pa.Table) -> pa.Table:
+def _episode_row(raw: RawLog, out: EpisodeTables, episode_id: str, n_frames: int, route: Decoded) -> pa.Table:
     m = out.meta
     lidar_frames = len(raw.sizes.get(c.LIDAR.topic, ([], []))[0])
-    route_len = route.column("length_m")[0].as_py() if route.num_rows else None
-    vertices = int(list_lengths(route, "x_m")[0]) if route.num_rows else 0
+    route_len = route.messages.column("length_m")[0].as_py() if route.num_messages else None
+    vertices = int(route.lengths[0]) if route.num_messages else 0
     return pa.table({
         "episode_id": [episode_id], "model": [m.model], "route_id": pa.array([m.route_id], pa.int32()),
         "town": [m.town], "repetition": pa.array([m.repetition], pa.int32()), "hz": [float(m.hz)],

@@ -14,6 +14,7 @@ sorts. A CRC mismatch or a chunk that does not decompress is an error, not a sal
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import mmap
@@ -275,10 +276,8 @@ class LogFile:
     def close(self) -> None:
         """Release the mapping and the file."""
         if self._mm is not None:
-            try:
+            with contextlib.suppress(BufferError):  # a view is still alive; the mapping goes with it
                 self._mm.close()
-            except BufferError:  # a view is still alive; the mapping goes with it
-                pass
             self._mm = None
         self._fh.close()
 

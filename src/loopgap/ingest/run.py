@@ -34,7 +34,6 @@ import pyarrow as pa
 
 from loopgap.errors import LoopgapError, StoreError
 from loopgap.ingest.episode import HEAVY_TOPICS, convert
-from loopgap.ingest.mcapread import LogFile
 from loopgap.ingest.leaderboard import (
     LeaderboardSummary,
     is_leaderboard,
@@ -42,7 +41,7 @@ from loopgap.ingest.leaderboard import (
     model_from_location,
     parse_leaderboard,
 )
-from loopgap.store.catalog import refresh_catalog
+from loopgap.ingest.mcapread import LogFile
 from loopgap.store.io import StagedPart, commit, discard, stage, sweep_temporaries
 from loopgap.store.layout import LOCK_FILE, TMP_SUFFIX, manifest_dir, part_path, table_files
 from loopgap.store.manifest import Manifest, ManifestEntry
@@ -262,7 +261,7 @@ def heal(root: str | Path) -> int:
     an unfinished ``--replace``. Call it with the store lock held.
     """
     root = Path(root)
-    n = sweep_temporaries(root)
+    n = sweep_temporaries(root, BASE_TABLES)
     mdir = manifest_dir(root)
     if mdir.is_dir():
         for tmp in mdir.glob(f".*{TMP_SUFFIX}"):
@@ -460,6 +459,8 @@ def ingest_paths(
             bytes_read += n
             done(outcome)
         if committer.changed or not (root / "catalog.duckdb").is_file():
+            from loopgap.store.catalog import refresh_catalog  # DuckDB only in the parent, only here
+
             refresh_catalog(root)
     return IngestReport(tuple(outcomes), tuple(empty), time.perf_counter() - t0,
                         bytes_read, str(root), healed)
@@ -473,8 +474,11 @@ def _run_workers(logs: list[Path], root: Path, known: frozenset[str], adapter_to
         for p in logs:
             yield _process(str(p), str(root), known, adapter_topics)
         return
-    # spawn, not fork: the parent may hold polars/duckdb thread pools, which do not survive a fork.
-    with ProcessPoolExecutor(max_workers=min(jobs, len(logs)), mp_context=get_context("spawn")) as pool:
+    # Not fork: the parent may hold polars/DuckDB thread pools, which do not survive a fork. A forkserver
+    # imports the worker side once (pyarrow, mcap; not polars or DuckDB) and forks each worker from it.
+    ctx = get_context("forkserver")
+    ctx.set_forkserver_preload(["loopgap.ingest.run"])
+    with ProcessPoolExecutor(max_workers=min(jobs, len(logs)), mp_context=ctx) as pool:
         pending: dict[int, Future[_Work]] = {}
         nxt = 0
         window = 2 * jobs

@@ -129,10 +129,14 @@ def read_table(path: str | Path) -> pa.Table:
     return pq.read_table(path)
 
 
-def sweep_temporaries(root: str | Path) -> int:
-    """Remove temporary files left by killed writers; returns how many."""
+def sweep_temporaries(root: str | Path, tables: Iterable[str] = TABLES) -> int:
+    """Remove temporary files left by killed writers of ``tables``; returns how many.
+
+    Call it only while holding the lock of whoever writes those tables (ingest holds ``<root>/.lock`` for the
+    base tables), or it may remove a part that is being written.
+    """
     n = 0
-    for name in TABLES:
+    for name in tables:
         d = table_dir(root, name)
         if not d.is_dir():
             continue

@@ -16,12 +16,14 @@ the SHA-256 of the MCAP file's bytes; ``timestamp_ns`` is the MCAP log time. Eve
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Final, Literal
+from typing import TYPE_CHECKING, Final, Literal
 
-import polars as pl
 import pyarrow as pa
 
 from loopgap.errors import SchemaMismatchError
+
+if TYPE_CHECKING:
+    import polars as pl
 
 #: Version of the store's table layout. Bump it when a column changes meaning or type.
 SCHEMA_VERSION: Final = 1
@@ -304,6 +306,8 @@ def spec(name: str) -> TableSpec:
 
 def polars_schema(name: str) -> pl.Schema:
     """The polars dtypes of a table, derived from its Arrow schema."""
+    import polars as pl
+
     return pl.DataFrame(spec(name).schema.empty_table()).schema
 
 
