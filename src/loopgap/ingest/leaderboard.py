@@ -111,7 +111,8 @@ def parse_leaderboard(doc: dict[str, Any], path: str, model: str,
             cols[col].append(len(items))
         cols["collisions"].append(cols["collisions_vehicle"][-1] + cols["collisions_pedestrian"][-1]
                                   + cols["collisions_static"][-1])
-        meta = rec.get("meta") if isinstance(rec.get("meta"), dict) else {}
+        raw_meta = rec.get("meta")
+        meta: dict[str, Any] = raw_meta if isinstance(raw_meta, dict) else {}
         cols["route_length_m"].append(float(meta.get("route_length", 0.0) or 0.0))
         cols["duration_s"].append(float(meta.get("duration_game", 0.0) or 0.0))
     n = len(records)

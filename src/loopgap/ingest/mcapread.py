@@ -373,14 +373,14 @@ def _salvage(buf: bytes, path: str, topics: set[str], heavy: set[str], validate_
                 raw.channels[channel.topic] = ChannelInfo(
                     channel.id, channel.topic, channel.message_encoding, dict(channel.metadata),
                     schema.name if schema else "", schema.encoding if schema else "", schema.data if schema else b"")
-            t = message.log_time
-            raw.start_ns = t if raw.start_ns is None else min(raw.start_ns, t)
-            raw.end_ns = t if raw.end_ns is None else max(raw.end_ns, t)
+            log_time = int(message.log_time)
+            raw.start_ns = log_time if raw.start_ns is None else min(raw.start_ns, log_time)
+            raw.end_ns = log_time if raw.end_ns is None else max(raw.end_ns, log_time)
             if channel.topic in topics:
                 raw.payloads[channel.topic].append(message.data)
-                raw.log_times[channel.topic].append(t)
+                raw.log_times[channel.topic].append(log_time)
             elif channel.topic in heavy:
-                raw.sizes[channel.topic][0].append(t)
+                raw.sizes[channel.topic][0].append(log_time)
                 raw.sizes[channel.topic][1].append(len(message.data))
                 raw.heavy_sample.setdefault(channel.topic, message.data)
     except CRCValidationError as exc:
