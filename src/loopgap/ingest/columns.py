@@ -1,10 +1,10 @@
 """Columnar JSON messages to Arrow, checked against the contract without a per-row Python object.
 
-The payloads of one topic are parsed by orjson; each per-box field's lists are chained together (in C:
-``itertools.chain`` over ``operator.itemgetter``) straight into one numpy or Arrow array, so the result is
-already flat: one row per box, with the message's ``frame_idx`` and ``timestamp_ns`` repeated. Measured here
-on one core for the detections of a 400-frame episode (12 000 boxes): orjson alone 5.4 ms; this whole
-decode, checks included, about 2 ms on top; ``pyarrow.json`` on the newline-joined messages 15 ms.
+The payloads of one topic are parsed by orjson; each per-box field's lists (gathered with
+``operator.itemgetter``, in C) become one Arrow list array, whose flat values and offsets give the result
+directly: one row per box, with the message's ``frame_idx`` and ``timestamp_ns`` repeated. Measured here on
+one core for the detections of a 400-frame episode (12 000 boxes): orjson 5.3 ms, this decode with its checks
+about 11 ms in all; ``pyarrow.json`` on the newline-joined messages 15 ms.
 
 The contract's value checks (finite, positive sizes, yaw range, known classes, equal list lengths,
 increasing frame indices) run vectorised on the flat arrays; the first violation is reported with its topic,
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from itertools import chain
 from operator import itemgetter
 
 import numpy as np
@@ -104,13 +103,12 @@ def _locate(spec: TopicSpec, payloads: list[bytes], arrow_problem: str) -> Messa
     return MessageError(spec.topic, None, "-", first)
 
 
-def _column(f: FieldSpec, msgs: list[dict], total: int) -> np.ndarray | pa.Array:
-    values = chain.from_iterable(map(itemgetter(f.name), msgs))
-    if f.dtype == "float":
-        arr = np.fromiter(values, dtype=np.float64, count=total)
-        # numpy reads a JSON null as NaN; JSON has no NaN, so every NaN here was a null.
-        return pa.array(arr, from_pandas=True) if np.isnan(arr).any() else arr
-    return pa.array(list(values), type=_ARROW[f.dtype])
+def _column(f: FieldSpec, msgs: list[dict]) -> tuple[pa.Array, np.ndarray]:
+    """One per-box field of every message: its values, flat, and the (M + 1,) list offsets."""
+    lists = pa.array(list(map(itemgetter(f.name), msgs)), type=pa.list_(_ARROW[f.dtype]))
+    if lists.null_count:
+        raise TypeError(f"{f.name}: null instead of a list")
+    return lists.flatten(), lists.offsets.to_numpy()
 
 
 def decode_topic(spec: TopicSpec, payloads: list[bytes], *, skip: frozenset[str] = frozenset()) -> Decoded:
@@ -137,16 +135,18 @@ def decode_topic(spec: TopicSpec, payloads: list[bytes], *, skip: frozenset[str]
         scalars = {f.name: pa.array(list(map(itemgetter(f.name), msgs)), type=_ARROW[f.dtype]) for f in scal}
         lengths = np.zeros(n, dtype=np.int64)
         flat_cols: dict[str, np.ndarray | pa.Array] = {}
-        if cols:
-            lengths = np.fromiter(map(len, map(itemgetter(cols[0].name), msgs)), dtype=np.int64, count=n)
-            for f in cols[1:]:
-                other = np.fromiter(map(len, map(itemgetter(f.name), msgs)), dtype=np.int64, count=n)
-                if not np.array_equal(other, lengths):
-                    i = int(np.flatnonzero(other != lengths)[0])
-                    raise MessageError(spec.topic, msgs[i].get("frame_idx"), f.name,
-                                       f"has {other[i]} values but {cols[0].name} has {lengths[i]}")
-            total = int(lengths.sum())
-            flat_cols = {f.name: _column(f, msgs, total) for f in cols}
+        first_offsets = None
+        for f in cols:
+            values, offsets = _column(f, msgs)
+            if first_offsets is None:
+                first_offsets = offsets
+                lengths = np.diff(offsets).astype(np.int64)
+            elif not np.array_equal(offsets, first_offsets):
+                other = np.diff(offsets)
+                i = int(np.flatnonzero(other != lengths)[0])
+                raise MessageError(spec.topic, msgs[i].get("frame_idx"), f.name,
+                                   f"has {other[i]} values but {cols[0].name} has {lengths[i]}")
+            flat_cols[f.name] = values
     except MessageError:
         raise
     except (orjson.JSONDecodeError, KeyError, TypeError, AttributeError, ValueError, pa.ArrowInvalid,
