@@ -20,6 +20,11 @@ touching ones 0 and nested ones the inner box. The classic KITTI kernel (``rotat
 edge intersections plus contained corners and sorts them by angle; on coincident boxes the duplicated points
 break it, which is why it is not used here.
 
+Accuracy: round-off level (~1e-15) in general position. Edges parallel and within the tolerance are treated as
+collinear, so on adversarial near-coincident or near-touching pairs (edges parallel to ~1e-9) the IoU can be
+off by up to ~1e-7 (measured against exact rational arithmetic on 20,000 such pairs: max 6e-8); the tolerance
+trades this against the ill-conditioning of clipping nearly parallel lines.
+
 3D IoU = BEV intersection area x overlap of the z-extents / union volume (the KITTI ``d3_box_overlap``
 definition, in the ego frame instead of the camera frame). Zero-area or zero-volume boxes have IoU 0, never
 NaN.
