@@ -125,3 +125,12 @@ def test_unknown_class_codes_are_rejected_and_minus_one_ignored() -> None:
 def test_config_rejects_bad_values(field: str, value: object, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         dataclasses.replace(_CFG, **{field: value})
+
+
+def test_matches_round_trip_through_columns() -> None:
+    gt, det = _one_car_scene()
+    m = match_episode(gt, det, cfg=_CFG)
+    back = type(m).from_columns(m.det_columns(), m.gt_columns(), m.slices, m.classes)
+    assert summarize(back, cfg=_CFG).as_dict() == summarize(m, cfg=_CFG).as_dict()
+    with pytest.raises(ValueError, match="missing"):
+        type(m).from_columns({}, m.gt_columns(), m.slices, m.classes)

@@ -32,7 +32,8 @@ Two levels (STYLE.md §2.3), for other groupings (pooled per model, per route, .
 Summarising a concatenation equals summarising everything at once. ``Matches.det`` holds, per detection and
 slice, is_tp / matched ground truth / score / class / distance / weight / TP errors (nuScenes) and the KITTI
 match plus its per-score-level count deltas; ``Matches.gt`` holds each ground truth's matched flags,
-distance and weight.
+distance and weight. ``Matches.det_columns()`` / ``gt_columns()`` give plain column dicts for storage and
+``Matches.from_columns(...)`` rebuilds them (with ``slices`` and ``classes``) for a later ``summarize``.
 
 Planner metrics alone: :func:`displacement_errors` ``(F, K, 2) x2 -> (ADE, FDE)`` per frame as
 :class:`MaskedResult`, and :func:`episode_mean` over the valid frames.

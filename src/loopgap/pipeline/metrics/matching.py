@@ -159,6 +159,38 @@ class Matches:
     slices: tuple[str, ...]
     classes: tuple[str, ...]
 
+    def det_columns(self) -> dict[str, np.ndarray]:
+        """The detection rows as ``{column: (N,) array}`` (for a table; see :meth:`from_columns`)."""
+        return {f.name: getattr(self.det, f.name) for f in fields(DetMatches)}
+
+    def gt_columns(self) -> dict[str, np.ndarray]:
+        """The ground-truth rows as ``{column: (M,) array}``."""
+        return {f.name: getattr(self.gt, f.name) for f in fields(GtMatches)}
+
+    @classmethod
+    def from_columns(
+        cls,
+        det_columns: dict[str, np.ndarray],
+        gt_columns: dict[str, np.ndarray],
+        slices: tuple[str, ...],
+        classes: tuple[str, ...],
+    ) -> Matches:
+        """Rebuild matches from :meth:`det_columns` / :meth:`gt_columns` (e.g. read back from storage).
+
+        Raises:
+            ValueError: A missing column or columns of different lengths.
+        """
+        det_names = [f.name for f in fields(DetMatches)]
+        gt_names = [f.name for f in fields(GtMatches)]
+        missing = [n for n in det_names if n not in det_columns] + [n for n in gt_names if n not in gt_columns]
+        if missing:
+            raise ValueError(f"missing match column {missing[0]!r}")
+        det = {n: np.asarray(det_columns[n]) for n in det_names}
+        gt = {n: np.asarray(gt_columns[n]) for n in gt_names}
+        if len({len(v) for v in det.values()}) > 1 or len({len(v) for v in gt.values()}) > 1:
+            raise ValueError("match columns must all have the same length")
+        return cls(det=DetMatches(**det), gt=GtMatches(**gt), slices=tuple(slices), classes=tuple(classes))
+
 
 def id_weight(dist_m: NDArrayFloat, cfg: MetricsConfig) -> NDArrayFloat:
     """Inverse-distance weight ``1 / max(d, id_min_distance_m) ** id_power``; ``(N,)`` -> ``(N,)``."""
