@@ -29,13 +29,14 @@ class Written:
 
 def write_episode(path: Path, *, model: str = "pointpillars@80h", route_id: int = 3, repetition: int = 0,
                   frames: int = 20, lidar: bool = False, outcome: bool = True, seed: int = 0,
-                  max_boxes: int = 6, flush_every_frames: int = 100, points: int = 0) -> Written:
+                  max_boxes: int = 6, flush_every_frames: int = 100, points: int = 0,
+                  compression: str = "zstd") -> Written:
     """A deterministic episode whose box counts vary per frame (some frames have none)."""
     rng = np.random.default_rng(seed)
     meta = EpisodeMeta(model=model, route_id=route_id, town="Town01", repetition=repetition, hz=10.0,
                        detector=model.split("@")[0], seed=seed)
     n_gt, n_det, n_tr, pts_n, det_x = [], [], [], [], []
-    with EpisodeWriter(path, meta, flush_every_frames=flush_every_frames) as w:
+    with EpisodeWriter(path, meta, flush_every_frames=flush_every_frames, compression=compression) as w:
         w.write_route(0, route_id=route_id, town="Town01", x_m=[0.0, 100.0, 200.0], y_m=[0.0, 0.0, 10.0],
                       target_speed_mps=[8.0, 8.0, 6.0])
         for k in range(frames):

@@ -188,3 +188,32 @@ def test_foreign_log_without_adapter_is_quarantined(tmp_path: Path) -> None:
         w.finish()
     (f,) = ingest_paths([log], tmp_path / "s").files
     assert f.action == "quarantined" and "adapter_topics" in f.error
+
+
+def test_foxglove_json_ground_truth_needs_velocities(tmp_path: Path) -> None:
+    def write(path: Path, with_velocity: bool) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("wb") as fh:
+            w = Writer(fh)
+            w.start()
+            sid = w.register_schema("foxglove.SceneUpdate", "jsonschema", b"{}")
+            cid = w.register_channel("/gt", "json", sid)
+            for k in range(2):
+                scene = _scene_dict(k)
+                if with_velocity:
+                    for ent in scene["entities"]:
+                        ent["metadata"] += [{"key": "vx_mps", "value": "1.5"}, {"key": "vy_mps", "value": "-0.5"}]
+                w.add_message(cid, k * 100, orjson.dumps(scene), k * 100)
+            w.finish()
+
+    write(tmp_path / "detA" / "route_4.mcap", True)
+    write(tmp_path / "detB" / "route_5.mcap", False)
+    report = ingest_paths([tmp_path], tmp_path / "s", adapter_topics={"ground_truth": "/gt"})
+    ok, bad = report.files
+    assert ok.action == "ingested"
+    rows = open_store(tmp_path / "s").sql("select id, class, vx_mps, vy_mps from ground_truth "
+                                          "order by frame_idx, id").to_pylist()
+    assert rows[:2] == [{"id": 0, "class": "car", "vx_mps": 1.5, "vy_mps": -0.5},
+                        {"id": 1, "class": "pedestrian", "vx_mps": 1.5, "vy_mps": -0.5}]
+    assert bad.action == "quarantined"
+    assert bad.error.startswith(str(tmp_path / "detB" / "route_5.mcap")) and "vx_mps" in bad.error

@@ -99,6 +99,12 @@ def bad_dir(tmp_path: Path, make_episode: Any) -> Path:
     msgs[c.GROUND_TRUTH.topic][1]["y_m"] = [1.0]
     _raw_log(d / "lengths.mcap", msgs)
     _raw_log(d / "nometa.mcap", _valid_messages(), meta=False)
+    # A CRC mismatch: uncompressed chunks, one digit of a box changed (still valid JSON, so only the CRC sees it).
+    make_episode(d / "crc.mcap", route_id=8, compression="none")
+    data = (d / "crc.mcap").read_bytes()
+    at = data.index(b'"x_m":[') + len(b'"x_m":[') + 1
+    digit = data[at:at + 1]
+    (d / "crc.mcap").write_bytes(data[:at] + (b"1" if digit != b"1" else b"2") + data[at + 1:])
     return d
 
 
@@ -112,6 +118,7 @@ EXPECTED = {
     "negative.mcap": "/perception/detections frame 1 field 'width_m': must be > 0",
     "lengths.mcap": "/ground_truth/objects frame 1 field 'y_m': has 1 values but id has 2",
     "nometa.mcap": "no 'loopgap.episode' metadata record",
+    "crc.mcap": "CRC mismatch",
 }
 
 

@@ -106,6 +106,22 @@ def test_truncated_file_is_salvaged_as_incomplete(tmp_path: Path, make_episode: 
     assert _count(tmp_path / "store", "select count(*) from outcomes") == [(0,)]
 
 
+def test_truncated_lidar_log_keeps_cloud_sizes(tmp_path: Path, make_episode: Any) -> None:
+    src = tmp_path / "crash.mcap"
+    w = make_episode(src, frames=30, flush_every_frames=5, lidar=True, seed=9)
+    data = src.read_bytes()
+    src.write_bytes(data[: int(len(data) * 0.7)])
+    (f,) = ingest_paths([src], tmp_path / "store").files
+    assert (f.action, f.status) == ("ingested", "incomplete")
+    rows = _count(tmp_path / "store", "select lidar_points from frames order by frame_idx")
+    n = len(rows)
+    assert 0 < n < w.frames
+    # The salvage scan reads clouds as it goes; where a cloud survived, its count is the one written.
+    got = [r[0] for r in rows]
+    assert all(g is None or g == e for g, e in zip(got, w.lidar_points, strict=False))
+    assert sum(g is not None for g in got) >= n - 1
+
+
 def test_log_without_outcome_is_incomplete(tmp_path: Path, make_episode: Any) -> None:
     make_episode(tmp_path / "e.mcap", outcome=False)
     (f,) = ingest_paths([tmp_path / "e.mcap"], tmp_path / "store").files

@@ -213,7 +213,7 @@ def _process(path: str, root: str, known: frozenset[str], adapter_topics: dict[s
     except LoopgapError as exc:
         discard(work.parts)
         work.parts = []
-        work.error = str(exc)
+        work.error = str(exc) if str(exc).startswith(path) else f"{path}: {exc}"
     except Exception as exc:  # noqa: BLE001 - one bad file must not stop the batch; its line says what broke
         discard(work.parts)
         work.parts = []
