@@ -103,8 +103,9 @@ class SimConfig:
     timeout_s_per_m: float = 0.8
     #: Route timeout offset, in s.
     timeout_offset_s: float = 5.0
-    #: Multiplier on every traffic density.
-    traffic_density: float = 1.0
+    #: Multiplier on every town's traffic density (Longest6 spawns vehicles densely; 2 gives about one interaction
+    #: every 100 m).
+    traffic_density: float = 2.0
     #: Worker processes of ``loopgap simulate``; 0 means one per core.
     jobs: int = 0
 

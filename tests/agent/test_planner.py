@@ -140,8 +140,12 @@ def test_batched_equals_per_scene() -> None:
     for i in range(route.shape[0]):
         # Per scene, with only that scene's real objects (no padding at all).
         m = mask[i]
-        single = planner(route[i : i + 1], objs[i : i + 1, m] if m.any() else objs[i : i + 1, :1],
-                         m[m].unsqueeze(0) if m.any() else torch.zeros(1, 1, dtype=torch.bool), speed[i : i + 1])
+        single = planner(
+            route[i : i + 1],
+            objs[i : i + 1, m] if m.any() else objs[i : i + 1, :1],
+            m[m].unsqueeze(0) if m.any() else torch.zeros(1, 1, dtype=torch.bool),
+            speed[i : i + 1],
+        )
         assert torch.equal(batched[i], single[0]), i
 
 
@@ -161,8 +165,9 @@ def test_torchscript_round_trip(tmp_path: object) -> None:
 @_JIT_DEPRECATED
 def test_torchscript_planner_checks_output_shape() -> None:
     class Bad(torch.nn.Module):
-        def forward(self, route: torch.Tensor, objects: torch.Tensor, mask: torch.Tensor,
-                    speed: torch.Tensor) -> torch.Tensor:
+        def forward(
+            self, route: torch.Tensor, objects: torch.Tensor, mask: torch.Tensor, speed: torch.Tensor
+        ) -> torch.Tensor:
             return route[:, :3, 0]
 
     wrapped = TorchScriptPlanner(torch.jit.script(Bad()))

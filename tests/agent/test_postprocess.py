@@ -19,8 +19,9 @@ def _poly(b: np.ndarray) -> Polygon:
     return Polygon(pts)
 
 
-def _brute_nms(boxes: np.ndarray, scores: np.ndarray, classes: np.ndarray, thr: float,
-               groups: np.ndarray) -> np.ndarray:
+def _brute_nms(
+    boxes: np.ndarray, scores: np.ndarray, classes: np.ndarray, thr: float, groups: np.ndarray
+) -> np.ndarray:
     """Textbook sequential greedy NMS with shapely IoU."""
     order = np.argsort(-scores, kind="stable")
     keep = np.zeros(len(scores), dtype=bool)
@@ -72,8 +73,10 @@ def test_nms_hand_case() -> None:
     # Two 4x2 cars 1 m apart along x: intersection 3x2 = 6, union 8 + 8 - 6 = 10, IoU 0.6 > 0.2, so the
     # lower-scored one goes. A third car 10 m away survives; a pedestrian on top of the first survives
     # (other class).
-    boxes = np.array([[0, 0, 0, 4, 2, 1.5, 0], [1, 0, 0, 4, 2, 1.5, 0], [10, 0, 0, 4, 2, 1.5, 0],
-                      [0, 0, 0, 0.5, 0.5, 1.7, 0]], dtype=float)
+    boxes = np.array(
+        [[0, 0, 0, 4, 2, 1.5, 0], [1, 0, 0, 4, 2, 1.5, 0], [10, 0, 0, 4, 2, 1.5, 0], [0, 0, 0, 0.5, 0.5, 1.7, 0]],
+        dtype=float,
+    )
     keep = nms_bev(boxes, np.array([0.9, 0.8, 0.5, 0.4]), np.array([0, 0, 0, 1]), 0.2)
     np.testing.assert_array_equal(keep, [True, False, True, True])
 

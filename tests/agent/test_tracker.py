@@ -137,8 +137,9 @@ def test_batch_equals_single_scenes() -> None:
             scene.append(np.full(b.shape[0], s))
         active = np.array([s for s in range(n_scenes) if not (s == 2 and k % 5 == 0)])  # scene 2 skips frames
         sel = np.isin(np.concatenate(scene), active)
-        got = batch.update_batch(np.concatenate(boxes)[sel], np.concatenate(cls)[sel],
-                                 np.concatenate(scene)[sel], active, poses[active])
+        got = batch.update_batch(
+            np.concatenate(boxes)[sel], np.concatenate(cls)[sel], np.concatenate(scene)[sel], active, poses[active]
+        )
         for j, s in enumerate(active.tolist()):
             want = singles[s].update(per[s][0], per[s][1], tuple(poses[s]))
             for name in ("track_ids", "classes", "boxes", "velocities", "ages", "hits", "confirmed"):

@@ -106,38 +106,39 @@ def _arch(name: str, **kw: float) -> DetectorProfile:
 
 # The fully trained checkpoints. Each architecture has a distinct weakness.
 _FULL = (
-    _arch("pointpillars", recall_max=0.93, range50_m=55, centre_sigma_m=0.14, centre_sigma_per_m=0.007,
-          size_sigma=0.07, yaw_sigma_rad=0.07, flip_prob=0.04, ghost_rate=0.05, clutter_rate=0.3, dup_prob=0.05,
+    _arch("pointpillars", recall_max=0.84, range50_m=45, centre_sigma_m=0.16, centre_sigma_per_m=0.008,
+          size_sigma=0.07, yaw_sigma_rad=0.07, flip_prob=0.04, ghost_rate=0.06, clutter_rate=0.3, dup_prob=0.05,
           ped_recall=0.65),
-    _arch("second", recall_max=0.95, range50_m=60, centre_sigma_m=0.10, centre_sigma_per_m=0.005,
-          yaw_sigma_rad=0.05, flip_prob=0.08, ghost_rate=0.04, clutter_rate=0.2, ped_recall=0.75),
-    _arch("voxelrcnn", recall_max=0.97, range50_m=62, centre_sigma_m=0.06, centre_sigma_per_m=0.003,
+    _arch("second", recall_max=0.88, range50_m=50, centre_sigma_m=0.11, centre_sigma_per_m=0.006,
+          yaw_sigma_rad=0.05, flip_prob=0.10, ghost_rate=0.04, clutter_rate=0.2, ped_recall=0.75),
+    _arch("voxelrcnn", recall_max=0.92, range50_m=50, centre_sigma_m=0.06, centre_sigma_per_m=0.003,
           size_sigma=0.03, yaw_sigma_rad=0.03, flip_prob=0.02, ghost_rate=0.02, clutter_rate=0.1, dup_prob=0.01,
           score_slope=4.0),
-    _arch("pillarnet", recall_max=0.98, range50_m=66, centre_sigma_m=0.11, centre_sigma_per_m=0.004,
-          flip_prob=0.01, ghost_rate=0.12, clutter_rate=0.7, fp_score=-0.3, ped_recall=0.85),
-    _arch("pvrcnn", recall_max=0.96, range50_m=68, centre_sigma_m=0.07, centre_sigma_per_m=0.003,
+    _arch("pillarnet", recall_max=0.93, range50_m=55, centre_sigma_m=0.12, centre_sigma_per_m=0.005,
+          flip_prob=0.01, ghost_rate=0.15, clutter_rate=0.8, fp_score=-0.2, ped_recall=0.85),
+    _arch("pvrcnn", recall_max=0.90, range50_m=56, centre_sigma_m=0.07, centre_sigma_per_m=0.003,
           size_sigma=0.04, yaw_sigma_rad=0.04, flip_prob=0.025, ghost_rate=0.03, clutter_rate=0.15, dup_prob=0.06),
-    _arch("pvrcnnpp", recall_max=0.98, range50_m=70, centre_sigma_m=0.06, centre_sigma_per_m=0.0025,
+    _arch("pvrcnnpp", recall_max=0.95, range50_m=58, centre_sigma_m=0.06, centre_sigma_per_m=0.0025,
           size_sigma=0.03, yaw_sigma_rad=0.03, flip_prob=0.015, ghost_rate=0.02, clutter_rate=0.1, dup_prob=0.02,
           ped_recall=0.9),
-    _arch("parta2", recall_max=0.96, range50_m=38, range_width_m=4.0, centre_sigma_m=0.05, centre_sigma_per_m=0.004,
+    _arch("parta2", recall_max=0.92, range50_m=30, range_width_m=4.0, centre_sigma_m=0.05, centre_sigma_per_m=0.004,
           size_sigma=0.03, yaw_sigma_rad=0.03, flip_prob=0.02, ghost_rate=0.01, clutter_rate=0.05, occlusion=0.8),
-    _arch("centerpoint", recall_max=0.97, range50_m=60, centre_sigma_m=0.09, centre_sigma_per_m=0.004,
+    _arch("centerpoint", recall_max=0.92, range50_m=50, centre_sigma_m=0.09, centre_sigma_per_m=0.004,
           flip_prob=0.005, ghost_rate=0.06, clutter_rate=0.4, dup_prob=0.15, dup_offset_m=1.2, score_slope=5.0,
           score_noise=0.3, ped_recall=0.85),
 )
 
 # How 36 hours of training differ from 72 (per architecture, so the weaker checkpoints differ in kind too).
 _HALF = {
-    "pointpillars": {"recall_max": 0.9, "range50_m": 0.8, "centre_sigma_m": 1.6, "ghost_rate": 1.6},
-    "second": {"recall_max": 0.93, "flip_prob": 2.0, "centre_sigma_m": 1.4, "clutter_rate": 1.5},
-    "voxelrcnn": {"range50_m": 0.75, "centre_sigma_per_m": 1.8, "ghost_rate": 1.5},
-    "pillarnet": {"ghost_rate": 1.8, "clutter_rate": 1.6, "centre_sigma_m": 1.3, "recall_max": 0.95},
-    "pvrcnn": {"recall_max": 0.9, "dup_prob": 2.0, "yaw_sigma_rad": 1.6, "range50_m": 0.85},
-    "pvrcnnpp": {"centre_sigma_m": 1.5, "range50_m": 0.85, "ghost_rate": 1.5},
-    "parta2": {"range50_m": 0.8, "recall_max": 0.9, "occlusion": 1.15},
-    "centerpoint": {"dup_prob": 1.6, "clutter_rate": 1.8, "centre_sigma_m": 1.4, "score_noise": 2.0},
+    "pointpillars": {"recall_max": 0.85, "range50_m": 0.75, "centre_sigma_m": 1.6, "ghost_rate": 1.6},
+    "second": {"recall_max": 0.88, "flip_prob": 2.0, "centre_sigma_m": 1.4, "clutter_rate": 1.5},
+    "voxelrcnn": {"recall_max": 0.92, "range50_m": 0.7, "centre_sigma_per_m": 1.8, "ghost_rate": 1.5},
+    "pillarnet": {"ghost_rate": 1.8, "clutter_rate": 1.6, "centre_sigma_m": 1.3, "recall_max": 0.92},
+    "pvrcnn": {"recall_max": 0.86, "dup_prob": 2.0, "yaw_sigma_rad": 1.6, "range50_m": 0.85},
+    "pvrcnnpp": {"recall_max": 0.95, "centre_sigma_m": 1.5, "range50_m": 0.8, "ghost_rate": 1.5},
+    "parta2": {"range50_m": 0.8, "recall_max": 0.86, "occlusion": 1.15},
+    "centerpoint": {"recall_max": 0.9, "dup_prob": 1.6, "clutter_rate": 1.8, "centre_sigma_m": 1.4,
+                    "score_noise": 2.0},
 }
 
 
@@ -150,12 +151,15 @@ def _half(p: DetectorProfile) -> DetectorProfile:
     return dataclasses.replace(p, name=f"{p.architecture}@36h", **changes)
 
 
-#: The reference profiles used by tests: a perfect detector, a blind one, one with only false positives.
+#: Reference profiles (tests, sanity checks): perfect, poor, blind, and one with only false positives.
 _REFERENCE = (
     DetectorProfile("perfect", recall_max=1.0, range50_m=1e4, ped_recall=1.0, ped_range=1.0, occlusion=0.0,
                     centre_sigma_m=0.0, centre_sigma_per_m=0.0, size_sigma=0.0, size_sigma_per_m=0.0,
                     yaw_sigma_rad=0.0, flip_prob=0.0, ghost_rate=0.0, clutter_rate=0.0, dup_prob=0.0,
                     score_base=6.0, score_range=0.0, score_noise=0.0),
+    DetectorProfile("poor", recall_max=0.7, range50_m=25.0, centre_sigma_m=0.4, centre_sigma_per_m=0.02,
+                    size_sigma=0.15, yaw_sigma_rad=0.2, flip_prob=0.15, ghost_rate=0.1, clutter_rate=1.0,
+                    dup_prob=0.1, ped_recall=0.5, temporal_corr=0.9),
     DetectorProfile("blind", recall_max=0.0, ped_recall=0.0, ghost_rate=0.0, clutter_rate=0.0, dup_prob=0.0),
     DetectorProfile("ghosts", recall_max=0.0, ped_recall=0.0, ghost_rate=0.9, ghost_range_m=40.0,
                     clutter_rate=1.0, fp_score=1.5, score_noise=0.2, dup_prob=0.0),

@@ -11,7 +11,7 @@ from loopgap.sim.study import StudyResult
 __all__ = ["DEMO_STUDY", "summary_table"]
 
 #: The demo study (``loopgap demo``): all 16 models on 12 short routes (2 per town), well under a minute.
-DEMO_STUDY: Final[dict[str, float | int]] = {"routes": 12, "route_length_m": 250.0, "hz": 10.0, "seed": 0}
+DEMO_STUDY: Final[dict[str, float | int]] = {"routes": 12, "route_length_m": 150.0, "hz": 10.0, "seed": 0}
 
 
 def summary_table(result: StudyResult) -> Table:
