@@ -224,6 +224,20 @@ def test_undefined_correlation_warns_and_returns_nan() -> None:
     assert math.isnan(res.abs_r)
 
 
+def test_batch_warns_once_for_undefined_correlations() -> None:
+    # RC constant over the models (every route completed): 2 metrics x 3 methods undefined, one warning.
+    ds, a, b = _study_vectors()
+    table = ModelTable(
+        models=tuple(f"m{i}" for i in range(16)), offline={"A": a, "B": b}, online={"DS": ds, "RC": np.full(16, 100.0)}
+    )
+    with pytest.warns(UndefinedCorrelationWarning) as record:
+        res = correlate_table(table, CorrelateConfig(n_resamples=0))
+    assert len(record) == 1
+    assert "6 of 12 correlations are undefined" in str(record[0].message)
+    assert "outcomes RC" in str(record[0].message)
+    assert sum(math.isnan(r.r) for r in res) == 6
+
+
 def test_bad_input_raises_value_error() -> None:
     with pytest.raises(ValueError, match="shape"):
         correlation(np.arange(4.0), np.arange(5.0))

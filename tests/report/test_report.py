@@ -63,6 +63,9 @@ def test_every_file_is_written(rendered: ReportFiles, table: ModelTable) -> None
         assert b"<svg" in (out / "figures" / f"{name}.svg").read_bytes()[:2000]
     for metric in table.offline:
         stem = metric.replace("@", "_at_")
+        if "@" in metric:  # distance-bin variants are in the distance table, not scattered
+            assert not (out / "figures" / "scatter" / f"{stem}.png").exists()
+            continue
         assert (out / "figures" / "scatter" / f"{stem}.png").read_bytes().startswith(PNG_MAGIC)
         assert (out / "figures" / "scatter" / f"{stem}.svg").is_file()
     assert rendered.html == out / "report.html"

@@ -44,9 +44,10 @@ gives a dict with fixed keys, ready for an Arrow table.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_args
 
@@ -459,7 +460,8 @@ def resample_counts(n: int, n_resamples: int, seed: int) -> NDArrayFloat:
     """Bootstrap resamples of ``n`` items as integer weights: how often each item was drawn.
 
     All ``n_resamples * n`` indices are drawn at once with ``default_rng(seed).integers``; the same
-    ``(n, n_resamples, seed)`` always gives the same resamples.
+    ``(n, n_resamples, seed)`` always gives the same resamples. The result is cached and read-only (every
+    correlation over the same models reuses it).
 
     Args:
         n: Number of items (models).
@@ -467,25 +469,40 @@ def resample_counts(n: int, n_resamples: int, seed: int) -> NDArrayFloat:
         seed: Seed of the generator.
 
     Returns:
-        (B, n) float64 counts; each row sums to ``n``.
+        (B, n) float64 counts, read-only; each row sums to ``n``.
     """
+    return _resample_counts(int(n), int(n_resamples), int(seed))
+
+
+@functools.lru_cache(maxsize=64)
+def _resample_counts(n: int, n_resamples: int, seed: int) -> NDArrayFloat:
+    """Cached body of :func:`resample_counts`."""
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, n, size=(n_resamples, n))
-    rows = np.repeat(np.arange(n_resamples), n)
-    counts = np.zeros((n_resamples, n), dtype=np.float64)
-    np.add.at(counts, (rows, idx.ravel()), 1.0)
+    flat = (np.arange(n_resamples)[:, None] * n + idx).ravel()
+    counts = np.bincount(flat, minlength=n_resamples * n).reshape(n_resamples, n).astype(np.float64)
+    counts.setflags(write=False)
     return counts
 
 
-def _constant_in_resample(v: NDArrayFloat, cl: NDArrayInt, w: NDArrayFloat) -> NDArrayBool:
-    """(B,) whether the items of the drawn clusters all share one value of ``v``."""
-    n_clusters = w.shape[1]
+def _constant_in_resample(v: NDArrayFloat, cl: NDArrayInt, drawn: NDArrayFloat) -> NDArrayBool:
+    """(B,) whether the items of the drawn clusters all share one value of ``v``.
+
+    ``drawn`` is (B, C), 1 where a cluster was drawn. A resample is constant iff it draws no cluster
+    whose own items differ and the clusters it draws all hold the same single value.
+    """
+    n_clusters = drawn.shape[1]
     cmin = np.full(n_clusters, np.inf)
     cmax = np.full(n_clusters, -np.inf)
     np.minimum.at(cmin, cl, v)
     np.maximum.at(cmax, cl, v)
-    drawn = w > 0
-    return np.where(drawn, cmin, np.inf).min(axis=1) == np.where(drawn, cmax, -np.inf).max(axis=1)
+    const = cmin == cmax
+    _, value_id = np.unique(cmin[const], return_inverse=True)
+    onehot = np.zeros((int(const.sum()), int(value_id.max()) + 1 if value_id.size else 0))
+    onehot[np.arange(value_id.size), value_id] = 1.0
+    values_drawn = ((drawn[:, const] @ onehot) > 0).sum(axis=1)
+    mixed_drawn = drawn[:, ~const].sum(axis=1) > 0
+    return ~mixed_drawn & (values_drawn == 1)
 
 
 def _weighted_pearson(x: NDArrayFloat, y: NDArrayFloat, w: NDArrayFloat, rescale: bool = True) -> NDArrayFloat:
@@ -586,8 +603,9 @@ def _kendall_by_clusters(
         k_num += rows @ (sx * sy) @ onehot
         k_x += rows @ np.abs(sx) @ onehot
         k_y += rows @ np.abs(sy) @ onehot
-    num = np.einsum("bc,cd,bd->b", w, k_num, w)
-    den = np.einsum("bc,cd,bd->b", w, k_x, w) * np.einsum("bc,cd,bd->b", w, k_y, w)
+    # w'Kw per row as ((w @ K) * w).sum(1): a BLAS product, much faster than the equivalent einsum.
+    num = ((w @ k_num) * w).sum(axis=1)
+    den = ((w @ k_x) * w).sum(axis=1) * ((w @ k_y) * w).sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         tau = num / np.sqrt(den)
     return np.clip(tau, -1.0, 1.0)
@@ -622,7 +640,8 @@ def bootstrap_statistic(
         raise ValueError(f"bad shapes: x {x.shape}, y {y.shape}, weights {weights.shape}, clusters {cl.shape}")
     if n and (cl.min() < 0 or cl.max() >= weights.shape[1]):
         raise ValueError(f"cluster indices must lie in [0, {weights.shape[1]}), got [{cl.min()}, {cl.max()}]")
-    degenerate = _constant_in_resample(x, cl, weights) | _constant_in_resample(y, cl, weights)
+    drawn = (weights > 0).astype(np.float64)
+    degenerate = _constant_in_resample(x, cl, drawn) | _constant_in_resample(y, cl, drawn)
     if method == "pearson":
         out = _pearson_by_moments(x, y, cl, weights)
     elif method == "spearman":
@@ -688,6 +707,7 @@ def correlation(
     confidence_level: float = 0.95,
     seed: int = 0,
     clusters: Any = None,
+    warn: bool = True,
 ) -> CorrelationResult:
     """One correlation with its p-value and bootstrap CI.
 
@@ -702,6 +722,7 @@ def correlation(
         seed: Bootstrap seed.
         clusters: Optional (n,) labels; when given, whole clusters (models) are resampled instead of
             items and the result is marked ``level="route"``.
+        warn: Emit :class:`UndefinedCorrelationWarning` when undefined (batch callers summarise instead).
 
     Returns:
         The result; ``r``, ``pvalue`` and the CI are NaN (with a warning) when undefined.
@@ -718,12 +739,13 @@ def correlation(
     n = int(xs.size)
     nan = math.nan
     if n < 3 or _is_constant(xs) or _is_constant(ys):
-        why = "fewer than 3 finite pairs" if n < 3 else "a constant input"
-        warnings.warn(
-            f"{method} correlation of {metric!r} with {outcome!r} is undefined ({why}); returning NaN",
-            UndefinedCorrelationWarning,
-            stacklevel=2,
-        )
+        if warn:
+            why = "fewer than 3 finite pairs" if n < 3 else "a constant input"
+            warnings.warn(
+                f"{method} correlation of {metric!r} with {outcome!r} is undefined ({why}); returning NaN",
+                UndefinedCorrelationWarning,
+                stacklevel=2,
+            )
         return CorrelationResult(metric, outcome, method, nan, nan, nan, nan, nan, n, 0, level, confidence_level)
     r, p = _scipy_correlation(xs, ys, method)
     lo = hi = nan
@@ -769,9 +791,27 @@ def correlate_table(table: ModelTable, cfg: CorrelateConfig | None = None) -> li
                         n_resamples=cfg.n_resamples,
                         confidence_level=cfg.confidence_level,
                         seed=cfg.seed,
+                        warn=False,
                     )
                 )
+    _warn_undefined(out)
     return out
+
+
+def _warn_undefined(results: Sequence[CorrelationResult], level: str = "") -> None:
+    """One warning for all undefined correlations of a batch, naming the outcomes and metrics involved."""
+    bad = [r for r in results if not math.isfinite(r.r)]
+    if not bad:
+        return
+    outcomes = sorted({r.outcome for r in bad})
+    metrics = sorted({r.metric for r in bad})
+    shown = ", ".join(metrics[:5]) + (f" and {len(metrics) - 5} more" if len(metrics) > 5 else "")
+    warnings.warn(
+        f"{len(bad)} of {len(results)} {level}correlations are undefined (a constant metric or outcome, or fewer "
+        f"than 3 models) and are NaN: outcomes {', '.join(outcomes)}; metrics {shown}",
+        UndefinedCorrelationWarning,
+        stacklevel=3,
+    )
 
 
 def _present_outcomes(online: Mapping[str, Any], cfg: CorrelateConfig) -> list[str]:
@@ -833,6 +873,7 @@ def compare_correlations(
     n_resamples: int = 2000,
     confidence_level: float = 0.95,
     seed: int = 0,
+    warn: bool = True,
 ) -> ComparisonResult:
     """Is metric A more predictive of the outcome than metric B (in |r|)?
 
@@ -851,6 +892,7 @@ def compare_correlations(
         n_resamples: Bootstrap resamples; 0 skips the CI.
         confidence_level: Coverage of the CI.
         seed: Bootstrap seed.
+        warn: Emit :class:`UndefinedCorrelationWarning` when undefined.
 
     Returns:
         The comparison; NaN fields when either correlation is undefined.
@@ -871,12 +913,13 @@ def compare_correlations(
     name_a, name_b, name_y = names
     nan = math.nan
     if n < 4 or _is_constant(a) or _is_constant(b) or _is_constant(y):
-        warnings.warn(
-            f"comparison of {name_a!r} and {name_b!r} on {name_y!r} is undefined "
-            f"(n={n} or a constant input); returning NaN",
-            UndefinedCorrelationWarning,
-            stacklevel=2,
-        )
+        if warn:
+            warnings.warn(
+                f"comparison of {name_a!r} and {name_b!r} on {name_y!r} is undefined "
+                f"(n={n} or a constant input); returning NaN",
+                UndefinedCorrelationWarning,
+                stacklevel=2,
+            )
         return ComparisonResult(
             name_a,
             name_b,
@@ -1017,8 +1060,10 @@ def route_correlations(routes: RouteTable, cfg: CorrelateConfig | None = None) -
                         confidence_level=cfg.confidence_level,
                         seed=cfg.seed,
                         clusters=routes.models,
+                        warn=False,
                     )
                 )
+    _warn_undefined(out, "route-level ")
     return out
 
 
@@ -1158,7 +1203,8 @@ def _comparison_pairs(study: StudyResult, table: ModelTable, cfg: CorrelateConfi
         for a, b in cfg.comparisons:
             if a in table.offline and b in table.offline:
                 pairs.append((a, b, outcome))
-        ranked = study.ranking(outcome)
+        # Distance-bin variants are left out of the automatic pairs: they are breakdowns, not candidates.
+        ranked = [r for r in study.ranking(outcome) if distance_bin(r.metric) is None]
         if ranked:
             best = ranked[0].metric
             pairs.extend((best, r.metric, outcome) for r in ranked[1:])
@@ -1169,8 +1215,9 @@ def run_study(table: ModelTable, cfg: CorrelateConfig | None = None, routes: Rou
     """Correlations, comparisons, leave-one-out errors and (with ``routes``) the route-level view.
 
     Comparisons: every pair in ``cfg.comparisons`` and, per outcome, the metric with the largest |r|
-    (primary method) against every other metric. Their p-values are not corrected for multiplicity, and
-    the best metric is chosen on the same data, so read them as screening, not confirmation (docs/report.md).
+    (primary method) against every other metric, distance-bin variants (``AP@0-20m``) excepted. Their
+    p-values are not corrected for multiplicity, and the best metric is chosen on the same data, so read
+    them as screening, not confirmation (docs/report.md).
 
     Args:
         table: The per-model table.
@@ -1193,9 +1240,19 @@ def run_study(table: ModelTable, cfg: CorrelateConfig | None = None, routes: Rou
             n_resamples=cfg.n_resamples,
             confidence_level=cfg.confidence_level,
             seed=cfg.seed,
+            warn=False,
         )
         for a, b, o in _comparison_pairs(draft, table, cfg)
     )
+    undefined = [c for c in comparisons if not math.isfinite(c.diff_abs_r)]
+    if undefined:
+        warnings.warn(
+            f"{len(undefined)} of {len(comparisons)} metric comparisons are undefined (a constant input or "
+            f"fewer than 4 models) and are NaN, e.g. {undefined[0].metric_a} vs {undefined[0].metric_b} on "
+            f"{undefined[0].outcome}",
+            UndefinedCorrelationWarning,
+            stacklevel=2,
+        )
     predictions = tuple(
         loo_prediction_error(x, table.online[o], metric=m, outcome=o)
         for m, x in table.offline.items()

@@ -74,12 +74,13 @@ def _best_sentence(study: StudyResult, outcome: str, n: int, lead: bool) -> list
     return out
 
 
-def _inverse_distance_sentences(study: StudyResult, outcomes: Sequence[str]) -> list[str]:
+def _inverse_distance_sentences(study: StudyResult, outcomes: Sequence[str], headline: Sequence[str]) -> list[str]:
     metrics = study.metrics()
+    pairs = [m for m in metrics if metric_family(m) == "inverse-distance" and "@" not in m and m[3:] in metrics]
+    # The headline pairs (ID-AP, ID-NDS: those in the summary figure) when there are any, not every TP error.
+    pairs = [m for m in pairs if m in headline] or pairs
     parts = []
-    for m in metrics:
-        if metric_family(m) != "inverse-distance" or "@" in m or m[3:] not in metrics:
-            continue
+    for m in pairs:
         plain = m[3:]
         changes = []
         for o in outcomes:
@@ -167,7 +168,7 @@ def findings(
     out = _best_sentence(study, o1, n, lead=True)
     out += _best_sentence(study, o2, n, lead=False)[:1]
     out += _ablation_sentence(study, o1)
-    out += _inverse_distance_sentences(study, (o1, o2))
+    out += _inverse_distance_sentences(study, (o1, o2), cfg.summary_metrics)
     out += _planner_sentence(study, o1)
     out += _precision_sentence(study, o1, n)
     out.append(exclusion_sentence(excluded))

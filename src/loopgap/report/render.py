@@ -14,7 +14,7 @@ Layout of ``out_dir``::
     models.{...}                     the per-model inputs
     excluded.csv                     episodes left out of the correlations
     figures/correlation_summary.*, figures/correlation_summary_all.*, figures/summary_bars.*,
-    figures/scatter_grid.*, figures/scatter/<metric>.*
+    figures/scatter_grid.*, figures/scatter/<metric>.* (metrics without a distance bin)
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from pathlib import Path
 from matplotlib.figure import Figure
 
 from loopgap.config import CorrelateConfig, ReportConfig
-from loopgap.pipeline.correlate import ExcludedEpisode, ModelTable, StudyResult
+from loopgap.pipeline.correlate import ExcludedEpisode, ModelTable, StudyResult, distance_bin
 from loopgap.report import figures as figs
 from loopgap.report.findings import findings
 from loopgap.report.html import EmbeddedFigure, render_page
@@ -229,9 +229,13 @@ def render_report(
         written_figs[name] = figs.save_figure(fig, fig_dir / name, cfg.figure_formats, cfg.figure_dpi)
         if embed:
             embedded.append(EmbeddedFigure(name, _png_bytes(fig, cfg.figure_dpi), caption))
+    # One scatter per metric, distance-bin variants excepted (they are in the distance table; with three
+    # bins they would quadruple the files).
     for metric in table.offline:
         if o1 not in table.online:
             break
+        if distance_bin(metric) is not None:
+            continue
         fig = figs.scatter_figure(table, study, metric, o1)
         written_figs[f"scatter/{metric}"] = figs.save_figure(
             fig, fig_dir / "scatter" / _safe_name(metric), cfg.figure_formats, cfg.figure_dpi
