@@ -88,6 +88,30 @@ def peak_rss_mb(paths: list[Path], root: Path) -> float:
     return int(out.strip().splitlines()[-1]) / 1024
 
 
+def sim_lidar_ratio(tmp: Path) -> None:
+    """The LiDAR cost on logs from ``loopgap.sim`` (``loopgap simulate --lidar``), when the simulator exists."""
+    try:
+        from loopgap.sim.study import simulate_study
+    except ImportError:
+        print("loopgap.sim not available: LiDAR ratio on simulated logs skipped")
+        return
+    for name, lidar in (("sim", False), ("sim_lidar", True)):
+        simulate_study(tmp / name, models=2, routes=2, route_length_m=150.0, jobs=1, seed=0, lidar=lidar)
+    times = {}
+    k = [0]
+    for name in ("sim", "sim_lidar"):
+        files = sorted((tmp / name).rglob("*.mcap"))
+
+        def once(files: list[Path] = files, name: str = name) -> float:
+            k[0] += 1
+            return ingest_seconds(files, tmp / f"{name}_store{k[0]}")
+
+        times[name] = (best(once), sum(f.stat().st_size for f in files) / 1e6)
+    (t0, mb0), (t1, mb1) = times["sim"], times["sim_lidar"]
+    print(f"loopgap.sim logs (2 models x 2 routes x 150 m): {t0:.3f} s for {mb0:.1f} MB without LiDAR, "
+          f"{t1:.3f} s for {mb1:.1f} MB with -> {t1 / t0:.2f}x (target <= 1.3x)")
+
+
 def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench_ingest_"))
     try:
@@ -137,6 +161,8 @@ def main() -> None:
         one = peak_rss_mb(pf[:1], tmp / "m1")
         many = peak_rss_mb(pf, tmp / "m6")
         print(f"peak RSS: {one:.0f} MB ingesting 1 file, {many:.0f} MB ingesting {len(pf)} files (bounded per file)")
+
+        sim_lidar_ratio(tmp)
 
         many_dir = tmp / "many"
         many_dir.mkdir()
