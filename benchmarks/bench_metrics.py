@@ -171,7 +171,8 @@ def main() -> None:
 
     sub = min(args.devkit_frames, args.frames)
     g_sub, d_sub = gt.take(gt.frame_idx < sub), det.take(det.frame_idx < sub)
-    ref, t_dev_sub = devkit_family(g_sub, d_sub)
+    runs = [devkit_family(g_sub, d_sub) for _ in range(max(1, min(args.repeat, 3)))]
+    ref, t_dev_sub = runs[0][0], min(t for _, t in runs)  # best of a few runs, as for loopgap
     mine_sub = nuscenes_family(g_sub, d_sub, cfg)
     worst = max(abs(ref[k] - mine_sub[k]) for k in ref)
     t_dev = t_dev_sub * args.frames / sub

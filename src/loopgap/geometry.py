@@ -143,9 +143,7 @@ def _line_distances(
     return s0, s1, on
 
 
-def _clip_interval(
-    s0: NDArrayFloat, s1: NDArrayFloat, free: NDArrayBool
-) -> tuple[NDArrayFloat, NDArrayFloat]:
+def _clip_interval(s0: NDArrayFloat, s1: NDArrayFloat, free: NDArrayBool) -> tuple[NDArrayFloat, NDArrayFloat]:
     """Cyrus–Beck: the parameter interval of each edge inside all half-planes not marked ``free``.
 
     Args:
