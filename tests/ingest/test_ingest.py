@@ -195,3 +195,27 @@ def test_parallel_jobs_give_the_same_store(tmp_path: Path, logs_dir: tuple[Path,
     assert [f.action for f in two.files] == ["ingested"] * 3
     assert [f.path for f in two.files] == [f.path for f in one.files]  # committed in path order
     assert open_store(tmp_path / "one").row_counts() == open_store(tmp_path / "two").row_counts()
+
+
+def test_replace_interrupted_after_its_manifest_entry_is_healed(tmp_path: Path, make_episode: Any,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    import loopgap.ingest.run as run
+
+    root = tmp_path / "store"
+    make_episode(tmp_path / "old.mcap", seed=1)
+    ingest_paths([tmp_path / "old.mcap"], root)
+    make_episode(tmp_path / "new.mcap", seed=2, frames=9)
+
+    def crash(*_: object) -> None:
+        raise KeyboardInterrupt  # killed after the new entry was written, before the old parts went
+
+    monkeypatch.setattr(run, "_remove_parts", crash)
+    with pytest.raises(KeyboardInterrupt):
+        ingest_paths([tmp_path / "new.mcap"], root, replace=True)
+    monkeypatch.undo()
+    # Both episodes' parts are on disk now; the next run's heal removes the superseded one.
+    assert len(table_files(root, "frames")) == 2
+    again = ingest_paths([tmp_path / "new.mcap"], root)
+    assert [f.action for f in again.files] == ["skipped"]
+    assert len(table_files(root, "frames")) == 1
+    assert _count(root, "select n_frames from episodes") == [(9,)]

@@ -27,7 +27,6 @@ DECODED_TOPICS = (c.EGO_STATE, c.ROUTE, c.GROUND_TRUTH, c.DETECTIONS, c.TRACKS, 
                   c.EVENTS, c.OUTCOME)
 #: Which base table each adapter-capable table name maps onto, with its native topic.
 ADAPTABLE = {"detections": c.DETECTIONS, "ground_truth": c.GROUND_TRUTH, "tracks": c.TRACKS}
-_BOX_RENAME: dict[str, str] = {}
 _EGO_RENAME = {"x_m": "ego_x_m", "y_m": "ego_y_m", "yaw_rad": "ego_yaw_rad"}
 
 

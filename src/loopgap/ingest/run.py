@@ -61,7 +61,8 @@ class FileOutcome:
             (a JSON file that is not a leaderboard results file).
         kind: ``mcap`` or ``leaderboard``.
         status: Stored status: ``ok``, ``incomplete`` or ``quarantined`` (empty when ignored).
-        source_id: SHA-256 of the content (empty when skipped by the stat check... it is the stored one).
+        source_id: The content hash (``episode_id`` of a log); for a file skipped by the size/mtime check,
+            the stored one.
         error: One line: why it was quarantined or is incomplete.
         rows: Rows written per table.
         size_bytes: File size.
