@@ -134,3 +134,20 @@ def test_matches_round_trip_through_columns() -> None:
     assert summarize(back, cfg=_CFG).as_dict() == summarize(m, cfg=_CFG).as_dict()
     with pytest.raises(ValueError, match="missing"):
         type(m).from_columns({}, m.gt_columns(), m.slices, m.classes)
+
+
+def test_empty_and_degenerate_episodes_are_defined() -> None:
+    # No boxes at all: AP 0 / errors 1 (devkit rule, both classes absent); no plan frame: ADE NaN (invalid).
+    empty = BoxSet.empty()
+    r = evaluate_episode(empty, empty, cfg=_CFG, plan_m=np.zeros((0, 4, 2)), plan_gt_m=np.zeros((0, 4, 2)))
+    assert r.value("NDS") == 0.0
+    assert r.value("ATE") == 1.0
+    assert np.isnan(r.value("ADE"))
+    # A zero-size ground truth and its identical detection: IoU 0 (no KITTI match), ASE term 1, no NaN.
+    boxes = np.array([[1.0, 0, 0, 0, 0, 0, 0], [5.0, 0, 0, 4, 2, 1.5, 0]])
+    z = BoxSet.create(np.array([0, 0]), np.array([0, 0]), boxes, np.zeros((2, 2)), np.array([0.5, 0.4]))
+    m = match_episode(z, z, cfg=_CFG)
+    full = m.det.slice_id == 0
+    assert m.det.kitti_tp[full].tolist() == [False, True]
+    assert m.det.scale_err[full].tolist() == [1.0, 0.0]
+    assert all(np.isfinite(v) for v in summarize(m, cfg=_CFG).as_dict().values())
