@@ -209,7 +209,10 @@ MODEL_METRICS = _schema("Per-model aggregates: a metric or outcome averaged over
     _f("metric", _STR, "", "Metric or outcome name.", categorical=True),
     _f("class", _STR, "", "Object class, or 'all'.", categorical=True),
     _f("distance_bin", _STR, "", "Range bin, or 'all'.", categorical=True),
-    _f("value", _F64, "", "Mean over the model's routes.", nullable=True),
+    _f("aggregation", _STR, "", "route_mean (mean over routes of the per-route mean; the study's protocol), "
+       "route_sum (#collisions: total over routes) or pooled (summarised over all the model's matches).",
+       categorical=True),
+    _f("value", _F64, "", "The aggregated value.", nullable=True),
     _f("n_routes", _I64, "1", "Routes averaged over."),
     _f("n_episodes", _I64, "1", "Episodes behind those routes."),
     _f("config_hash", _STR, "", "Hash of the configuration that produced the value.", categorical=True),
@@ -283,7 +286,7 @@ TABLES: Final[dict[str, TableSpec]] = {s.name: s for s in (
     TableSpec("episode_metrics", EPISODE_METRICS, "derived", ("model",),
               ("episode_id", "metric", "class", "distance_bin", "config_hash")),
     TableSpec("model_metrics", MODEL_METRICS, "derived", (),
-              ("model", "metric", "class", "distance_bin", "config_hash")),
+              ("model", "metric", "class", "distance_bin", "aggregation", "config_hash")),
     TableSpec("correlations", CORRELATIONS, "derived", (), ("metric", "outcome", "method", "level", "config_hash")),
 )}
 #: Tables filled by ``loopgap ingest``.
