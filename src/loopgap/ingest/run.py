@@ -467,6 +467,19 @@ def ingest_paths(
                         bytes_read, str(root), healed)
 
 
+_KNOWN: frozenset[str] = frozenset()
+
+
+def _init_worker(known: frozenset[str]) -> None:
+    """Pool initializer: the stored content hashes, sent once per worker rather than once per file."""
+    global _KNOWN  # noqa: PLW0603 - per-process constant of the worker
+    _KNOWN = known
+
+
+def _process_in_worker(path: str, root: str, adapter_topics: dict[str, str]) -> _Work:
+    return _process(path, root, _KNOWN, adapter_topics)
+
+
 def _run_workers(logs: list[Path], root: Path, known: frozenset[str], adapter_topics: dict[str, str],
                  jobs: int) -> Iterator[_Work]:
     """Results in path order; at most ``jobs`` files in flight, so memory is bounded per file."""
@@ -479,13 +492,14 @@ def _run_workers(logs: list[Path], root: Path, known: frozenset[str], adapter_to
     # imports the worker side once (pyarrow, mcap; not polars or DuckDB) and forks each worker from it.
     ctx = get_context("forkserver")
     ctx.set_forkserver_preload(["loopgap.ingest.run"])
-    with ProcessPoolExecutor(max_workers=min(jobs, len(logs)), mp_context=ctx) as pool:
+    with ProcessPoolExecutor(max_workers=min(jobs, len(logs)), mp_context=ctx, initializer=_init_worker,
+                             initargs=(known,)) as pool:
         pending: dict[int, Future[_Work]] = {}
         nxt = 0
         window = 2 * jobs
         for i in range(len(logs)):
             while len(pending) < window and nxt < len(logs):
-                pending[nxt] = pool.submit(_process, str(logs[nxt]), str(root), known, adapter_topics)
+                pending[nxt] = pool.submit(_process_in_worker, str(logs[nxt]), str(root), adapter_topics)
                 nxt += 1
             yield pending.pop(i).result()
 

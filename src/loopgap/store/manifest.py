@@ -99,6 +99,8 @@ class Manifest:
                 except (orjson.JSONDecodeError, TypeError):
                     continue  # a hand-damaged entry is as good as none: its file gets re-ingested
                 self.entries[entry.source_id] = entry
+        self._identities = {e.identity: e for e in self.entries.values()
+                            if e.identity is not None and e.status != "quarantined"}
 
     def by_path(self) -> dict[str, ManifestEntry]:
         """Entries by the path they were ingested from (the newest wins)."""
@@ -108,9 +110,8 @@ class Manifest:
         return out
 
     def by_identity(self) -> dict[tuple[str, int, int], ManifestEntry]:
-        """Stored (not quarantined) episodes by (model, route_id, repetition)."""
-        return {e.identity: e for e in self.entries.values()
-                if e.identity is not None and e.status != "quarantined"}
+        """Stored (not quarantined) episodes by (model, route_id, repetition); kept up to date by put/remove."""
+        return self._identities
 
     def put(self, entry: ManifestEntry) -> None:
         """Write an entry atomically (temporary name, then rename)."""
@@ -120,8 +121,12 @@ class Manifest:
         tmp.write_bytes(entry.to_json())
         tmp.replace(final)
         self.entries[entry.source_id] = entry
+        if entry.identity is not None and entry.status != "quarantined":
+            self._identities[entry.identity] = entry
 
     def remove(self, source_id: str) -> None:
         """Drop an entry (its parts must already be gone)."""
         (self.dir / f"{source_id}.json").unlink(missing_ok=True)
-        self.entries.pop(source_id, None)
+        old = self.entries.pop(source_id, None)
+        if old is not None and old.identity is not None and self._identities.get(old.identity) is old:
+            del self._identities[old.identity]
