@@ -161,3 +161,17 @@ def test_id_weighting_hand_derived() -> None:
     expected = np.mean(np.maximum(p - 0.1, 0)) / 0.9
     got = summarize(match_episode(gt, det, cfg=cfg), cfg=cfg).value("ID-nuScenes-AP", "car")
     assert got == pytest.approx(expected, abs=1e-12)
+
+
+@settings(max_examples=15, deadline=None)
+@given(args=_scene_args)
+def test_distance_bin_equals_evaluating_only_its_boxes(scene: Scene, args: dict[str, float]) -> None:
+    # Bin 20-40 of the full evaluation == the whole-range evaluation of just the boxes with 20 <= d < 40.
+    gt, det = scene(**args)
+    full = _values(gt, det)
+    g = gt.take((gt.dist_m >= 20) & (gt.dist_m < 40))
+    d = det.take((det.dist_m >= 20) & (det.dist_m < 40))
+    alone = _values(g, d)
+    for (metric, cls, dbin), value in full.items():
+        if dbin == "20-40":
+            np.testing.assert_allclose(value, alone[(metric, cls, "all")], atol=1e-12, err_msg=metric)

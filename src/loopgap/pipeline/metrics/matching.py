@@ -250,8 +250,10 @@ def _canonical(boxes: BoxSet, keep: NDArrayBool) -> BoxSet:
     return boxes.take(idx if in_order else idx[np.argsort(boxes.frame_idx[idx], kind="stable")])
 
 
-def _nusc_match(gt: BoxSet, det: BoxSet, keys_gt: NDArrayInt, keys_det: NDArrayInt, cfg: MetricsConfig) -> NDArrayInt:
-    """nuScenes greedy matching of one slice; returns ``(D,)`` matched ground-truth index or -1."""
+def _nusc_candidates(
+    gt: BoxSet, det: BoxSet, keys_gt: NDArrayInt, keys_det: NDArrayInt, cfg: MetricsConfig
+) -> tuple[NDArrayInt, NDArrayInt, NDArrayFloat]:
+    """Same frame and class, BEV centre distance ``< nusc_dist_th_m``: ``(P,)`` gt, det, distance."""
     th = cfg.nusc_dist_th_m
     gi, di = near_pairs(keys_gt, gt.boxes[:, 0], keys_det, det.boxes[:, 0], th)
     dx = gt.boxes[gi, 0] - det.boxes[di, 0]
@@ -259,10 +261,15 @@ def _nusc_match(gt: BoxSet, det: BoxSet, keys_gt: NDArrayInt, keys_det: NDArrayI
     # sqrt of the sum of squares, as np.linalg.norm in the devkit's center_distance.
     dist = np.sqrt(dx * dx + dy * dy)
     cand = dist < th
-    cgi, cdi, cdist = gi[cand], di[cand], dist[cand]
-    matched = np.full(len(det), -1, dtype=np.int64)
+    return gi[cand], di[cand], dist[cand]
+
+
+def _nusc_resolve(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: NDArrayInt, cdist: NDArrayFloat) -> NDArrayInt:
+    """nuScenes greedy matching given the candidates; returns ``(D,)`` matched ground-truth index or -1."""
+    n_det = len(score)
+    matched = np.full(n_det, -1, dtype=np.int64)
     # A pair that is a whole component matches whatever the order.
-    triv = trivial_pairs(cgi, cdi, len(gt), len(det))
+    triv = trivial_pairs(cgi, cdi, n_gt, n_det)
     matched[cdi[triv]] = cgi[triv]
     rgi, rdi, rdist = cgi[~triv], cdi[~triv], cdist[~triv]
     if len(rgi) == 0:
@@ -273,10 +280,15 @@ def _nusc_match(gt: BoxSet, det: BoxSet, keys_gt: NDArrayInt, keys_det: NDArrayI
     _, comp_d = components(len(ug), len(ud), lg, ld)
     # Score descending, ties: larger index first (the devkit's sorted((v, i))[::-1]); ud is ascending, so
     # local order is canonical order.
-    rank = rank_within(comp_d, -np.arange(len(ud)), -det.score[ud])
+    rank = rank_within(comp_d, -np.arange(len(ud)), -score[ud])
     chosen = greedy_rounds(comp_d[ld], rank[ld], rdist, lg)
     matched[ud[ld[chosen]]] = ug[lg[chosen]]
     return matched
+
+
+def _nusc_match(gt: BoxSet, det: BoxSet, keys_gt: NDArrayInt, keys_det: NDArrayInt, cfg: MetricsConfig) -> NDArrayInt:
+    """nuScenes greedy matching of one slice; returns ``(D,)`` matched ground-truth index or -1."""
+    return _nusc_resolve(len(gt), det.score, *_nusc_candidates(gt, det, keys_gt, keys_det, cfg))
 
 
 def _nusc_errors(gt: BoxSet, det: BoxSet, matched: NDArrayInt) -> dict[str, NDArrayFloat]:
@@ -305,6 +317,28 @@ def _nusc_errors(gt: BoxSet, det: BoxSet, matched: NDArrayInt) -> dict[str, NDAr
     return out
 
 
+def _kitti_candidates(
+    gt: BoxSet, det: BoxSet, keys_gt: NDArrayInt, keys_det: NDArrayInt, cfg: MetricsConfig
+) -> tuple[NDArrayInt, NDArrayInt, NDArrayFloat]:
+    """Same frame and class, 3D IoU ``> kitti_min_overlap`` of the class: ``(P,)`` gt, det, IoU."""
+    if len(gt) == 0 or len(det) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    thr_of_class = np.array([cfg.kitti_min_overlap[c] for c in cfg.classes])
+    rg = 0.5 * np.hypot(gt.boxes[:, 3], gt.boxes[:, 4])
+    rd = 0.5 * np.hypot(det.boxes[:, 3], det.boxes[:, 4])
+    # Overlapping boxes have centres closer than the sum of their circumradii.
+    radius = float(rg.max() + rd.max()) * (1 + 1e-9) + 1e-9
+    gi, di = near_pairs(keys_gt, gt.boxes[:, 0], keys_det, det.boxes[:, 0], radius)
+    dx = gt.boxes[gi, 0] - det.boxes[di, 0]
+    dy = gt.boxes[gi, 1] - det.boxes[di, 1]
+    reach = (rg[gi] + rd[di]) * (1 + 1e-9) + 1e-9
+    near = dx * dx + dy * dy <= reach * reach
+    gi, di = gi[near], di[near]
+    iou = _iou3d_pairs_unchecked(gt.boxes[gi], det.boxes[di])
+    cand = iou > thr_of_class[det.class_id[di]]
+    return gi[cand], di[cand], iou[cand]
+
+
 def _kitti_match(
     gt: BoxSet,
     det: BoxSet,
@@ -315,8 +349,20 @@ def _kitti_match(
     cfg: MetricsConfig,
 ) -> dict[str, NDArrayFloat | NDArrayInt | NDArrayBool]:
     """KITTI matching of one slice: first pass, lowest-threshold match and per-level count deltas."""
+    return _kitti_resolve(gt, det, *_kitti_candidates(gt, det, keys_gt, keys_det, cfg), wg, wd)
+
+
+def _kitti_resolve(
+    gt: BoxSet,
+    det: BoxSet,
+    kgi: NDArrayInt,
+    kdi: NDArrayInt,
+    kiou: NDArrayFloat,
+    wg: NDArrayFloat,
+    wd: NDArrayFloat,
+) -> dict[str, NDArrayFloat | NDArrayInt | NDArrayBool]:
+    """KITTI matching given the candidates."""
     n_gt, n_det = len(gt), len(det)
-    thr_of_class = np.array([cfg.kitti_min_overlap[c] for c in cfg.classes])
     out: dict[str, NDArrayFloat | NDArrayInt | NDArrayBool] = {
         "kitti_tp": np.zeros(n_det, dtype=bool),
         "kitti_gt": np.full(n_det, -1, dtype=np.int64),
@@ -330,14 +376,8 @@ def _kitti_match(
         "kitti_d_tp_w": np.zeros(n_det),
         "kitti_d_fp_w": wd.copy(),
     }
-    if n_gt == 0 or n_det == 0:
+    if len(kgi) == 0:
         return out
-    # Overlapping boxes have centres closer than the sum of their circumradii.
-    radius = 0.5 * (np.hypot(gt.boxes[:, 3], gt.boxes[:, 4]).max() + np.hypot(det.boxes[:, 3], det.boxes[:, 4]).max())
-    gi, di = near_pairs(keys_gt, gt.boxes[:, 0], keys_det, det.boxes[:, 0], float(radius) * (1 + 1e-9) + 1e-9)
-    iou = _iou3d_pairs_unchecked(gt.boxes[gi], det.boxes[di])
-    cand = iou > thr_of_class[det.class_id[di]]
-    kgi, kdi, kiou = gi[cand], di[cand], iou[cand]
     sim = (1.0 + np.cos(gt.boxes[kgi, 6] - det.boxes[kdi, 6])) / 2.0
 
     # A pair that is a whole component: a true positive at every threshold up to the detection's score.
@@ -453,13 +493,17 @@ def _kitti_components(
     return out
 
 
-def _match_slice(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Both protocols on one slice of canonical-order boxes; returns detection and ground-truth columns."""
+_Pairs = tuple[NDArrayInt, NDArrayInt, NDArrayFloat]
+
+
+def _match_slice(
+    gt: BoxSet, det: BoxSet, nusc: _Pairs, kitti: _Pairs, cfg: MetricsConfig
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Both protocols on one slice of canonical-order boxes, given its candidate pairs."""
     wg, wd = id_weight(gt.dist_m, cfg), id_weight(det.dist_m, cfg)
-    keys_gt, keys_det = frame_class_keys(gt.frame_idx, gt.class_id, det.frame_idx, det.class_id, len(cfg.classes))
-    nusc_gt = _nusc_match(gt, det, keys_gt, keys_det, cfg)
+    nusc_gt = _nusc_resolve(len(gt), det.score, *nusc)
     errors = _nusc_errors(gt, det, nusc_gt)
-    kitti = _kitti_match(gt, det, keys_gt, keys_det, wg, wd, cfg)
+    kitti_cols = _kitti_resolve(gt, det, *kitti, wg, wd)
     det_cols: dict[str, np.ndarray] = {
         "frame_idx": det.frame_idx,
         "class_id": det.class_id,
@@ -470,11 +514,11 @@ def _match_slice(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> tuple[dict[str,
         "nusc_gt": nusc_gt,
         "nusc_gt_weight": np.where(nusc_gt >= 0, wg[np.maximum(nusc_gt, 0)] if len(gt) else np.nan, np.nan),
         **errors,
-        **kitti,
+        **kitti_cols,
     }
     nusc_matched = np.zeros(len(gt), dtype=bool)
     nusc_matched[nusc_gt[nusc_gt >= 0]] = True
-    kitti_gt = np.asarray(kitti["kitti_gt"], dtype=np.int64)
+    kitti_gt = np.asarray(kitti_cols["kitti_gt"], dtype=np.int64)
     kitti_matched = np.zeros(len(gt), dtype=bool)
     kitti_matched[kitti_gt[kitti_gt >= 0]] = True
     gt_cols: dict[str, np.ndarray] = {
@@ -486,6 +530,15 @@ def _match_slice(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> tuple[dict[str,
         "kitti_matched": kitti_matched,
     }
     return det_cols, gt_cols
+
+
+def _restrict(pairs: _Pairs, in_gt: NDArrayBool, in_det: NDArrayBool) -> _Pairs:
+    """The candidate pairs with both boxes in a slice, re-indexed to the slice's boxes."""
+    gi, di, value = pairs
+    keep = in_gt[gi] & in_det[di]
+    gt_local = np.cumsum(in_gt) - 1
+    det_local = np.cumsum(in_det) - 1
+    return gt_local[gi[keep]], det_local[di[keep]], value[keep]
 
 
 def match_episode(gt: BoxSet, det: BoxSet, *, cfg: MetricsConfig) -> Matches:
@@ -509,11 +562,19 @@ def match_episode(gt: BoxSet, det: BoxSet, *, cfg: MetricsConfig) -> Matches:
             raise ValueError(f"{name}: class code {int(boxes.class_id[bad][0])} outside 0..{n_cls - 1} (or -1)")
     det_parts, gt_parts = [], []
     gt_offset = 0
-    gd, dd = gt.dist_m, det.dist_m
+    # Candidates are found once on the whole range; every bin is a subset of it (bins are capped at the range).
+    g_all = _canonical(gt, (gt.class_id >= 0) & (gt.dist_m < cfg.max_range_m))
+    d_all = _canonical(det, (det.class_id >= 0) & (det.dist_m < cfg.max_range_m))
+    keys_gt, keys_det = frame_class_keys(g_all.frame_idx, g_all.class_id, d_all.frame_idx, d_all.class_id, n_cls)
+    nusc_all = _nusc_candidates(g_all, d_all, keys_gt, keys_det, cfg)
+    kitti_all = _kitti_candidates(g_all, d_all, keys_gt, keys_det, cfg)
+    gd, dd = g_all.dist_m, d_all.dist_m
     for sid, (lo, hi) in enumerate(slice_ranges_m(cfg)):
-        g = _canonical(gt, (gt.class_id >= 0) & (gd >= lo) & (gd < hi))
-        d = _canonical(det, (det.class_id >= 0) & (dd >= lo) & (dd < hi))
-        det_cols, gt_cols = _match_slice(g, d, cfg)
+        in_g, in_d = (gd >= lo) & (gd < hi), (dd >= lo) & (dd < hi)
+        g, d = g_all.take(in_g), d_all.take(in_d)
+        nusc = _restrict(nusc_all, in_g, in_d)
+        kitti = _restrict(kitti_all, in_g, in_d)
+        det_cols, gt_cols = _match_slice(g, d, nusc, kitti, cfg)
         for key in ("nusc_gt", "kitti_gt"):
             det_cols[key] = np.where(det_cols[key] >= 0, det_cols[key] + gt_offset, -1)
         det_cols["slice_id"] = np.full(len(d), sid, dtype=np.int64)
