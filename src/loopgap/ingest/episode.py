@@ -190,10 +190,11 @@ def _check_versions(raw: RawLog, path: str) -> None:
 
 
 def _sorted_payloads(raw: RawLog, topic: str) -> list[bytes]:
+    """A topic's payloads in log-time order (chunks are read in file order, which need not be time order)."""
     payloads, times = raw.payloads.get(topic, []), raw.log_times.get(topic, [])
-    if raw.truncated and times and any(b < a for a, b in zip(times, times[1:], strict=False)):
-        order = np.argsort(np.asarray(times), kind="stable")
-        return [payloads[i] for i in order]
+    t = np.asarray(times, dtype=np.int64)
+    if t.size > 1 and (np.diff(t) < 0).any():
+        return [payloads[i] for i in np.argsort(t, kind="stable")]
     return payloads
 
 
