@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from shapely.geometry import Polygon
 
-from loopgap.agent.postprocess import PostprocessConfig, nms_bev, postprocess
+from loopgap.agent.postprocess import PostprocessConfig, bev_overlap, nms_bev, postprocess
 
 
 def _poly(b: np.ndarray) -> Polygon:
@@ -98,3 +98,18 @@ def test_postprocess_threshold_is_inclusive() -> None:
 def test_nms_rejects_bad_shapes() -> None:
     with pytest.raises(ValueError, match=r"\(N, 7\)"):
         nms_bev(np.zeros((3, 5)), np.zeros(3), np.zeros(3, int), 0.2)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_bev_overlap_agrees_with_shapely(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    boxes, _, _, _ = _random_scene(rng, 30)
+    bev = boxes[:, [0, 1, 3, 4, 6]]
+    ii, jj = np.triu_indices(30, 1)
+    got = bev_overlap(bev[ii], bev[jj])
+    areas = np.array([_poly(boxes[i]).intersection(_poly(boxes[j])).area for i, j in zip(ii, jj, strict=True)])
+    # Positive-area intersections must be found; disjoint ones (beyond a hair) must not.
+    assert got[areas > 1e-9].all()
+    dist = np.array([_poly(boxes[i]).distance(_poly(boxes[j])) for i, j in zip(ii, jj, strict=True)])
+    assert not got[dist > 1e-9].any()

@@ -21,7 +21,7 @@ import numpy as np
 from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.geometry import bev_iou_pairs
 
-__all__ = ["PostprocessConfig", "nms_bev", "postprocess"]
+__all__ = ["PostprocessConfig", "bev_overlap", "nms_bev", "postprocess"]
 
 
 @dataclass(frozen=True)
@@ -40,6 +40,30 @@ class PostprocessConfig:
 def _bev(boxes: NDArrayFloat) -> NDArrayFloat:
     """(N, 7) x, y, z, l, w, h, yaw -> (N, 5) x, y, l, w, yaw."""
     return boxes[:, [0, 1, 3, 4, 6]]
+
+
+def bev_overlap(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayBool:
+    """Whether aligned pairs of BEV rectangles overlap (separating-axis test; touching counts as overlap).
+
+    A cheap exact *boolean* test used to skip the rotated-IoU kernel for pairs that cannot overlap; areas and
+    IoUs always come from :mod:`loopgap.geometry`.
+
+    Args:
+        a: ``(P, 5)`` boxes ``x, y, l, w, yaw``.
+        b: ``(P, 5)`` boxes.
+
+    Returns:
+        ``(P,)`` True where the rectangles intersect.
+    """
+    d = b[:, :2] - a[:, :2]
+    out = np.ones(a.shape[0], dtype=bool)
+    ca, sa, cb, sb = np.cos(a[:, 4]), np.sin(a[:, 4]), np.cos(b[:, 4]), np.sin(b[:, 4])
+    # The four candidate separating axes: both boxes' length and width directions.
+    for ux, uy in ((ca, sa), (-sa, ca), (cb, sb), (-sb, cb)):
+        ra = 0.5 * (a[:, 2] * np.abs(ca * ux + sa * uy) + a[:, 3] * np.abs(-sa * ux + ca * uy))
+        rb = 0.5 * (b[:, 2] * np.abs(cb * ux + sb * uy) + b[:, 3] * np.abs(-sb * ux + cb * uy))
+        out &= np.abs(d[:, 0] * ux + d[:, 1] * uy) <= ra + rb
+    return out
 
 
 def nms_bev(
@@ -90,6 +114,9 @@ def nms_bev(
     dominates = np.zeros((n, n), dtype=bool)
     if ii.size:
         bev = _bev(boxes)
+        touch = bev_overlap(bev[ii], bev[jj])
+        ii, jj = ii[touch], jj[touch]
+    if ii.size:
         iou = bev_iou_pairs(bev[ii], bev[jj])
         over = iou > iou_threshold
         dominates[ii[over], jj[over]] = True

@@ -23,7 +23,7 @@ import torch
 
 from loopgap.agent.controller import BicycleModel, ControllerConfig, PlantController, VehicleConfig
 from loopgap.agent.planner import ROUTE_POINTS, ROUTE_SPACING_M, WAYPOINT_DT_S, Planner
-from loopgap.agent.postprocess import PostprocessConfig, postprocess
+from loopgap.agent.postprocess import PostprocessConfig, bev_overlap, postprocess
 from loopgap.agent.tracker import Tracker, TrackerConfig
 from loopgap.config import AgentConfig, SimConfig
 from loopgap.geometry import bev_area_intersection_pairs
@@ -154,6 +154,27 @@ def _pack(objs: Sequence[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.from_numpy(out), torch.from_numpy(mask)
 
 
+def _pack_dense(boxes: np.ndarray, vel: np.ndarray, cls: np.ndarray, sel: np.ndarray
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Planner objects ``(B, N, 8)`` and mask from ``(B, A, ...)`` arrays, keeping the ``sel`` ones in order."""
+    n = max(1, int(sel.sum(axis=1).max(initial=0)))
+    order = np.argsort(~sel, axis=1, kind="stable")[:, :n]
+    rows = np.arange(sel.shape[0])[:, None]
+    out = np.concatenate([boxes[rows, order][..., [0, 1, 6, 3, 4]], vel[rows, order],
+                          np.broadcast_to(cls[order][..., None], order.shape + (1,)).astype(np.float64)], axis=-1)
+    mask = sel[rows, order]
+    out[~mask] = 0.0
+    return torch.from_numpy(out.astype(np.float32)), torch.from_numpy(mask)
+
+
+def _pad(x: torch.Tensor, n: int) -> torch.Tensor:
+    """Zero-pad dimension 1 to ``n``."""
+    if x.shape[1] == n:
+        return x
+    pad = torch.zeros((x.shape[0], n - x.shape[1]) + tuple(x.shape[2:]), dtype=x.dtype)
+    return torch.cat([x, pad], dim=1)
+
+
 def _planner_rows(boxes: np.ndarray, vel: np.ndarray, cls: np.ndarray) -> np.ndarray:
     """``(N, 8)`` planner object rows from boxes ``(N, 7)``, velocities and classes."""
     return np.concatenate([boxes[:, [0, 1, 6, 3, 4]], vel, cls[:, None].astype(np.float64)], axis=1)
@@ -236,6 +257,7 @@ def run_route_batch(
     best_s = np.zeros(b)
     still_s = np.zeros(b)
     running = np.ones(b, dtype=bool)
+    has_reg = np.zeros(b, dtype=bool)  # episodes with registered collision locations to forget
     outcomes: list[EpisodeOutcome | None] = [None] * b
     mover_yaw = np.arctan2(traffic.u[:, 1], traffic.u[:, 0]) if m else np.zeros(0)
     size = traffic.size
@@ -296,8 +318,10 @@ def run_route_batch(
             if close.any():
                 bi, ai = np.nonzero(close)
                 other = gt[bi, ai][:, [0, 1, 3, 4, 6]]
-                area = bev_area_intersection_pairs(np.repeat(ego_box, bi.size, axis=0), other)
-                hit = area > 1e-3
+                mine = np.repeat(ego_box, bi.size, axis=0)
+                hit = bev_overlap(mine, other)
+                if hit.any():
+                    hit[hit] = bev_area_intersection_pairs(mine[hit], other[hit]) > 1e-3
                 for j, a_id in zip(bi[hit].tolist(), ai[hit].tolist(), strict=True):
                     e = ia[j]
                     is_ped = traffic.cls[a_id] == PEDESTRIAN
@@ -305,6 +329,7 @@ def run_route_batch(
                     ev = scores[e].collision(k, t, kind, a_id, float(wxy[j, a_id, 0]), float(wxy[j, a_id, 1]))
                     if ev is not None:
                         new_events[j].append(ev)
+                        has_reg[e] = True
                     if is_ped:
                         removed[e, a_id] = True  # knocked over: out of the scene
                     elif rel[j, a_id, 0] > EGO_CENTRE_X_M:
@@ -316,9 +341,10 @@ def run_route_batch(
                 ev = scores[e].collision(k, t, "collision_static", -1, float(pose[0][j]), float(pose[1][j]))
                 if ev is not None:
                     new_events[j].append(ev)
-            for j in range(na):
-                if scores[ia[j]]._registered:
-                    scores[ia[j]].forget_far(float(pose[0][j]), float(pose[1][j]))
+                    has_reg[e] = True
+            for j in np.flatnonzero(has_reg[ia]).tolist():
+                scores[ia[j]].forget_far(float(pose[0][j]), float(pose[1][j]))
+                has_reg[ia[j]] = bool(scores[ia[j]]._registered)
 
             # --- perception ---
             # Only actors and ghost sites in range of some episode are handed to the detector.
@@ -339,7 +365,6 @@ def run_route_batch(
             bounds = np.searchsorted(d_ep, np.arange(na + 1))
             tracks = []
             perc_rows = []
-            gt_rows = []
             all_tracks = tracker.update_batch(d_boxes, d_cls, ia[d_ep], ia, np.stack(pose, axis=1))
             for j in range(na):
                 tr = all_tracks[j]
@@ -347,12 +372,14 @@ def run_route_batch(
                 tracks.append(tr)
                 vis = visible[tr.classes]
                 perc_rows.append(_planner_rows(tr.boxes[vis], tr.velocities[vis], tr.classes[vis]))
-                gsel = near[j] & visible[traffic.cls]
-                gt_rows.append(_planner_rows(gt[j, gsel], rvel[j, gsel], traffic.cls[gsel]))
 
             # --- planning (perception drives; ground truth is logged only) ---
             route_ahead = torch.from_numpy(projector.ahead(s_ego[ia], pose).astype(np.float32))
-            objs, mask = _pack(perc_rows + gt_rows)
+            p_objs, p_mask = _pack(perc_rows)
+            g_objs, g_mask = _pack_dense(gt, rvel, traffic.cls, near & visible[traffic.cls][None, :])
+            n_obj = max(p_objs.shape[1], g_objs.shape[1])
+            objs = torch.cat([_pad(p_objs, n_obj), _pad(g_objs, n_obj)])
+            mask = torch.cat([_pad(p_mask, n_obj), _pad(g_mask, n_obj)])
             with torch.no_grad():
                 wps = planner(torch.cat([route_ahead, route_ahead]), objs, mask,
                               torch.from_numpy(np.concatenate([speed, speed]).astype(np.float32)))
@@ -393,7 +420,9 @@ def run_route_batch(
 
             # --- termination ---
             still_s[ia] = np.where(speed < BLOCKED_SPEED_MPS, still_s[ia] + dt, 0.0)
-            for j in range(na):
+            ends = ((best_s[ia] >= length - 2.0) | (np.abs(lat) > ROUTE_DEVIATION_M) | (still_s[ia] >= blocked_s)
+                    | (t + dt > timeout_s) | (k == max_frames - 1))
+            for j in np.flatnonzero(ends).tolist():
                 e = ia[j]
                 status = None
                 kind = None
