@@ -8,7 +8,7 @@ per-model summary.
 from loopgap.sim.detector import DEFAULT_MODELS, PROFILES, DetectorProfile, get_profile
 from loopgap.sim.episode import EpisodeOutcome
 from loopgap.sim.study import ModelSummary, StudyResult, episode_path, resolve_models, simulate_study
-from loopgap.sim.summary import DEMO_STUDY, summary_table
+from loopgap.sim.summary import DEMO_STUDY, simulate_demo, summary_table
 
 __all__ = [
     "DEFAULT_MODELS",
@@ -21,6 +21,7 @@ __all__ = [
     "episode_path",
     "get_profile",
     "resolve_models",
+    "simulate_demo",
     "simulate_study",
     "summary_table",
 ]

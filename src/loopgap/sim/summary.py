@@ -2,16 +2,44 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from pathlib import Path
 from typing import Final
 
 from rich.table import Table
 
-from loopgap.sim.study import StudyResult
+from loopgap.config import AgentConfig, SimConfig
+from loopgap.sim.episode import EpisodeOutcome
+from loopgap.sim.study import StudyResult, simulate_study
 
-__all__ = ["DEMO_STUDY", "summary_table"]
+__all__ = ["DEMO_STUDY", "simulate_demo", "summary_table"]
 
 #: The demo study (``loopgap demo``): all 16 models on 12 short routes (2 per town), well under a minute.
 DEMO_STUDY: Final[dict[str, float | int]] = {"routes": 12, "route_length_m": 150.0, "hz": 10.0, "seed": 0}
+
+
+def simulate_demo(
+    out_dir: str | Path,
+    *,
+    jobs: int | None = None,
+    sim: SimConfig | None = None,
+    agent: AgentConfig | None = None,
+    progress: Callable[[EpisodeOutcome], None] | None = None,
+) -> StudyResult:
+    """The demo study: all 16 models x :data:`DEMO_STUDY` (12 routes of 150 m), one worker per core.
+
+    Args:
+        out_dir: Output directory.
+        jobs: Worker processes (default: ``sim.jobs``, i.e. one per core).
+        sim: Simulator settings (traffic, rules); the demo's size overrides routes, length, frame rate and seed.
+        agent: Agent settings.
+        progress: Called once per finished episode (192 in all).
+
+    Returns:
+        The study's result (files and outcomes).
+    """
+    return simulate_study(out_dir, models=16, jobs=jobs, sim=sim, agent=agent, progress=progress,
+                          **DEMO_STUDY)  # type: ignore[arg-type]
 
 
 def summary_table(result: StudyResult) -> Table:
