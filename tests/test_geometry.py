@@ -199,3 +199,57 @@ def test_iou3d_matches_shapely(a: np.ndarray, b: np.ndarray) -> None:
     np.testing.assert_allclose(iou, _shapely_iou3d(a, b), atol=1e-9, rtol=0)
     assert ((iou >= 0) & (iou <= 1)).all()
     np.testing.assert_allclose(iou3d_pairs(b, a), iou, atol=1e-12)
+
+
+def _exact_iou(ca: np.ndarray, cb: np.ndarray) -> float:
+    """IoU of two convex quadrilaterals in exact rational arithmetic (Sutherland-Hodgman on Fractions)."""
+    from fractions import Fraction
+
+    def clip(subject: list[tuple[Fraction, Fraction]], clipper: list[tuple[Fraction, Fraction]]) -> list:
+        out = subject
+        for k in range(len(clipper)):
+            (ax, ay), (bx, by) = clipper[k], clipper[(k + 1) % len(clipper)]
+            inp, out = out, []
+            for j in range(len(inp)):
+                (px, py), (qx, qy) = inp[j - 1], inp[j]
+                sp = (bx - ax) * (py - ay) - (by - ay) * (px - ax)
+                sq = (bx - ax) * (qy - ay) - (by - ay) * (qx - ax)
+                if sq >= 0:
+                    if sp < 0:
+                        t = sp / (sp - sq)
+                        out.append((px + t * (qx - px), py + t * (qy - py)))
+                    out.append((qx, qy))
+                elif sp >= 0:
+                    t = sp / (sp - sq)
+                    out.append((px + t * (qx - px), py + t * (qy - py)))
+        return out
+
+    def area(poly: list[tuple[Fraction, Fraction]]) -> Fraction:
+        return abs(sum(poly[j - 1][0] * poly[j][1] - poly[j][0] * poly[j - 1][1] for j in range(len(poly)))) / 2
+
+    pa = [(Fraction(float(x)), Fraction(float(y))) for x, y in ca]
+    pb = [(Fraction(float(x)), Fraction(float(y))) for x, y in cb]
+    inter = area(clip(pa, pb)) if pa else Fraction(0)
+    return float(inter / (area(pa) + area(pb) - inter))
+
+
+def test_adversarial_pairs_match_exact_arithmetic() -> None:
+    # Near-coincident, flipped, quarter-turned (squares), touching end to end and half-nested pairs, perturbed
+    # by 1e-14 .. 1e-6: nearly parallel edges are where clipping is ill-conditioned.
+    rng = np.random.default_rng(3)
+    n = 300
+    a = np.c_[rng.uniform(-50, 50, (n, 2)), rng.uniform(0.05, 6, (n, 2)), rng.uniform(-7, 7, n)]
+    kind = np.arange(n) % 5
+    a[kind == 2, 3] = a[kind == 2, 2]
+    b = a + rng.choice([0, 1e-14, 1e-12, 1e-10, 1e-8, 1e-6], (n, 5)) * rng.choice([-1, 1], (n, 5))
+    b[kind == 1, 4] += np.pi
+    b[kind == 2, 4] += np.pi / 2
+    for k, frac in ((3, 1.0), (4, 0.5)):
+        sel = kind == k
+        b[sel, 0] += np.cos(a[sel, 4]) * a[sel, 2] * frac
+        b[sel, 1] += np.sin(a[sel, 4]) * a[sel, 2] * frac
+    b[kind == 4, 3] *= 0.5
+    iou = bev_iou_pairs(a, b)
+    ca, cb = bev_corners(a), bev_corners(b)
+    exact = np.array([_exact_iou(ca[i], cb[i]) for i in range(n)])
+    np.testing.assert_allclose(iou, exact, atol=1e-9, rtol=0)

@@ -12,18 +12,19 @@ A ∩ B consists of the pieces of A's edges inside B and of B's edges inside A, 
 clipping of the edge against the other rectangle's four half-planes (Cyrus & Beck, 1978). Fixed shapes
 (4 edges x 4 half-planes per pair) make it vectorise over all pairs with no per-pair loop.
 
-Collinear edges are decided once per (edge of A, line of B) pair, with a tolerance of ``1e-9`` times the box
+Collinear edges are decided once per (edge of A, line of B) pair, with a tolerance of ``1e-12`` times the box
 scale: an edge of A that lies on a line of B is not clipped by it, and the edge of B on that line is then
 dropped if it runs the same way (so the shared piece is counted once) or kept if it runs the opposite way
-(touching boxes: the two pieces cancel). Coincident boxes therefore give exactly the rectangle (IoU 1),
-touching ones 0 and nested ones the inner box. The classic KITTI kernel (``rotate_iou.py``) instead collects
-edge intersections plus contained corners and sorts them by angle; on coincident boxes the duplicated points
-break it, which is why it is not used here.
+(touching boxes: the two pieces cancel). Where an edge of A crosses a line of B, the edge of B on that line
+is clipped at the very same point (taken from A's side), so the boundary closes exactly even for nearly
+parallel lines, whose two separately computed crossings would drift apart along the line. Coincident boxes
+therefore give exactly the rectangle (IoU 1), touching ones 0 and nested ones the inner box. The classic
+KITTI kernel (``rotate_iou.py``) instead collects edge intersections plus contained corners and sorts them by
+angle; on coincident boxes the duplicated points break it, which is why it is not used here.
 
-Accuracy: round-off level (~1e-15) in general position. Edges parallel and within the tolerance are treated as
-collinear, so on adversarial near-coincident or near-touching pairs (edges parallel to ~1e-9) the IoU can be
-off by up to ~1e-7 (measured against exact rational arithmetic on 20,000 such pairs: max 6e-8); the tolerance
-trades this against the ill-conditioning of clipping nearly parallel lines.
+Accuracy: round-off level (~1e-15) in general position; on 20,000 adversarial near-coincident, flipped,
+quarter-turned, touching and nested pairs (perturbed by 1e-14..1e-6) the IoU is within 3e-11 of exact rational
+arithmetic on the same corners.
 
 3D IoU = BEV intersection area x overlap of the z-extents / union volume (the KITTI ``d3_box_overlap``
 definition, in the ego frame instead of the camera frame). Zero-area or zero-volume boxes have IoU 0, never
@@ -46,7 +47,7 @@ __all__ = [
 ]
 
 #: Relative tolerance of the inside test (times the pair's largest box dimension, at least 1 m).
-_INSIDE_TOL = 1e-9
+_INSIDE_TOL = 1e-12
 #: Pairs per vectorised block (keeps the (P, 4, 4) temporaries in cache).
 _CHUNK = 4096
 # Box-frame corner offsets in counter-clockwise order: front-left, rear-left, rear-right, front-right.
@@ -143,13 +144,16 @@ def _line_distances(
     return s0, s1, on
 
 
-def _clip_interval(s0: NDArrayFloat, s1: NDArrayFloat, free: NDArrayBool) -> tuple[NDArrayFloat, NDArrayFloat]:
+def _clip_interval(
+    s0: NDArrayFloat, s1: NDArrayFloat, free: NDArrayBool, t_cross: NDArrayFloat | None = None
+) -> tuple[NDArrayFloat, NDArrayFloat]:
     """Cyrus–Beck: the parameter interval of each edge inside all half-planes not marked ``free``.
 
     Args:
         s0: ``(P, E, H)`` signed distance of each edge start to each half-plane line.
         s1: ``(P, E, H)`` same for each edge end.
         free: ``(P, E, H)`` half-planes that do not constrain that edge.
+        t_cross: ``(P, E, H)`` crossing parameters to use instead of ``-s0 / (s1 - s0)`` where finite.
 
     Returns:
         ``(P, E)`` start and end parameters; the edge piece is empty where end <= start.
@@ -157,6 +161,8 @@ def _clip_interval(s0: NDArrayFloat, s1: NDArrayFloat, free: NDArrayBool) -> tup
     ds = s1 - s0
     with np.errstate(divide="ignore", invalid="ignore"):
         t = -s0 / ds
+    if t_cross is not None:
+        t = np.where(np.isfinite(t_cross), t_cross, t)
     lo = np.where((ds > 0) & ~free, t, -np.inf)
     hi = np.where((ds < 0) & ~free, t, np.inf)
     hi = np.where((ds == 0) & (s0 < 0) & ~free, -np.inf, hi)
@@ -183,7 +189,21 @@ def _intersection_area_chunk(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayFloat:
     # Edges of b: the same on-line decision, transposed, so a shared boundary piece is counted exactly
     # once (same direction: a's copy only) or twice with opposite signs (touching boxes: cancels).
     on_t = np.swapaxes(on, 1, 2)
-    tlo, thi = _clip_interval(sb0, sb1, on_t)
+    # Where edge j of a crosses line k of b, edge k of b crosses line j of a at the same point. Taking that
+    # point from a's side for both pieces closes the boundary exactly, even for nearly parallel lines whose
+    # two independently computed crossings would disagree along the line.
+    hl, hw = 0.5 * b[:, 2:3, None], 0.5 * b[:, 3:4, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta = -sa0 / (sa1 - sa0)
+        xx = ax[:, :, None] + ta * dax[:, :, None]  # (P, j, k) crossing point in b's frame
+        xy = ay[:, :, None] + ta * day[:, :, None]
+        # Parameter of that point along edge k of b (FL->RL, RL->RR, RR->FR, FR->FL in b's frame).
+        tb = np.stack(
+            [(hl[..., 0] - xx[:, :, 0]) / (2 * hl[..., 0]), (hw[..., 0] - xy[:, :, 1]) / (2 * hw[..., 0]),
+             (xx[:, :, 2] + hl[..., 0]) / (2 * hl[..., 0]), (xy[:, :, 3] + hw[..., 0]) / (2 * hw[..., 0])],
+            axis=1,
+        )  # fmt: skip  # (P, k, j)
+    tlo, thi = _clip_interval(sb0, sb1, on_t, tb)
     thi = np.where(np.swapaxes(same, 1, 2).any(axis=2), -np.inf, thi)
     # In b's own frame every edge of b has cross(P0, D) = 2 * (l/2) * (w/2); the sum of cross products
     # around a closed boundary does not depend on the origin, so b's pieces may use b's frame.

@@ -12,7 +12,7 @@ import torch
 
 __all__ = ["bev_iou_matrix_torch", "bev_iou_pairs_torch", "iou3d_matrix_torch", "iou3d_pairs_torch"]
 
-_INSIDE_TOL = 1e-9
+_INSIDE_TOL = 1e-12
 
 
 def _corners_in_frame(src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -40,11 +40,15 @@ def _line_distances(
     return s0, s1, (s0.abs() <= t) & (s1.abs() <= t)
 
 
-def _clip_interval(s0: torch.Tensor, s1: torch.Tensor, free: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _clip_interval(
+    s0: torch.Tensor, s1: torch.Tensor, free: torch.Tensor, t_cross: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Cyrus–Beck parameter interval ``(P, E)`` of each edge inside the non-free half-planes."""
     ds = s1 - s0
     safe = torch.where(ds == 0, torch.ones_like(ds), ds)
     t = -s0 / safe
+    if t_cross is not None:
+        t = torch.where(torch.isfinite(t_cross), t_cross, t)
     inf = torch.full_like(t, math.inf)
     lo = torch.where((ds > 0) & ~free, t, -inf)
     hi = torch.where((ds < 0) & ~free, t, inf)
@@ -65,7 +69,18 @@ def _intersection_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     same = on & (torch.stack([-dax, -day, dax, day], dim=2) > 0)
     tlo, thi = _clip_interval(sa0, sa1, on)
     area2 = ((thi - tlo).clamp(min=0.0) * (ax * day - ay * dax)).sum(dim=1)
-    tlo, thi = _clip_interval(sb0, sb1, on.transpose(1, 2))
+    # The crossing of a's edge j with b's line k, reused as the crossing of b's edge k with a's line j.
+    dsa = sa1 - sa0
+    ta = torch.where(dsa == 0, torch.full_like(dsa, math.nan), -sa0 / torch.where(dsa == 0, 1.0, dsa))
+    xx = ax[:, :, None] + ta * dax[:, :, None]
+    xy = ay[:, :, None] + ta * day[:, :, None]
+    hl, hw = 0.5 * b[:, 2:3], 0.5 * b[:, 3:4]
+    tb = torch.stack(
+        [(hl - xx[:, :, 0]) / (2 * hl), (hw - xy[:, :, 1]) / (2 * hw),
+         (xx[:, :, 2] + hl) / (2 * hl), (xy[:, :, 3] + hw) / (2 * hw)],
+        dim=1,
+    )  # fmt: skip
+    tlo, thi = _clip_interval(sb0, sb1, on.transpose(1, 2), tb)
     thi = torch.where(same.transpose(1, 2).any(dim=2), torch.full_like(thi, -math.inf), thi)
     area2 = area2 + 0.5 * b[:, 2] * b[:, 3] * (thi - tlo).clamp(min=0.0).sum(dim=1)
     return torch.minimum((0.5 * area2).clamp(min=0.0), torch.minimum(a[:, 2] * a[:, 3], b[:, 2] * b[:, 3]))
