@@ -182,10 +182,13 @@ def near_pairs(
     # The order of candidates inside a cell does not matter (the matchers sort their rows), so no stable sort.
     order = np.argsort(comp_gt)
     sorted_comp = comp_gt[order]
-    start = np.searchsorted(sorted_comp, key_det * span + cell_det - 1, side="left")
-    end = np.searchsorted(sorted_comp, key_det * span + cell_det + 1, side="right")
+    # Sorted queries make the binary searches cache-friendly (several times faster than random ones).
+    order_det = np.argsort(key_det * span + cell_det)
+    query = (key_det * span + cell_det)[order_det]
+    start = np.searchsorted(sorted_comp, query - 1, side="left")
+    end = np.searchsorted(sorted_comp, query + 1, side="right")
     counts = end - start
-    det = np.repeat(np.arange(len(key_det), dtype=np.int64), counts)
+    det = np.repeat(order_det.astype(np.int64), counts)
     offset = np.arange(int(counts.sum()), dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
     gt = order[np.repeat(start, counts) + offset]
     return gt.astype(np.int64), det

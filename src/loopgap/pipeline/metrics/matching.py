@@ -255,9 +255,12 @@ def _nusc_candidates(
 ) -> tuple[NDArrayInt, NDArrayInt, NDArrayFloat]:
     """Same frame and class, BEV centre distance ``< nusc_dist_th_m``: ``(P,)`` gt, det, distance."""
     th = cfg.nusc_dist_th_m
-    gi, di = near_pairs(keys_gt, gt.boxes[:, 0], keys_det, det.boxes[:, 0], th)
-    dx = gt.boxes[gi, 0] - det.boxes[di, 0]
-    dy = gt.boxes[gi, 1] - det.boxes[di, 1]
+    # Contiguous copies: gathers from them are much faster than from the strided box columns.
+    xg, yg = np.ascontiguousarray(gt.boxes[:, 0]), np.ascontiguousarray(gt.boxes[:, 1])
+    xd, yd = np.ascontiguousarray(det.boxes[:, 0]), np.ascontiguousarray(det.boxes[:, 1])
+    gi, di = near_pairs(keys_gt, xg, keys_det, xd, th)
+    dx = xg[gi] - xd[di]
+    dy = yg[gi] - yd[di]
     # sqrt of the sum of squares, as np.linalg.norm in the devkit's center_distance.
     dist = np.sqrt(dx * dx + dy * dy)
     cand = dist < th
