@@ -8,6 +8,7 @@ import numpy as np
 import orjson
 import pytest
 
+from loopgap.config import AgentConfig
 from loopgap.logs import read_log, validate_file
 from loopgap.sim import simulate_study
 from loopgap.sim.study import StudyResult
@@ -81,3 +82,15 @@ def test_file_layout(studies: list[StudyResult]) -> None:
     assert sorted(p.relative_to(root).as_posix() for p in root.rglob("*.mcap")) == sorted(
         f"{m}/route{r:02d}_rep0.mcap" for m in MODELS.split(",") for r in range(3)
     )
+
+
+def test_seeing_pedestrians_avoids_hitting_them(tmp_path: Path) -> None:
+    # PlanT's default sees vehicles only, so even a perfect detector's ego hits the pedestrian who steps out
+    # on route 0 (seed 0) once it restarts; with pedestrians made visible to the planner it yields.
+    def ped_hits(classes: tuple[str, ...]) -> int:
+        res = simulate_study(tmp_path / "_".join(classes), models="perfect", routes=1, route_length_m=150.0,
+                             jobs=1, agent=AgentConfig(planner_classes=classes))
+        return sum(e.collisions_pedestrian for e in res.episodes)
+
+    assert ped_hits(("car",)) >= 1
+    assert ped_hits(("car", "pedestrian")) == 0

@@ -381,9 +381,9 @@ def run_route_batch(
             objs = torch.cat([_pad(p_objs, n_obj), _pad(g_objs, n_obj)])
             mask = torch.cat([_pad(p_mask, n_obj), _pad(g_mask, n_obj)])
             with torch.no_grad():
-                wps = planner(torch.cat([route_ahead, route_ahead]), objs, mask,
-                              torch.from_numpy(np.concatenate([speed, speed]).astype(np.float32)))
-            wps = wps.double().numpy()
+                wps_t = planner(torch.cat([route_ahead, route_ahead]), objs, mask,
+                                torch.from_numpy(np.concatenate([speed, speed]).astype(np.float32)))
+            wps = wps_t.double().numpy()
             wp_perc, wp_gt = wps[:na], wps[na:]
 
             # --- control ---
@@ -424,8 +424,8 @@ def run_route_batch(
                     | (t + dt > timeout_s) | (k == max_frames - 1))
             for j in np.flatnonzero(ends).tolist():
                 e = ia[j]
-                status = None
-                kind = None
+                status: str | None = None
+                kind = ""
                 if best_s[e] >= length - 2.0:
                     status, kind, desc = "Completed", "route_completed", "Route completed"
                 elif abs(lat[j]) > ROUTE_DEVIATION_M:

@@ -199,9 +199,9 @@ def simulate_study(
         SimError: Unknown models, impossible sizes, or a planner that cannot be loaded.
     """
     base = sim or SimConfig()
-    over = {k: v for k, v in (("routes", routes), ("route_length_m", route_length_m), ("hz", hz),
+    over: dict[str, object] = {k: v for k, v in (("routes", routes), ("route_length_m", route_length_m), ("hz", hz),
                               ("seed", seed), ("repetitions", repetitions), ("jobs", jobs)) if v is not None}
-    cfg = dataclasses.replace(base, **over)
+    cfg = dataclasses.replace(base, **over)  # type: ignore[arg-type]
     agent = agent or AgentConfig()
     names = resolve_models(models if models is not None else cfg.models)
     if cfg.routes < 1:
