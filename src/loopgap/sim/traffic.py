@@ -208,6 +208,14 @@ def make_traffic(route: Route, seed: int, frames: int, dt_s: float, density: flo
     if route.junction_s.size and n_park:
         near = np.abs(s_park[:, None] - route.junction_s[None, :]).min(axis=1) < 20.0
         s_park = s_park[~near]
+    # Cars do not park on top of each other: keep those at least 6.5 m behind the previous kept one.
+    s_park = np.sort(s_park)
+    keep = np.ones(s_park.size, dtype=bool)
+    last = -np.inf
+    for i, sp in enumerate(s_park.tolist()):  # a few dozen cars per route, once per route
+        keep[i] = sp - last >= 6.5
+        last = sp if keep[i] else last
+    s_park = s_park[keep]
     n_park = s_park.size
     park_s = np.broadcast_to(s_park, (frames, n_park)).copy()
 
