@@ -108,8 +108,8 @@ class Tracks:
     hits: NDArrayInt
     confirmed: NDArrayBool
 
-    def select(self, mask: NDArrayBool) -> Tracks:
-        """The subset of tracks under ``mask``."""
+    def select(self, mask: NDArrayBool | slice) -> Tracks:
+        """The subset of tracks under ``mask`` (a boolean mask, index array or slice)."""
         return Tracks(self.track_ids[mask], self.classes[mask], self.boxes[mask], self.velocities[mask],
                       self.ages[mask], self.hits[mask], self.confirmed[mask])
 
@@ -167,6 +167,17 @@ class Tracker:
 
     def update_batch(self, boxes: NDArrayFloat, classes: NDArrayInt, scene: NDArrayInt, scenes: NDArrayInt,
                      poses: NDArrayFloat) -> list[Tracks]:
+        """Advance the scenes ``scenes`` by one frame; arguments as :meth:`update_batch_flat`.
+
+        Returns:
+            Per scene of ``scenes``, every live track after the update, sorted by id.
+        """
+        flat, slot = self.update_batch_flat(boxes, classes, scene, scenes, poses)
+        bounds = np.searchsorted(slot, np.arange(np.asarray(scenes).size + 1))
+        return [flat.select(slice(a, b)) for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True)]
+
+    def update_batch_flat(self, boxes: NDArrayFloat, classes: NDArrayInt, scene: NDArrayInt, scenes: NDArrayInt,
+                          poses: NDArrayFloat) -> tuple[Tracks, NDArrayInt]:
         """Advance the scenes ``scenes`` by one frame.
 
         Args:
@@ -177,7 +188,8 @@ class Tracker:
             poses: ``(S, 3)`` ego pose ``(x, y, yaw)`` of each of them in the world frame.
 
         Returns:
-            Per scene of ``scenes``, every live track after the update, sorted by id.
+            The live tracks of all ``scenes`` after the update, concatenated (sorted by scene, then id), and
+            ``(T,)`` the position in ``scenes`` of each track's scene.
         """
         scenes = np.asarray(scenes, dtype=np.int64)
         slot = np.full(self._next_id.size, -1, dtype=np.int64)
@@ -248,7 +260,7 @@ class Tracker:
         self._s = st
         return self._current(scenes, poses)
 
-    def _current(self, scenes: NDArrayInt, poses: NDArrayFloat) -> list[Tracks]:
+    def _current(self, scenes: NDArrayInt, poses: NDArrayFloat) -> tuple[Tracks, NDArrayInt]:
         st = self._s
         slot = np.full(self._next_id.size, -1, dtype=np.int64)
         slot[scenes] = np.arange(scenes.size)
@@ -262,9 +274,7 @@ class Tracker:
         vel = np.stack([c * vx + s * vy, -s * vx + c * vy], axis=1)
         ids, cls = st[:, _ID].astype(np.int64), st[:, _CLS].astype(np.int64)
         age, hits, conf = st[:, _AGE].astype(np.int64), st[:, _HITS].astype(np.int64), st[:, _CONF] > 0
-        bounds = np.searchsorted(r_slot, np.arange(scenes.size + 1))
-        return [Tracks(ids[a:b], cls[a:b], boxes[a:b], vel[a:b], age[a:b], hits[a:b], conf[a:b])
-                for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True)]
+        return Tracks(ids, cls, boxes, vel, age, hits, conf), r_slot
 
 
 def _to_world(boxes: NDArrayFloat, pose: NDArrayFloat) -> NDArrayFloat:

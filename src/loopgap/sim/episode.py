@@ -143,36 +143,27 @@ class _Projector:
         return np.concatenate([rel, v[..., None]], axis=-1)
 
 
-def _pack(objs: Sequence[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pad per-scene ``(n_i, 8)`` object arrays to ``(S, N, 8)`` plus a mask."""
-    n = max(1, max((o.shape[0] for o in objs), default=1))
-    out = np.zeros((len(objs), n, 8), dtype=np.float32)
-    mask = np.zeros((len(objs), n), dtype=bool)
-    for i, o in enumerate(objs):
-        out[i, : o.shape[0]] = o
-        mask[i, : o.shape[0]] = True
-    return torch.from_numpy(out), torch.from_numpy(mask)
-
-
-def _pack_dense(boxes: np.ndarray, vel: np.ndarray, cls: np.ndarray, sel: np.ndarray
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Planner objects ``(B, N, 8)`` and mask from ``(B, A, ...)`` arrays, keeping the ``sel`` ones in order."""
-    n = max(1, int(sel.sum(axis=1).max(initial=0)))
-    order = np.argsort(~sel, axis=1, kind="stable")[:, :n]
-    rows = np.arange(sel.shape[0])[:, None]
-    out = np.concatenate([boxes[rows, order][..., [0, 1, 6, 3, 4]], vel[rows, order],
-                          np.broadcast_to(cls[order][..., None], order.shape + (1,)).astype(np.float64)], axis=-1)
-    mask = sel[rows, order]
-    out[~mask] = 0.0
-    return torch.from_numpy(out.astype(np.float32)), torch.from_numpy(mask)
-
-
-def _pad(x: torch.Tensor, n: int) -> torch.Tensor:
-    """Zero-pad dimension 1 to ``n``."""
-    if x.shape[1] == n:
-        return x
-    pad = torch.zeros((x.shape[0], n - x.shape[1]) + tuple(x.shape[2:]), dtype=x.dtype)
-    return torch.cat([x, pad], dim=1)
+def _pack_planner_inputs(rows: np.ndarray, slot: np.ndarray, gt: np.ndarray, gt_vel: np.ndarray,
+                         gt_cls: np.ndarray, gt_sel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Padded planner objects ``(2B, N, 8)`` float32 and mask ``(2B, N)``: the ``B`` perception scenes (tracks
+    ``rows`` ``(M, 8)``, sorted by scene ``slot``) then the ``B`` ground-truth scenes (``gt_sel`` of ``gt``)."""
+    b = gt.shape[0]
+    p_count = np.bincount(slot, minlength=b)
+    g_count = gt_sel.sum(axis=1)
+    n = max(1, int(p_count.max(initial=0)), int(g_count.max(initial=0)))
+    out = np.zeros((2 * b, n, 8), dtype=np.float32)
+    mask = np.zeros((2 * b, n), dtype=bool)
+    pos = np.arange(slot.size) - np.searchsorted(slot, slot, side="left")
+    out[slot, pos] = rows
+    mask[slot, pos] = True
+    gb, ga = np.nonzero(gt_sel)
+    gpos = np.arange(gb.size) - np.searchsorted(gb, gb, side="left")
+    g = gt[gb, ga]
+    out[b + gb, gpos, :5] = g[:, [0, 1, 6, 3, 4]]
+    out[b + gb, gpos, 5:7] = gt_vel[gb, ga]
+    out[b + gb, gpos, 7] = gt_cls[ga]
+    mask[b + gb, gpos] = True
+    return out, mask
 
 
 def _planner_rows(boxes: np.ndarray, vel: np.ndarray, cls: np.ndarray) -> np.ndarray:
@@ -363,23 +354,18 @@ def run_route_batch(
             keep = postprocess(raw_boxes, raw_scores, raw_cls, post_cfg, groups=raw_ep)
             d_boxes, d_cls, d_scores, d_ep = raw_boxes[keep], raw_cls[keep], raw_scores[keep], raw_ep[keep]
             bounds = np.searchsorted(d_ep, np.arange(na + 1))
-            tracks = []
-            perc_rows = []
-            all_tracks = tracker.update_batch(d_boxes, d_cls, ia[d_ep], ia, np.stack(pose, axis=1))
-            for j in range(na):
-                tr = all_tracks[j]
-                tr = tr.select(tr.confirmed)
-                tracks.append(tr)
-                vis = visible[tr.classes]
-                perc_rows.append(_planner_rows(tr.boxes[vis], tr.velocities[vis], tr.classes[vis]))
+            flat, t_slot = tracker.update_batch_flat(d_boxes, d_cls, ia[d_ep], ia, np.stack(pose, axis=1))
+            conf = flat.confirmed
+            shown, s_slot = flat.select(conf), t_slot[conf]
+            t_bounds = np.searchsorted(s_slot, np.arange(na + 1))
 
             # --- planning (perception drives; ground truth is logged only) ---
             route_ahead = torch.from_numpy(projector.ahead(s_ego[ia], pose).astype(np.float32))
-            p_objs, p_mask = _pack(perc_rows)
-            g_objs, g_mask = _pack_dense(gt, rvel, traffic.cls, near & visible[traffic.cls][None, :])
-            n_obj = max(p_objs.shape[1], g_objs.shape[1])
-            objs = torch.cat([_pad(p_objs, n_obj), _pad(g_objs, n_obj)])
-            mask = torch.cat([_pad(p_mask, n_obj), _pad(g_mask, n_obj)])
+            vis = visible[shown.classes]
+            objs_np, mask_np = _pack_planner_inputs(
+                _planner_rows(shown.boxes[vis], shown.velocities[vis], shown.classes[vis]), s_slot[vis],
+                gt, rvel, traffic.cls, near & visible[traffic.cls][None, :])
+            objs, mask = torch.from_numpy(objs_np), torch.from_numpy(mask_np)
             with torch.no_grad():
                 wps_t = planner(torch.cat([route_ahead, route_ahead]), objs, mask,
                                 torch.from_numpy(np.concatenate([speed, speed]).astype(np.float32)))
@@ -404,7 +390,7 @@ def run_route_batch(
                                      velocities=rvel[j, sel])
                 lo, hi = bounds[j], bounds[j + 1]
                 w.write_detections(k, classes=d_cls[lo:hi], boxes=d_boxes[lo:hi], scores=d_scores[lo:hi])
-                tr = tracks[j]
+                tr = shown.select(slice(t_bounds[j], t_bounds[j + 1]))
                 w.write_tracks(k, track_ids=tr.track_ids, classes=tr.classes, boxes=tr.boxes,
                                velocities=tr.velocities, ages=tr.ages, hits=tr.hits)
                 w.write_waypoints(k, wp_perc[j], dt_s=WAYPOINT_DT_S, given="perception")
