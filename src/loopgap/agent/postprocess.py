@@ -6,7 +6,8 @@ drop every box of the same class that overlaps it by more than the threshold, re
 without a Python loop over boxes: it proceeds in *rounds* over a dominance matrix. In each round every
 undecided box dominated by a kept box is suppressed, and every undecided box with no undecided dominator is
 kept; the highest-ranked undecided box is always decided, so the loop ends after at most as many rounds as
-the longest chain of overlaps (one to three in practice).
+the longest chain of overlaps (one to three in practice). The dominance relation is kept as an edge list over
+the candidate pairs only (same group and class, circumscribed circles meeting, rectangles overlapping).
 
 Boxes may carry a ``group`` label (for example the episode of a batch of scenes): boxes of different groups
 never suppress each other, so many scenes are post-processed in one call.
@@ -104,31 +105,57 @@ def nms_bev(
     order = np.argsort(-scores, kind="stable")
     rank = np.empty(n, dtype=np.int64)
     rank[order] = np.arange(n)
-    # Candidate pairs: same class and group, higher rank first, circumscribed circles that meet. Only those
-    # go to the (costly) rotated IoU, so a crowded batch stays cheap.
-    radius = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
-    dist = np.hypot(boxes[:, None, 0] - boxes[None, :, 0], boxes[:, None, 1] - boxes[None, :, 1])
-    cand = ((classes[:, None] == classes[None, :]) & (g[:, None] == g[None, :])
-            & (rank[:, None] < rank[None, :]) & (dist <= radius[:, None] + radius[None, :]))
-    ii, jj = np.nonzero(cand)
-    dominates = np.zeros((n, n), dtype=bool)
-    if ii.size:
+    src, dst = _candidate_pairs(boxes, classes, g)
+    # Each candidate pair as an edge from the higher-ranked box to the lower-ranked one.
+    swap = rank[src] > rank[dst]
+    src, dst = np.where(swap, dst, src), np.where(swap, src, dst)
+    if src.size:
         bev = _bev(boxes)
-        touch = bev_overlap(bev[ii], bev[jj])
-        ii, jj = ii[touch], jj[touch]
-    if ii.size:
-        iou = bev_iou_pairs(bev[ii], bev[jj])
-        over = iou > iou_threshold
-        dominates[ii[over], jj[over]] = True
+        touch = bev_overlap(bev[src], bev[dst])
+        src, dst = src[touch], dst[touch]
+    if src.size:
+        over = bev_iou_pairs(bev[src], bev[dst]) > iou_threshold
+        src, dst = src[over], dst[over]
     kept = np.zeros(n, dtype=bool)
     undecided = np.ones(n, dtype=bool)
     while undecided.any():
-        suppressed = undecided & (dominates & kept[:, None]).any(axis=0)
+        # Suppressed: dominated by a kept box. Kept: no undecided box dominates it any more.
+        suppressed = np.zeros(n, dtype=bool)
+        suppressed[dst[kept[src]]] = True
         undecided &= ~suppressed
-        free = undecided & ~(dominates & undecided[:, None]).any(axis=0)
+        blocked = np.zeros(n, dtype=bool)
+        blocked[dst[undecided[src]]] = True
+        free = undecided & ~blocked
         kept |= free
         undecided &= ~free
     return kept
+
+
+def _candidate_pairs(boxes: NDArrayFloat, classes: NDArrayInt, groups: NDArrayInt) -> tuple[NDArrayInt, NDArrayInt]:
+    """Unordered pairs ``(i, j)`` of the same group and class whose circumscribed circles meet.
+
+    Pairs are enumerated within each (group, class) block only, so a batch of many scenes costs the sum of
+    the squared block sizes rather than the square of the total.
+    """
+    n = boxes.shape[0]
+    key = np.lexsort((classes, groups))
+    gk, ck = groups[key], classes[key]
+    new_block = np.ones(n, dtype=bool)
+    new_block[1:] = (gk[1:] != gk[:-1]) | (ck[1:] != ck[:-1])
+    block_id = np.cumsum(new_block) - 1
+    block_end = np.bincount(block_id).cumsum()[block_id]  # one past the last member of each element's block
+    # For sorted position p, partners are p+1 .. block_end-1.
+    counts = block_end - np.arange(n) - 1
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    pi = np.repeat(np.arange(n), counts)
+    offsets = np.cumsum(counts) - counts
+    pj = pi + 1 + (np.arange(total) - np.repeat(offsets, counts))
+    a, b = key[pi], key[pj]
+    radius = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
+    near = np.hypot(boxes[a, 0] - boxes[b, 0], boxes[a, 1] - boxes[b, 1]) <= radius[a] + radius[b]
+    return a[near], b[near]
 
 
 def postprocess(
