@@ -144,3 +144,13 @@ def test_batch_equals_single_scenes() -> None:
             want = singles[s].update(per[s][0], per[s][1], tuple(poses[s]))
             for name in ("track_ids", "classes", "boxes", "velocities", "ages", "hits", "confirmed"):
                 np.testing.assert_array_equal(getattr(got[j], name), getattr(want, name))
+
+
+def test_speed_after_a_miss_uses_the_elapsed_time() -> None:
+    # Seen at frames 0, 1, 3 moving 0.8 m per frame: the last two centres are 1.6 m apart over 0.2 s -> 8 m/s.
+    trk = Tracker(TrackerConfig(), DT)
+    for k in (0, 1, 2, 3):
+        det = np.array([_car(10 + 0.8 * k, 0)]) if k != 2 else np.zeros((0, 7))
+        out = trk.update(det, np.zeros(det.shape[0], int), (0.0, 0.0, 0.0))
+    np.testing.assert_allclose(out.velocities, [[8.0, 0.0]], atol=1e-9)
+    assert out.hits.tolist() == [1] and out.ages.tolist() == [3]
