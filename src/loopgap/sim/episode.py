@@ -47,6 +47,8 @@ ROUTE_DEVIATION_M = 30.0
 #: Beyond this lateral offset the ego is on the kerb (a static collision).
 KERB_OFFSET_M = 5.0
 BLOCKED_SPEED_MPS = 0.1
+#: A pedestrian does not step out in front of a car closer than this, even a stopped one.
+PED_MIN_GAP_M = 12.0
 MIN_BLOCKED_S = 15.0
 #: Route points logged on ``/route`` (every n-th of the 1 m samples).
 ROUTE_LOG_STEP = 2
@@ -273,7 +275,8 @@ def run_route_batch(
                 waiting = ~np.isfinite(t_start[ia])
                 dist = traffic.conflict_s[None, :] - s_front[:, None]
                 tta = dist / np.maximum(speed, 0.1)[:, None]
-                gap_ok = ((dist > 0) & (dist <= 45.0) & (tta > traffic.clear_s[None, :] + 1.5)) | (dist < -3.0)
+                gap_ok = (((dist > PED_MIN_GAP_M) & (dist <= 45.0) & (tta > traffic.clear_s[None, :] + 1.5))
+                          | (dist < -3.0))
                 go = np.where(traffic.gap_accept[None, :], gap_ok, s_front[:, None] >= traffic.trigger_s[None, :])
                 ts = t_start[ia]
                 ts[waiting & go] = t
