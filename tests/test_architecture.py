@@ -20,7 +20,7 @@ LAYER = {
     "ingest": 2, "store": 2,
     "pipeline": 3,
     "queries": 4, "report": 4, "sim": 4,
-    "cli": 5, "__main__": 5, "__init__": 5,
+    "cli": 5, "demo": 5, "__main__": 5, "__init__": 5,
 }
 IO_LIBRARIES = {"pyarrow", "polars", "duckdb", "mcap", "orjson", "json", "pathlib", "os", "shutil", "io",
                 "matplotlib", "dask", "distributed", "fsspec", "sqlite3"}

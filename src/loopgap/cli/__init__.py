@@ -8,6 +8,7 @@ exit 1; usage errors exit 2 (click's convention); a partial result (for example 
 from __future__ import annotations
 
 import sys
+import warnings
 
 import click
 
@@ -24,11 +25,22 @@ class _Group(click.Group):
     """A group that turns :class:`LoopgapError` into one line on stderr and its exit code."""
 
     def invoke(self, ctx: click.Context) -> object:
-        try:
-            return super().invoke(ctx)
-        except LoopgapError as exc:
-            click.echo(f"loopgap: error: {exc}", err=True)
-            ctx.exit(exc.exit_code)
+        # Warnings (an undefined correlation, say) are facts about the data, not about our code: the user
+        # gets each one once, as a line, rather than Python's "file:line: Category:" form.
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", UserWarning)
+            try:
+                return super().invoke(ctx)
+            except LoopgapError as exc:
+                click.echo(f"loopgap: error: {exc}", err=True)
+                ctx.exit(exc.exit_code)
+            finally:
+                seen: set[str] = set()
+                for w in caught:
+                    text = str(w.message)
+                    if issubclass(w.category, UserWarning) and text not in seen:
+                        seen.add(text)
+                        click.echo(f"loopgap: warning: {text}", err=True)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -59,11 +71,10 @@ def cli(ctx: click.Context, config_path: str | None) -> None:
 
 
 def _register() -> None:
-    from loopgap.cli import config as config_cmd
-    from loopgap.cli import validate as validate_cmd
+    from loopgap.cli import config, demo, ingest, query, recompute, report, schema, simulate, validate
 
-    cli.add_command(config_cmd.command)
-    cli.add_command(validate_cmd.command)
+    for module in (demo, simulate, validate, ingest, recompute, query, report, schema, config):
+        cli.add_command(module.command)
 
 
 _register()

@@ -1,0 +1,58 @@
+"""``loopgap demo``: simulate a small study, then validate, ingest, recompute and report."""
+
+from __future__ import annotations
+
+import click
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from loopgap.cli._common import loaded_config
+from loopgap.demo import run_demo
+from loopgap.report import table1_rich
+from loopgap.sim import DEMO_STUDY, summary_table
+
+
+@click.command(name="demo")
+@click.option("--out", "out_dir", default="loopgap-demo", show_default=True, type=click.Path(file_okay=False),
+              help="Directory for the logs, the store and the report.")
+@click.option("--jobs", "-j", type=int, default=0, show_default=True, help="Worker processes (0 = one per core).")
+@click.pass_context
+def command(ctx: click.Context, out_dir: str, jobs: int) -> None:
+    """Run the whole pipeline on a small simulated study and print Table 1.
+
+    Simulates all 16 detector profiles on 12 short routes with the built-in closed-loop simulator,
+    validates every log, ingests them into OUT/store, recomputes the offline metrics and the
+    correlations, and writes the report to OUT/report. Running it again reuses the unchanged logs.
+
+    \b
+    Example:
+      loopgap demo
+      loopgap demo --out /tmp/demo && duckdb /tmp/demo/store/catalog.duckdb
+    """
+    cfg = loaded_config(ctx).config
+    console = Console(highlight=False)
+    n_episodes = 16 * int(DEMO_STUDY["routes"])
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, transient=True) as bar:
+        sim_task = bar.add_task("simulating", total=n_episodes)
+        step_task = bar.add_task("", total=None, visible=False)
+
+        def step(name: str) -> None:
+            if name != "simulate":
+                bar.update(sim_task, visible=False)
+                bar.update(step_task, description=name, visible=True)
+
+        result = run_demo(out_dir, cfg, jobs=jobs, step=step, on_episode=lambda _e: bar.advance(sim_task))
+    console.print(summary_table(result.simulation))
+    console.print(f"validate: {len(result.validation)} logs, all valid")
+    rows = Table("table", "rows", title=f"store {result.out_dir / 'store'}", title_justify="left")
+    for name, n in result.ingest.rows.items():
+        rows.add_row(name, f"{n:,}")
+    console.print(rows)
+    console.print(f"ingest: {result.ingest.count('ingested')} ingested, {result.ingest.count('skipped')} unchanged; "
+                  f"recompute: {result.recompute.computed} episodes, {result.recompute.correlations} correlations")
+    console.print(table1_rich(result.study.result, cfg.report))
+    times = ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items())
+    console.print(f"timings: {times}")
+    console.print(f"report: {result.report.html}")

@@ -1,0 +1,57 @@
+"""``loopgap recompute``: offline metrics per episode, per-model aggregates, correlations."""
+
+from __future__ import annotations
+
+import click
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from loopgap.cli._common import loaded_config
+from loopgap.pipeline.runner import recompute
+
+
+@click.command(name="recompute")
+@click.option("--store", "store", default=None, help="Store root (default: store.root, $LOOPGAP_STORE).")
+@click.option("--jobs", "-j", type=int, default=1, show_default=True,
+              help="Worker processes for the per-episode metrics (0 = one per core).")
+@click.option("--dry-run", is_flag=True, help="Print what would be recomputed and stop.")
+@click.option("--force", is_flag=True, help="Recompute every episode, even if up to date.")
+@click.pass_context
+def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, force: bool) -> None:
+    """Recompute the offline metrics of every ingested episode, then aggregate and correlate.
+
+    Per episode: KITTI AP and AOS (3D IoU, R40), ID-AP, nuScenes AP and TP errors at 1 m, NDS and its
+    ablations, ID-NDS, ADE/FDE, per class and distance bin (table episode_metrics). Then the per-model
+    means over routes (model_metrics) and the correlations with DS, #collisions, RC and IS
+    (correlations). Episodes whose metrics are up to date for the current configuration are skipped;
+    running it twice is safe.
+
+    \b
+    Example:
+      loopgap recompute --store loopgap-store --jobs 2
+      loopgap recompute --dry-run                  # what is stale
+      loopgap query "select * from correlations where method = 'pearson' order by abs_r desc limit 5"
+    """
+    cfg = loaded_config(ctx).config
+    root = store or cfg.store.root
+    console = Console(stderr=True, highlight=False)
+    with Progress(TextColumn("recompute"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                  console=console, transient=True) as bar:
+        task = bar.add_task("episodes", total=None)
+        report = recompute(root, cfg, jobs=jobs, dry_run=dry_run, force=force,
+                           progress=lambda done, total: bar.update(task, completed=done, total=total))
+    out = Console(highlight=False)
+    p = report.plan
+    out.print(f"store {root}: {len(p.tasks)} episode(s) to compute, {p.up_to_date} up to date, "
+              f"{len(p.removed)} removed (metric config {p.config_hash})")
+    if report.dry_run:
+        for t in p.tasks[:20]:
+            out.print(f"  would compute {t.model} route {t.route_id} ({t.episode_id[:12]})")
+        if len(p.tasks) > 20:
+            out.print(f"  ... and {len(p.tasks) - 20} more")
+        return
+    out.print(f"computed {report.computed} episode(s); {report.models} model(s) aggregated, "
+              f"{report.excluded} episode(s) excluded from correlations; {report.correlations} correlations "
+              f"in {report.seconds:.1f} s")
+    if report.note:
+        out.print(f"[yellow]note[/yellow]: {report.note}")

@@ -1,0 +1,43 @@
+"""``loopgap report``: Table 1, the ablation and inverse-distance tables, figures and one HTML page."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+from rich.console import Console
+
+from loopgap.cli._common import loaded_config
+from loopgap.pipeline.runner import build_study
+from loopgap.report import render_report, table1_rich
+
+
+@click.command(name="report")
+@click.option("--store", "store", default=None, help="Store root (default: store.root, $LOOPGAP_STORE).")
+@click.option("--out", "out", default=None, type=click.Path(file_okay=False),
+              help="Output directory (default: <store>/report).")
+@click.pass_context
+def command(ctx: click.Context, store: str | None, out: str | None) -> None:
+    """Write the study's report from the store and print Table 1.
+
+    Needs `loopgap recompute` first. Writes Table 1 (metric, |r| with DS, |r| with #collisions) in
+    Markdown, CSV, JSON and HTML with bootstrap CIs, the NDS ablation and inverse-distance tables,
+    the figures (PNG and SVG) and report.html, a self-contained page with a findings paragraph.
+
+    \b
+    Example:
+      loopgap report --store loopgap-store --out report/
+      xdg-open report/report.html
+    """
+    cfg = loaded_config(ctx).config
+    root = Path(store or cfg.store.root)
+    study = build_study(root, cfg)
+    out_dir = Path(out) if out else root / cfg.report.out_dir
+    files = render_report(study.aggregates.models, study.result, out_dir, cfg.report,
+                          excluded=study.aggregates.excluded, correlate_cfg=cfg.correlate)
+    console = Console(highlight=False)
+    console.print(table1_rich(study.result, cfg.report))
+    if study.aggregates.excluded:
+        console.print(f"{len(study.aggregates.excluded)} episode(s) excluded from the correlations "
+                      "(incomplete or without outcome); see the report.")
+    console.print(f"report: {files.html}")

@@ -1,0 +1,333 @@
+"""Pipeline stages as pure functions from Arrow/polars tables to Arrow tables (the IO lives in the runner).
+
+Three stages, each a function of its inputs and the configuration only, so a test can call it with
+in-memory tables:
+
+* :func:`episode_metrics` - one episode's ground truth, detections and plans -> its ``episode_metrics``
+  rows (long format), plus the matches they came from.
+* :func:`aggregate` - every episode's metrics and outcomes -> ``model_metrics`` (the mean over each model's
+  routes, the study's protocol, and a pooled variant summarised from the concatenated matches), plus the
+  per-(model, route) and per-model tables the correlations run over.
+* :func:`correlations_table` - a :class:`~loopgap.pipeline.correlate.StudyResult` -> ``correlations`` rows.
+
+Which outcome an episode gets: an outcome row with the same (model, route, repetition). A CARLA
+leaderboard record, when one was imported, wins over the log's own ``/episode/outcome``, since the
+leaderboard is the official scorer. Incomplete episodes (truncated logs) and episodes without an outcome
+take no part in the correlations; their offline metrics are still computed and stored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+
+from loopgap.config import CorrelateConfig, MetricsConfig
+from loopgap.pipeline.correlate import ExcludedEpisode, ModelTable, RouteTable, StudyResult, aggregate_models
+from loopgap.pipeline.metrics import BoxSet, Matches, concat_matches, encode_classes, evaluate_episode, summarize
+
+#: Bump when a stage's output would change for the same inputs and configuration; it forces a recompute.
+CODE_VERSION = "1"
+#: Online outcomes, as named in the correlations, and the ``outcomes`` column each comes from.
+OUTCOME_COLUMNS: Mapping[str, str] = {
+    "DS": "driving_score",
+    "collisions": "collisions",
+    "RC": "route_completion",
+    "IS": "infraction_penalty",
+}
+#: Outcomes aggregated over a model's routes by sum (the study's #collisions is a total); the rest by mean.
+SUMMED_OUTCOMES = ("collisions",)
+
+
+def config_hash(cfg: MetricsConfig) -> str:
+    """A short, stable hash of the metric configuration and the stage code version."""
+    doc = json.dumps({"code_version": CODE_VERSION, "metrics": dataclasses.asdict(cfg)}, sort_keys=True,
+                     default=list)
+    return hashlib.sha256(doc.encode()).hexdigest()[:16]
+
+
+def _boxes(t: pa.Table) -> np.ndarray:
+    cols = ("x_m", "y_m", "z_m", "length_m", "width_m", "height_m", "yaw_rad")
+    if t.num_rows == 0:
+        return np.zeros((0, 7))
+    return np.column_stack([t.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in cols])
+
+
+def _velocity(t: pa.Table) -> np.ndarray:
+    if t.num_rows == 0:
+        return np.zeros((0, 2))
+    # Unknown velocities are nulls in the store; the kernels take NaN.
+    return np.column_stack([t.column(c).to_numpy(zero_copy_only=False).astype(np.float64)
+                            for c in ("vx_mps", "vy_mps")])
+
+
+def box_set(t: pa.Table, cfg: MetricsConfig, *, scored: bool) -> BoxSet:
+    """A ground-truth or detection table of one episode as the kernels' :class:`BoxSet`."""
+    frames = t.column("frame_idx").to_numpy().astype(np.int64) if t.num_rows else np.zeros(0, np.int64)
+    classes = encode_classes(t.column("class").to_pylist(), cfg) if t.num_rows else np.zeros(0, np.int64)
+    score = t.column("score").to_numpy().astype(np.float64) if scored and t.num_rows else None
+    return BoxSet.create(frames, classes, _boxes(t), _velocity(t), score if scored else None)
+
+
+def plans(waypoints: pa.Table) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The two plans of every frame as ``(F, K, 2)`` arrays and the ``(F,)`` frames that have both.
+
+    Returns:
+        ``(plan given perception, plan given ground truth, valid)``, or None when the episode logged no plans.
+    """
+    if waypoints.num_rows == 0:
+        return None
+    df = pl.from_arrow(waypoints).select("frame_idx", "given", "waypoint_idx", "x_m", "y_m")
+    assert isinstance(df, pl.DataFrame)
+    frames = np.unique(df["frame_idx"].to_numpy())
+    k = int(df["waypoint_idx"].max()) + 1  # type: ignore[arg-type]
+    out = {}
+    have = {}
+    for given in ("perception", "ground_truth"):
+        part = df.filter(pl.col("given") == given)
+        arr = np.full((frames.size, k, 2), np.nan)
+        fi = np.searchsorted(frames, part["frame_idx"].to_numpy())
+        wi = part["waypoint_idx"].to_numpy()
+        arr[fi, wi, 0] = part["x_m"].to_numpy()
+        arr[fi, wi, 1] = part["y_m"].to_numpy()
+        out[given] = arr
+        have[given] = np.isin(frames, part["frame_idx"].unique().to_numpy())
+    if not have["perception"].any() or not have["ground_truth"].any():
+        return None
+    # Frames where either plan is missing are masked, not zero (a missing plan is no evidence of a good one).
+    valid = have["perception"] & have["ground_truth"]
+    return out["perception"], out["ground_truth"], valid
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """The output of :func:`episode_metrics`."""
+
+    rows: pa.Table
+    matches: Matches
+
+
+def episode_metrics(
+    *,
+    episode_id: str,
+    model: str,
+    route_id: int,
+    ground_truth: pa.Table,
+    detections: pa.Table,
+    waypoints: pa.Table,
+    cfg: MetricsConfig,
+) -> EpisodeResult:
+    """Every offline metric of one episode, as ``episode_metrics`` rows.
+
+    Args:
+        episode_id: The episode's id.
+        model: Its model.
+        route_id: Its route.
+        ground_truth: Its ``ground_truth`` rows.
+        detections: Its ``detections`` rows.
+        waypoints: Its ``waypoints`` rows (may be empty: then no ADE/FDE rows).
+        cfg: The metric configuration.
+
+    Returns:
+        The rows (schema ``episode_metrics``) and the matches.
+    """
+    gt = box_set(ground_truth, cfg, scored=False)
+    det = box_set(detections, cfg, scored=True)
+    p = plans(waypoints)
+    if p is None:
+        result = evaluate_episode(gt, det, cfg=cfg)
+    else:
+        result = evaluate_episode(gt, det, cfg=cfg, plan_m=p[0], plan_gt_m=p[1], plan_valid=p[2])
+    n = len(result.rows)
+    chash = config_hash(cfg)
+    table = pa.table({
+        "episode_id": [episode_id] * n,
+        "model": [model] * n,
+        "route_id": pa.array([route_id] * n, pa.int32()),
+        "metric": [r.metric for r in result.rows],
+        "class": [r.class_name for r in result.rows],
+        "distance_bin": [r.distance_bin for r in result.rows],
+        "value": pa.array([r.value if np.isfinite(r.value) else None for r in result.rows], pa.float64()),
+        "config_hash": [chash] * n,
+    })
+    return EpisodeResult(rows=table, matches=result.matches)
+
+
+def _column_expr() -> pl.Expr:
+    """:func:`metric_column` as a polars expression over ``metric``, ``class`` and ``distance_bin``."""
+    cls = pl.when(pl.col("class") != "all").then(pl.lit("[") + pl.col("class") + pl.lit("]")).otherwise(pl.lit(""))
+    dist = (pl.when(pl.col("distance_bin") != "all").then(pl.lit("@") + pl.col("distance_bin") + pl.lit("m"))
+            .otherwise(pl.lit("")))
+    return pl.col("metric") + cls + dist
+
+
+def metric_column(metric: str, class_name: str, distance_bin: str) -> str:
+    """The name a (metric, class, bin) row takes in the correlations: ``AP``, ``AP@0-20m``, ``AP[car]``."""
+    name = metric
+    if class_name != "all":
+        name += f"[{class_name}]"
+    if distance_bin != "all":
+        name += f"@{distance_bin}m"
+    return name
+
+
+@dataclass(frozen=True)
+class Aggregates:
+    """The output of :func:`aggregate`.
+
+    Attributes:
+        model_metrics: ``model_metrics`` rows.
+        models: One row per model (the correlations' input).
+        routes: One row per (model, route), repetitions averaged (the route-level view's input).
+        excluded: Episodes left out of the correlations and why.
+    """
+
+    model_metrics: pa.Table
+    models: ModelTable
+    routes: RouteTable
+    excluded: tuple[ExcludedEpisode, ...]
+
+
+def choose_outcomes(outcomes: pl.DataFrame) -> pl.DataFrame:
+    """One outcome per (model, route, repetition): a leaderboard record wins over the log's own outcome."""
+    if outcomes.is_empty():
+        return outcomes
+    ranked = outcomes.with_columns(
+        pl.when(pl.col("origin") == "leaderboard").then(0).otherwise(1).alias("_rank"))
+    return (ranked.sort(["model", "route_id", "repetition", "_rank", "source_id"])
+            .unique(subset=["model", "route_id", "repetition"], keep="first", maintain_order=True)
+            .drop("_rank"))
+
+
+def aggregate(
+    *,
+    episodes: pl.DataFrame,
+    episode_rows: pl.DataFrame,
+    outcomes: pl.DataFrame,
+    matches: Mapping[str, Matches],
+    cfg: MetricsConfig,
+    correlated: Sequence[tuple[str, str]] = (("all", "all"),),
+) -> Aggregates:
+    """Per-model aggregates and the correlation inputs.
+
+    Args:
+        episodes: The ``episodes`` table.
+        episode_rows: The ``episode_metrics`` table (current configuration only).
+        outcomes: The ``outcomes`` table.
+        matches: Matches per episode id, for the pooled variant.
+        cfg: The metric configuration (for the pooled summary).
+        correlated: The (class, distance bin) slices that become correlation columns. Distance bins of the
+            class mean are always added.
+
+    Returns:
+        ``model_metrics`` rows and the per-model and per-route tables.
+    """
+    chosen = choose_outcomes(outcomes)
+    eps = episodes.select("episode_id", "model", "route_id", "repetition", "status")
+    joined = eps.join(chosen.select("model", "route_id", "repetition", *OUTCOME_COLUMNS.values()),
+                      on=["model", "route_id", "repetition"], how="left")
+    excluded: list[ExcludedEpisode] = []
+    usable_ids: list[str] = []
+    for row in joined.sort("model", "route_id", "repetition").iter_rows(named=True):
+        reason = ""
+        if row["status"] != "ok":
+            reason = "incomplete log (truncated, or no outcome)"
+        elif row["driving_score"] is None:
+            reason = "no outcome"
+        if reason:
+            excluded.append(ExcludedEpisode(row["episode_id"], row["model"], str(row["route_id"]), reason))
+        else:
+            usable_ids.append(row["episode_id"])
+    usable = joined.filter(pl.col("episode_id").is_in(usable_ids))
+    chash = config_hash(cfg)
+
+    # Route-level table: per (model, route), the mean over repetitions of every metric column and outcome.
+    # Correlation columns: the class mean over the whole range and per distance bin, plus configured slices.
+    slices = [f"{c}|{b}" for c, b in correlated]
+    long = episode_rows.filter(pl.col("episode_id").is_in(usable_ids)).with_columns(
+        _column_expr().alias("column"), (pl.col("class") + "|" + pl.col("distance_bin")).alias("_slice"))
+    keep = long.filter((pl.col("class") == "all") | pl.col("_slice").is_in(slices))
+    per_ep = keep.pivot(on="column", index="episode_id", values="value", aggregate_function="first")
+    per_ep = per_ep.join(usable.select("episode_id", "model", "route_id", *OUTCOME_COLUMNS.values()),
+                         on="episode_id", how="inner")
+    metric_cols = sorted(c for c in per_ep.columns
+                         if c not in {"episode_id", "model", "route_id", *OUTCOME_COLUMNS.values()})
+    per_route = (per_ep.group_by("model", "route_id")
+                 .agg([pl.col(c).cast(pl.Float64).mean() for c in [*metric_cols, *OUTCOME_COLUMNS.values()]])
+                 .sort("model", "route_id"))
+    routes = RouteTable(
+        models=tuple(per_route["model"].to_list()),
+        routes=tuple(str(r) for r in per_route["route_id"].to_list()),
+        offline={c: per_route[c].to_numpy().astype(np.float64) for c in metric_cols},
+        online={name: per_route[col].to_numpy().astype(np.float64) for name, col in OUTCOME_COLUMNS.items()},
+    )
+    models = aggregate_models(routes, sum_outcomes=SUMMED_OUTCOMES)
+
+    # model_metrics: every (metric, class, bin) as the mean over routes of the per-route mean over
+    # repetitions, the outcomes likewise (collisions summed), then the pooled variant.
+    n_routes = per_route.group_by("model").agg(pl.len().alias("n_routes"))
+    n_eps = per_ep.group_by("model").agg(pl.len().alias("n_episodes"))
+    counts = n_routes.join(n_eps, on="model")
+    route_long = long.group_by("model", "route_id", "metric", "class", "distance_bin").agg(pl.col("value").mean())
+    mean_rows = (route_long.group_by("model", "metric", "class", "distance_bin")
+                 .agg(pl.col("value").mean())
+                 .with_columns(pl.lit("route_mean").alias("aggregation")))
+    outcome_rows = pl.DataFrame({
+        "model": list(models.models) * len(OUTCOME_COLUMNS),
+        "metric": [name for name in OUTCOME_COLUMNS for _ in models.models],
+        "class": "all", "distance_bin": "all",
+        "value": np.concatenate([models.online[name] for name in OUTCOME_COLUMNS]) if models.models else [],
+        "aggregation": [("route_sum" if name in SUMMED_OUTCOMES else "route_mean")
+                        for name in OUTCOME_COLUMNS for _ in models.models],
+    }, schema_overrides={"value": pl.Float64})
+    pooled = _pooled_rows(usable, matches, cfg)
+    rows = pl.concat([mean_rows.select(outcome_rows.columns), outcome_rows, pooled.select(outcome_rows.columns)],
+                     how="vertical_relaxed")
+    rows = rows.join(counts, on="model", how="left").with_columns(
+        pl.col("value").fill_nan(None), pl.lit(chash).alias("config_hash"),
+        pl.col("n_routes").fill_null(0).cast(pl.Int64), pl.col("n_episodes").fill_null(0).cast(pl.Int64))
+    rows = rows.sort("model", "aggregation", "metric", "class", "distance_bin")
+    return Aggregates(model_metrics=rows.to_arrow(), models=models, routes=routes, excluded=tuple(excluded))
+
+
+def _pooled_rows(usable: pl.DataFrame, matches: Mapping[str, Matches], cfg: MetricsConfig) -> pl.DataFrame:
+    """Per model, every detection metric summarised over the concatenation of its episodes' matches."""
+    out = []
+    for model in sorted(usable["model"].unique().to_list()):
+        ids = [i for i in usable.filter(pl.col("model") == model)["episode_id"].to_list() if i in matches]
+        if not ids:
+            continue
+        summary = summarize(concat_matches([matches[i] for i in ids]), cfg=cfg)
+        out.extend({"model": model, "metric": r.metric, "class": r.class_name, "distance_bin": r.distance_bin,
+                    "value": float(r.value), "aggregation": "pooled"} for r in summary.rows)
+    schema = {"model": pl.String, "metric": pl.String, "class": pl.String, "distance_bin": pl.String,
+              "value": pl.Float64, "aggregation": pl.String}
+    return pl.DataFrame(out, schema=schema)
+
+
+def correlations_table(study: StudyResult, cfg: CorrelateConfig, chash: str) -> pa.Table:
+    """``correlations`` rows from a study (model level and route level)."""
+    rows = [*study.correlations, *study.route_correlations]
+
+    def clean(v: float) -> float | None:
+        return float(v) if v is not None and np.isfinite(v) else None
+    return pa.table({
+        "metric": [r.metric for r in rows],
+        "outcome": [r.outcome for r in rows],
+        "method": [r.method for r in rows],
+        "level": [r.level for r in rows],
+        "r": pa.array([clean(r.r) for r in rows], pa.float64()),
+        "abs_r": pa.array([clean(r.abs_r) for r in rows], pa.float64()),
+        "pvalue": pa.array([clean(r.pvalue) for r in rows], pa.float64()),
+        "ci_low": pa.array([clean(r.ci_low) for r in rows], pa.float64()),
+        "ci_high": pa.array([clean(r.ci_high) for r in rows], pa.float64()),
+        "n": pa.array([int(r.n) for r in rows], pa.int64()),
+        "n_boot": pa.array([int(r.n_boot) for r in rows], pa.int64()),
+        "config_hash": [chash] * len(rows),
+    })
