@@ -18,7 +18,7 @@ from mcap.writer import Writer
 from loopgap.cli import cli
 from loopgap.logs import contract as c
 from loopgap.logs.validate import validate_file, validate_files
-from loopgap.logs.validation import check_message
+from loopgap.logs.validation import check_message, check_messages
 
 
 def _box_msg(frame: int, **over: Any) -> dict[str, Any]:
@@ -183,7 +183,7 @@ def test_check_message_catches_type_errors() -> None:
     problems = check_message(spec, _box_msg(0, id=[1.5], frame_idx=0, extra=1))
     text = [str(p) for p in problems]
     assert "/ground_truth/objects frame 0 field 'extra': unknown field" in text
-    assert "/ground_truth/objects frame 0 field 'id': expected integers" in text
+    assert "/ground_truth/objects frame 0 field 'id': expected integers at index 0" in text
     assert [str(p) for p in check_message(spec, {"frame_idx": 0})][0].endswith("field 'timestamp_ns': missing")
 
 
@@ -208,3 +208,13 @@ def test_cli_missing_path_is_one_line_error(tmp_path: Path) -> None:
     res = CliRunner().invoke(cli, ["validate", str(tmp_path / "nope.mcap")])
     assert res.exit_code == 1
     assert res.output.strip().count("\n") == 0 and "no such file or directory" in res.output
+
+
+def test_batched_checks_name_each_offending_frame() -> None:
+    msgs = [_box_msg(0), _box_msg(1, width_m=[-1.0]), _box_msg(2, x_m=[None]), _box_msg(3, length_m=[0.0])]
+    text = [str(p) for p in check_messages(c.GROUND_TRUTH, msgs)]
+    assert text == [
+        "/ground_truth/objects frame 1 field 'width_m': must be > 0 at index 0",
+        "/ground_truth/objects frame 2 field 'x_m': null is not allowed at index 0",
+        "/ground_truth/objects frame 3 field 'length_m': must be > 0 at index 0",
+    ]

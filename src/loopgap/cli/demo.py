@@ -8,9 +8,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from loopgap.cli._common import loaded_config
-from loopgap.demo import run_demo
-from loopgap.report import table1_rich
-from loopgap.sim import DEMO_STUDY, summary_table
 
 
 @click.command(name="demo")
@@ -30,6 +27,10 @@ def command(ctx: click.Context, out_dir: str, jobs: int) -> None:
       loopgap demo
       loopgap demo --out /tmp/demo && duckdb /tmp/demo/store/catalog.duckdb
     """
+    # Imported here, not at module level: `loopgap --help` should not pay for torch and matplotlib.
+    from loopgap.demo import run_demo
+    from loopgap.report import table1_rich
+    from loopgap.sim import DEMO_STUDY, summary_table
     cfg = loaded_config(ctx).config
     console = Console(highlight=False)
     n_episodes = 16 * int(DEMO_STUDY["routes"])

@@ -7,7 +7,6 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from loopgap.cli._common import loaded_config
-from loopgap.pipeline.runner import recompute
 
 
 @click.command(name="recompute")
@@ -32,6 +31,8 @@ def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, for
       loopgap recompute --dry-run                  # what is stale
       loopgap query "select * from correlations where method = 'pearson' order by abs_r desc limit 5"
     """
+    # Imported here, not at module level: `loopgap --help` should not pay for torch and matplotlib.
+    from loopgap.pipeline.runner import recompute
     cfg = loaded_config(ctx).config
     root = store or cfg.store.root
     console = Console(stderr=True, highlight=False)

@@ -8,8 +8,6 @@ import click
 from rich.console import Console
 
 from loopgap.cli._common import loaded_config
-from loopgap.pipeline.runner import build_study
-from loopgap.report import render_report, table1_rich
 
 
 @click.command(name="report")
@@ -29,6 +27,9 @@ def command(ctx: click.Context, store: str | None, out: str | None) -> None:
       loopgap report --store loopgap-store --out report/
       xdg-open report/report.html
     """
+    # Imported here, not at module level: `loopgap --help` should not pay for torch and matplotlib.
+    from loopgap.pipeline.runner import build_study
+    from loopgap.report import render_report, table1_rich
     cfg = loaded_config(ctx).config
     root = Path(store or cfg.store.root)
     study = build_study(root, cfg)

@@ -103,8 +103,12 @@ def _read_whole(stream: BinaryIO, path: str, wanted: set[str] | None, validate_c
     try:
         metadata = _metadata(reader.iter_metadata())
         out = LogContents(path=path, metadata=metadata)
-        for schema, channel, message in reader.iter_messages(topics=list(wanted) if wanted is not None else None):
+        # File order, then a stable sort: chunks are written in time order, so the sort is nearly free,
+        # where mcap's log-time merge pays a heap comparison per message.
+        for schema, channel, message in reader.iter_messages(topics=list(wanted) if wanted is not None else None,
+                                                             log_time_order=False):
             out.messages.append(_raw(schema, channel, message.log_time, message.data))
+        out.messages.sort(key=lambda m: m.log_time)
         summary = reader.get_summary()
         if summary is not None:
             for ch in summary.channels.values():

@@ -18,7 +18,7 @@ import orjson
 from loopgap.errors import LogReadError
 from loopgap.logs import contract as c
 from loopgap.logs.reader import read_log
-from loopgap.logs.validation import check_message
+from loopgap.logs.validation import check_messages
 
 #: At most this many problems are reported per (topic, field, kind); the rest are counted.
 MAX_REPEATS = 3
@@ -119,6 +119,7 @@ def validate_file(path: str | Path) -> FileReport:
     outcomes = 0
     checked_schema: set[str] = set()
     bad_schema: set[str] = set()
+    decoded_by_topic: dict[str, list[dict]] = {}
     for msg in contents.messages:
         spec = c.TOPICS_BY_NAME.get(msg.topic)
         if spec is None:
@@ -140,8 +141,7 @@ def validate_file(path: str | Path) -> FileReport:
         if not isinstance(decoded, dict):
             collector.add((msg.topic, "-", "not an object"), f"{msg.topic}: message is not a JSON object")
             continue
-        for p in check_message(spec, decoded):
-            collector.add((p.topic, p.field, p.problem.split(" at index")[0]), str(p))
+        decoded_by_topic.setdefault(msg.topic, []).append(decoded)
         frame = decoded.get("frame_idx")
         if not isinstance(frame, int):
             continue
@@ -158,6 +158,9 @@ def validate_file(path: str | Path) -> FileReport:
             frames.add(frame)
         if msg.topic == c.OUTCOME.topic:
             outcomes += 1
+    for topic, decoded_messages in decoded_by_topic.items():
+        for p in check_messages(c.TOPICS_BY_NAME[topic], decoded_messages):
+            collector.add((p.topic, p.field, p.problem.split(" at index")[0]), str(p))
     collector.finish()
     report.frames = len(frames)
     if outcomes == 0:

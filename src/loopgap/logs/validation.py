@@ -1,14 +1,16 @@
-"""Message-level checks of the episode-log contract, shared by the writer and ``loopgap validate``.
+"""Message-level checks of the episode-log contract, used by ``loopgap validate``.
 
-The writer runs them before encoding (so a bad frame never reaches the file) and the validator after
-decoding (so a log from another recorder is held to the same rules). The checks are vectorised over the
-columns of a message; they never loop over boxes.
+The checks run over all messages of a topic at once: each field's values are concatenated across the
+messages and checked in one vectorised pass, then every violation is traced back to the message (frame)
+it came from. The writer enforces the same rules on arrays before encoding (``writer.py``).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -36,133 +38,146 @@ class Problem:
 
 
 _NUMERIC = {"int", "float"}
+_ALLOWED = {"class": CLASSES, "event": EVENT_TYPES, "status": STATUSES}
+_SCALAR_TYPES = (int, float, str, bool, type(None))
 
 
-def _first_bad(mask: np.ndarray) -> str:
-    idx = np.flatnonzero(mask)
-    more = f" (and {idx.size - 1} more)" if idx.size > 1 else ""
-    return f"at index {int(idx[0])}{more}"
-
-
-def _check_values(spec: TopicSpec, f: FieldSpec, values: np.ndarray, frame: int | None) -> list[Problem]:
-    """Type, finiteness and range checks of one field's values (a column, or a 0-d scalar)."""
-    out: list[Problem] = []
-    where = (lambda m: " " + _first_bad(m)) if f.column else (lambda m: "")
+def _violations(f: FieldSpec, values: list[Any]) -> list[tuple[str, np.ndarray]]:
+    """Problems of one field's concatenated values, each with the mask of offending values."""
+    n = len(values)
+    # set(map(type, ...)) runs in C; the per-value scans below only run when something is off.
+    types = set(map(type, values))
     if f.dtype in _NUMERIC:
-        if values.dtype == object:
-            nulls = np.array([v is None for v in values.ravel()], dtype=bool).reshape(values.shape)
-            if nulls.any() and not f.nullable:
-                return [Problem(spec.topic, frame, f.name, f"null is not allowed{where(nulls)}")]
-            try:
-                values = np.where(nulls, np.nan, values).astype(np.float64)
-            except (TypeError, ValueError):
-                return [Problem(spec.topic, frame, f.name, f"expected {f.dtype} values")]
-        if values.dtype.kind not in "iuf" or values.dtype.kind == "b":
-            return [Problem(spec.topic, frame, f.name, f"expected {f.dtype} values, got {values.dtype}")]
-        if f.dtype == "int" and values.dtype.kind == "f":
-            finite = values[np.isfinite(values)]
-            if np.any(finite != np.round(finite)):
-                return [Problem(spec.topic, frame, f.name, "expected integers")]
-        vals = values.astype(np.float64, copy=False)
-        nan = np.isnan(vals)
-        if nan.any() and not f.nullable:
-            out.append(Problem(spec.topic, frame, f.name, f"NaN{where(nan)}"))
-        inf = np.isinf(vals)
+        has_null = type(None) in types
+        if has_null:
+            nulls = np.fromiter((v is None for v in values), dtype=bool, count=n)
+            if not f.nullable:
+                return [("null is not allowed", nulls)]
+        if not types <= {int, float, type(None)}:
+            kinds = np.fromiter((type(v) not in (int, float, type(None)) for v in values), dtype=bool, count=n)
+            return [(f"expected {f.dtype} values", kinds)]
+        arr = np.array([np.nan if v is None else v for v in values], dtype=np.float64) if has_null \
+            else np.asarray(values, dtype=np.float64)
+        out: list[tuple[str, np.ndarray]] = []
+        if f.dtype == "int" and float in types:
+            floats = np.fromiter((type(v) is float for v in values), dtype=bool, count=n)
+            return [("expected integers", floats)]
+        inf = np.isinf(arr)
         if inf.any():
-            out.append(Problem(spec.topic, frame, f.name, f"infinite value{where(inf)}"))
-        ok = np.isfinite(vals)
-        bad: np.ndarray | None = None
-        want = ""
-        if f.check == "positive":
-            bad, want = ok & (vals <= 0), "must be > 0"
-        elif f.check == "nonneg":
-            bad, want = ok & (vals < 0), "must be >= 0"
-        elif f.check == "unit":
-            bad, want = ok & ((vals < 0) | (vals > 1)), "must be in [0, 1]"
-        elif f.check == "percent":
-            bad, want = ok & ((vals < 0) | (vals > 100)), "must be in [0, 100]"
-        elif f.check == "angle":
+            out.append(("infinite value", inf))
+        ok = np.isfinite(arr)
+        checks = {
+            "positive": (lambda a: a <= 0, "must be > 0"),
+            "nonneg": (lambda a: a < 0, "must be >= 0"),
+            "unit": (lambda a: (a < 0) | (a > 1), "must be in [0, 1]"),
+            "percent": (lambda a: (a < 0) | (a > 100), "must be in [0, 100]"),
             # A small tolerance lets (-pi, pi] survive the float round trip of a wrapped angle.
-            bad, want = ok & (np.abs(vals) > math.pi + 1e-9), "must be in (-pi, pi]"
-        if bad is not None and bad.any():
-            out.append(Problem(spec.topic, frame, f.name, f"{want}{where(bad)}"))
+            "angle": (lambda a: np.abs(a) > math.pi + 1e-9, "must be in (-pi, pi]"),
+        }
+        if f.check in checks:
+            test, want = checks[f.check]
+            with np.errstate(invalid="ignore"):
+                bad = ok & test(arr)
+            if bad.any():
+                out.append((want, bad))
         return out
     if f.dtype == "str":
-        flat = values.ravel().tolist()
-        if not all(isinstance(v, str) for v in flat):
-            return [Problem(spec.topic, frame, f.name, "expected strings")]
-        allowed = {"class": CLASSES, "event": EVENT_TYPES, "status": STATUSES}.get(f.check)
+        if types != {str}:
+            return [("expected strings", np.fromiter((type(v) is not str for v in values), dtype=bool, count=n))]
+        allowed = _ALLOWED.get(f.check)
         if allowed is not None:
-            unknown = np.array([v not in allowed for v in flat], dtype=bool)
+            unknown = ~np.isin(np.asarray(values, dtype=object), np.asarray(allowed, dtype=object))
             if unknown.any():
-                first = flat[int(np.flatnonzero(unknown)[0])]
-                out.append(Problem(spec.topic, frame, f.name,
-                                   f"unknown value {first!r}{where(unknown)} (known: {', '.join(allowed)})"))
-        return out
-    if f.dtype == "bool" and not all(isinstance(v, bool | np.bool_) for v in values.ravel().tolist()):
-        out.append(Problem(spec.topic, frame, f.name, "expected booleans"))
-    return out
+                first = values[int(np.flatnonzero(unknown)[0])]
+                return [(f"unknown value {first!r} (known: {', '.join(allowed)})", unknown)]
+        return []
+    if types != {bool}:
+        return [("expected booleans", np.fromiter((type(v) is not bool for v in values), dtype=bool, count=n))]
+    return []
 
 
-def check_message(spec: TopicSpec, message: dict[str, Any]) -> list[Problem]:
-    """All contract violations of one decoded message.
+def _frame_of(message: dict[str, Any]) -> int | None:
+    raw = message.get("frame_idx")
+    return raw if isinstance(raw, int) and not isinstance(raw, bool) else None
+
+
+def check_messages(spec: TopicSpec, messages: Sequence[dict[str, Any]]) -> list[Problem]:
+    """All contract violations in a topic's decoded messages (vectorised over the whole topic).
 
     Args:
         spec: The topic's spec.
-        message: The message as a mapping of field name to scalar or list/array (columns).
+        messages: The messages, each a mapping of field name to scalar or list (columns).
 
     Returns:
-        The problems, empty if the message is valid. Monotonicity across messages is checked by the caller.
+        The problems, at most one per (message, field, kind), in message order. Monotonicity across
+        messages is checked by the caller.
     """
-    raw_frame = message.get("frame_idx")
-    frame = int(raw_frame) if isinstance(raw_frame, int | np.integer) and not isinstance(raw_frame, bool) else None
-    problems: list[Problem] = []
-    names = {f.name for f in spec.fields}
-    missing = [f.name for f in spec.fields if f.name not in message]
-    if missing:
-        return [Problem(spec.topic, frame, name, "missing") for name in missing]
-    extra = sorted(set(message) - names)
-    for name in extra:
-        problems.append(Problem(spec.topic, frame, name, "unknown field"))
-    length: int | None = None
-    length_field = ""
+    problems: list[tuple[int, Problem]] = []
+    names = [f.name for f in spec.fields]
+    known = set(names)
+    columns = spec.columns
+    good: list[int] = []
+    for i, msg in enumerate(messages):
+        frame = _frame_of(msg)
+        missing = [name for name in names if name not in msg]
+        if missing:
+            problems.extend((i, Problem(spec.topic, frame, name, "missing")) for name in missing)
+            continue
+        bad = False
+        for name in sorted(set(msg) - known):
+            problems.append((i, Problem(spec.topic, frame, name, "unknown field")))
+        length_field, length = "", -1
+        for f in columns:
+            value = msg[f.name]
+            if not isinstance(value, list):
+                problems.append((i, Problem(spec.topic, frame, f.name, "expected a list")))
+                bad = True
+                continue
+            if length < 0:
+                length_field, length = f.name, len(value)
+            elif len(value) != length:
+                problems.append((i, Problem(spec.topic, frame, f.name,
+                                            f"has {len(value)} values but '{length_field}' has {length}")))
+                bad = True
+        for f in spec.scalars:
+            if not isinstance(msg[f.name], _SCALAR_TYPES):
+                problems.append((i, Problem(spec.topic, frame, f.name, "expected a scalar")))
+                bad = True
+        if not bad:
+            good.append(i)
+
+    frames = [_frame_of(messages[i]) for i in good]
     for f in spec.fields:
-        value = message[f.name]
         if f.column:
-            arr = value if isinstance(value, np.ndarray) else np.asarray(value, dtype=object if _has_none(value)
-                                                                           else None)
-            if arr.ndim != 1:
-                problems.append(Problem(spec.topic, frame, f.name, f"expected a 1-D list, got shape {arr.shape}"))
-                continue
-            if length is None:
-                length, length_field = arr.shape[0], f.name
-            elif arr.shape[0] != length:
-                problems.append(Problem(spec.topic, frame, f.name,
-                                        f"has {arr.shape[0]} values but '{length_field}' has {length}"))
-                continue
-            if arr.size:
-                problems.extend(_check_values(spec, f, arr, frame))
+            lists = [messages[i][f.name] for i in good]
+            lengths = np.fromiter((len(v) for v in lists), dtype=np.int64, count=len(lists))
+            values = list(chain.from_iterable(lists))
+            owner = np.repeat(np.arange(len(good)), lengths)
+            starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]) if len(lists) else np.zeros(0, np.int64)
         else:
-            if isinstance(value, list | tuple | dict) or (isinstance(value, np.ndarray) and value.ndim):
-                problems.append(Problem(spec.topic, frame, f.name, "expected a scalar"))
-                continue
-            if value is None and not f.nullable:
-                problems.append(Problem(spec.topic, frame, f.name, "null is not allowed"))
-                continue
-            if f.dtype in _NUMERIC and isinstance(value, bool):
-                problems.append(Problem(spec.topic, frame, f.name, f"expected {f.dtype}, got a boolean"))
-                continue
-            if f.dtype == "int" and isinstance(value, float | np.floating):
-                problems.append(Problem(spec.topic, frame, f.name, "expected an integer"))
-                continue
-            if value is not None:
-                problems.extend(_check_values(spec, f, np.asarray(value, dtype=object if isinstance(value, str)
-                                                                   else None), frame))
-    return problems
+            values = [messages[i][f.name] for i in good]
+            owner = np.arange(len(good))
+            starts = owner
+        if not values:
+            continue
+        for text, mask in _violations(f, values):
+            hit = np.flatnonzero(mask)
+            by_msg, first = np.unique(owner[hit], return_index=True)
+            counts = np.bincount(owner[hit], minlength=len(good))
+            for m, k in zip(by_msg.tolist(), first.tolist(), strict=True):
+                where = ""
+                if f.column:
+                    idx = int(hit[k] - starts[m])
+                    more = int(counts[m]) - 1
+                    where = f" at index {idx}" + (f" (and {more} more)" if more else "")
+                problems.append((good[m], Problem(spec.topic, frames[m], f.name, f"{text}{where}")))
+    problems.sort(key=lambda p: p[0])
+    return [p for _, p in problems]
 
 
-def _has_none(value: Any) -> bool:
-    return isinstance(value, list | tuple) and any(v is None for v in value)
+def check_message(spec: TopicSpec, message: dict[str, Any]) -> list[Problem]:
+    """All contract violations of one decoded message (see :func:`check_messages`)."""
+    return check_messages(spec, [message])
 
 
 def raise_if_invalid(spec: TopicSpec, message: dict[str, Any]) -> None:
