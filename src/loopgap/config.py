@@ -106,6 +106,9 @@ class SimConfig:
     #: Multiplier on every town's traffic density (Longest6 spawns vehicles densely; 2 gives about one interaction
     #: every 100 m).
     traffic_density: float = 2.0
+    #: Fraction of pedestrians who cross without looking, timed to meet the ego (the default planner, like
+    #: PlanT, does not see pedestrians, so these collisions would not depend on the detector).
+    jaywalkers: float = 0.0
     #: Worker processes of ``loopgap simulate``; 0 means one per core.
     jobs: int = 0
 

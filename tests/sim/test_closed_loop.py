@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import orjson
 import pytest
 
-from loopgap.config import AgentConfig
+from loopgap.config import AgentConfig, SimConfig
 from loopgap.logs import read_log, validate_file
 from loopgap.sim import simulate_study
 from loopgap.sim.study import StudyResult
@@ -85,12 +86,19 @@ def test_file_layout(studies: list[StudyResult]) -> None:
 
 
 def test_seeing_pedestrians_avoids_hitting_them(tmp_path: Path) -> None:
-    # PlanT's default sees vehicles only, so even a perfect detector's ego hits the pedestrian who steps out
-    # on route 0 (seed 0) once it restarts; with pedestrians made visible to the planner it yields.
+    # With every pedestrian a jaywalker (stepping out timed to meet the ego), PlanT's default of seeing
+    # vehicles only makes even a perfect detector's ego hit them; with pedestrians visible it yields.
+    sim = dataclasses.replace(SimConfig(), jaywalkers=1.0)
+
     def ped_hits(classes: tuple[str, ...]) -> int:
-        res = simulate_study(tmp_path / "_".join(classes), models="perfect", routes=1, route_length_m=150.0,
-                             jobs=1, agent=AgentConfig(planner_classes=classes))
+        res = simulate_study(tmp_path / "_".join(classes), models="perfect", routes=3, route_length_m=150.0,
+                             jobs=1, sim=sim, agent=AgentConfig(planner_classes=classes))
         return sum(e.collisions_pedestrian for e in res.episodes)
 
     assert ped_hits(("car",)) >= 1
     assert ped_hits(("car", "pedestrian")) == 0
+
+
+def test_cautious_pedestrians_are_not_hit(studies: list[StudyResult]) -> None:
+    # By default pedestrians cross only when they can clear the lane before an ego at the speed limit.
+    assert sum(e.collisions_pedestrian for st in studies for e in st.episodes if e.model == "perfect") == 0

@@ -49,6 +49,8 @@ KERB_OFFSET_M = 5.0
 BLOCKED_SPEED_MPS = 0.1
 #: A pedestrian does not step out in front of a car closer than this, even a stopped one.
 PED_MIN_GAP_M = 12.0
+#: Pedestrians look for a gap once the ego is this close to their crossing.
+PED_LOOK_M = 80.0
 MIN_BLOCKED_S = 15.0
 #: Route points logged on ``/route`` (every n-th of the 1 m samples).
 ROUTE_LOG_STEP = 2
@@ -253,6 +255,9 @@ def run_route_batch(
     has_reg = np.zeros(b, dtype=bool)  # episodes with registered collision locations to forget
     outcomes: list[EpisodeOutcome | None] = [None] * b
     mover_yaw = np.arctan2(traffic.u[:, 1], traffic.u[:, 0]) if m else np.zeros(0)
+    # Pedestrians judge the gap as if the car came at least at the speed limit: they do not bet on a slow
+    # or waiting car staying slow (which the default planner, blind to pedestrians like PlanT, would punish).
+    limit_at_conflict = np.interp(traffic.conflict_s, route.s, route.target_speed) if m else np.zeros(0)
     size = traffic.size
     ego_box = np.array([[EGO_CENTRE_X_M, 0.0, EGO_LENGTH_M, EGO_WIDTH_M, 0.0]])
 
@@ -274,8 +279,8 @@ def run_route_batch(
                 s_front = s_ego[ia] + EGO_CENTRE_X_M + 0.5 * EGO_LENGTH_M
                 waiting = ~np.isfinite(t_start[ia])
                 dist = traffic.conflict_s[None, :] - s_front[:, None]
-                tta = dist / np.maximum(speed, 0.1)[:, None]
-                gap_ok = (((dist > PED_MIN_GAP_M) & (dist <= 45.0) & (tta > traffic.clear_s[None, :] + 1.5))
+                tta = dist / np.maximum(speed[:, None], limit_at_conflict[None, :])
+                gap_ok = (((dist > PED_MIN_GAP_M) & (dist <= PED_LOOK_M) & (tta > traffic.clear_s[None, :] + 1.5))
                           | (dist < -3.0))
                 go = np.where(traffic.gap_accept[None, :], gap_ok, s_front[:, None] >= traffic.trigger_s[None, :])
                 ts = t_start[ia]

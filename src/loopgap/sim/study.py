@@ -160,7 +160,7 @@ def _run_unit(unit: _Unit, on_done: Callable[[EpisodeOutcome], None] | None = No
     sim = unit.sim
     route = make_route(unit.route_id, sim.route_length_m, unit.seed)
     frames = int(np.ceil((sim.timeout_s_per_m * route.length_m + sim.timeout_offset_s) * sim.hz)) + 2
-    traffic = make_traffic(route, unit.seed, frames, 1.0 / sim.hz, sim.traffic_density)
+    traffic = make_traffic(route, unit.seed, frames, 1.0 / sim.hz, sim.traffic_density, sim.jaywalkers)
     planner, planner_name = _make_planner(unit.agent)
     return run_route_batch(route, traffic, unit.specs, seed=unit.seed, sim=sim, agent=unit.agent, planner=planner,
                            planner_name=planner_name, lidar=unit.lidar, foxglove=unit.foxglove,

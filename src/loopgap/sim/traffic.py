@@ -9,9 +9,10 @@ Two kinds of actors:
   the ego, so it is precomputed once per route as a timetable shared by every detector's episode.
 * **Movers** cross the route on a straight line once triggered by the ego: a vehicle at a junction starts so
   that it would meet an ego driving at the speed limit (the ego must yield, as in Longest6's junction
-  scenarios); a pedestrian steps onto the road only when the ego looks far enough away (gap acceptance),
-  and otherwise waits until it has passed. Trigger times are per episode, so the outcome depends on how the
-  ego drove.
+  scenarios); a pedestrian steps onto the road only when the ego is far enough away to clear the ego lane
+  even if the ego came at the speed limit (gap acceptance), and otherwise waits until it has passed; an
+  optional fraction of jaywalkers do not look. Trigger times are per episode, so the outcome depends on how
+  the ego drove.
 
 Everything is drawn from :func:`loopgap.sim.routes.route_seed` (the route's seed), never from a detector's.
 """
@@ -156,7 +157,8 @@ def _idm_timetable(route: Route, s0: NDArrayFloat, v0: NDArrayFloat, length: NDA
     return s_tab, v_tab
 
 
-def make_traffic(route: Route, seed: int, frames: int, dt_s: float, density: float = 1.0) -> Traffic:
+def make_traffic(route: Route, seed: int, frames: int, dt_s: float, density: float = 1.0,
+                 jaywalkers: float = 0.0) -> Traffic:
     """Draw the traffic of a route.
 
     Args:
@@ -165,6 +167,8 @@ def make_traffic(route: Route, seed: int, frames: int, dt_s: float, density: flo
         frames: Timetable length (the episode's frame budget).
         dt_s: Frame period.
         density: Multiplier on every traffic density (on top of the town's).
+        jaywalkers: Fraction of pedestrians who do not look: they step out timed to meet an ego at the speed
+            limit (a "dynamic object crossing" scenario), like the junction-crossing vehicles.
 
     Returns:
         The traffic.
@@ -267,6 +271,12 @@ def make_traffic(route: Route, seed: int, frames: int, dt_s: float, density: flo
     ghost_cls = (rng.random(n_ghost) < 0.15).astype(np.int64)
     ghost_size = np.where(ghost_cls[:, None] == PEDESTRIAN, np.array([0.5, 0.5, 1.7]), np.array([4.5, 1.9, 1.5]))
 
+    # Drawn last, so that the fraction changes nothing else of the route's traffic.
+    jaywalk = rng.random(n_ped) < jaywalkers
+    v_ped_app = np.interp(np.maximum(ps - 25.0, 0.0), route.s, route.target_speed)
+    # Reach the ego lane's centre when an ego at the limit would reach the crossing.
+    ped_trigger = np.where(jaywalk, ps - v_ped_app * np.abs(y_from) / ped_v - 3.85, ps - 45.0)
+
     return Traffic(
         cls=np.concatenate([np.zeros(n_path + n_cross, np.int64), np.ones(n_ped, np.int64)]),
         size=np.concatenate([path_size, car_sizes(n_cross), ped_size]),
@@ -280,9 +290,9 @@ def make_traffic(route: Route, seed: int, frames: int, dt_s: float, density: flo
         u=np.concatenate([cross_u, ped_u]).reshape(-1, 2),
         speed=np.concatenate([cross_v, ped_v]),
         path_len=np.concatenate([np.full(n_cross, 2 * CROSS_START_M), ped_len]),
-        trigger_s=np.concatenate([cross_trigger, ps - 45.0]),
+        trigger_s=np.concatenate([cross_trigger, ped_trigger]),
         conflict_s=np.concatenate([js, ps]),
-        gap_accept=np.concatenate([np.zeros(n_cross, bool), np.ones(n_ped, bool)]),
+        gap_accept=np.concatenate([np.zeros(n_cross, bool), ~jaywalk]),
         clear_s=np.concatenate([np.zeros(n_cross), ped_clear]),
         ghost_xy=np.stack([gx, gy], axis=1),
         ghost_yaw=np.mod(gh + rng.uniform(-0.3, 0.3, n_ghost) + np.pi, 2 * np.pi) - np.pi,
