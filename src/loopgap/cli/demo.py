@@ -35,7 +35,7 @@ def command(ctx: click.Context, out_dir: str, jobs: int) -> None:
     console = Console(highlight=False)
     n_episodes = 16 * int(DEMO_STUDY["routes"])
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console, transient=True) as bar:
+                  console=console, transient=True, disable=not console.is_terminal) as bar:
         sim_task = bar.add_task("simulating", total=n_episodes)
         step_task = bar.add_task("", total=None, visible=False)
 

@@ -37,7 +37,7 @@ def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, for
     root = store or cfg.store.root
     console = Console(stderr=True, highlight=False)
     with Progress(TextColumn("recompute"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  console=console, transient=True) as bar:
+                  console=console, transient=True, disable=not console.is_terminal) as bar:
         task = bar.add_task("episodes", total=None)
         report = recompute(root, cfg, jobs=jobs, dry_run=dry_run, force=force,
                            progress=lambda done, total: bar.update(task, completed=done, total=total))
