@@ -532,3 +532,15 @@ def test_fisher_z_interval_worked_number() -> None:
     lo, hi = fisher_z_interval(0.85, 16)
     assert lo == pytest.approx(0.6123, abs=1e-4)
     assert hi == pytest.approx(0.9468, abs=1e-4)
+
+
+def test_subnormal_spread_with_a_large_undrawn_value_does_not_overflow() -> None:
+    """Regression (hypothesis): x = [0, 1, 2e-313, 2e-313] with the resample drawing only the tiny values
+    divided the undrawn 1 by a subnormal spread and overflowed."""
+    from loopgap.pipeline.correlate import _row_unit_range
+
+    d = np.array([[0.0, 1.0, 2.22507386e-313, 2.22507386e-313]])
+    w = np.array([[0.0, 0.0, 1.0, 1.0]])
+    out = _row_unit_range(d, w)
+    assert np.isfinite(out).all()
+    np.testing.assert_array_equal(out, [[0.0, 0.0, 1.0, 1.0]])

@@ -529,8 +529,11 @@ def _row_unit_range(d: NDArrayFloat, w: NDArrayFloat) -> NDArrayFloat:
 
     r is scale-invariant; the division keeps the squares of tiny (subnormal) or huge spreads representable.
     """
-    top = np.where(w > 0, np.abs(d), 0.0).max(axis=1, keepdims=True)
-    return np.divide(d, top, out=np.zeros_like(d), where=top > 0)
+    drawn = w > 0
+    top = np.where(drawn, np.abs(d), 0.0).max(axis=1, keepdims=True)
+    # Undrawn entries carry weight 0 and can dwarf a subnormal spread of the drawn ones; scaling them would
+    # overflow, and their value never matters, so they are zeroed first.
+    return np.divide(np.where(drawn, d, 0.0), top, out=np.zeros_like(d), where=top > 0)
 
 
 def _pearson_by_moments(x: NDArrayFloat, y: NDArrayFloat, cl: NDArrayInt, w: NDArrayFloat) -> NDArrayFloat:
