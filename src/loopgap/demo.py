@@ -1,8 +1,8 @@
 """``loopgap demo``: the whole pipeline on a small simulated study, end to end.
 
 simulate (16 detector profiles x :data:`~loopgap.sim.DEMO_STUDY`, 12 short routes) -> validate every log ->
-ingest into a store -> recompute the offline metrics, aggregates and correlations -> write the report. Each step is the same
-library call its own subcommand makes, so the demo is also a smoke test of the installation.
+ingest into a store -> recompute the offline metrics, aggregates and correlations -> write the report. Each
+step is the same library call its own subcommand makes, so the demo is also a smoke test of the installation.
 """
 
 from __future__ import annotations

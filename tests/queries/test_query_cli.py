@@ -23,7 +23,8 @@ def store(tmp_path: Path) -> Path:
     root = tmp_path / "s"
     write_table(root, "model_metrics", pa.table({
         "model": ["a@1", "b@2"], "metric": ["AP", "AP"], "class": ["all", "all"], "distance_bin": ["all", "all"],
-        "aggregation": ["route_mean", "route_mean"], "value": [0.25, 0.75], "n_routes": [36, 36], "n_episodes": [36, 36], "config_hash": ["c", "c"]}), name="all")
+        "aggregation": ["route_mean", "route_mean"], "value": [0.25, 0.75], "n_routes": [36, 36],
+        "n_episodes": [36, 36], "config_hash": ["c", "c"]}), name="all")
     return root
 
 

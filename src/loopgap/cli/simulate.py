@@ -7,7 +7,6 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from loopgap.cli._common import loaded_config
-from loopgap.sim import resolve_models, simulate_study, summary_table
 
 
 @click.command(name="simulate")
@@ -41,6 +40,9 @@ def command(ctx: click.Context, out_dir: str, models: str | None, routes: int | 
       loopgap simulate --out runs/ --models 4 --routes 6 --route-length 300
       loopgap simulate --out runs/ --models perfect,blind --routes 2 --foxglove
     """
+    # Imported here, not at module level: `loopgap --help` should not pay for torch.
+    from loopgap.sim import resolve_models, simulate_study, summary_table
+
     cfg = loaded_config(ctx).config
     names = resolve_models(models if models is not None else cfg.sim.models)
     total = len(names) * (routes if routes is not None else cfg.sim.routes) * (

@@ -66,6 +66,9 @@ class DetectorProfile:
         fp_score: Mean score logit of false positives.
         temporal_corr: AR(1) coefficient per frame of the noise and miss latents.
         max_range_m: Nothing is detected beyond this.
+        oracle_planner: The planner is handed the ground-truth objects instead of the tracks ("ground truth as
+            perception"), so its plan equals the ground-truth plan and ADE = FDE = 0; the detections are
+            still generated and logged.
     """
 
     name: str
@@ -93,6 +96,7 @@ class DetectorProfile:
     fp_score: float = -0.8
     temporal_corr: float = 0.8
     max_range_m: float = 75.0
+    oracle_planner: bool = False
 
     @property
     def architecture(self) -> str:
@@ -151,12 +155,15 @@ def _half(p: DetectorProfile) -> DetectorProfile:
     return dataclasses.replace(p, name=f"{p.architecture}@36h", **changes)
 
 
-#: Reference profiles (tests, sanity checks): perfect, poor, blind, and one with only false positives.
-_REFERENCE = (
-    DetectorProfile("perfect", recall_max=1.0, range50_m=1e4, ped_recall=1.0, ped_range=1.0, occlusion=0.0,
+_PERFECT = DetectorProfile("perfect", recall_max=1.0, range50_m=1e4, ped_recall=1.0, ped_range=1.0, occlusion=0.0,
                     centre_sigma_m=0.0, centre_sigma_per_m=0.0, size_sigma=0.0, size_sigma_per_m=0.0,
                     yaw_sigma_rad=0.0, flip_prob=0.0, ghost_rate=0.0, clutter_rate=0.0, dup_prob=0.0,
-                    score_base=6.0, score_range=0.0, score_noise=0.0),
+                    score_base=6.0, score_range=0.0, score_noise=0.0)
+#: Reference profiles (tests, sanity checks): perfect, ground truth as perception (oracle), poor, blind, and one
+#: with only false positives.
+_REFERENCE = (
+    _PERFECT,
+    dataclasses.replace(_PERFECT, name="oracle", oracle_planner=True),
     DetectorProfile("poor", recall_max=0.7, range50_m=25.0, centre_sigma_m=0.4, centre_sigma_per_m=0.02,
                     size_sigma=0.15, yaw_sigma_rad=0.2, flip_prob=0.15, ghost_rate=0.1, clutter_rate=1.0,
                     dup_prob=0.1, ped_recall=0.5, temporal_corr=0.9),

@@ -220,6 +220,7 @@ def run_route_batch(
     for name in agent.planner_classes:
         visible[CLASSES.index(name)] = True
     profiles = [get_profile(sp.model) for sp in specs]
+    oracle = np.array([p.oracle_planner for p in profiles], dtype=bool)
     rngs = [np.random.default_rng(episode_seed(seed, route.route_id, sp.model, sp.repetition)) for sp in specs]
     lidar_rngs = [np.random.default_rng(episode_seed(seed, route.route_id, sp.model, sp.repetition, 1))
                   for sp in specs]
@@ -379,6 +380,9 @@ def run_route_batch(
                                 torch.from_numpy(np.concatenate([speed, speed]).astype(np.float32)))
             wps = wps_t.double().numpy()
             wp_perc, wp_gt = wps[:na], wps[na:]
+            if oracle[ia].any():
+                # Ground truth as perception: the plan that drives is the ground-truth plan itself.
+                wp_perc = np.where(oracle[ia][:, None, None], wp_gt, wp_perc)
 
             # --- control ---
             steer_all = np.zeros(b)
