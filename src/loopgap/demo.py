@@ -91,7 +91,7 @@ def run_demo(
     seconds["recompute"] = time.perf_counter() - t
 
     t = begin("report")
-    study = build_study(store, run_cfg)
+    study = recomputed.study if recomputed.study is not None else build_study(store, run_cfg)
     files = render_report(study.aggregates.models, study.result, report_dir, cfg.report,
                           excluded=study.aggregates.excluded, correlate_cfg=cfg.correlate)
     seconds["report"] = time.perf_counter() - t

@@ -234,7 +234,7 @@ def test_batch_warns_once_for_undefined_correlations() -> None:
         res = correlate_table(table, CorrelateConfig(n_resamples=0))
     assert len(record) == 1
     assert "6 of 12 correlations are undefined" in str(record[0].message)
-    assert "outcomes RC" in str(record[0].message)
+    assert str(record[0].message).endswith("are NaN: constant outcome RC")
     assert sum(math.isnan(r.r) for r in res) == 6
 
 

@@ -802,16 +802,36 @@ def correlate_table(table: ModelTable, cfg: CorrelateConfig | None = None) -> li
 
 
 def _warn_undefined(results: Sequence[CorrelationResult], level: str = "") -> None:
-    """One warning for all undefined correlations of a batch, naming the outcomes and metrics involved."""
+    """One warning for all undefined correlations of a batch, naming their likely cause.
+
+    An outcome (or metric) all of whose correlations are undefined is constant over the models, e.g. RC when
+    every model completes every route; the warning names those first, then the remaining metrics.
+    """
     bad = [r for r in results if not math.isfinite(r.r)]
     if not bad:
         return
-    outcomes = sorted({r.outcome for r in bad})
-    metrics = sorted({r.metric for r in bad})
-    shown = ", ".join(metrics[:5]) + (f" and {len(metrics) - 5} more" if len(metrics) > 5 else "")
+
+    def all_bad(key: str) -> list[str]:
+        total: dict[str, int] = {}
+        undefined: dict[str, int] = {}
+        for r in results:
+            total[getattr(r, key)] = total.get(getattr(r, key), 0) + 1
+        for r in bad:
+            undefined[getattr(r, key)] = undefined.get(getattr(r, key), 0) + 1
+        return sorted(k for k, n in undefined.items() if n == total[k])
+
+    dead_outcomes = all_bad("outcome")
+    rest = [r for r in bad if r.outcome not in dead_outcomes]
+    metrics = sorted({r.metric for r in rest})
+    parts = []
+    if dead_outcomes:
+        parts.append(f"constant outcome {', '.join(dead_outcomes)}")
+    if metrics:
+        shown = ", ".join(metrics[:5]) + (f" and {len(metrics) - 5} more" if len(metrics) > 5 else "")
+        parts.append(f"metrics {shown}")
     warnings.warn(
         f"{len(bad)} of {len(results)} {level}correlations are undefined (a constant metric or outcome, or fewer "
-        f"than 3 models) and are NaN: outcomes {', '.join(outcomes)}; metrics {shown}",
+        f"than 3 models) and are NaN: {'; '.join(parts)}",
         UndefinedCorrelationWarning,
         stacklevel=3,
     )

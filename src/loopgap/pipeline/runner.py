@@ -67,6 +67,14 @@ class Plan:
     config_hash: str
 
 
+@dataclass(frozen=True)
+class Study:
+    """The study computed from a store: the aggregates and the correlations."""
+
+    aggregates: stages.Aggregates
+    result: StudyResult
+
+
 @dataclass
 class RecomputeReport:
     """What a recompute did."""
@@ -80,6 +88,8 @@ class RecomputeReport:
     dry_run: bool = False
     rows: dict[str, int] = field(default_factory=dict)
     note: str = ""
+    #: The study the correlations were computed from (None on a dry run or with too few models).
+    study: Study | None = None
 
 
 def fingerprint(episode_id: str, config_hash: str) -> str:
@@ -198,14 +208,6 @@ def _episodes(root: Path) -> pl.DataFrame:
     return store.table("episodes").collect()
 
 
-@dataclass(frozen=True)
-class Study:
-    """The study computed from a store: the aggregates and the correlations."""
-
-    aggregates: stages.Aggregates
-    result: StudyResult
-
-
 def build_aggregates(root: str | Path, cfg: AppConfig) -> stages.Aggregates:
     """Aggregate the stored episode metrics and outcomes per model and per route (no writes).
 
@@ -322,6 +324,7 @@ def recompute(
         report.rows = {"model_metrics": agg.model_metrics.num_rows}
         if agg.models.n_models >= MIN_MODELS:
             result = run_study(agg.models, cfg.correlate, agg.routes)
+            report.study = Study(agg, result)
             corr = stages.correlations_table(result, cfg.correlate, the_plan.config_hash)
             write_table(root, "correlations", corr, name="correlations")
             report.correlations = corr.num_rows
