@@ -118,7 +118,7 @@ class EpisodeWriter:
     """Context manager that records one episode.
 
     Example:
-        >>> meta = EpisodeMeta(model="pointpillars@80h", route_id=3, town="Town01")  # doctest: +SKIP
+        >>> meta = EpisodeMeta(model="pointpillars@72h", route_id=3, town="Town01")  # doctest: +SKIP
         >>> with EpisodeWriter("ep.mcap", meta) as w:                                  # doctest: +SKIP
         ...     w.write_route(0, route_id=3, town="Town01", x_m=xs, y_m=ys, target_speed_mps=v)
         ...     for k in range(n_frames):
