@@ -154,3 +154,22 @@ def test_speed_after_a_miss_uses_the_elapsed_time() -> None:
         out = trk.update(det, np.zeros(det.shape[0], int), (0.0, 0.0, 0.0))
     np.testing.assert_allclose(out.velocities, [[8.0, 0.0]], atol=1e-9)
     assert out.hits.tolist() == [1] and out.ages.tolist() == [3]
+
+
+def test_detection_velocities_come_from_the_tracks_they_update() -> None:
+    # Regression: the simulator logged no detection velocities, so AVE was 1 for every model. Each detection
+    # now carries the velocity of the track it updated, in its ego axes. The ego drives at 10 m/s along world
+    # +y (yaw 90 deg) and a car moves at 8 m/s along world +x: in ego axes (x = world +y, y = world -x) that
+    # is (0, -8) m/s. A detection that starts a track has no velocity yet (NaN).
+    trk = Tracker(TrackerConfig(), DT)
+    first = None
+    for k in range(4):
+        ey = 1.0 * k
+        cx = 0.8 * k  # world x of the car
+        # World (cx, 30) seen from (0, ey) facing +y: x_ego = 30 - ey, y_ego = -cx.
+        trk.update_batch_flat(np.array([_car(30 - ey, -cx, -np.pi / 2)]), np.array([0]), np.array([0]),
+                              np.array([0]), np.array([[0.0, ey, np.pi / 2]]))
+        if first is None:
+            first = trk.last_detection_velocity_mps.copy()
+    assert first is not None and np.isnan(first).all()
+    np.testing.assert_allclose(trk.last_detection_velocity_mps, [[0.0, -8.0]], atol=1e-9)

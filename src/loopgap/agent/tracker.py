@@ -133,6 +133,10 @@ class Tracker:
         cfg: Settings.
         dt_s: Time between frames.
         n_scenes: Number of independent scenes.
+
+    Attributes:
+        last_detection_velocity_mps: ``(D, 2)`` after :meth:`update_batch_flat`: per detection of that call,
+            the velocity of the track it updated, in its own ego axes; NaN for a detection that started a track.
     """
 
     def __init__(self, cfg: TrackerConfig, dt_s: float, n_scenes: int = 1) -> None:
@@ -143,6 +147,7 @@ class Tracker:
         self._gate = np.asarray(cfg.gate_m, dtype=np.float64)
         self._next_id = np.zeros(n_scenes, dtype=np.int64)
         self._s = np.zeros((0, _NCOL))
+        self.last_detection_velocity_mps = np.zeros((0, 2))
 
     def update(self, boxes: NDArrayFloat, classes: NDArrayInt, pose: tuple[float, float, float]) -> Tracks:
         """Advance scene 0 by one frame.
@@ -231,6 +236,13 @@ class Tracker:
         miss[rows] = False
         # Matched tracks: the speed heuristic over the last two observed centres.
         st[rows, _VEL:_VEL + 2] = (det[cols, :2] - st[rows, _LAST:_LAST + 2]) / elapsed[rows, None]
+        # Each detection's velocity is that of the track it updated (the study's AVE needs detection
+        # velocities, and its detectors have no velocity head); a detection that starts a track has none yet.
+        det_vel = np.full((n_det, 2), np.nan)
+        det_vel[cols] = st[rows, _VEL:_VEL + 2]
+        dc, ds = np.cos(poses[d_slot, 2]), np.sin(poses[d_slot, 2])
+        self.last_detection_velocity_mps = np.stack(
+            [dc * det_vel[:, 0] + ds * det_vel[:, 1], -ds * det_vel[:, 0] + dc * det_vel[:, 1]], axis=1)
         st[rows, _LAST:_LAST + 2] = det[cols, :2]
         st[rows, _BOX:_BOX + 7] = det[cols]
         st[upd, _GAP] += 1.0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import click
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -29,10 +31,11 @@ def command(ctx: click.Context, out_dir: str, jobs: int) -> None:
     """
     # Imported here, not at module level: `loopgap --help` should not pay for torch and matplotlib.
     from loopgap.demo import run_demo
-    from loopgap.report import table1_rich
+    from loopgap.report import model_metrics_rich, table1_rich
     from loopgap.sim import DEMO_STUDY, summary_table
     cfg = loaded_config(ctx).config
-    console = Console(highlight=False)
+    # Logs of `make demo` in CI are not terminals; rich would then wrap the wide tables at 80 columns.
+    console = Console(highlight=False, width=None if sys.stdout.isatty() else 150)
     n_episodes = 16 * int(DEMO_STUDY["routes"])
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, transient=True, disable=not console.is_terminal) as bar:
@@ -53,6 +56,7 @@ def command(ctx: click.Context, out_dir: str, jobs: int) -> None:
     console.print(rows)
     console.print(f"ingest: {result.ingest.count('ingested')} ingested, {result.ingest.count('skipped')} unchanged; "
                   f"recompute: {result.recompute.computed} episodes, {result.recompute.correlations} correlations")
+    console.print(model_metrics_rich(result.study.aggregates.models))
     console.print(table1_rich(result.study.result, cfg.report))
     times = ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items())
     console.print(f"timings: {times}")

@@ -10,6 +10,9 @@ from __future__ import annotations
 from loopgap.report.findings import findings
 from loopgap.report.render import ReportFiles, render_report
 from loopgap.report.tables import ReportTable, table1
-from loopgap.report.terminal import rich_table, table1_rich
+from loopgap.report.terminal import model_metrics_rich, rich_table, table1_rich
 
-__all__ = ["ReportFiles", "ReportTable", "findings", "render_report", "rich_table", "table1", "table1_rich"]
+__all__ = [
+    "ReportFiles", "ReportTable", "findings", "model_metrics_rich", "render_report", "rich_table", "table1",
+    "table1_rich",
+]

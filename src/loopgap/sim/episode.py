@@ -364,6 +364,7 @@ def run_route_batch(
             d_boxes, d_cls, d_scores, d_ep = raw_boxes[keep], raw_cls[keep], raw_scores[keep], raw_ep[keep]
             bounds = np.searchsorted(d_ep, np.arange(na + 1))
             flat, t_slot = tracker.update_batch_flat(d_boxes, d_cls, ia[d_ep], ia, np.stack(pose, axis=1))
+            d_vel = tracker.last_detection_velocity_mps
             conf = flat.confirmed
             shown, s_slot = flat.select(conf), t_slot[conf]
             t_bounds = np.searchsorted(s_slot, np.arange(na + 1))
@@ -401,7 +402,8 @@ def run_route_batch(
                 w.write_ground_truth(k, ids=np.flatnonzero(sel), classes=traffic.cls[sel], boxes=gt[j, sel],
                                      velocities=rvel[j, sel])
                 lo, hi = bounds[j], bounds[j + 1]
-                w.write_detections(k, classes=d_cls[lo:hi], boxes=d_boxes[lo:hi], scores=d_scores[lo:hi])
+                w.write_detections(k, classes=d_cls[lo:hi], boxes=d_boxes[lo:hi], scores=d_scores[lo:hi],
+                                   velocities=d_vel[lo:hi])
                 tr = shown.select(slice(t_bounds[j], t_bounds[j + 1]))
                 w.write_tracks(k, track_ids=tr.track_ids, classes=tr.classes, boxes=tr.boxes,
                                velocities=tr.velocities, ages=tr.ages, hits=tr.hits)
