@@ -1,10 +1,14 @@
 """Columnar JSON messages to Arrow, checked against the contract without a per-row Python object.
 
-The payloads of one topic are parsed by orjson; each per-box field's lists (gathered with
-``operator.itemgetter``, in C) become one Arrow list array, whose flat values and offsets give the result
-directly: one row per box, with the message's ``frame_idx`` and ``timestamp_ns`` repeated. Measured here on
-one core for the detections of a 400-frame episode (12 000 boxes): orjson 5.3 ms, this decode with its checks
-about 11 ms in all; ``pyarrow.json`` on the newline-joined messages 15 ms.
+The payloads of one topic are parsed by orjson; the parsed dicts become one Arrow struct array in a single
+pyarrow conversion (one list child per per-box field), whose flat values and offsets give the result
+directly: one row per box, with the message's ``frame_idx`` and ``timestamp_ns`` repeated. That is a third
+cheaper than one conversion per field (``operator.itemgetter`` + ``pa.array``), which remains as the path
+that locates errors: a struct conversion cannot tell a missing key from a null, so any null list or scalar,
+unequal list lengths or conversion error sends the topic down the field-by-field path, and the result or
+error is the same as before. Measured on one core for a 400-frame episode: orjson about 16 ms (all topics),
+decoding with checks about 34 ms in all (from 36); ``pyarrow.json`` and ``polars.read_ndjson`` (one
+thread) are both slower than orjson alone (15 and 12.5 ms against 6 ms for the detections).
 
 The contract's value checks (finite, positive sizes, yaw range, known classes, equal list lengths,
 increasing frame indices) run vectorised on the flat arrays; the first violation is reported with its topic,
@@ -28,6 +32,9 @@ from loopgap.logs.validation import check_message
 
 _ARROW = {"int": pa.int64(), "float": pa.float64(), "str": pa.string(), "bool": pa.bool_()}
 _ALLOWED = {"class": CLASSES, "event": EVENT_TYPES, "status": STATUSES}
+
+
+_Parsed = tuple[dict[str, pa.Array], dict[str, 'np.ndarray | pa.Array'], np.ndarray]
 
 
 class MessageError(Exception):
@@ -111,6 +118,70 @@ def _column(f: FieldSpec, msgs: list[dict]) -> tuple[pa.Array, np.ndarray]:
     return lists.flatten(), lists.offsets.to_numpy()
 
 
+def _struct_type(scal: list[FieldSpec], cols: list[FieldSpec]) -> pa.StructType:
+    return pa.struct([pa.field(f.name, pa.list_(_ARROW[f.dtype]) if f.column else _ARROW[f.dtype])
+                      for f in (*scal, *cols)])
+
+
+def _by_struct(spec: TopicSpec, msgs: list, scal: list[FieldSpec], cols: list[FieldSpec]) -> _Parsed | None:
+    """Every field of every message in one pyarrow conversion (a third faster than one call per field).
+
+    A struct conversion cannot tell a missing key from a null, nor say which field broke; so anything but
+    a clean result (an error, a null list or scalar, unequal list lengths) returns None and the topic is
+    decoded field by field by :func:`_by_field`, which gives the exact error.
+    """
+    try:
+        arr = pa.array(msgs, type=_struct_type(scal, cols))
+    except (TypeError, ValueError, OverflowError, pa.ArrowException):
+        return None
+    if arr.null_count:
+        return None
+    n_scal = len(scal)
+    children = [arr.field(i) for i in range(arr.type.num_fields)]
+    if any(ch.null_count for ch in children):
+        return None
+    scalars = {f.name: ch for f, ch in zip(scal, children[:n_scal], strict=True)}
+    lengths = np.zeros(len(msgs), dtype=np.int64)
+    flat_cols: dict[str, np.ndarray | pa.Array] = {}
+    first_offsets = None
+    for f, lists in zip(cols, children[n_scal:], strict=True):
+        offsets = lists.offsets.to_numpy()
+        if first_offsets is None:
+            first_offsets = offsets
+            lengths = np.diff(offsets).astype(np.int64)
+        elif not np.array_equal(offsets, first_offsets):
+            return None
+        flat_cols[f.name] = lists.flatten()
+    return scalars, flat_cols, lengths
+
+
+def _by_field(spec: TopicSpec, payloads: list[bytes], msgs: list, scal: list[FieldSpec],
+              cols: list[FieldSpec]) -> _Parsed:
+    """One pyarrow conversion per field; locates the first bad message and field."""
+    n = len(payloads)
+    try:
+        scalars = {f.name: pa.array(list(map(itemgetter(f.name), msgs)), type=_ARROW[f.dtype]) for f in scal}
+        lengths = np.zeros(n, dtype=np.int64)
+        flat_cols: dict[str, np.ndarray | pa.Array] = {}
+        first_offsets = None
+        for f in cols:
+            values, offsets = _column(f, msgs)
+            if first_offsets is None:
+                first_offsets = offsets
+                lengths = np.diff(offsets).astype(np.int64)
+            elif not np.array_equal(offsets, first_offsets):
+                other = np.diff(offsets)
+                i = int(np.flatnonzero(other != lengths)[0])
+                raise MessageError(spec.topic, msgs[i].get("frame_idx"), f.name,
+                                   f"has {other[i]} values but {cols[0].name} has {lengths[i]}")
+            flat_cols[f.name] = values
+    except MessageError:
+        raise
+    except (KeyError, TypeError, AttributeError, ValueError, pa.ArrowInvalid, pa.ArrowTypeError) as exc:
+        raise _locate(spec, payloads, f"{type(exc).__name__}: {exc}") from None
+    return scalars, flat_cols, lengths
+
+
 def decode_topic(spec: TopicSpec, payloads: list[bytes], *, skip: frozenset[str] = frozenset()) -> Decoded:
     """Parse and check a topic's messages.
 
@@ -129,29 +200,15 @@ def decode_topic(spec: TopicSpec, payloads: list[bytes], *, skip: frozenset[str]
         return _empty(spec, skip)
     scal = [f for f in spec.fields if not f.column and f.name not in skip]
     cols = [f for f in spec.fields if f.column and f.name not in skip]
-    n = len(payloads)
     try:
         msgs = list(map(orjson.loads, payloads))
-        scalars = {f.name: pa.array(list(map(itemgetter(f.name), msgs)), type=_ARROW[f.dtype]) for f in scal}
-        lengths = np.zeros(n, dtype=np.int64)
-        flat_cols: dict[str, np.ndarray | pa.Array] = {}
-        first_offsets = None
-        for f in cols:
-            values, offsets = _column(f, msgs)
-            if first_offsets is None:
-                first_offsets = offsets
-                lengths = np.diff(offsets).astype(np.int64)
-            elif not np.array_equal(offsets, first_offsets):
-                other = np.diff(offsets)
-                i = int(np.flatnonzero(other != lengths)[0])
-                raise MessageError(spec.topic, msgs[i].get("frame_idx"), f.name,
-                                   f"has {other[i]} values but {cols[0].name} has {lengths[i]}")
-            flat_cols[f.name] = values
-    except MessageError:
-        raise
-    except (orjson.JSONDecodeError, KeyError, TypeError, AttributeError, ValueError, pa.ArrowInvalid,
-            pa.ArrowTypeError) as exc:
+    except orjson.JSONDecodeError as exc:
         raise _locate(spec, payloads, f"{type(exc).__name__}: {exc}") from None
+    parsed = _by_struct(spec, msgs, scal, cols)
+    if parsed is None:
+        parsed = _by_field(spec, payloads, msgs, scal, cols)
+    scalars, flat_cols, lengths = parsed
+    del msgs
     messages = pa.table(scalars)
     frames = messages.column("frame_idx").to_numpy()
     _check_header(spec, messages, frames)
