@@ -8,9 +8,10 @@ step is the same library call its own subcommand makes, so the demo is also a sm
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 from loopgap.config import AppConfig
 from loopgap.errors import LogValidationError
@@ -18,7 +19,7 @@ from loopgap.ingest import IngestReport, ingest_paths
 from loopgap.logs import FileReport, validate_files
 from loopgap.pipeline.runner import RecomputeReport, Study, build_study, recompute
 from loopgap.report import ReportFiles, render_report
-from loopgap.sim import StudyResult, simulate_demo
+from loopgap.sim import StudyResult, simulate_demo, simulate_study
 
 StepFn = Callable[[str], None]
 
@@ -42,6 +43,7 @@ def run_demo(
     cfg: AppConfig,
     *,
     jobs: int = 0,
+    study: Mapping[str, Any] | None = None,
     step: StepFn | None = None,
     on_episode: Callable[[object], None] | None = None,
 ) -> DemoResult:
@@ -52,6 +54,8 @@ def run_demo(
             then skips, since their content is unchanged).
         cfg: The configuration (traffic and agent settings; the study's size is :data:`DEMO_STUDY`).
         jobs: Worker processes (0: one per core).
+        study: Overrides of the study's size, as :func:`~loopgap.sim.simulate_study` keywords (``models``,
+            ``routes``, ``route_length_m``, ...); ``None`` is :data:`~loopgap.sim.DEMO_STUDY` with all 16 models.
         step: Called with the name of each step as it starts.
         on_episode: Called after each simulated episode.
 
@@ -71,7 +75,10 @@ def run_demo(
         return time.perf_counter()
 
     t = begin("simulate")
-    sim = simulate_demo(logs, jobs=jobs, sim=cfg.sim, agent=cfg.agent, progress=on_episode)
+    if study is None:
+        sim = simulate_demo(logs, jobs=jobs, sim=cfg.sim, agent=cfg.agent, progress=on_episode)
+    else:
+        sim = simulate_study(logs, jobs=jobs, sim=cfg.sim, agent=cfg.agent, progress=on_episode, **study)
     seconds["simulate"] = time.perf_counter() - t
 
     t = begin("validate")
