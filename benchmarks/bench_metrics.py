@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import time
+import tracemalloc
 
 import numpy as np
 
@@ -170,7 +171,10 @@ def main() -> None:
     t_all, _ = _best(lambda: evaluate_episode(gt, det, cfg=cfg), 1)
 
     sub = min(args.devkit_frames, args.frames)
-    g_sub, d_sub = gt.take(gt.frame_idx < sub), det.take(det.frame_idx < sub)
+    # The devkit gets the range filter its own loader applies (filter_eval_boxes: ego distance < class range),
+    # so both sides see the same boxes; detection noise can push a box just past 50 m.
+    g_sub = gt.take((gt.frame_idx < sub) & (gt.dist_m < cfg.max_range_m))
+    d_sub = det.take((det.frame_idx < sub) & (det.dist_m < cfg.max_range_m))
     runs = [devkit_family(g_sub, d_sub) for _ in range(max(1, min(args.repeat, 3)))]
     ref, t_dev_sub = runs[0][0], min(t for _, t in runs)  # best of a few runs, as for loopgap
     mine_sub = nuscenes_family(g_sub, d_sub, cfg)
@@ -185,6 +189,17 @@ def main() -> None:
     print(f"evaluate_episode (both families, ID, ablations, 4 slices): {t_all:8.3f} s")
     rate = len(gt) / t_all
     print(f"throughput of evaluate_episode                         : {rate:,.0f} ground truths / s")
+    # Memory must be linear in the size of one episode: the peak of evaluate_episode on an episode and on one
+    # twice as long should differ by about 2x (quadratic matching would give 4x).
+    peaks = []
+    for frames in (args.frames // 4, args.frames // 2):
+        g, d = make_episode(frames, args.objects)
+        tracemalloc.start()
+        evaluate_episode(g, d, cfg=cfg)
+        peaks.append(tracemalloc.get_traced_memory()[1] / 1e6)
+        tracemalloc.stop()
+    print(f"peak memory of evaluate_episode, {args.frames // 4} / {args.frames // 2} frames  : "
+          f"{peaks[0]:.0f} / {peaks[1]:.0f} MB -> x{peaks[1] / peaks[0]:.2f} for 2x the episode (linear: ~2)")
 
 
 if __name__ == "__main__":
