@@ -120,3 +120,37 @@ def test_unusual_input_falls_back(monkeypatch: pytest.MonkeyPatch, name: str) ->
     with pytest.raises(MessageError):
         decode_topic(c.DETECTIONS, _payloads(_variant(name)))
     assert calls == [1]
+
+
+def _many(n: int = 70) -> list[bytes]:
+    # More messages than one batch (_BATCH = 32): three batches, the last one partial.
+    return _payloads([_det(k, k % 4) for k in range(n)])
+
+
+@pytest.mark.parametrize("case", ["valid", "late_unequal", "late_null_scalar", "bad_json_after_null_list",
+                                  "bad_json_last"])
+def test_batches_equal_field_path(monkeypatch: pytest.MonkeyPatch, case: str) -> None:
+    assert columns._BATCH < 70
+    payloads = _many()
+    if case == "late_unequal":
+        m = orjson.loads(payloads[40])
+        m["y_m"] = m["y_m"] + [1.0]
+        payloads[40] = orjson.dumps(m)
+    elif case == "late_null_scalar":
+        m = orjson.loads(payloads[66])
+        m["timestamp_ns"] = None
+        payloads[66] = orjson.dumps(m)
+    elif case == "bad_json_after_null_list":
+        # The struct path gives up in the first batch; the JSON error two batches later must still be found.
+        m = orjson.loads(payloads[5])
+        m["score"] = None
+        payloads[5] = orjson.dumps(m)
+        payloads[65] = b'{"frame_idx": 65, '
+    elif case == "bad_json_last":
+        payloads[-1] = b"[1, 2"
+    fast, ref = _fast(c.DETECTIONS, payloads), _reference(monkeypatch, c.DETECTIONS, payloads)
+    _same(fast, ref)
+    if case == "valid":
+        assert fast.flat.num_rows == sum(k % 4 for k in range(70))
+    else:
+        assert isinstance(fast, str)

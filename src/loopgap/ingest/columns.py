@@ -7,7 +7,7 @@ cheaper than one conversion per field (``operator.itemgetter`` + ``pa.array``), 
 that locates errors: a struct conversion cannot tell a missing key from a null, so any null list or scalar,
 unequal list lengths or conversion error sends the topic down the field-by-field path, and the result or
 error is the same as before. Measured on one core for a 400-frame episode: orjson about 16 ms (all topics),
-decoding with checks about 34 ms in all (from 36); ``pyarrow.json`` and ``polars.read_ndjson`` (one
+decoding with checks about 30 ms in all (from 36 converting field by field after parsing the whole topic); ``pyarrow.json`` and ``polars.read_ndjson`` (one
 thread) are both slower than orjson alone (15 and 12.5 ms against 6 ms for the detections).
 
 The contract's value checks (finite, positive sizes, yaw range, known classes, equal list lengths,
@@ -34,6 +34,8 @@ _ARROW = {"int": pa.int64(), "float": pa.float64(), "str": pa.string(), "bool": 
 _ALLOWED = {"class": CLASSES, "event": EVENT_TYPES, "status": STATUSES}
 
 
+#: Messages parsed and converted at a time (best of 8-128 on the bench logs).
+_BATCH = 32
 _Parsed = tuple[dict[str, pa.Array], dict[str, 'np.ndarray | pa.Array'], np.ndarray]
 
 
@@ -123,17 +125,28 @@ def _struct_type(scal: list[FieldSpec], cols: list[FieldSpec]) -> pa.StructType:
                       for f in (*scal, *cols)])
 
 
-def _by_struct(spec: TopicSpec, msgs: list, scal: list[FieldSpec], cols: list[FieldSpec]) -> _Parsed | None:
-    """Every field of every message in one pyarrow conversion (a third faster than one call per field).
+def _by_struct(spec: TopicSpec, payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldSpec]) -> _Parsed | None:
+    """Every field of every message in one pyarrow struct conversion per batch of messages.
 
-    A struct conversion cannot tell a missing key from a null, nor say which field broke; so anything but
-    a clean result (an error, a null list or scalar, unequal list lengths) returns None and the topic is
-    decoded field by field by :func:`_by_field`, which gives the exact error.
+    Parsing and converting :data:`_BATCH` messages at a time keeps the parsed objects in cache (about 10 %
+    faster than parsing the whole topic first). A struct conversion cannot tell a missing key from a null,
+    nor say which field broke; so anything but a clean result (a conversion error, a null list or scalar,
+    unequal list lengths) returns None and the topic is decoded field by field by :func:`_by_field`, which
+    gives the exact error.
+
+    Raises:
+        orjson.JSONDecodeError: A payload is not JSON.
     """
-    try:
-        arr = pa.array(msgs, type=_struct_type(scal, cols))
-    except (TypeError, ValueError, OverflowError, pa.ArrowException):
-        return None
+    st = _struct_type(scal, cols)
+    loads = orjson.loads
+    parts = []
+    for i in range(0, len(payloads), _BATCH):
+        msgs = list(map(loads, payloads[i:i + _BATCH]))
+        try:
+            parts.append(pa.array(msgs, type=st))
+        except (TypeError, ValueError, OverflowError, pa.ArrowException):
+            return None
+    arr = parts[0] if len(parts) == 1 else pa.concat_arrays(parts)
     if arr.null_count:
         return None
     n_scal = len(scal)
@@ -141,7 +154,7 @@ def _by_struct(spec: TopicSpec, msgs: list, scal: list[FieldSpec], cols: list[Fi
     if any(ch.null_count for ch in children):
         return None
     scalars = {f.name: ch for f, ch in zip(scal, children[:n_scal], strict=True)}
-    lengths = np.zeros(len(msgs), dtype=np.int64)
+    lengths = np.zeros(len(payloads), dtype=np.int64)
     flat_cols: dict[str, np.ndarray | pa.Array] = {}
     first_offsets = None
     for f, lists in zip(cols, children[n_scal:], strict=True):
@@ -201,14 +214,12 @@ def decode_topic(spec: TopicSpec, payloads: list[bytes], *, skip: frozenset[str]
     scal = [f for f in spec.fields if not f.column and f.name not in skip]
     cols = [f for f in spec.fields if f.column and f.name not in skip]
     try:
-        msgs = list(map(orjson.loads, payloads))
+        parsed = _by_struct(spec, payloads, scal, cols)
+        if parsed is None:
+            parsed = _by_field(spec, payloads, list(map(orjson.loads, payloads)), scal, cols)
     except orjson.JSONDecodeError as exc:
         raise _locate(spec, payloads, f"{type(exc).__name__}: {exc}") from None
-    parsed = _by_struct(spec, msgs, scal, cols)
-    if parsed is None:
-        parsed = _by_field(spec, payloads, msgs, scal, cols)
     scalars, flat_cols, lengths = parsed
-    del msgs
     messages = pa.table(scalars)
     frames = messages.column("frame_idx").to_numpy()
     _check_header(spec, messages, frames)
