@@ -1,14 +1,16 @@
 """Columnar JSON messages to Arrow, checked against the contract without a per-row Python object.
 
-The payloads of one topic are parsed by orjson; the parsed dicts become one Arrow struct array in a single
-pyarrow conversion (one list child per per-box field), whose flat values and offsets give the result
-directly: one row per box, with the message's ``frame_idx`` and ``timestamp_ns`` repeated. That is a third
-cheaper than one conversion per field (``operator.itemgetter`` + ``pa.array``), which remains as the path
-that locates errors: a struct conversion cannot tell a missing key from a null, so any null list or scalar,
-unequal list lengths or conversion error sends the topic down the field-by-field path, and the result or
-error is the same as before. Measured on one core for a 400-frame episode: orjson about 16 ms (all topics),
-decoding with checks about 30 ms in all (from 36 converting field by field after parsing the whole topic); ``pyarrow.json`` and ``polars.read_ndjson`` (one
-thread) are both slower than orjson alone (15 and 12.5 ms against 6 ms for the detections).
+The payloads of one topic are parsed by orjson, 32 messages at a time, and each batch of parsed dicts
+becomes an Arrow struct array in one pyarrow conversion (one list child per per-box field); the flat
+values and offsets of the children give the result directly: one row per box, with the message's
+``frame_idx`` and ``timestamp_ns`` repeated. Batches keep the parsed objects in cache, and one conversion
+per batch is a third cheaper than one per field (``operator.itemgetter`` + ``pa.array``). That per-field
+path remains the one that locates errors: a struct conversion cannot tell a missing key from a null, so
+any null list or scalar, unequal list lengths or conversion error sends the topic down it, and the result
+or error is the same. Measured on one core for a 400-frame episode (all topics): orjson about 16 ms,
+decoding with its checks about 30 ms (36 ms field by field after parsing the whole topic);
+``pyarrow.json`` and ``polars.read_ndjson`` (one thread) are both slower than orjson alone (15 and
+12.5 ms against 6 ms for the detections).
 
 The contract's value checks (finite, positive sizes, yaw range, known classes, equal list lengths,
 increasing frame indices) run vectorised on the flat arrays; the first violation is reported with its topic,
