@@ -174,6 +174,12 @@ def test_parquet_writer_settings(tmp_path: Path, make_episode: Any) -> None:
     assert any("DICT" in e for e in cols["class"].encodings)
     assert not any("DICT" in e for e in cols["x_m"].encodings)
     assert part.parent.name == "model=pointpillars@80h"
+    # One-row parts are not compressed (nothing to gain, and zstd's per-column set-up is most of their cost).
+    for table in ("episodes", "outcomes"):
+        (one,) = table_files(tmp_path / "store", table)
+        meta = pq.ParquetFile(one).metadata
+        assert meta.num_rows == 1
+        assert {meta.row_group(0).column(i).compression for i in range(meta.num_columns)} == {"UNCOMPRESSED"}
 
 
 @pytest.mark.parametrize("n", [0, 1, 2, 3, 7, 100, 4095, 65536, 123457])

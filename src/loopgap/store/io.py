@@ -4,7 +4,10 @@ A part is written to a hidden temporary name in its final directory and renamed 
 is atomic on POSIX), so a reader sees either nothing or the whole file, and a process killed mid-write leaves
 only a ``.tmp`` file that :func:`sweep_temporaries` removes. Writer settings (measured best for these tables):
 zstd, byte-stream-split for floats, delta encoding for integers, dictionaries only on categorical columns,
-large row groups.
+large row groups. A part of at most one row (an episode's ``episodes`` and ``outcomes`` rows, an empty
+``events``) is not compressed: zstd cannot shrink one value per column, and its per-column set-up was
+1.2 of the 16 ms that writing a 400-frame episode's eight parts takes (the files even come out a few
+bytes smaller).
 """
 
 from __future__ import annotations
@@ -23,6 +26,8 @@ from loopgap.store.schemas import TABLES, conform, spec
 #: Rows per Parquet row group: one group per episode file in practice.
 ROW_GROUP_SIZE = 1 << 20
 COMPRESSION_LEVEL = 1
+#: Parts with at most this many rows are written uncompressed.
+UNCOMPRESSED_MAX_ROWS = 1
 
 
 def _encodings(table: str) -> tuple[list[str], dict[str, str]]:
@@ -45,7 +50,9 @@ _SETTINGS = {name: _encodings(name) for name in TABLES}
 def write_parquet(data: pa.Table, path: Path, table: str) -> None:
     """Write a conformed table to ``path`` with the store's settings (not atomic; see :func:`write_table`)."""
     dictionary, encodings = _SETTINGS[table]
-    pq.write_table(data, path, compression="zstd", compression_level=COMPRESSION_LEVEL,
+    small = data.num_rows <= UNCOMPRESSED_MAX_ROWS
+    pq.write_table(data, path, compression="none" if small else "zstd",
+                   compression_level=None if small else COMPRESSION_LEVEL,
                    use_dictionary=dictionary, column_encoding=encodings, row_group_size=ROW_GROUP_SIZE,
                    write_statistics=True)
 
