@@ -208,3 +208,13 @@ def test_config_hash_changes_with_the_metric_config() -> None:
     base = MetricsConfig()
     assert stages.config_hash(base) == stages.config_hash(MetricsConfig())
     assert stages.config_hash(base) != stages.config_hash(dataclasses.replace(base, nusc_dist_th_m=2.0))
+
+
+def test_status_reports_staleness(study_store: Path) -> None:
+    runner = CliRunner()
+    before = runner.invoke(cli, ["status", "--store", str(study_store)])
+    assert before.exit_code == 0, before.output
+    assert "15 ok" in before.output and "stale: 15 episode(s) to compute" in before.output
+    recompute(study_store, CFG)
+    after = runner.invoke(cli, ["status", "--store", str(study_store)])
+    assert "up to date: 15 episode(s)" in after.output

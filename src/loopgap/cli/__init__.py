@@ -71,9 +71,9 @@ def cli(ctx: click.Context, config_path: str | None) -> None:
 
 
 def _register() -> None:
-    from loopgap.cli import config, demo, ingest, query, recompute, report, schema, simulate, validate
+    from loopgap.cli import config, demo, ingest, query, recompute, report, schema, simulate, status, validate
 
-    for module in (demo, simulate, validate, ingest, recompute, query, report, schema, config):
+    for module in (demo, simulate, validate, ingest, recompute, query, report, schema, status, config):
         cli.add_command(module.command)
 
 

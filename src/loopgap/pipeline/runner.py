@@ -248,6 +248,39 @@ def build_study(root: str | Path, cfg: AppConfig) -> Study:
     return Study(agg, run_study(agg.models, cfg.correlate, agg.routes))
 
 
+@dataclass(frozen=True)
+class StoreStatus:
+    """What is in a store and what is stale (``loopgap status``)."""
+
+    root: Path
+    rows: dict[str, int]
+    files_by_status: dict[str, int]
+    quarantined: tuple[tuple[str, str], ...]
+    plan: Plan | None
+    has_correlations: bool
+
+
+def store_status(root: str | Path, cfg: AppConfig) -> StoreStatus:
+    """Row counts, manifest statuses and the recompute plan, without writing anything.
+
+    Raises:
+        StoreError: No such store.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise StoreError(root, "no such store; create it with `loopgap ingest LOGS --store ...`")
+    store = open_store(root)
+    entries = store.manifest().entries.values()
+    by_status: dict[str, int] = {}
+    for e in entries:
+        by_status[e.status] = by_status.get(e.status, 0) + 1
+    quarantined = tuple(sorted((e.path, e.error) for e in entries if e.status == "quarantined"))
+    episodes = _episodes(root)
+    the_plan = plan(episodes, _read_state(root), set(_present(root)), cfg.metrics) if episodes.height else None
+    rows = store.row_counts()
+    return StoreStatus(root, rows, by_status, quarantined, the_plan, rows.get("correlations", 0) > 0)
+
+
 def recompute(
     root: str | Path,
     cfg: AppConfig,
