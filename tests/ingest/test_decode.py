@@ -154,3 +154,13 @@ def test_batches_equal_field_path(monkeypatch: pytest.MonkeyPatch, case: str) ->
         assert fast.flat.num_rows == sum(k % 4 for k in range(70))
     else:
         assert isinstance(fast, str)
+
+
+@pytest.mark.parametrize("batch", [1, 2, 5, 8, 9, 32])
+def test_every_batch_size_gives_the_same_result(monkeypatch: pytest.MonkeyPatch, batch: int) -> None:
+    # Messages of very different sizes (40 boxes, none, a few) and batch sizes that do and do not divide 9.
+    payloads = _payloads([_det(k, n) for k, n in enumerate((40, 0, 1, 1, 40, 2, 0, 0, 3))])
+    ref = _reference(monkeypatch, c.DETECTIONS, payloads)
+    monkeypatch.setattr(columns, "_BATCH", batch)
+    _same(_fast(c.DETECTIONS, payloads), ref)
+    assert not isinstance(ref, str) and ref.flat.num_rows == 87
