@@ -4,7 +4,8 @@ Limit: mcap's own reader iterating the box topics (``iter_messages(topics=...)``
 each box message, i.e. the least any JSON ingest must do. Ingest: ``_process`` on one core (read, hash,
 decode, check, build every table, write Parquet), then ``ingest_paths`` with ``--jobs 1`` and ``--jobs 2``.
 Also: the same episodes with LiDAR against without; peak memory with 1 file against many; and a re-run over
-an unchanged directory of 500 logs. Logs are generated with EpisodeWriter (seeded).
+an unchanged directory of 500 logs; and where one core's time goes per log, step by step, against the limit's
+two parts. Logs are generated with EpisodeWriter (seeded).
 
 Run: ``.venv/bin/python benchmarks/bench_ingest.py`` (about a minute on two cores).
 """
@@ -64,6 +65,56 @@ def limit_seconds(files: list[Path]) -> float:
             for _s, _c, m in make_reader(fh).iter_messages(topics=BOX_TOPICS, log_time_order=False):
                 orjson.loads(m.data)
     return time.perf_counter() - t
+
+
+def breakdown_ms(files: list[Path], root: Path) -> dict[str, float]:
+    """Milliseconds per log of each step of ``_process``, each the best of 3 passes over the files."""
+    from loopgap.ingest.columns import decode_topic
+    from loopgap.ingest.episode import DECODED_TOPICS, HEAVY_TOPICS, _sorted_payloads, convert
+    from loopgap.ingest.mcapread import LogFile
+    from loopgap.ingest.run import _episode_provenance
+    from loopgap.store.io import discard, stage
+
+    topics = {s.topic for s in DECODED_TOPICS}
+    steps = dict.fromkeys(("open + hash", "read chunks", "orjson alone", "orjson box topics", "decode + check",
+                           "assemble tables", "write 8 parts"), float("inf"))
+    for _ in range(3):
+        acc = dict.fromkeys(steps, 0.0)
+        for f in files:
+            t0 = time.perf_counter()
+            log = LogFile(str(f), set(HEAVY_TOPICS))
+            t1 = time.perf_counter()
+            raw = log.read(topics)
+            t2 = time.perf_counter()
+            payloads = [_sorted_payloads(raw, s.topic) for s in DECODED_TOPICS]
+            t3 = time.perf_counter()
+            for p in payloads:
+                for i in range(0, len(p), 32):  # as decode_topic batches them
+                    list(map(orjson.loads, p[i:i + 32]))
+            t4 = time.perf_counter()
+            for topic in BOX_TOPICS:  # as the limit decodes them: one message at a time
+                for m in raw.payloads[topic]:
+                    orjson.loads(m)
+            t4b = time.perf_counter()
+            for s, p in zip(DECODED_TOPICS, payloads, strict=True):
+                decode_topic(s, p)
+            t5 = time.perf_counter()
+            ep = convert(log, str(f), log.source_id, {})
+            t6 = time.perf_counter()
+            log.close()
+            parts = [stage(root, t, _episode_provenance(d, str(f), 1) if t == "episodes" else d,
+                           name=log.source_id, partition={"model": ep.meta.model}) for t, d in ep.tables.items()]
+            t7 = time.perf_counter()
+            discard(parts)
+            acc["open + hash"] += t1 - t0
+            acc["read chunks"] += t2 - t1
+            acc["orjson alone"] += t4 - t3
+            acc["orjson box topics"] += t4b - t4
+            acc["decode + check"] += t5 - t4b
+            acc["assemble tables"] += (t6 - t5) - (t2 - t1) - (t5 - t4b)  # convert = read + decode + assemble
+            acc["write 8 parts"] += t7 - t6
+        steps = {k: min(v, acc[k] / len(files) * 1e3) for k, v in steps.items()}
+    return steps
 
 
 def ingest_seconds(files: list[Path], root: Path) -> float:
@@ -146,6 +197,13 @@ def main() -> None:
               f"{total_boxes / lim / 1e6:.3f} M boxes/s")
         print(f"ingest, one core: {ing:.3f} s = {mb / ing:.1f} MB/s, {total_boxes / ing / 1e6:.3f} M boxes/s "
               f"-> {lim / ing * 100:.0f} % of the limit (target >= 70 %)")
+        steps = breakdown_ms(pf, tmp / "breakdown")
+        oj = steps.pop("orjson box topics")
+        alone = steps.pop("orjson alone")
+        print(f"per log: limit {lim / n_files * 1e3:.1f} ms = orjson of the box topics {oj:.1f} + mcap iteration "
+              f"{lim / n_files * 1e3 - oj:.1f}; ingest {ing / n_files * 1e3:.1f} ms = "
+              + ", ".join(f"{k} {v:.1f}" for k, v in steps.items())
+              + f" (decode includes orjson of every topic, {alone:.1f} ms alone)")
         print(f"ingest with LiDAR: {ing_l:.3f} s = {ing_l / ing:.2f}x the no-LiDAR time (target <= 1.3x); "
               f"{mb_l / ing_l:.1f} MB/s of file")
 
