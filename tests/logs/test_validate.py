@@ -13,6 +13,7 @@ from typing import Any
 import orjson
 import pytest
 from click.testing import CliRunner
+from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from loopgap.cli import cli
@@ -98,7 +99,12 @@ def test_truncated_file(tmp_path: Path, episode_factory) -> None:  # noqa: ANN00
     path = tmp_path / "t.mcap"
     episode_factory(path, frames=60, flush_every_frames=10)
     data = path.read_bytes()
-    path.write_bytes(data[: int(len(data) * 0.6)])
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    # Cut through the middle of the last chunk, as a recorder killed while writing it would leave the file.
+    last = max(summary.chunk_indexes, key=lambda ci: ci.chunk_start_offset)
+    path.write_bytes(data[: last.chunk_start_offset + last.chunk_length // 2])
     report = validate_file(path)
     assert not report.ok and report.truncated
     assert any(e.startswith("truncated file") for e in report.errors)

@@ -7,10 +7,10 @@ and field, so a bad frame never reaches the file.
 Chunking is explicit rather than mcap's size-triggered default. The plain writer puts whatever arrived last
 into the current chunk, so every chunk ends up holding a frame of boxes *and* a point cloud, and a reader that
 wants only the boxes decompresses every cloud (measured: 75x slower than a log without LiDAR). Here the small
-topics are buffered in memory and written together as chunks of about ``chunk_size_bytes``; each point cloud is
-written as a chunk of its own. The small-topic buffer is also flushed every ``flush_every_frames`` frames, so a
-process killed mid-episode loses at most that many frames: everything flushed before is a complete chunk that
-``loopgap ingest`` salvages.
+topics are buffered in memory and written together as chunks of about ``chunk_size_bytes``; point clouds are
+buffered apart and written as chunks of their own (about ``heavy_chunk_size_bytes``). Both buffers are also
+flushed every ``flush_every_frames`` frames, so a process killed mid-episode loses at most that many frames:
+everything flushed before is a complete chunk that ``loopgap ingest`` salvages.
 
 Output is deterministic: log times derive from frame indices, the header carries no package version, and no
 wall-clock time or random id is written.
@@ -131,6 +131,7 @@ class EpisodeWriter:
         path: Output file, or a binary stream.
         meta: Episode identity (the Metadata record).
         chunk_size_bytes: Target uncompressed size of the small-topic chunks.
+        heavy_chunk_size_bytes: Target uncompressed size of the point-cloud chunks.
         flush_every_frames: The small-topic buffer is written at least this often (crash salvage bound).
         compression: ``zstd``, ``lz4`` or ``none``.
     """
@@ -141,6 +142,7 @@ class EpisodeWriter:
         meta: c.EpisodeMeta,
         *,
         chunk_size_bytes: int = 1 << 20,
+        heavy_chunk_size_bytes: int = 4 << 20,
         flush_every_frames: int = 100,
         compression: str = "zstd",
     ) -> None:
@@ -162,6 +164,9 @@ class EpisodeWriter:
         self._schemas: dict[str, int] = {}
         self._last_frame: dict[str, int] = {}
         self._pending: list[tuple[int, int, bytes]] = []
+        self._heavy: list[tuple[int, int, bytes]] = []
+        self._heavy_bytes = 0
+        self._heavy_chunk_size = heavy_chunk_size_bytes
         self._pending_bytes = 0
         self._pending_since: int | None = None
         self._outcome_written = False
@@ -216,10 +221,14 @@ class EpisodeWriter:
         cid = self._channel(spec)
         self._last_frame[spec.topic] = frame_idx
         if spec.heavy:
-            # The small-topic buffer lives outside mcap's chunk builder, so the builder is empty here and the
-            # cloud becomes a chunk of its own.
-            self._writer.add_message(cid, ts, data, ts)
-            self._writer.flush()
+            # Clouds are buffered apart from the small topics and written as chunks of their own, a few MiB
+            # each: a box reader skips them through the chunk index, and fewer, larger cloud chunks keep that
+            # index (which every reader parses) short.
+            self._heavy.append((cid, ts, data))
+            self._heavy_bytes += len(data)
+            if self._heavy_bytes >= self._heavy_chunk_size:
+                self._write_chunk(self._heavy)
+                self._heavy_bytes = 0
             return
         self._pending.append((cid, ts, data))
         self._pending_bytes += len(data)
@@ -228,16 +237,22 @@ class EpisodeWriter:
         if self._pending_bytes >= self._chunk_size or frame_idx - self._pending_since >= self._flush_every:
             self.flush()
 
-    def flush(self) -> None:
-        """Write the buffered small-topic messages as one chunk and flush the stream."""
-        if not self._pending:
+    def _write_chunk(self, messages: list[tuple[int, int, bytes]]) -> None:
+        """Write buffered messages as one chunk (mcap's chunk builder is empty between calls)."""
+        if not messages:
             return
-        for cid, ts, data in self._pending:
+        for cid, ts, data in messages:
             self._writer.add_message(cid, ts, data, ts)
-        self._pending.clear()
+        messages.clear()
+        self._writer.flush()
+
+    def flush(self) -> None:
+        """Write the buffered clouds and small-topic messages as chunks of their own and flush the stream."""
+        self._write_chunk(self._heavy)
+        self._heavy_bytes = 0
+        self._write_chunk(self._pending)
         self._pending_bytes = 0
         self._pending_since = None
-        self._writer.flush()
 
     # --- topics --------------------------------------------------------------------------------------------
 
