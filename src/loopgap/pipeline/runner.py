@@ -39,7 +39,8 @@ from loopgap.pipeline.correlate import StudyResult, run_study
 from loopgap.pipeline.metrics import Matches
 from loopgap.pipeline.metrics.matching import DetMatches, GtMatches
 from loopgap.store import open_store, refresh_catalog, write_table
-from loopgap.store.layout import TMP_SUFFIX, part_path, table_dir
+from loopgap.store.io import atomic_write_bytes
+from loopgap.store.layout import part_path, table_dir
 
 STATE_FILE = "_state/episode_metrics.json"
 MATCHES_DIR = "_matches"
@@ -140,10 +141,7 @@ def save_matches(path: Path, m: Matches) -> None:
     arrays["meta"] = np.frombuffer(json.dumps({"slices": m.slices, "classes": m.classes}).encode(), dtype=np.uint8)
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
-    tmp.write_bytes(buf.getvalue())
-    tmp.replace(path)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_matches(path: str | Path) -> Matches:
@@ -191,11 +189,8 @@ def _read_state(root: Path) -> dict[str, str]:
 
 
 def _write_state(root: Path, state: Mapping[str, str]) -> None:
-    path = root / "derived" / STATE_FILE
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
-    tmp.write_bytes(orjson.dumps(dict(sorted(state.items())), option=orjson.OPT_INDENT_2))
-    tmp.replace(path)
+    atomic_write_bytes(root / "derived" / STATE_FILE,
+                       orjson.dumps(dict(sorted(state.items())), option=orjson.OPT_INDENT_2))
 
 
 def _present(root: Path) -> dict[str, Path]:

@@ -12,7 +12,6 @@ bytes smaller).
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +19,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from loopgap.store.layout import TMP_SUFFIX, part_path, table_dir
+from loopgap.store.layout import TMP_SUFFIX, part_path, table_dir, temp_path
 from loopgap.store.schemas import TABLES, conform, spec
 
 #: Rows per Parquet row group: one group per episode file in practice.
@@ -87,7 +86,7 @@ def stage(root: str | Path, table: str, data: pa.Table, *, name: str,
     conformed = conform(data, table)
     final = part_path(root, table, name, partition)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f".{final.name}.{os.getpid()}{TMP_SUFFIX}")
+    tmp = temp_path(final)
     try:
         write_parquet(conformed, tmp, table)
     except BaseException:
@@ -129,6 +128,18 @@ def write_table(root: str | Path, table: str, data: pa.Table, *, name: str,
         SchemaMismatchError: The rows do not match the schema.
     """
     return commit([stage(root, table, data, name=name, partition=partition)])[0]
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write a small file atomically: a temporary name in the same directory, then a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path(path)
+    try:
+        tmp.write_bytes(data)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    tmp.replace(path)
 
 
 def read_table(path: str | Path) -> pa.Table:

@@ -14,6 +14,7 @@ Temporary files start with ``.`` and end in ``.tmp``; no reader's glob matches t
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from urllib.parse import quote
@@ -24,6 +25,11 @@ MANIFEST_DIR = "manifest"
 CATALOG_FILE = "catalog.duckdb"
 LOCK_FILE = ".lock"
 TMP_SUFFIX = ".tmp"
+
+
+def temp_path(final: Path) -> Path:
+    """The temporary name a file is written under before it is renamed to ``final`` (hidden, per process)."""
+    return final.with_name(f".{final.name}.{os.getpid()}{TMP_SUFFIX}")
 
 
 def table_dir(root: str | Path, table: str) -> Path:

@@ -11,14 +11,14 @@ describes, so the manifest is the commit record: parts without an entry are orph
 from __future__ import annotations
 
 import dataclasses
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import orjson
 
-from loopgap.store.layout import TMP_SUFFIX, manifest_dir
+from loopgap.store.io import atomic_write_bytes
+from loopgap.store.layout import manifest_dir
 
 Status = Literal["ok", "incomplete", "quarantined"]
 Kind = Literal["mcap", "leaderboard"]
@@ -115,11 +115,7 @@ class Manifest:
 
     def put(self, entry: ManifestEntry) -> None:
         """Write an entry atomically (temporary name, then rename)."""
-        self.dir.mkdir(parents=True, exist_ok=True)
-        final = self.dir / f"{entry.source_id}.json"
-        tmp = self.dir / f".{entry.source_id}.{os.getpid()}{TMP_SUFFIX}"
-        tmp.write_bytes(entry.to_json())
-        tmp.replace(final)
+        atomic_write_bytes(self.dir / f"{entry.source_id}.json", entry.to_json())
         self.entries[entry.source_id] = entry
         if entry.identity is not None and entry.status != "quarantined":
             self._identities[entry.identity] = entry
