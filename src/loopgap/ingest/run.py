@@ -18,13 +18,11 @@ Order of a run, each step safe to interrupt with ``kill -9``:
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import os
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from multiprocessing import get_context
@@ -32,7 +30,7 @@ from pathlib import Path
 
 import pyarrow as pa
 
-from loopgap.errors import LoopgapError, StoreError
+from loopgap.errors import LoopgapError
 from loopgap.ingest.episode import HEAVY_TOPICS, convert
 from loopgap.ingest.leaderboard import (
     LeaderboardSummary,
@@ -43,7 +41,8 @@ from loopgap.ingest.leaderboard import (
 )
 from loopgap.ingest.mcapread import LogFile
 from loopgap.store.io import StagedPart, commit, discard, stage, sweep_temporaries
-from loopgap.store.layout import LOCK_FILE, TMP_SUFFIX, manifest_dir, part_path, table_files
+from loopgap.store.layout import TMP_SUFFIX, manifest_dir, part_path, table_files
+from loopgap.store.lock import store_lock
 from loopgap.store.manifest import Manifest, ManifestEntry
 from loopgap.store.schemas import BASE_TABLES, SCHEMA_VERSION
 
@@ -229,25 +228,6 @@ def _process(path: str, root: str, known: frozenset[str], adapter_topics: dict[s
 
 
 # --- parent side --------------------------------------------------------------------------------------------
-
-
-@contextmanager
-def store_lock(root: Path) -> Iterator[None]:
-    """Hold ``<root>/.lock`` exclusively.
-
-    Raises:
-        StoreError: Another process holds it.
-    """
-    root.mkdir(parents=True, exist_ok=True)
-    with open(root / LOCK_FILE, "a+b") as fh:
-        try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise StoreError(root, "another loopgap process is writing this store (lock held)") from None
-        try:
-            yield
-        finally:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
 
 
 def _remove_parts(root: Path, entry: ManifestEntry) -> None:

@@ -33,7 +33,6 @@ import pyarrow.parquet as pq
 
 from loopgap.config import AppConfig, MetricsConfig
 from loopgap.errors import StoreError
-from loopgap.ingest.run import store_lock
 from loopgap.pipeline import stages
 from loopgap.pipeline.correlate import StudyResult, run_study
 from loopgap.pipeline.metrics import Matches
@@ -41,6 +40,7 @@ from loopgap.pipeline.metrics.matching import DetMatches, GtMatches
 from loopgap.store import open_store, refresh_catalog, write_table
 from loopgap.store.io import atomic_write_bytes
 from loopgap.store.layout import part_path, table_dir
+from loopgap.store.lock import store_lock
 
 STATE_FILE = "_state/episode_metrics.json"
 MATCHES_DIR = "_matches"
