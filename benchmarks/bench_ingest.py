@@ -67,6 +67,23 @@ def limit_seconds(files: list[Path]) -> float:
     return time.perf_counter() - t
 
 
+def decoded_limit_seconds(files: list[Path]) -> float:
+    """For reference: the limit's read, with every box column also turned into a numpy array.
+
+    The issue quotes "orjson decoded about 0.48 M boxes/s"; parsing alone runs at about 1.2 M boxes/s here, so
+    its figure must include building columns. This is that measurement, reported beside the target's.
+    """
+    t = time.perf_counter()
+    for f in files:
+        with f.open("rb") as fh:
+            for _s, _c, m in make_reader(fh).iter_messages(topics=BOX_TOPICS, log_time_order=False):
+                d = orjson.loads(m.data)
+                for key, value in d.items():
+                    if isinstance(value, list):
+                        np.asarray(value, dtype=object if key == "class" else np.float64)
+    return time.perf_counter() - t
+
+
 def breakdown_ms(files: list[Path], root: Path) -> dict[str, float]:
     """Milliseconds per log of each step of ``_process``, each the best of 3 passes over the files."""
     from loopgap.ingest.columns import decode_topic
@@ -197,6 +214,10 @@ def main() -> None:
               f"{total_boxes / lim / 1e6:.3f} M boxes/s")
         print(f"ingest, one core: {ing:.3f} s = {mb / ing:.1f} MB/s, {total_boxes / ing / 1e6:.3f} M boxes/s "
               f"-> {lim / ing * 100:.0f} % of the limit (target >= 70 %)")
+        dec = best(lambda: decoded_limit_seconds(pf))
+        print(f"for reference, the same read decoded into numpy columns: {dec:.3f} s = "
+              f"{total_boxes / dec / 1e6:.3f} M boxes/s -> ingest at {dec / ing * 100:.0f} % of it "
+              f"(the issue quotes orjson decoding at 0.48 M boxes/s and the whole path at about 0.5 M)")
         steps = breakdown_ms(pf, tmp / "breakdown")
         oj = steps.pop("orjson box topics")
         alone = steps.pop("orjson alone")
