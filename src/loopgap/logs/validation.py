@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 
-from loopgap.errors import LogFormatError
 from loopgap.logs.contract import CLASSES, EVENT_TYPES, STATUSES, FieldSpec, TopicSpec
 
 
@@ -31,10 +30,6 @@ class Problem:
     def __str__(self) -> str:
         frame = f" frame {self.frame_idx}" if self.frame_idx is not None else ""
         return f"{self.topic}{frame} field '{self.field}': {self.problem}"
-
-    def to_error(self) -> LogFormatError:
-        """The same violation as an exception."""
-        return LogFormatError(self.topic, self.frame_idx, self.field, self.problem)
 
 
 _NUMERIC = {"int", "float"}
@@ -178,10 +173,3 @@ def check_messages(spec: TopicSpec, messages: Sequence[dict[str, Any]]) -> list[
 def check_message(spec: TopicSpec, message: dict[str, Any]) -> list[Problem]:
     """All contract violations of one decoded message (see :func:`check_messages`)."""
     return check_messages(spec, [message])
-
-
-def raise_if_invalid(spec: TopicSpec, message: dict[str, Any]) -> None:
-    """Raise the first violation of :func:`check_message` as :class:`~loopgap.errors.LogFormatError`."""
-    problems = check_message(spec, message)
-    if problems:
-        raise problems[0].to_error()

@@ -160,21 +160,12 @@ def episode_metrics(
 
 
 def _column_expr() -> pl.Expr:
-    """:func:`metric_column` as a polars expression over ``metric``, ``class`` and ``distance_bin``."""
+    """The name a (metric, class, bin) row takes in the correlations, as a polars expression over ``metric``,
+    ``class`` and ``distance_bin``: ``AP`` (class mean, whole range), ``AP@0-20m``, ``AP[car]``."""
     cls = pl.when(pl.col("class") != "all").then(pl.lit("[") + pl.col("class") + pl.lit("]")).otherwise(pl.lit(""))
     dist = (pl.when(pl.col("distance_bin") != "all").then(pl.lit("@") + pl.col("distance_bin") + pl.lit("m"))
             .otherwise(pl.lit("")))
     return pl.col("metric") + cls + dist
-
-
-def metric_column(metric: str, class_name: str, distance_bin: str) -> str:
-    """The name a (metric, class, bin) row takes in the correlations: ``AP``, ``AP@0-20m``, ``AP[car]``."""
-    name = metric
-    if class_name != "all":
-        name += f"[{class_name}]"
-    if distance_bin != "all":
-        name += f"@{distance_bin}m"
-    return name
 
 
 @dataclass(frozen=True)
