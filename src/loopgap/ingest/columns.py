@@ -1,16 +1,21 @@
 """Columnar JSON messages to Arrow, checked against the contract without a per-row Python object.
 
-The payloads of one topic are parsed by orjson, 32 messages at a time, and each batch of parsed dicts
-becomes an Arrow struct array in one pyarrow conversion (one list child per per-box field); the flat
-values and offsets of the children give the result directly: one row per box, with the message's
-``frame_idx`` and ``timestamp_ns`` repeated. Batches keep the parsed objects in cache, and one conversion
-per batch is a third cheaper than one per field (``operator.itemgetter`` + ``pa.array``). That per-field
-path remains the one that locates errors: a struct conversion cannot tell a missing key from a null, so
-any null list or scalar, unequal list lengths or conversion error sends the topic down it, and the result
-or error is the same. Measured on one core for a 400-frame episode (all topics): orjson about 16 ms,
-decoding with its checks about 30 ms (36 ms field by field after parsing the whole topic);
-``pyarrow.json`` and ``polars.read_ndjson`` (one thread) are both slower than orjson alone (15 and
-12.5 ms against 6 ms for the detections).
+Topics with numeric per-box lists (the box topics, waypoints, the route) are parsed by simdjson, one message
+at a time, and each numeric list is copied out as raw doubles or int64s (``Array.as_buffer``), so no Python
+float is ever made for a box value; the buffers of a field are joined and viewed as one numpy column. Only
+the string lists (``class``) and the per-message scalars become Python objects. Measured on one core for a
+400-frame episode of the benchmark: 16 ms for the seven list topics, against 30 ms for orjson plus one
+pyarrow struct conversion per 32 messages (orjson alone takes 13 ms: most of it is creating Python floats).
+
+Anything unusual sends the topic down the orjson paths, so results and errors stay exactly theirs: a key
+missing, a value of another type, a nested list, lists of unequal length, a null anywhere but inside a
+float list (a JSON ``null`` there becomes NaN, then a null again: JSON has no NaN, so no value is lost).
+Those paths: orjson parses 32 messages at a time and each batch becomes an Arrow struct array in one
+pyarrow call; failing that, one pyarrow conversion per field locates the first bad message and field
+(``_by_field``). Topics of scalars only (ego state, events, outcome) take the struct path directly.
+``pyarrow.json`` and ``polars.read_ndjson`` (one thread) were both slower than orjson alone (15 and 12.5 ms
+against 6 ms for the detections), and DuckDB's ``json_transform`` and polars' ``str.json_decode`` took
+10 and 9.5 ms.
 
 The contract's value checks (finite, positive sizes, yaw range, known classes, equal list lengths,
 increasing frame indices) run vectorised on the flat arrays; the first violation is reported with its topic,
@@ -28,12 +33,15 @@ import numpy as np
 import orjson
 import pyarrow as pa
 import pyarrow.compute as pc
+import simdjson
 
 from loopgap.logs.contract import CLASSES, EVENT_TYPES, STATUSES, FieldSpec, TopicSpec
 from loopgap.logs.validation import check_message
 
 _ARROW = {"int": pa.int64(), "float": pa.float64(), "str": pa.string(), "bool": pa.bool_()}
 _ALLOWED = {"class": CLASSES, "event": EVENT_TYPES, "status": STATUSES}
+#: simdjson buffer type and numpy dtype of each numeric field type.
+_BUFFER = {"int": ("i", np.int64), "float": ("d", np.float64)}
 
 
 #: Messages parsed and converted at a time (best of 8-128 on the bench logs).
@@ -171,6 +179,87 @@ def _by_struct(spec: TopicSpec, payloads: list[bytes], scal: list[FieldSpec], co
     return scalars, flat_cols, lengths
 
 
+class _Unusual(Exception):
+    """The simdjson path met something it leaves to the orjson paths."""
+
+
+def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldSpec]) -> _Parsed | None:
+    """Numeric lists copied straight from the parsed JSON into buffers; None for anything unusual.
+
+    The per-message work is a handful of C calls: parse, then for each list its length and one buffer
+    copy. A float list holding a null cannot be copied, so it goes through pyarrow (null -> NaN). One
+    deliberate difference from the orjson paths: an integer in a float list that a double cannot hold
+    exactly (past 2^53) is read as the nearest double, as JSON readers do, where pyarrow refuses it.
+    """
+    # ``as_buffer`` flattens nested lists and ``len`` counts only the top level, so neither sees [[1.0], [2.0]].
+    # A message with only flat lists holds one "[" per list ("[" inside a string is possible only in a value
+    # that fails the checks anyway), so one count over the topic rules nesting out: 0.4 ms for 2 MB.
+    brackets = np.count_nonzero(np.frombuffer(b"".join(payloads), dtype=np.uint8) == ord("["))
+    if brackets != len(payloads) * len(cols):
+        return None
+    num = [f for f in cols if f.dtype in _BUFFER]
+    strs = [f for f in cols if f.dtype not in _BUFFER]
+    parse = simdjson.Parser().parse
+    scal_vals: list[list] = [[] for _ in scal]
+    bufs: list[list] = [[] for _ in num]
+    str_vals: list[list] = [[] for _ in strs]
+    with_nulls = [False] * len(num)
+    # Bound methods and names, so the loop body is only the calls into simdjson.
+    scal_get = [(vals.append, f.name) for vals, f in zip(scal_vals, scal, strict=True)]
+    num_get = [(chunks.append, f.name, _BUFFER[f.dtype][0], k) for k, (chunks, f) in enumerate(zip(bufs, num, strict=True))]
+    str_get = [(vals.extend, f.name) for vals, f in zip(str_vals, strs, strict=True)]
+    lengths_list: list[int] = []
+    add_length = lengths_list.append
+    first = num[0].name
+    doc = arr = None
+    try:
+        for data in payloads:
+            doc = parse(data)
+            for add, name in scal_get:
+                add(doc[name])
+            n = len(doc[first])
+            add_length(n)
+            for add, name, kind, k in num_get:
+                arr = doc[name]
+                if len(arr) != n:
+                    raise _Unusual
+                try:
+                    add(arr.as_buffer(of_type=kind))
+                except (TypeError, ValueError):
+                    if kind != "d":
+                        raise _Unusual from None
+                    # A null (or an int too large for int64): pyarrow's conversion, as the orjson paths do.
+                    add(pa.array(arr.as_list(), type=pa.float64()).to_numpy(zero_copy_only=False).tobytes())
+                    with_nulls[k] = True
+            for add, name in str_get:
+                values = doc[name].as_list()
+                if len(values) != n:
+                    raise _Unusual
+                add(values)
+            doc = arr = None  # the parser is reused only once nothing refers to its last document
+    except (_Unusual, KeyError, IndexError, TypeError, ValueError, AttributeError, RuntimeError,
+            pa.ArrowException):
+        return None
+    finally:
+        doc = arr = None
+    lengths = np.array(lengths_list, dtype=np.int64)
+    try:
+        scalars = {f.name: pa.array(vals, type=_ARROW[f.dtype]) for f, vals in zip(scal, scal_vals, strict=True)}
+        flat: dict[str, np.ndarray | pa.Array] = {}
+        for f, chunks, nulls in zip(num, bufs, with_nulls, strict=True):
+            values = np.frombuffer(b"".join(chunks), dtype=_BUFFER[f.dtype][1])
+            # JSON has no NaN literal, so every NaN here was a null.
+            flat[f.name] = pa.array(values, mask=np.isnan(values)) if nulls else values
+        for f, vals in zip(strs, str_vals, strict=True):
+            flat[f.name] = pa.array(vals, type=_ARROW[f.dtype])
+        flat = {f.name: flat[f.name] for f in cols}  # the contract's column order
+    except (TypeError, ValueError, OverflowError, pa.ArrowException):
+        return None
+    if any(a.null_count for a in scalars.values()):
+        return None
+    return scalars, flat, lengths
+
+
 def _by_field(spec: TopicSpec, payloads: list[bytes], msgs: list, scal: list[FieldSpec],
               cols: list[FieldSpec]) -> _Parsed:
     """One pyarrow conversion per field; locates the first bad message and field."""
@@ -217,7 +306,11 @@ def decode_topic(spec: TopicSpec, payloads: list[bytes], *, skip: frozenset[str]
     scal = [f for f in spec.fields if not f.column and f.name not in skip]
     cols = [f for f in spec.fields if f.column and f.name not in skip]
     try:
-        parsed = _by_struct(spec, payloads, scal, cols)
+        parsed = None
+        if any(f.dtype in _BUFFER for f in cols):
+            parsed = _by_simdjson(payloads, scal, cols)
+        if parsed is None:
+            parsed = _by_struct(spec, payloads, scal, cols)
         if parsed is None:
             parsed = _by_field(spec, payloads, list(map(orjson.loads, payloads)), scal, cols)
     except orjson.JSONDecodeError as exc:
