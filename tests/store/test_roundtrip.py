@@ -45,3 +45,23 @@ def test_detections_round_trip(n: int, data: st.DataObject) -> None:
             np.testing.assert_array_equal(np.array(got, dtype=float), np.array(want, dtype=float))
         else:
             assert got == want, name
+
+
+def test_compression_goes_where_it_pays(tmp_path: Path) -> None:
+    # zstd sets up a context per column chunk (~40 us); a base part's per-episode constants and one-row parts
+    # skip it, every other column is compressed.
+    n = 500
+    rng = np.random.default_rng(0)
+    cols = {"episode_id": ["e" * 64] * n, "model": ["m"] * n, "route_id": pa.array([7] * n, pa.int32()),
+            "frame_idx": np.arange(n), "timestamp_ns": np.arange(n) * 100, "class": ["car"] * n,
+            **{name: rng.normal(size=n) for name in ("x_m", "y_m", "z_m", "length_m", "width_m", "height_m",
+                                                       "yaw_rad", "score", "vx_mps", "vy_mps")}}
+    path = write_table(tmp_path, "detections", pa.table(cols), name="part", partition={"model": "m"})
+    rg = pq.ParquetFile(path).metadata.row_group(0)
+    codec = {rg.column(i).path_in_schema: rg.column(i).compression for i in range(rg.num_columns)}
+    assert {k for k, v in codec.items() if v == "UNCOMPRESSED"} == {"episode_id", "model", "route_id"}
+    assert {v for k, v in codec.items() if k not in ("episode_id", "model", "route_id")} == {"ZSTD"}
+    one = write_table(tmp_path, "detections", pa.table({k: v[:1] for k, v in cols.items()}), name="one",
+                      partition={"model": "m"})
+    rg1 = pq.ParquetFile(one).metadata.row_group(0)
+    assert {rg1.column(i).compression for i in range(rg1.num_columns)} == {"UNCOMPRESSED"}

@@ -4,10 +4,15 @@ A part is written to a hidden temporary name in its final directory and renamed 
 is atomic on POSIX), so a reader sees either nothing or the whole file, and a process killed mid-write leaves
 only a ``.tmp`` file that :func:`sweep_temporaries` removes. Writer settings (measured best for these tables):
 zstd, byte-stream-split for floats, delta encoding for integers, dictionaries only on categorical columns,
-large row groups. A part of at most one row (an episode's ``episodes`` and ``outcomes`` rows, an empty
-``events``) is not compressed: zstd cannot shrink one value per column, and its per-column set-up was
-1.2 of the 16 ms that writing a 400-frame episode's eight parts takes (the files even come out a few
-bytes smaller).
+large row groups. Pyarrow sets up a fresh zstd context for every column chunk (about 40 us each), so
+compression is kept where it pays:
+
+* a part of at most one row (an episode's ``episodes`` and ``outcomes`` rows, an empty ``events``) is not
+  compressed: zstd cannot shrink one value per column (the files even come out a few bytes smaller);
+* in a base table's part (one episode), ``episode_id``, ``model`` and ``route_id`` hold one value, which the
+  dictionary or delta encoding already stores in a few bytes, so they are not compressed either;
+* zstd runs at level -1 (its fastest standard mode): on the benchmark's episode, the eight parts encode in
+  10.2 ms against 12.3 ms at level 1 for the same size; on simulator logs they come out 2.7 % larger.
 """
 
 from __future__ import annotations
@@ -24,12 +29,14 @@ from loopgap.store.schemas import TABLES, conform, spec
 
 #: Rows per Parquet row group: one group per episode file in practice.
 ROW_GROUP_SIZE = 1 << 20
-COMPRESSION_LEVEL = 1
+COMPRESSION_LEVEL = -1
 #: Parts with at most this many rows are written uncompressed.
 UNCOMPRESSED_MAX_ROWS = 1
+#: Columns holding one value in every part of a base table (one part per episode).
+PER_EPISODE_CONSTANT = ("episode_id", "model", "route_id")
 
 
-def _encodings(table: str) -> tuple[list[str], dict[str, str]]:
+def _encodings(table: str) -> tuple[list[str], dict[str, str], dict[str, str], dict[str, int]]:
     s = spec(table)
     categorical = set(s.categorical)
     encodings: dict[str, str] = {}
@@ -40,7 +47,10 @@ def _encodings(table: str) -> tuple[list[str], dict[str, str]]:
             encodings[f.name] = "BYTE_STREAM_SPLIT"
         elif pa.types.is_integer(f.type) or pa.types.is_timestamp(f.type):
             encodings[f.name] = "DELTA_BINARY_PACKED"
-    return sorted(categorical), encodings
+    constant = set(PER_EPISODE_CONSTANT) if s.kind == "base" else set()
+    compression = {n: "none" if n in constant else "zstd" for n in s.schema.names}
+    levels = {n: COMPRESSION_LEVEL for n, c in compression.items() if c == "zstd"}
+    return sorted(categorical), encodings, compression, levels
 
 
 _SETTINGS = {name: _encodings(name) for name in TABLES}
@@ -48,10 +58,10 @@ _SETTINGS = {name: _encodings(name) for name in TABLES}
 
 def write_parquet(data: pa.Table, path: Path, table: str) -> None:
     """Write a conformed table to ``path`` with the store's settings (not atomic; see :func:`write_table`)."""
-    dictionary, encodings = _SETTINGS[table]
+    dictionary, encodings, compression, levels = _SETTINGS[table]
     small = data.num_rows <= UNCOMPRESSED_MAX_ROWS
-    pq.write_table(data, path, compression="none" if small else "zstd",
-                   compression_level=None if small else COMPRESSION_LEVEL,
+    pq.write_table(data, path, compression="none" if small else compression,
+                   compression_level=None if small else levels,
                    use_dictionary=dictionary, column_encoding=encodings, row_group_size=ROW_GROUP_SIZE,
                    write_statistics=True)
 
