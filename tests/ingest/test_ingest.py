@@ -225,3 +225,28 @@ def test_replace_interrupted_after_its_manifest_entry_is_healed(tmp_path: Path, 
     assert [f.action for f in again.files] == ["skipped"]
     assert len(table_files(root, "frames")) == 1
     assert _count(root, "select n_frames from episodes") == [(9,)]
+
+
+def test_no_lidar_only_chunk_is_decompressed_whole(tmp_path: Path, make_episode: Any,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    # Regression: the sample cloud that checks the size rule used to cost a whole ~4 MiB chunk's
+    # decompression and CRC (1.34x on the simulator's LiDAR logs); only the chunk's head is read now.
+    from loopgap.ingest import mcapread
+
+    (tmp_path / "runs").mkdir()
+    w = make_episode(tmp_path / "runs" / "ep.mcap", frames=60, lidar=True, points=3000, seed=4)
+    lidar_chunks = []
+    real = mcapread._decompress
+
+    def spy(buf: Any, ci: Any, path: str, validate_crcs: bool) -> Any:
+        with mcapread.LogFile(path, set()) as log:
+            lidar_id = next(cid for cid, ch in log.summary.channels.items() if ch.topic == "/lidar/points")
+        if set(ci.message_index_offsets) == {lidar_id}:
+            lidar_chunks.append(ci.chunk_start_offset)
+        return real(buf, ci, path, validate_crcs)
+
+    monkeypatch.setattr(mcapread, "_decompress", spy)
+    ingest_paths([tmp_path / "runs"], tmp_path / "store")
+    assert lidar_chunks == []
+    got = [r[0] for r in _count(tmp_path / "store", "select lidar_points from frames order by frame_idx")]
+    assert got == list(w.lidar_points) == [3000] * 60

@@ -189,6 +189,59 @@ def _index_sizes(buf: memoryview, ci: ChunkIndex, cid: int, times: list[int], si
         sizes.append(ends[o] - o - _MESSAGE_HEADER)
 
 
+def _first_message(buf: memoryview, ci: ChunkIndex, cid: int, path: str) -> bytes | None:
+    """The payload of a channel's first message in a chunk, decompressing only the chunk's head.
+
+    The sample cloud checks the size rule; decompressing its whole ~4 MiB chunk (and checking the CRC) cost
+    as much as ingesting a small episode, and LiDAR-only chunks are otherwise never read at all.
+    """
+    off = ci.message_index_offsets[cid]
+    opcode, _length = _REC.unpack_from(buf, off)
+    if opcode != _OP_MESSAGE_INDEX:
+        return None
+    (nbytes,) = _U32.unpack_from(buf, off + 9 + 2)
+    entries = struct.unpack_from(f"<{nbytes // 8}Q", buf, off + 9 + 2 + 4)
+    if not entries:
+        return None
+    start = min(entries[1::2])
+    head_off = ci.chunk_start_offset + 9 + _CHUNK_HEAD.size
+    (clen,) = _U32.unpack_from(buf, head_off)
+    compression = bytes(buf[head_off + 4:head_off + 4 + clen]).decode()
+    p = head_off + 4 + clen
+    (rlen,) = _U64.unpack_from(buf, p)
+    data = buf[p + 8:p + 8 + rlen]
+    try:
+        if compression == "zstd":
+            reader = zstandard.ZstdDecompressor().stream_reader(data)
+            head = reader.read(start + 9)
+            (length,) = _U64.unpack_from(head, start + 1)
+            want = start + 9 + length
+            parts = [head]
+            have = len(head)
+            while have < want:
+                more = reader.read(want - have)
+                if not more:
+                    break
+                parts.append(more)
+                have += len(more)
+            records = b"".join(parts)
+        elif compression == "":
+            records = bytes(data)
+        else:
+            records, _ = _decompress(buf, ci, path, validate_crcs=True)
+            records = records.obj  # type: ignore[assignment]
+    except CorruptLogError:
+        raise
+    except Exception as exc:  # zstd errors share no base class
+        raise CorruptLogError(path, f"corrupt chunk at offset {ci.chunk_start_offset}: "
+                              f"{type(exc).__name__}: {exc}") from None
+    if len(records) < start + _MESSAGE_HEADER or records[start] != _OP_MESSAGE:
+        return None
+    (length,) = _U64.unpack_from(records, start + 1)
+    end = start + 9 + length
+    return bytes(records[start + _MESSAGE_HEADER:end]) if end <= len(records) else None
+
+
 class LogFile:
     """An MCAP file opened for ingest: memory-mapped, its summary parsed, its content hash computed.
 
@@ -342,8 +395,10 @@ def _read_indexed(mv: memoryview, summary: Summary, metadata: dict[str, str] | N
                     _index_sizes(mv, ci, cid, *raw.sizes[topic])
                 else:
                     # One cloud per file is decoded, to check the size-based point count against.
-                    records, _ = _decompress(mv, ci, path, validate_crcs)
-                    _walk(records, {}, raw, path, {cid: topic})
+                    _index_sizes(mv, ci, cid, *raw.sizes[topic])
+                    sample = _first_message(mv, ci, cid, path)
+                    if sample is not None:
+                        raw.heavy_sample[topic] = sample
     except (struct.error, IndexError) as exc:
         raise CorruptLogError(path, f"corrupt index: {exc}") from None
     return raw
