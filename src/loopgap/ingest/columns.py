@@ -192,11 +192,10 @@ def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldS
     exactly (past 2^53) is read as the nearest double, as JSON readers do, where pyarrow refuses it.
     """
     # ``as_buffer`` flattens nested lists and ``len`` counts only the top level, so neither sees [[1.0], [2.0]].
-    # A message with only flat lists holds one "[" per list ("[" inside a string is possible only in a value
-    # that fails the checks anyway), so one count over the topic rules nesting out: 0.4 ms for 2 MB.
-    brackets = np.count_nonzero(np.frombuffer(b"".join(payloads), dtype=np.uint8) == ord("["))
-    if brackets != len(payloads) * len(cols):
-        return None
+    # A message whose lists are all flat holds exactly one "[" per list field; any other count (a nested
+    # list, an extra list field, a "[" inside a string) sends the topic to the orjson paths, which decide.
+    # Counting costs about 2 ms per 400-frame episode; a numpy count over the joined topic cost 5 ms, most of
+    # it allocating the joined bytes and the mask.
     num = [f for f in cols if f.dtype in _BUFFER]
     strs = [f for f in cols if f.dtype not in _BUFFER]
     parse = simdjson.Parser().parse
@@ -211,9 +210,12 @@ def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldS
     lengths_list: list[int] = []
     add_length = lengths_list.append
     first = num[0].name
+    n_lists = len(cols)
     doc = arr = None
     try:
         for data in payloads:
+            if data.count(b"[") != n_lists:
+                raise _Unusual
             doc = parse(data)
             for add, name in scal_get:
                 add(doc[name])
