@@ -93,7 +93,11 @@ def breakdown_ms(files: list[Path], root: Path) -> dict[str, float]:
     from loopgap.store.io import discard, stage
 
     topics = {s.topic for s in DECODED_TOPICS}
-    steps = dict.fromkeys(("open + hash", "read chunks", "orjson alone", "orjson box topics", "decode + check",
+    import simdjson
+
+    parser = simdjson.Parser()
+    list_topics = {s.topic for s in DECODED_TOPICS if any(f.column for f in s.fields)}
+    steps = dict.fromkeys(("open + hash", "read chunks", "parse alone", "orjson box topics", "decode + check",
                            "assemble tables", "write 8 parts"), float("inf"))
     for _ in range(3):
         acc = dict.fromkeys(steps, 0.0)
@@ -105,9 +109,12 @@ def breakdown_ms(files: list[Path], root: Path) -> dict[str, float]:
             t2 = time.perf_counter()
             payloads = [_sorted_payloads(raw, s.topic) for s in DECODED_TOPICS]
             t3 = time.perf_counter()
-            for p in payloads:
-                for i in range(0, len(p), 32):  # as decode_topic batches them
-                    list(map(orjson.loads, p[i:i + 32]))
+            for s, p in zip(DECODED_TOPICS, payloads, strict=True):
+                if s.topic in list_topics:  # as decode_topic parses them: simdjson, one message at a time
+                    for m in p:
+                        parser.parse(m)
+                else:
+                    list(map(orjson.loads, p))
             t4 = time.perf_counter()
             for topic in BOX_TOPICS:  # as the limit decodes them: one message at a time
                 for m in raw.payloads[topic]:
@@ -125,11 +132,86 @@ def breakdown_ms(files: list[Path], root: Path) -> dict[str, float]:
             discard(parts)
             acc["open + hash"] += t1 - t0
             acc["read chunks"] += t2 - t1
-            acc["orjson alone"] += t4 - t3
+            acc["parse alone"] += t4 - t3
             acc["orjson box topics"] += t4b - t4
             acc["decode + check"] += t5 - t4b
             acc["assemble tables"] += (t6 - t5) - (t2 - t1) - (t5 - t4b)  # convert = read + decode + assemble
             acc["write 8 parts"] += t7 - t6
+        steps = {k: min(v, acc[k] / len(files) * 1e3) for k, v in steps.items()}
+    return steps
+
+
+def floor_ms(files: list[Path], root: Path) -> dict[str, float]:
+    """Milliseconds per log spent inside C libraries alone: what ingest costs with zero Python overhead.
+
+    SHA-256 of the file, zstd decompression and CRC of every chunk ingest reads, parsing every message
+    (simdjson for list topics, orjson for the rest), Parquet encoding of the eight parts into memory with
+    the store's settings, and writing those bytes to new files. Best of 3 passes.
+    """
+    import hashlib
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    import simdjson
+
+    from loopgap.ingest.episode import DECODED_TOPICS, HEAVY_TOPICS, convert
+    from loopgap.ingest.mcapread import LogFile, _decompress
+    from loopgap.ingest.run import _episode_provenance
+    from loopgap.store.io import UNCOMPRESSED_MAX_ROWS, _SETTINGS
+    from loopgap.store.schemas import conform
+
+    topics = {s.topic for s in DECODED_TOPICS}
+    list_topics = {s.topic for s in DECODED_TOPICS if any(f.column for f in s.fields)}
+    prepared = []
+    for f in files:
+        with LogFile(str(f), set(HEAVY_TOPICS)) as log:
+            raw = log.read(topics)
+            ep = convert(log, str(f), log.source_id, {})
+        tables = {t: conform(_episode_provenance(d, str(f), 1) if t == "episodes" else d, t)
+                  for t, d in ep.tables.items()}
+        prepared.append((f, f.read_bytes(), raw, tables))
+    parser = simdjson.Parser()
+    root.mkdir(parents=True, exist_ok=True)
+    steps = dict.fromkeys(("sha-256", "zstd + crc", "parse", "parquet encode", "file writes"), float("inf"))
+    for rep in range(3):
+        acc = dict.fromkeys(steps, 0.0)
+        for i, (f, data, raw, tables) in enumerate(prepared):
+            t0 = time.perf_counter()
+            hashlib.sha256(data).hexdigest()
+            t1 = time.perf_counter()
+            with LogFile(str(f), set(HEAVY_TOPICS)) as log, memoryview(log._mm) as mv:
+                t1b = time.perf_counter()
+                for ci in log.summary.chunk_indexes:
+                    ids = {log.summary.channels[c].topic for c in ci.message_index_offsets}
+                    if ids & topics:
+                        _decompress(mv, ci, str(f), True)
+                t2 = time.perf_counter()
+            for topic, payloads in raw.payloads.items():
+                if topic in list_topics:
+                    for m in payloads:
+                        parser.parse(m)
+                else:
+                    list(map(orjson.loads, payloads))
+            t3 = time.perf_counter()
+            encoded = []
+            for t, d in tables.items():
+                dictionary, encodings, compression, levels = _SETTINGS[t]
+                small = d.num_rows <= UNCOMPRESSED_MAX_ROWS
+                buf = pa.BufferOutputStream()
+                pq.write_table(d, buf, compression="none" if small else compression,
+                               compression_level=None if small else levels, use_dictionary=dictionary,
+                               column_encoding=encodings, row_group_size=1 << 20)
+                encoded.append(buf.getvalue())
+            t4 = time.perf_counter()
+            for j, b in enumerate(encoded):
+                with open(root / f"r{rep}_{i}_{j}.parquet", "wb") as fh:
+                    fh.write(b)
+            t5 = time.perf_counter()
+            acc["sha-256"] += t1 - t0
+            acc["zstd + crc"] += t2 - t1b
+            acc["parse"] += t3 - t2
+            acc["parquet encode"] += t4 - t3
+            acc["file writes"] += t5 - t4
         steps = {k: min(v, acc[k] / len(files) * 1e3) for k, v in steps.items()}
     return steps
 
@@ -220,11 +302,19 @@ def main() -> None:
               f"(the issue quotes orjson decoding at 0.48 M boxes/s and the whole path at about 0.5 M)")
         steps = breakdown_ms(pf, tmp / "breakdown")
         oj = steps.pop("orjson box topics")
-        alone = steps.pop("orjson alone")
+        alone = steps.pop("parse alone")
         print(f"per log: limit {lim / n_files * 1e3:.1f} ms = orjson of the box topics {oj:.1f} + mcap iteration "
               f"{lim / n_files * 1e3 - oj:.1f}; ingest {ing / n_files * 1e3:.1f} ms = "
               + ", ".join(f"{k} {v:.1f}" for k, v in steps.items())
-              + f" (decode includes orjson of every topic, {alone:.1f} ms alone)")
+              + f" (decode includes parsing every message, simdjson for list topics and orjson for the rest: "
+                f"{alone:.1f} ms alone)")
+        floor = floor_ms(pf, tmp / "floor")
+        total = sum(floor.values())
+        print(f"floor: {total:.1f} ms per log inside C libraries alone ("
+              + ", ".join(f"{k} {v:.1f}" for k, v in floor.items())
+              + f"); with zero Python overhead ingest would reach {lim / n_files * 1e3 / total * 100:.0f} % of "
+              f"the limit, and 70 % leaves {lim / n_files * 1e3 / 0.7 - total:.1f} ms per log for everything else "
+              f"(ingest spends {ing / n_files * 1e3 - total:.1f})")
         print(f"ingest with LiDAR: {ing_l:.3f} s = {ing_l / ing:.2f}x the no-LiDAR time (target <= 1.3x); "
               f"{mb_l / ing_l:.1f} MB/s of file")
 

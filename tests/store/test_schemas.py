@@ -73,3 +73,10 @@ def test_conform_casts_safely_and_refuses_the_rest() -> None:
         conform(ok.set_column(ok.schema.get_field_index("route_id"), "route_id", pa.array([1, 2**40])), "events")
     with pytest.raises(SchemaMismatchError, match="unknown table"):
         conform(ok, "nope")
+    # Already in the schema's order and types (the fast path): the null check still applies.
+    exact = conform(ok, "events")
+    assert conform(exact, "events").equals(exact)
+    bad = exact.set_column(exact.schema.get_field_index("x_m"), "x_m", pa.array([1.0, None]))
+    assert bad.schema.types == TABLES["events"].schema.types
+    with pytest.raises(SchemaMismatchError, match="column x_m: 1 nulls in a non-nullable column"):
+        conform(bad, "events")

@@ -331,6 +331,13 @@ def conform(data: pa.Table, name: str) -> pa.Table:
         SchemaMismatchError: A column is missing, extra, of an incompatible type, or null where it may not be.
     """
     target = spec(name).schema
+    if data.schema.names == target.names and data.schema.types == target.types:
+        # The common case (ingest builds its tables to the schema): only the null check is left. A quarter
+        # of the general path's cost, which is paid eight times per ingested episode.
+        for f, col in zip(target, data.columns, strict=True):
+            if not f.nullable and col.null_count:
+                raise SchemaMismatchError(name, f"column {f.name}: {col.null_count} nulls in a non-nullable column")
+        return pa.Table.from_arrays(data.columns, schema=target)
     have = set(data.schema.names)
     missing = [f.name for f in target if f.name not in have and not f.nullable]
     extra = [n for n in data.schema.names if n not in target.names]
