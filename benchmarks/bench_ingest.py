@@ -230,9 +230,15 @@ def best(fn, reps: int = 3) -> float:  # noqa: ANN001
 
 
 def peak_rss_mb(paths: list[Path], root: Path) -> float:
-    code = ("import sys, resource; from loopgap.ingest import ingest_paths; "
+    """Peak resident memory of a fresh process that ingests ``paths``.
+
+    Read from the child's own VmHWM: ``getrusage``'s ru_maxrss survives exec on Linux, so it reported
+    the benchmark process's size at fork time (214 MB once this process held more data) instead of the
+    ingest's (about 150 MB).
+    """
+    code = ("import sys; from loopgap.ingest import ingest_paths; "
             "ingest_paths(sys.argv[2:], sys.argv[1], jobs=1); "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+            "print(next(line.split()[1] for line in open('/proc/self/status') if line.startswith('VmHWM')))")
     out = subprocess.run([sys.executable, "-c", code, str(root), *map(str, paths)], check=True,
                          capture_output=True, text=True).stdout
     return int(out.strip().splitlines()[-1]) / 1024
