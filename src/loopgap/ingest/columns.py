@@ -378,10 +378,15 @@ def _check_values(spec: TopicSpec, f: FieldSpec, values: np.ndarray | pa.Array, 
                     mask = pc.equal(values, pa.scalar(unknown[0])).to_numpy(zero_copy_only=False)
                     fail(mask, f"unknown value {unknown[0]!r} (known: {', '.join(allowed)})")
             return
-    v = np.asarray(values, dtype=np.float64)
-    if f.dtype == "float":
-        fail(np.isinf(v), "not a finite number")
-    ok = ~np.isnan(v)
+    v = np.asarray(values)
+    if v.dtype.kind not in "iuf":
+        v = v.astype(np.float64)
+    # Only NaN (a null) is exempt from the range checks; an all-finite column (the common case) needs no mask.
+    ok: np.ndarray | bool = True
+    if v.dtype.kind == "f" and not np.isfinite(v).all():
+        if f.dtype == "float":
+            fail(np.isinf(v), "not a finite number")
+        ok = ~np.isnan(v)
     if f.check == "positive":
         fail(ok & (v <= 0), "must be > 0")
     elif f.check == "nonneg":

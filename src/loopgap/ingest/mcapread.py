@@ -105,7 +105,7 @@ def _channels(summary: Summary) -> dict[int, ChannelInfo]:
     return out
 
 
-def _decompress(buf: memoryview, ci: ChunkIndex, path: str, validate_crcs: bool) -> tuple[memoryview, int]:
+def _decompress(buf: memoryview, ci: ChunkIndex, path: str, validate_crcs: bool) -> tuple[bytes, int]:
     """The uncompressed records of a chunk, and the chunk's message start time."""
     off = ci.chunk_start_offset
     opcode, _length = _REC.unpack_from(buf, off)
@@ -137,12 +137,16 @@ def _decompress(buf: memoryview, ci: ChunkIndex, path: str, validate_crcs: bool)
         raise CorruptLogError(path, f"corrupt chunk at offset {off}: {len(records)} bytes, expected {usize}")
     if validate_crcs and crc != 0 and zlib.crc32(records) != crc:
         raise CorruptLogError(path, f"corrupt chunk at offset {off}: CRC mismatch")
-    return memoryview(records), start
+    return records, start
 
 
-def _walk(records: memoryview, wanted: dict[int, str], raw: RawLog, path: str,
+def _walk(records: bytes, wanted: dict[int, str], raw: RawLog, path: str,
           heavy: dict[int, str] | None = None) -> None:
-    """Append every wanted message of a chunk's records to ``raw`` (and measure the heavy ones)."""
+    """Append every wanted message of a chunk's records to ``raw`` (and measure the heavy ones).
+
+    ``records`` is the decompressed ``bytes``: slicing it copies a payload in one step, where a memoryview
+    slice and ``tobytes`` took two (about 1 ms per 400-frame episode).
+    """
     heavy = heavy or {}
     n = len(records)
     p = 0
@@ -159,13 +163,13 @@ def _walk(records: memoryview, wanted: dict[int, str], raw: RawLog, path: str,
             cid, _seq, log_time, _pub = unpack_msg(records, p + 9)
             topic = wanted.get(cid)
             if topic is not None:
-                raw.payloads[topic].append(records[p + _MESSAGE_HEADER:end].tobytes())
+                raw.payloads[topic].append(records[p + _MESSAGE_HEADER:end])
                 raw.log_times[topic].append(log_time)
             elif cid in heavy:
                 times, sizes = raw.sizes[heavy[cid]]
                 times.append(log_time)
                 sizes.append(end - p - _MESSAGE_HEADER)
-                raw.heavy_sample.setdefault(heavy[cid], records[p + _MESSAGE_HEADER:end].tobytes())
+                raw.heavy_sample.setdefault(heavy[cid], records[p + _MESSAGE_HEADER:end])
         p = end
 
 
@@ -229,7 +233,6 @@ def _first_message(buf: memoryview, ci: ChunkIndex, cid: int, path: str) -> byte
             records = bytes(data)
         else:
             records, _ = _decompress(buf, ci, path, validate_crcs=True)
-            records = records.obj  # type: ignore[assignment]
     except CorruptLogError:
         raise
     except Exception as exc:  # zstd errors share no base class
