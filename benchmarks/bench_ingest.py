@@ -157,7 +157,7 @@ def floor_ms(files: list[Path], root: Path) -> dict[str, float]:
     from loopgap.ingest.episode import DECODED_TOPICS, HEAVY_TOPICS, convert
     from loopgap.ingest.mcapread import LogFile, _decompress
     from loopgap.ingest.run import _episode_provenance
-    from loopgap.store.io import UNCOMPRESSED_MAX_ROWS, _SETTINGS
+    from loopgap.store.io import _SETTINGS, UNCOMPRESSED_MAX_ROWS
     from loopgap.store.schemas import conform
 
     topics = {s.topic for s in DECODED_TOPICS}

@@ -205,7 +205,8 @@ def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldS
     with_nulls = [False] * len(num)
     # Bound methods and names, so the loop body is only the calls into simdjson.
     scal_get = [(vals.append, f.name) for vals, f in zip(scal_vals, scal, strict=True)]
-    num_get = [(chunks.append, f.name, _BUFFER[f.dtype][0], k) for k, (chunks, f) in enumerate(zip(bufs, num, strict=True))]
+    num_get = [(chunks.append, f.name, _BUFFER[f.dtype][0], k)
+               for k, (chunks, f) in enumerate(zip(bufs, num, strict=True))]
     str_get = [(vals.extend, f.name) for vals, f in zip(str_vals, strs, strict=True)]
     lengths_list: list[int] = []
     add_length = lengths_list.append
