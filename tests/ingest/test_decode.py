@@ -296,3 +296,27 @@ def test_every_batch_size_gives_the_same_result(monkeypatch: pytest.MonkeyPatch,
     monkeypatch.setattr(columns, "_BATCH", batch)
     _same(_fast(c.DETECTIONS, payloads), ref)
     assert not isinstance(ref, str) and ref.flat.num_rows == 87
+
+
+def test_whole_episode_converts_identically_on_both_paths(tmp_path: Any, make_episode: Any,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    # Every table of a written episode (null detection velocities, empty frames, LiDAR) is the same whether
+    # its list topics go through simdjson or through orjson; and simdjson takes every list topic.
+    from loopgap.ingest.episode import HEAVY_TOPICS, convert
+    from loopgap.ingest.mcapread import LogFile
+
+    path = tmp_path / "ep.mcap"
+    make_episode(path, frames=40, lidar=True, seed=11)
+    real = columns._by_simdjson
+    outcomes: list[bool] = []
+    monkeypatch.setattr(columns, "_by_simdjson", lambda *a: outcomes.append(real(*a) is not None) or real(*a))
+    with LogFile(str(path), set(HEAVY_TOPICS)) as log:
+        fast = convert(log, str(path), log.source_id)
+    assert outcomes and all(outcomes)
+    monkeypatch.setattr(columns, "_by_simdjson", lambda *a: None)
+    with LogFile(str(path), set(HEAVY_TOPICS)) as log:
+        slow = convert(log, str(path), log.source_id)
+    assert fast.tables.keys() == slow.tables.keys()
+    for name, table in fast.tables.items():
+        assert table.equals(slow.tables[name]), name
+    assert fast.tables["detections"].column("vx_mps").null_count > 0
