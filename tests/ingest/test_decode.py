@@ -128,6 +128,10 @@ def _variant(name: str) -> list[dict[str, Any]]:
         m["y_m"] = [1e400, 0.0]
     elif name == "negative_zero":
         m["z_m"] = [-0.0, 0.0]
+    elif name == "duplicate_scalar":  # frame 2 given again as 7: the frames still increase either way
+        m["DUPLICATE"] = '"frame_idx":7'
+    elif name == "duplicate_list":
+        m["DUPLICATE"] = '"score":[0.1,0.2]'
     return msgs
 
 
@@ -135,7 +139,8 @@ VARIANTS = ["valid", "ints_in_float_fields", "null_velocity", "missing_key", "nu
             "missing_scalar", "unequal_lengths", "string_in_floats", "float_in_ints", "extra_key", "not_an_object",
             "bad_value", "unknown_class", "nested_floats", "nested_uneven", "object_in_list", "object_for_list",
             "bool_in_floats", "huge_int_in_floats", "all_null_velocity", "null_class", "number_for_class",
-            "list_for_scalar", "object_for_scalar", "string_for_scalar", "infinite", "negative_zero"]
+            "list_for_scalar", "object_for_scalar", "string_for_scalar", "infinite", "negative_zero",
+            "duplicate_scalar", "duplicate_list"]
 
 
 def _dumps(msgs: list[Any]) -> list[bytes]:
@@ -148,6 +153,11 @@ def _dumps(msgs: list[Any]) -> list[bytes]:
         elif isinstance(m, dict) and any(v == [1e400, 0.0] for v in m.values()):
             out.append(orjson.dumps({k: ("INF" if v == [1e400, 0.0] else v) for k, v in m.items()})
                        .replace(b'"INF"', b"[1e400,0.0]"))
+        elif isinstance(m, dict) and "DUPLICATE" in m:
+            # A key given twice (JSON leaves the meaning open; orjson keeps the last value, simdjson would
+            # find the first), appended as raw text.
+            text = orjson.dumps({k: v for k, v in m.items() if k != "DUPLICATE"})
+            out.append(text[:-1] + b"," + m["DUPLICATE"].encode() + b"}")
         else:
             out.append(orjson.dumps(m))
     return out

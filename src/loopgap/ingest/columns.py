@@ -8,8 +8,9 @@ the string lists (``class``) and the per-message scalars become Python objects. 
 pyarrow struct conversion per 32 messages (orjson alone takes 13 ms: most of it is creating Python floats).
 
 Anything unusual sends the topic down the orjson paths, so results and errors stay exactly theirs: a key
-missing, a value of another type, a nested list, lists of unequal length, a null anywhere but inside a
-float list (a JSON ``null`` there becomes NaN, then a null again: JSON has no NaN, so no value is lost).
+missing, extra or repeated, a value of another type, a nested list, lists of unequal length, a null
+anywhere but inside a float list (a JSON ``null`` there becomes NaN, then a null again: JSON has no NaN,
+so no value is lost).
 Those paths: orjson parses 32 messages at a time and each batch becomes an Arrow struct array in one
 pyarrow call; failing that, one pyarrow conversion per field locates the first bad message and field
 (``_by_field``). Topics of scalars only (ego state, events, outcome) take the struct path directly.
@@ -183,13 +184,16 @@ class _Unusual(Exception):
     """The simdjson path met something it leaves to the orjson paths."""
 
 
-def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldSpec]) -> _Parsed | None:
+def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldSpec], n_keys: int) -> _Parsed | None:
     """Numeric lists copied straight from the parsed JSON into buffers; None for anything unusual.
 
     The per-message work is a handful of C calls: parse, then for each list its length and one buffer
     copy. A float list holding a null cannot be copied, so it goes through pyarrow (null -> NaN). One
     deliberate difference from the orjson paths: an integer in a float list that a double cannot hold
     exactly (past 2^53) is read as the nearest double, as JSON readers do, where pyarrow refuses it.
+
+    ``n_keys`` is the number of fields the contract gives the message: a message with more keys (an extra
+    field, or a key given twice, where simdjson would read the first and orjson the last) is unusual too.
     """
     # ``as_buffer`` flattens nested lists and ``len`` counts only the top level, so neither sees [[1.0], [2.0]].
     # A message whose lists are all flat holds exactly one "[" per list field; any other count (a nested
@@ -218,6 +222,8 @@ def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldS
             if data.count(b"[") != n_lists:
                 raise _Unusual
             doc = parse(data)
+            if len(doc) != n_keys:
+                raise _Unusual
             for add, name in scal_get:
                 add(doc[name])
             n = len(doc[first])
@@ -311,7 +317,7 @@ def decode_topic(spec: TopicSpec, payloads: list[bytes], *, skip: frozenset[str]
     try:
         parsed = None
         if any(f.dtype in _BUFFER for f in cols):
-            parsed = _by_simdjson(payloads, scal, cols)
+            parsed = _by_simdjson(payloads, scal, cols, len(spec.fields))
         if parsed is None:
             parsed = _by_struct(spec, payloads, scal, cols)
         if parsed is None:
