@@ -274,7 +274,7 @@ def main() -> None:
         plain, heavy = tmp / "plain", tmp / "lidar"
         plain.mkdir()
         heavy.mkdir()
-        n_files, n_jobs_files, frames, boxes, points = 6, 16, 400, 30, 4096
+        n_files, n_jobs_files, frames, boxes, points = 6, 48, 400, 30, 4096
         total_boxes = 0
         for i in range(n_jobs_files):
             nb = write_log(plain / f"e{i:02d}.mcap", i, frames, boxes, route=i)
