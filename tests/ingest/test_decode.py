@@ -330,3 +330,19 @@ def test_whole_episode_converts_identically_on_both_paths(tmp_path: Any, make_ep
     for name, table in fast.tables.items():
         assert table.equals(slow.tables[name]), name
     assert fast.tables["detections"].column("vx_mps").null_count > 0
+
+
+@pytest.mark.parametrize("values", [[1.5, None, 2.5], [None, None], [True, 0.5, None], [1, None, -3]])
+def test_floats_with_nulls_converts_as_pyarrow_does(values: list[Any]) -> None:
+    # The null fallback of the simdjson path must read a list exactly as pa.array(..., float64) would.
+    got = np.frombuffer(columns._floats_with_nulls(values), dtype=np.float64)
+    want = pa.array(values, type=pa.float64()).to_numpy(zero_copy_only=False)
+    np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("values", [["1.5", None], [[1.0], None], [{"v": 1.0}, None]])
+def test_floats_with_nulls_refuses_what_pyarrow_refuses(values: list[Any]) -> None:
+    with pytest.raises(TypeError):
+        columns._floats_with_nulls(values)
+    with pytest.raises((pa.ArrowInvalid, pa.ArrowTypeError)):
+        pa.array(values, type=pa.float64())

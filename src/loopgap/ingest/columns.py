@@ -27,6 +27,7 @@ frame and field. A message that does not even parse into the expected types is l
 from __future__ import annotations
 
 import math
+from array import array
 from dataclasses import dataclass
 from operator import itemgetter
 
@@ -41,6 +42,7 @@ from loopgap.logs.validation import check_message
 
 _ARROW = {"int": pa.int64(), "float": pa.float64(), "str": pa.string(), "bool": pa.bool_()}
 _ALLOWED = {"class": CLASSES, "event": EVENT_TYPES, "status": STATUSES}
+_NAN = float("nan")
 #: simdjson buffer type and numpy dtype of each numeric field type.
 _BUFFER = {"int": ("i", np.int64), "float": ("d", np.float64)}
 
@@ -184,6 +186,16 @@ class _Unusual(Exception):
     """The simdjson path met something it leaves to the orjson paths."""
 
 
+def _floats_with_nulls(values: list) -> bytes:
+    """A float list's values as doubles, NaN for each null.
+
+    ``array("d")`` converts as pyarrow does (bools and ints to floats; a string, list or object raises
+    TypeError), in 0.5 us for a detection message against 3.8 us through ``pa.array``: detections carry
+    nulls in half the simulator's messages.
+    """
+    return array("d", [_NAN if v is None else v for v in values]).tobytes()
+
+
 def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldSpec], n_keys: int) -> _Parsed | None:
     """Numeric lists copied straight from the parsed JSON into buffers; None for anything unusual.
 
@@ -209,8 +221,11 @@ def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldS
     with_nulls = [False] * len(num)
     # Bound methods and names, so the loop body is only the calls into simdjson.
     scal_get = [(vals.append, f.name) for vals, f in zip(scal_vals, scal, strict=True)]
-    num_get = [(chunks.append, f.name, _BUFFER[f.dtype][0], k)
+    num_get = [(chunks.append, f.name, _BUFFER[f.dtype][0], k, f.nullable and f.dtype == "float")
                for k, (chunks, f) in enumerate(zip(bufs, num, strict=True))]
+    # A failed buffer copy costs 4 us (simdjson raises); a float list that may hold nulls is converted
+    # through a list when its message holds a null at all.
+    may_be_null = any(nullable for *_, nullable in num_get)
     str_get = [(vals.extend, f.name) for vals, f in zip(str_vals, strs, strict=True)]
     lengths_list: list[int] = []
     add_length = lengths_list.append
@@ -228,17 +243,21 @@ def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldS
                 add(doc[name])
             n = len(doc[first])
             add_length(n)
-            for add, name, kind, k in num_get:
+            nulls_here = may_be_null and b"null" in data
+            for add, name, kind, k, nullable in num_get:
                 arr = doc[name]
                 if len(arr) != n:
                     raise _Unusual
+                if nullable and nulls_here:
+                    add(_floats_with_nulls(arr.as_list()))
+                    with_nulls[k] = True
+                    continue
                 try:
                     add(arr.as_buffer(of_type=kind))
                 except (TypeError, ValueError):
                     if kind != "d":
                         raise _Unusual from None
-                    # A null (or an int too large for int64): pyarrow's conversion, as the orjson paths do.
-                    add(pa.array(arr.as_list(), type=pa.float64()).to_numpy(zero_copy_only=False).tobytes())
+                    add(_floats_with_nulls(arr.as_list()))  # a bool, an int past int64, or a null
                     with_nulls[k] = True
             for add, name in str_get:
                 values = doc[name].as_list()
@@ -246,7 +265,7 @@ def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldS
                     raise _Unusual
                 add(values)
             doc = arr = None  # the parser is reused only once nothing refers to its last document
-    except (_Unusual, KeyError, IndexError, TypeError, ValueError, AttributeError, RuntimeError,
+    except (_Unusual, KeyError, IndexError, TypeError, ValueError, OverflowError, AttributeError, RuntimeError,
             pa.ArrowException):
         return None
     finally:
