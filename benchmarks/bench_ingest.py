@@ -268,6 +268,29 @@ def sim_lidar_ratio(tmp: Path) -> None:
           f"{t1:.3f} s for {mb1:.1f} MB with -> {t1 / t0:.2f}x (target <= 1.3x)")
 
 
+def sim_limit_ratio(tmp: Path) -> None:
+    """Ingest against the limit on the simulator's 1 km logs (the default study's route length).
+
+    Their messages are small (4-7 boxes, nulls in half the detections), so per-message costs weigh more on
+    both sides than on the benchmark's 30-box messages.
+    """
+    from loopgap.sim.study import simulate_study
+
+    simulate_study(tmp / "sim_1km", models=2, routes=2, route_length_m=1000.0, jobs=1, seed=0)
+    files = sorted((tmp / "sim_1km").rglob("*.mcap"))
+    lim = best(lambda: limit_seconds(files))
+    k = [0]
+
+    def once() -> float:
+        k[0] += 1
+        return ingest_seconds(files, tmp / f"sim_1km_store{k[0]}")
+
+    ing = best(once)
+    print(f"loopgap.sim logs (2 models x 2 routes x 1 km, {sum(f.stat().st_size for f in files) / 1e6:.1f} MB): "
+          f"limit {lim / len(files) * 1e3:.1f} ms per log, ingest {ing / len(files) * 1e3:.1f} ms -> "
+          f"{lim / ing * 100:.0f} % of the limit")
+
+
 def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench_ingest_"))
     try:
@@ -338,6 +361,7 @@ def main() -> None:
         print(f"peak RSS: {one:.0f} MB ingesting 1 file, {many:.0f} MB ingesting {len(pf)} files (bounded per file)")
 
         sim_lidar_ratio(tmp)
+        sim_limit_ratio(tmp)
 
         many_dir = tmp / "many"
         many_dir.mkdir()
