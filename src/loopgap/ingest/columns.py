@@ -200,9 +200,10 @@ def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldS
     """Numeric lists copied straight from the parsed JSON into buffers; None for anything unusual.
 
     The per-message work is a handful of C calls: parse, then for each list its length and one buffer
-    copy. A float list holding a null cannot be copied, so it goes through pyarrow (null -> NaN). One
-    deliberate difference from the orjson paths: an integer in a float list that a double cannot hold
-    exactly (past 2^53) is read as the nearest double, as JSON readers do, where pyarrow refuses it.
+    copy. A float list holding a null cannot be copied; it is read through a list
+    (:func:`_floats_with_nulls`, null -> NaN -> null). One deliberate difference from the orjson paths: an
+    integer in a float list that a double cannot hold exactly (past 2^53) is read as the nearest double, as
+    JSON readers do, where pyarrow refuses it.
 
     ``n_keys`` is the number of fields the contract gives the message: a message with more keys (an extra
     field, or a key given twice, where simdjson would read the first and orjson the last) is unusual too.

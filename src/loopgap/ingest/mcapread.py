@@ -105,8 +105,20 @@ def _channels(summary: Summary) -> dict[int, ChannelInfo]:
     return out
 
 
-def _decompress(buf: memoryview, ci: ChunkIndex, path: str, validate_crcs: bool) -> tuple[bytes, int]:
-    """The uncompressed records of a chunk, and the chunk's message start time."""
+@dataclass(frozen=True)
+class _Chunk:
+    """A chunk record's header fields and its (still compressed) records."""
+
+    offset: int
+    start: int
+    usize: int
+    crc: int
+    compression: str
+    data_offset: int
+    data: memoryview
+
+
+def _chunk(buf: memoryview, ci: ChunkIndex, path: str) -> _Chunk:
     off = ci.chunk_start_offset
     opcode, _length = _REC.unpack_from(buf, off)
     if opcode != _OP_CHUNK:
@@ -117,7 +129,13 @@ def _decompress(buf: memoryview, ci: ChunkIndex, path: str, validate_crcs: bool)
     compression = bytes(buf[p + 4:p + 4 + clen]).decode()
     p += 4 + clen
     (rlen,) = _U64.unpack_from(buf, p)
-    data = buf[p + 8:p + 8 + rlen]
+    return _Chunk(off, start, usize, crc, compression, p + 8, buf[p + 8:p + 8 + rlen])
+
+
+def _decompress(buf: memoryview, ci: ChunkIndex, path: str, validate_crcs: bool) -> tuple[bytes, int]:
+    """The uncompressed records of a chunk, and the chunk's message start time."""
+    c = _chunk(buf, ci, path)
+    off, usize, crc, compression, data = c.offset, c.usize, c.crc, c.compression, c.data
     try:
         if compression == "zstd":
             records = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
@@ -137,7 +155,7 @@ def _decompress(buf: memoryview, ci: ChunkIndex, path: str, validate_crcs: bool)
         raise CorruptLogError(path, f"corrupt chunk at offset {off}: {len(records)} bytes, expected {usize}")
     if validate_crcs and crc != 0 and zlib.crc32(records) != crc:
         raise CorruptLogError(path, f"corrupt chunk at offset {off}: CRC mismatch")
-    return records, start
+    return records, c.start
 
 
 def _walk(records: bytes, wanted: dict[int, str], raw: RawLog, path: str,
@@ -173,21 +191,27 @@ def _walk(records: bytes, wanted: dict[int, str], raw: RawLog, path: str,
         p = end
 
 
-def _index_sizes(buf: memoryview, ci: ChunkIndex, cid: int, times: list[int], sizes: list[int]) -> None:
-    """Log times and data sizes of one channel's messages in a chunk, from its MessageIndex only."""
+def _index_entries(buf: memoryview, ci: ChunkIndex, cid: int) -> tuple[int, ...] | None:
+    """A channel's MessageIndex entries in a chunk, flat (log time, offset, log time, offset, ...)."""
     off = ci.message_index_offsets[cid]
     opcode, _length = _REC.unpack_from(buf, off)
     if opcode != _OP_MESSAGE_INDEX:
-        return
+        return None
     (nbytes,) = _U32.unpack_from(buf, off + 9 + 2)
-    count = nbytes // 16
-    entries = struct.unpack_from(f"<{2 * count}Q", buf, off + 9 + 2 + 4)
+    return struct.unpack_from(f"<{2 * (nbytes // 16)}Q", buf, off + 9 + 2 + 4)
+
+
+def _index_sizes(buf: memoryview, ci: ChunkIndex, cid: int, times: list[int], sizes: list[int]) -> None:
+    """Log times and data sizes of one channel's messages in a chunk, from its MessageIndex only."""
+    entries = _index_entries(buf, ci, cid)
+    if entries is None:
+        return
     # Message offsets within the uncompressed chunk, plus the chunk's end; a message's record spans from its
     # offset to the next record. Other channels' records may sit between, so take the next offset of *any*
     # channel: with one channel per chunk (how EpisodeWriter writes clouds) that is this channel's next one.
     offsets = sorted(entries[1::2])
     ends = {o: e for o, e in zip(offsets, [*offsets[1:], ci.uncompressed_size], strict=True)}
-    for i in range(count):
+    for i in range(len(entries) // 2):
         t, o = entries[2 * i], entries[2 * i + 1]
         times.append(t)
         sizes.append(ends[o] - o - _MESSAGE_HEADER)
@@ -199,50 +223,34 @@ def _first_message(buf: memoryview, ci: ChunkIndex, cid: int, path: str) -> byte
     The sample cloud checks the size rule; decompressing its whole ~4 MiB chunk (and checking the CRC) cost
     as much as ingesting a small episode, and LiDAR-only chunks are otherwise never read at all.
     """
-    off = ci.message_index_offsets[cid]
-    opcode, _length = _REC.unpack_from(buf, off)
-    if opcode != _OP_MESSAGE_INDEX:
-        return None
-    (nbytes,) = _U32.unpack_from(buf, off + 9 + 2)
-    entries = struct.unpack_from(f"<{nbytes // 8}Q", buf, off + 9 + 2 + 4)
+    entries = _index_entries(buf, ci, cid)
     if not entries:
         return None
     start = min(entries[1::2])
-    head_off = ci.chunk_start_offset + 9 + _CHUNK_HEAD.size
-    (clen,) = _U32.unpack_from(buf, head_off)
-    compression = bytes(buf[head_off + 4:head_off + 4 + clen]).decode()
-    p = head_off + 4 + clen
-    (rlen,) = _U64.unpack_from(buf, p)
-    data = buf[p + 8:p + 8 + rlen]
+    c = _chunk(buf, ci, path)
     try:
-        if compression == "zstd":
-            reader = zstandard.ZstdDecompressor().stream_reader(data)
-            head = reader.read(start + 9)
-            (length,) = _U64.unpack_from(head, start + 1)
-            want = start + 9 + length
-            parts = [head]
-            have = len(head)
-            while have < want:
-                more = reader.read(want - have)
-                if not more:
-                    break
+        if c.compression == "zstd":
+            reader = zstandard.ZstdDecompressor().stream_reader(c.data)
+            parts = [reader.read(start + 9)]
+            (length,) = _U64.unpack_from(parts[0], start + 1)
+            want, have = start + 9 + length, len(parts[0])
+            while have < want and (more := reader.read(want - have)):
                 parts.append(more)
                 have += len(more)
             records = b"".join(parts)
-        elif compression == "":
-            records = bytes(data)
+        elif c.compression == "":
+            records = bytes(c.data)
         else:
             records, _ = _decompress(buf, ci, path, validate_crcs=True)
     except CorruptLogError:
         raise
     except Exception as exc:  # zstd errors share no base class
-        raise CorruptLogError(path, f"corrupt chunk at offset {ci.chunk_start_offset}: "
-                              f"{type(exc).__name__}: {exc}") from None
+        raise CorruptLogError(path, f"corrupt chunk at offset {c.offset}: {type(exc).__name__}: {exc}") from None
     if len(records) < start + _MESSAGE_HEADER or records[start] != _OP_MESSAGE:
         return None
     (length,) = _U64.unpack_from(records, start + 1)
     end = start + 9 + length
-    return bytes(records[start + _MESSAGE_HEADER:end]) if end <= len(records) else None
+    return records[start + _MESSAGE_HEADER:end] if end <= len(records) else None
 
 
 class LogFile:
@@ -300,16 +308,11 @@ class LogFile:
         with memoryview(self._mm) as mv:
             pos = 0
             for ci in sorted(self._heavy_chunks(), key=lambda c: c.chunk_start_offset):
-                off = ci.chunk_start_offset
-                _op, length = _REC.unpack_from(mv, off)
-                _s, _e, _u, crc = _CHUNK_HEAD.unpack_from(mv, off + 9)
-                p = off + 9 + _CHUNK_HEAD.size
-                (clen,) = _U32.unpack_from(mv, p)
-                data_start = p + 4 + clen + 8
-                if crc == 0 or off < pos:
+                c = _chunk(mv, ci, self.path)
+                if c.crc == 0 or c.offset < pos:
                     continue
-                h.update(mv[pos:data_start])
-                pos = off + 9 + length
+                h.update(mv[pos:c.data_offset])
+                pos = c.data_offset + len(c.data)
             h.update(mv[pos:])
         return h.hexdigest()
 
