@@ -150,14 +150,12 @@ def floor_ms(files: list[Path], root: Path) -> dict[str, float]:
     """
     import hashlib
 
-    import pyarrow as pa
-    import pyarrow.parquet as pq
     import simdjson
 
     from loopgap.ingest.episode import DECODED_TOPICS, HEAVY_TOPICS, convert
     from loopgap.ingest.mcapread import LogFile, _decompress
     from loopgap.ingest.run import _episode_provenance
-    from loopgap.store.io import _SETTINGS, UNCOMPRESSED_MAX_ROWS
+    from loopgap.store.io import encode_parquet
     from loopgap.store.schemas import conform
 
     topics = {s.topic for s in DECODED_TOPICS}
@@ -193,15 +191,7 @@ def floor_ms(files: list[Path], root: Path) -> dict[str, float]:
                 else:
                     list(map(orjson.loads, payloads))
             t3 = time.perf_counter()
-            encoded = []
-            for t, d in tables.items():
-                dictionary, encodings, compression, levels = _SETTINGS[t]
-                small = d.num_rows <= UNCOMPRESSED_MAX_ROWS
-                buf = pa.BufferOutputStream()
-                pq.write_table(d, buf, compression="none" if small else compression,
-                               compression_level=None if small else levels, use_dictionary=dictionary,
-                               column_encoding=encodings, row_group_size=1 << 20)
-                encoded.append(buf.getvalue())
+            encoded = [encode_parquet(d, t) for t, d in tables.items()]
             t4 = time.perf_counter()
             for j, b in enumerate(encoded):
                 with open(root / f"r{rep}_{i}_{j}.parquet", "wb") as fh:

@@ -65,3 +65,17 @@ def test_compression_goes_where_it_pays(tmp_path: Path) -> None:
                       partition={"model": "m"})
     rg1 = pq.ParquetFile(one).metadata.row_group(0)
     assert {rg1.column(i).compression for i in range(rg1.num_columns)} == {"UNCOMPRESSED"}
+
+
+def test_encode_parquet_gives_the_bytes_write_parquet_writes(tmp_path: Path) -> None:
+    from loopgap.store.io import encode_parquet, write_parquet
+    from loopgap.store.schemas import conform
+
+    n = 50
+    table = conform(pa.table({
+        "episode_id": ["e" * 64] * n, "model": ["m"] * n, "route_id": pa.array([7] * n, pa.int32()),
+        "frame_idx": np.arange(n), "timestamp_ns": np.arange(n) * 100, "class": ["car"] * n,
+        **{c: np.linspace(0.1, 2.0, n) for c in ("x_m", "y_m", "z_m", "length_m", "width_m", "height_m",
+                                                   "yaw_rad", "score", "vx_mps", "vy_mps")}}), "detections")
+    write_parquet(table, tmp_path / "a.parquet", "detections")
+    assert (tmp_path / "a.parquet").read_bytes() == encode_parquet(table, "detections").to_pybytes()

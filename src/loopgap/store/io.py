@@ -56,14 +56,25 @@ def _encodings(table: str) -> tuple[list[str], dict[str, str], dict[str, str], d
 _SETTINGS = {name: _encodings(name) for name in TABLES}
 
 
-def write_parquet(data: pa.Table, path: Path, table: str) -> None:
-    """Write a conformed table to ``path`` with the store's settings (not atomic; see :func:`write_table`)."""
+def _write(data: pa.Table, sink: Path | pa.NativeFile, table: str) -> None:
     dictionary, encodings, compression, levels = _SETTINGS[table]
     small = data.num_rows <= UNCOMPRESSED_MAX_ROWS
-    pq.write_table(data, path, compression="none" if small else compression,
+    pq.write_table(data, sink, compression="none" if small else compression,
                    compression_level=None if small else levels,
                    use_dictionary=dictionary, column_encoding=encodings, row_group_size=ROW_GROUP_SIZE,
                    write_statistics=True)
+
+
+def write_parquet(data: pa.Table, path: Path, table: str) -> None:
+    """Write a conformed table to ``path`` with the store's settings (not atomic; see :func:`write_table`)."""
+    _write(data, path, table)
+
+
+def encode_parquet(data: pa.Table, table: str) -> pa.Buffer:
+    """The bytes :func:`write_parquet` would write, in memory (for other sinks, and to time the encoder)."""
+    sink = pa.BufferOutputStream()
+    _write(data, sink, table)
+    return sink.getvalue()
 
 
 @dataclass(frozen=True)
