@@ -106,9 +106,11 @@ class SimConfig:
     #: Multiplier on every town's traffic density (Longest6 spawns vehicles densely; 2 gives about one interaction
     #: every 100 m).
     traffic_density: float = 2.0
-    #: Fraction of pedestrians who cross without looking, timed to meet the ego (the default planner, like
-    #: PlanT, does not see pedestrians, so these collisions would not depend on the detector).
-    jaywalkers: float = 0.0
+    #: Fraction of pedestrians who cross without looking, timed to meet the ego (Longest6's "dynamic object
+    #: crossing" scenarios). 0.05 of the ~8 pedestrians per km at the default density is about one careless
+    #: pedestrian per 2.5 km, roughly one per Longest6 route. The default planner, like PlanT, does not see
+    #: pedestrians, so these collisions depend on the detector only through the ego's speed.
+    jaywalkers: float = 0.05
     #: Worker processes of ``loopgap simulate``; 0 means one per core.
     jobs: int = 0
 

@@ -13,8 +13,9 @@ from loopgap.cli._common import loaded_config
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output directory; logs go to OUT/<model>/route<NN>_rep<R>.mcap.")
 @click.option("--models", default=None,
-              help="A count (the first N of the 16 study models) or comma-separated names "
-                   "(e.g. pointpillars@36h,pvrcnn@72h; also perfect, blind, ghosts). Default: all 16.")
+              help="A count (N <= 16: the first N study models; N > 16: N profiles sampled from the prior "
+                   "with --seed, named prior-s<seed>-<i>) or comma-separated names (e.g. "
+                   "pointpillars@36h,pvrcnn@72h; also perfect, blind, ghosts). Default: all 16.")
 @click.option("--routes", type=int, default=None, help="Number of routes (default 36: 6 per town).")
 @click.option("--route-length", "route_length_m", type=float, default=None, help="Route length in m (default 1000).")
 @click.option("--hz", type=float, default=None, help="Frame rate (default 10).")
@@ -38,13 +39,15 @@ def command(ctx: click.Context, out_dir: str, models: str | None, routes: int | 
     Example:
       loopgap simulate --out runs/                         # the default 16 x 36 x 1 km study
       loopgap simulate --out runs/ --models 4 --routes 6 --route-length 300
+      loopgap simulate --out runs/ --models 64 --routes 12 --seed 3    # 64 profiles from the prior
       loopgap simulate --out runs/ --models perfect,blind --routes 2 --foxglove
     """
     # Imported here, not at module level: `loopgap --help` should not pay for torch.
     from loopgap.sim import resolve_models, simulate_study, summary_table
 
     cfg = loaded_config(ctx).config
-    names = resolve_models(models if models is not None else cfg.sim.models)
+    names = resolve_models(models if models is not None else cfg.sim.models,
+                           seed if seed is not None else cfg.sim.seed)
     total = len(names) * (routes if routes is not None else cfg.sim.routes) * (
         repetitions if repetitions is not None else cfg.sim.repetitions)
     console = Console(highlight=False)

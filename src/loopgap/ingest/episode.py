@@ -285,7 +285,7 @@ def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, 
     for name, t in list(tables.items()):
         tables[name] = _with_keys(t, episode_id, meta)
     if out.has_outcome:
-        tables["outcomes"] = _outcome_row(outcome, episode_id, meta)
+        tables["outcomes"] = _outcome_row(outcome, decoded[c.EVENTS.topic].messages, episode_id, meta)
     route = decoded[c.ROUTE.topic]
     tables["episodes"] = _episode_row(raw, out, episode_id, frames_table.num_rows, route)
     out.tables = tables
@@ -343,13 +343,17 @@ _OUTCOME_COLS = ("status", "driving_score", "route_completion", "infraction_pena
                  "blocked", "timeout", "route_length_m", "duration_s")
 
 
-def _outcome_row(outcome: pa.Table, episode_id: str, meta: c.EpisodeMeta) -> pa.Table:
+def _outcome_row(outcome: pa.Table, events: pa.Table, episode_id: str, meta: c.EpisodeMeta) -> pa.Table:
     row = {name: outcome.column(name) for name in _OUTCOME_COLS}
+    # OutsideRouteLanesTest reports once, at the end, as an event (like the leaderboard's infraction list).
+    outside = 0
+    if events.num_rows and "type" in events.column_names:
+        outside = int(pc.sum(pc.equal(events.column("type"), "outside_route_lanes")).as_py() or 0)
     collisions = pc.add(pc.add(row["collisions_vehicle"], row["collisions_pedestrian"]), row["collisions_static"])
     return pa.table({
         "episode_id": [episode_id], "model": [meta.model], "route_id": pa.array([meta.route_id], pa.int32()),
         "repetition": pa.array([meta.repetition], pa.int32()), "origin": ["log"], "source_id": [episode_id],
-        **row, "collisions": collisions, "outside_route_lanes": pa.array([0], pa.int64()),
+        **row, "collisions": collisions, "outside_route_lanes": pa.array([outside], pa.int64()),
     })
 
 

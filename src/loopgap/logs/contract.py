@@ -49,6 +49,7 @@ EVENT_TYPES: Final = (
     "collision_static",
     "red_light",
     "stop_sign",
+    "outside_route_lanes",
     "route_deviation",
     "blocked",
     "timeout",

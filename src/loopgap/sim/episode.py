@@ -30,11 +30,13 @@ from loopgap.geometry import bev_area_intersection_pairs
 from loopgap.logs import EpisodeMeta, EpisodeWriter
 from loopgap.logs.contract import CLASSES
 from loopgap.sim import foxglove as fox
-from loopgap.sim.detector import DetectorState, detect, get_profile
+from loopgap.sim.detector import DetectorState, detect, get_profile, phantom_sites
 from loopgap.sim.lidar import synth_cloud
-from loopgap.sim.routes import Route
-from loopgap.sim.scoring import EpisodeScore, Event
-from loopgap.sim.traffic import PEDESTRIAN, Traffic
+from loopgap.sim.routes import (CONTROL_LIGHT, CONTROL_STOP, GREEN, LANE_WIDTH_M, RED, STOP_ZONE_M, YELLOW,
+                                Route)
+from loopgap.sim.scoring import (EpisodeScore, Event, InRouteTest, OutsideRouteLanesTest, RedLightTest,
+                                 StopTest)
+from loopgap.sim.traffic import PARKING_OFFSET_M, PEDESTRIAN, Followers, Traffic
 
 __all__ = ["EGO_LENGTH_M", "EGO_WIDTH_M", "EpisodeOutcome", "EpisodeSpec", "run_route_batch"]
 
@@ -51,7 +53,23 @@ BLOCKED_SPEED_MPS = 0.1
 PED_MIN_GAP_M = 12.0
 #: Pedestrians look for a gap once the ego is this close to their crossing.
 PED_LOOK_M = 80.0
-MIN_BLOCKED_S = 15.0
+#: The blocked rule is scaled to the route length, but never below this: a lawful wait at a red light (at most
+#: ~19 s) or a stop sign must not count as blocked.
+MIN_BLOCKED_S = 30.0
+#: ``RouteCompletionTest.DISTANCE_THRESHOLD``: the ego must come this close to the last route point.
+COMPLETION_DISTANCE_M = 10.0
+#: The planner stops for a yellow light if it can at this deceleration (else it goes on).
+LIGHT_STOP_DECEL_MPS2 = 3.0
+#: Where the ego's front bumper stands before a stop line.
+STOP_BEFORE_LINE_M = 0.5
+#: A stop sign counts as obeyed by the planner once it stood (< 0.1 m/s) with its front this close to the line.
+STOP_DONE_M = 6.0
+#: Width of the parking lane (for ``OutsideRouteLanesTest``).
+PARKING_WIDTH_M = 2.6
+#: Followers farther behind than this turn off.
+FOLLOWER_GIVE_UP_M = 80.0
+#: Junctions count as such (no wrong-lane check) from their entry to this far past the end of a turn.
+JUNCTION_EXIT_M = 10.0
 #: Route points logged on ``/route`` (every n-th of the 1 m samples).
 ROUTE_LOG_STEP = 2
 
@@ -93,6 +111,12 @@ class EpisodeOutcome:
 def episode_seed(seed: int, route_id: int, model: str, repetition: int, stream: int = 0) -> np.random.SeedSequence:
     """The seed of one episode's random stream (detector noise, or ``stream=1``: the LiDAR cloud)."""
     return np.random.SeedSequence([int(seed), int(route_id), zlib.crc32(model.encode()), int(repetition), stream])
+
+
+def phantom_seed(seed: int, route_id: int, model: str) -> np.random.SeedSequence:
+    """The seed of a detector's persistent false positives on a route: the same in every repetition, as a real
+    detector hallucinates the same structures whenever it drives by."""
+    return np.random.SeedSequence([int(seed), int(route_id), zlib.crc32(model.encode()), 0x9A47])
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -224,8 +248,36 @@ def run_route_batch(
     rngs = [np.random.default_rng(episode_seed(seed, route.route_id, sp.model, sp.repetition)) for sp in specs]
     lidar_rngs = [np.random.default_rng(episode_seed(seed, route.route_id, sp.model, sp.repetition, 1))
                   for sp in specs]
-    n_act, n_ghost = traffic.num_actors, traffic.ghost_xy.shape[0]
-    det_state = DetectorState(profiles, rngs, n_act, n_ghost)
+    fol = traffic.followers
+    n_tr, n_fol = traffic.num_actors, fol.count
+    n_act, n_ghost = n_tr + n_fol, traffic.ghost_xy.shape[0]
+    cls_all = np.concatenate([traffic.cls, np.zeros(n_fol, np.int64)])
+    size = np.concatenate([traffic.size, fol.size])
+
+    # Persistent false positives: world-anchored, one set per (route, detector).
+    phantoms = [phantom_sites(p, phantom_seed(seed, route.route_id, sp.model), length)
+                for p, sp in zip(profiles, specs, strict=True)]
+    n_ph = [int(ph.s_m.size) for ph in phantoms]
+    n_p = max(n_ph, default=0)
+    ph_xy = np.zeros((b, n_p, 2))
+    ph_yaw = np.zeros((b, n_p))
+    ph_size = np.ones((b, n_p, 3))
+    ph_cls = np.zeros((b, n_p), np.int64)
+    ph_near = np.zeros((b, n_p))
+    ph_far = np.full((b, n_p), -1.0)
+    ph_logit = np.zeros((b, n_p))
+    for e, ph in enumerate(phantoms):
+        q = n_ph[e]
+        if q:
+            x, y, h = route.at(ph.s_m, ph.offset_m)
+            ph_xy[e, :q, 0], ph_xy[e, :q, 1] = x, y
+            ph_yaw[e, :q] = h + ph.yaw_rel
+            ph_size[e, :q] = ph.size
+            ph_cls[e, :q] = ph.cls
+            ph_near[e, :q], ph_far[e, :q] = ph.r_near, ph.r_far
+            ph_logit[e, :q] = ph.score_logit
+
+    det_state = DetectorState(profiles, rngs, n_act, n_ghost, n_ph)
     tracker = Tracker(trk_cfg, dt, n_scenes=b)
     controller = PlantController(ControllerConfig(), b)
     ego = BicycleModel(VehicleConfig(), np.full(b, route.xy[0, 0]), np.full(b, route.xy[0, 1]),
@@ -245,22 +297,51 @@ def run_route_batch(
                       y_m=route.xy[keep, 1], target_speed_mps=route.target_speed[keep], length_m=length)
         writers.append(w)
 
+    # Leaderboard criteria (loopgap.sim.scoring).
+    line = route.stop_line_s
+    is_light = route.junction_control == CONTROL_LIGHT
+    is_stop = route.junction_control == CONTROL_STOP
+    red_test = RedLightTest(line, is_light, b, 0.4 * LANE_WIDTH_M)
+    stop_test = StopTest(line, is_stop, STOP_ZONE_M, b)
+    lanes = np.array([[0.0, LANE_WIDTH_M], [LANE_WIDTH_M, LANE_WIDTH_M], [PARKING_OFFSET_M, PARKING_WIDTH_M]])
+    out_test = OutsideRouteLanesTest(b, lanes, 0.5 * LANE_WIDTH_M)
+    route_test = InRouteTest(b, length)
+    arc = np.where(route.junction_turn != 0, 0.5 * np.pi * route.town.turn_radius_m, 0.0)
+    j_lo, j_hi = route.junction_s - 2.0, route.junction_s + arc + JUNCTION_EXIT_M
+    stop_done = np.zeros((b, line.size), dtype=bool)
+    light_stop = np.zeros((b, line.size), dtype=bool)  # the planner decided to stop for this yellow light
+    light_seen = np.zeros((b, line.size), dtype=bool)  # this yellow phase was seen (the decision is taken)
+    # The tail point whose crossing of a stop line RunningRedLightTest checks (0.8 half-lengths behind the centre).
+    tail_back = EGO_CENTRE_X_M - 0.8 * 0.5 * EGO_LENGTH_M
+    tail_prev = np.full(b, -np.inf)
+
     n_path = traffic.n_path
-    m = n_act - n_path
+    m = n_tr - n_path
     t_start = np.full((b, m), np.inf)
     removed = np.zeros((b, n_act), dtype=bool)
     s_ego = np.zeros(b)
     best_s = np.zeros(b)
     still_s = np.zeros(b)
     running = np.ones(b, dtype=bool)
-    has_reg = np.zeros(b, dtype=bool)  # episodes with registered collision locations to forget
     outcomes: list[EpisodeOutcome | None] = [None] * b
     mover_yaw = np.arctan2(traffic.u[:, 1], traffic.u[:, 0]) if m else np.zeros(0)
     # Pedestrians judge the gap as if the car came at least at the speed limit: they do not bet on a slow
     # or waiting car staying slow (which the default planner, blind to pedestrians like PlanT, would punish).
     limit_at_conflict = np.interp(traffic.conflict_s, route.s, route.target_speed) if m else np.zeros(0)
-    size = traffic.size
     ego_box = np.array([[EGO_CENTRE_X_M, 0.0, EGO_LENGTH_M, EGO_WIDTH_M, 0.0]])
+    ego_rear_back = 0.5 * EGO_LENGTH_M - EGO_CENTRE_X_M  # rear bumper behind the rear axle
+
+    # Followers: one at a time per episode, on the route behind the ego.
+    f_on = np.zeros(b, dtype=bool)
+    f_k = np.zeros(b, dtype=np.int64)
+    f_timer = np.full(b, fol.delay_s[0] if n_fol else np.inf)
+    f_s = np.zeros(b)
+    f_v = np.zeros(b)
+    f_hit = np.zeros(b, dtype=bool)
+    hist_n = int(np.ceil(float(fol.reaction_s.max(initial=0.0)) / dt)) + 2
+    hist_s = np.zeros((b, hist_n))
+    hist_v = np.zeros((b, hist_n))
+    f_delay = np.round(fol.reaction_s / dt).astype(np.int64) if n_fol else np.zeros(0, np.int64)
 
     try:
         for k in range(max_frames):
@@ -271,8 +352,11 @@ def run_route_batch(
             t = k * dt
             pose = (ego.x[ia], ego.y[ia], ego.yaw[ia])
             s_ego[ia], lat = projector.project(ego.x[ia], ego.y[ia], s_ego[ia])
+            progress = np.maximum(s_ego[ia] - best_s[ia], 0.0)
             best_s[ia] = np.maximum(best_s[ia], s_ego[ia])
             speed = ego.speed[ia]
+            hist_s[ia, k % hist_n] = s_ego[ia]
+            hist_v[ia, k % hist_n] = speed
 
             # --- world at this frame ---
             pb, pv, pp = traffic.path_state(route, k)
@@ -297,11 +381,24 @@ def run_route_batch(
                 mxy = np.zeros((na, 0, 2))
                 mvel = np.zeros((na, 0, 2))
                 m_present = np.zeros((na, 0), dtype=bool)
-            wxy = np.concatenate([np.broadcast_to(pb[None, :, :2], (na, n_path, 2)), mxy], axis=1)
+            fxy = np.zeros((na, n_fol, 2))
+            fyaw = np.zeros((na, n_fol))
+            fvel = np.zeros((na, n_fol, 2))
+            f_present = np.zeros((na, n_fol), dtype=bool)
+            on = np.flatnonzero(f_on[ia])
+            if on.size:
+                fx, fy, fh = route.at(f_s[ia[on]])
+                col = f_k[ia[on]]
+                fxy[on, col, 0], fxy[on, col, 1], fyaw[on, col] = fx, fy, fh
+                fvel[on, col, 0] = f_v[ia[on]] * np.cos(fh)
+                fvel[on, col, 1] = f_v[ia[on]] * np.sin(fh)
+                f_present[on, col] = True
+            wxy = np.concatenate([np.broadcast_to(pb[None, :, :2], (na, n_path, 2)), mxy, fxy], axis=1)
             wyaw = np.concatenate([np.broadcast_to(pb[None, :, 6], (na, n_path)),
-                                   np.broadcast_to(mover_yaw[None, :], (na, m))], axis=1)
-            wvel = np.concatenate([np.broadcast_to(pv[None], (na, n_path, 2)), mvel], axis=1)
-            present = np.concatenate([np.broadcast_to(pp[None], (na, n_path)), m_present], axis=1) & ~removed[ia]
+                                   np.broadcast_to(mover_yaw[None, :], (na, m)), fyaw], axis=1)
+            wvel = np.concatenate([np.broadcast_to(pv[None], (na, n_path, 2)), mvel, fvel], axis=1)
+            present = np.concatenate([np.broadcast_to(pp[None], (na, n_path)), m_present, f_present],
+                                     axis=1) & ~removed[ia]
             rel, ryaw = _to_ego(wxy, wyaw, pose)
             rvel = _rotate_to_ego(wvel, pose[2])
             gt = np.zeros((na, n_act, 7))
@@ -311,10 +408,14 @@ def run_route_batch(
             gt[..., 6] = ryaw
             near = present & (np.hypot(rel[..., 0], rel[..., 1]) <= sim.gt_radius_m)
 
-            # --- collisions (ground truth), before anything moves ---
+            # --- criteria, before anything moves ---
+            new_events: list[list[Event]] = [[] for _ in range(na)]
+            for j in range(na):
+                cz = scores[ia[j]].collisions
+                if not cz.idle:
+                    cz.update(t, float(pose[0][j]), float(pose[1][j]))
             pinned = np.zeros(na, dtype=bool)
             close = near & (np.hypot(rel[..., 0] - EGO_CENTRE_X_M, rel[..., 1]) < 8.0)
-            new_events: list[list[Event]] = [[] for _ in range(na)]
             if close.any():
                 bi, ai = np.nonzero(close)
                 other = gt[bi, ai][:, [0, 1, 3, 4, 6]]
@@ -324,27 +425,42 @@ def run_route_batch(
                     hit[hit] = bev_area_intersection_pairs(mine[hit], other[hit]) > 1e-3
                 for j, a_id in zip(bi[hit].tolist(), ai[hit].tolist(), strict=True):
                     e = ia[j]
-                    is_ped = traffic.cls[a_id] == PEDESTRIAN
+                    is_ped = cls_all[a_id] == PEDESTRIAN
                     kind = "collision_pedestrian" if is_ped else "collision_vehicle"
-                    ev = scores[e].collision(k, t, kind, a_id, float(wxy[j, a_id, 0]), float(wxy[j, a_id, 1]))
+                    ev = scores[e].collision(k, t, kind, a_id, float(pose[0][j]), float(pose[1][j]))
                     if ev is not None:
                         new_events[j].append(ev)
-                        has_reg[e] = True
                     if is_ped:
                         removed[e, a_id] = True  # knocked over: out of the scene
+                    elif a_id >= n_tr:
+                        f_hit[e] = True  # rear-ended: the follower cannot drive through the ego
                     elif rel[j, a_id, 0] > EGO_CENTRE_X_M:
                         pinned[j] = True  # the ego cannot drive through a car
             kerb = np.abs(lat) > KERB_OFFSET_M
             for j in np.flatnonzero(kerb).tolist():
                 e = ia[j]
-                scores[e].forget_far(float(pose[0][j]), float(pose[1][j]))
                 ev = scores[e].collision(k, t, "collision_static", -1, float(pose[0][j]), float(pose[1][j]))
                 if ev is not None:
                     new_events[j].append(ev)
-                    has_reg[e] = True
-            for j in np.flatnonzero(has_reg[ia]).tolist():
-                scores[ia[j]].forget_far(float(pose[0][j]), float(pose[1][j]))
-                has_reg[ia[j]] = bool(scores[ia[j]]._registered)
+            lights = route.light_state(t)
+            tail = s_ego[ia] + tail_back
+            for j, jn in red_test.step(ia, tail_prev[ia], tail, lat, lights == RED):
+                lx, ly, _ = route.at(np.array([line[jn]]))
+                new_events[j].append(scores[ia[j]].infraction(
+                    k, "red_light", float(lx[0]), float(ly[0]),
+                    f"Agent ran a red light {jn} at (x={lx[0]:.3f}, y={ly[0]:.3f}, z=0.0)", actor_id=int(jn)))
+            tail_prev[ia] = tail
+            s_centre = s_ego[ia] + EGO_CENTRE_X_M
+            along_lane = (np.abs(lat) < 0.5 * LANE_WIDTH_M) & (np.cos(_wrap(pose[2] - np.interp(
+                s_ego[ia], route.s, route.heading))) > 0.0)
+            for j, jn in stop_test.step(ia, s_centre, speed, along_lane):
+                lx, ly, _ = route.at(np.array([line[jn]]))
+                new_events[j].append(scores[ia[j]].infraction(
+                    k, "stop_sign", float(lx[0]), float(ly[0]),
+                    f"Agent ran a stop with id={jn} at (x={lx[0]:.3f}, y={ly[0]:.3f}, z=0.0)", actor_id=int(jn)))
+            in_junction = ((s_centre[:, None] >= j_lo[None, :]) & (s_centre[:, None] <= j_hi[None, :])).any(axis=1)
+            out_test.step(ia, progress, lat, in_junction)
+            deviated = route_test.step(ia, progress, np.abs(lat))
 
             # --- perception ---
             # Only actors and ghost sites in range of some episode are handed to the detector.
@@ -357,9 +473,17 @@ def run_route_batch(
             gh[..., 2] = 0.5 * traffic.ghost_size[None, gcols, 2]
             gh[..., 3:6] = traffic.ghost_size[None, gcols]
             gh[..., 6] = gyaw_all[:, gcols]
-            raw_boxes, raw_cls, raw_scores, raw_ep = detect(det_state, ia, gt[:, acols], traffic.cls[acols],
-                                                            near[:, acols], gh, traffic.ghost_cls[gcols], acols,
-                                                            gcols)
+            prel, pyaw = _to_ego(ph_xy[ia], ph_yaw[ia], pose)
+            pd = np.hypot(prel[..., 0], prel[..., 1])
+            p_valid = (pd >= ph_near[ia]) & (pd <= ph_far[ia])
+            pboxes = np.zeros((na, n_p, 7))
+            pboxes[..., :2] = prel
+            pboxes[..., 2] = 0.5 * ph_size[ia][..., 2]
+            pboxes[..., 3:6] = ph_size[ia]
+            pboxes[..., 6] = pyaw
+            raw_boxes, raw_cls, raw_scores, raw_ep = detect(
+                det_state, ia, gt[:, acols], rvel[:, acols], cls_all[acols], near[:, acols], gh,
+                traffic.ghost_cls[gcols], acols, gcols, pboxes, ph_cls[ia], ph_logit[ia], p_valid, dt)
             keep = postprocess(raw_boxes, raw_scores, raw_cls, post_cfg, groups=raw_ep)
             d_boxes, d_cls, d_scores, d_ep = raw_boxes[keep], raw_cls[keep], raw_scores[keep], raw_ep[keep]
             bounds = np.searchsorted(d_ep, np.arange(na + 1))
@@ -369,12 +493,35 @@ def run_route_batch(
             shown, s_slot = flat.select(conf), t_slot[conf]
             t_bounds = np.searchsorted(s_slot, np.arange(na + 1))
 
+            # --- privileged map state: where the ego must stand (red light, stop sign), as PlanT's light hazard ---
+            front = s_ego[ia] + EGO_CENTRE_X_M + 0.5 * EGO_LENGTH_M
+            to_line = line[None, :] - front[:, None]
+            is_done = stop_done[ia]
+            is_done |= is_stop[None, :] & (speed[:, None] < 0.1) & (to_line < STOP_DONE_M) & (to_line > -1.0)
+            stop_done[ia] = is_done
+            # A yellow light is stopped for if that is possible at the comfortable deceleration when it is first
+            # seen; the decision then holds until the light is green again (else braking itself would flip it).
+            can_stop = speed[:, None] ** 2 <= 2.0 * LIGHT_STOP_DECEL_MPS2 * np.maximum(to_line, 0.0)
+            latch = light_stop[ia]
+            fresh = (lights[None, :] == YELLOW) & ~light_seen[ia]
+            latch = np.where(lights[None, :] == GREEN, False, latch | (fresh & can_stop))
+            light_stop[ia] = latch
+            light_seen[ia] = np.where(lights[None, :] == GREEN, False, light_seen[ia] | (lights[None, :] == YELLOW)
+                                      & (to_line > -1.0) & (to_line < float(ROUTE_POINTS)))
+            hazard = (to_line > -1.0) & (
+                (is_light[None, :] & ((lights[None, :] == RED) | latch))
+                | (is_stop[None, :] & ~is_done))
+            stand = np.where(hazard, to_line - STOP_BEFORE_LINE_M, np.inf).min(axis=1)
+
             # --- planning (perception drives; ground truth is logged only) ---
-            route_ahead = torch.from_numpy(projector.ahead(s_ego[ia], pose).astype(np.float32))
+            ahead_np = projector.ahead(s_ego[ia], pose)
+            ahead_np[..., 2] = np.where(np.arange(ROUTE_POINTS)[None, :] * ROUTE_SPACING_M >= stand[:, None], 0.0,
+                                        ahead_np[..., 2])
+            route_ahead = torch.from_numpy(ahead_np.astype(np.float32))
             vis = visible[shown.classes]
             objs_np, mask_np = _pack_planner_inputs(
                 _planner_rows(shown.boxes[vis], shown.velocities[vis], shown.classes[vis]), s_slot[vis],
-                gt, rvel, traffic.cls, near & visible[traffic.cls][None, :])
+                gt, rvel, cls_all, near & visible[cls_all][None, :])
             objs, mask = torch.from_numpy(objs_np), torch.from_numpy(mask_np)
             with torch.no_grad():
                 wps_t = planner(torch.cat([route_ahead, route_ahead]), objs, mask,
@@ -399,7 +546,7 @@ def run_route_batch(
                 w.write_ego(k, x_m=pose[0][j], y_m=pose[1][j], yaw_rad=pose[2][j], speed_mps=speed[j],
                             steer=steer[j], throttle=throttle[j], brake=brake[j])
                 sel = near[j]
-                w.write_ground_truth(k, ids=np.flatnonzero(sel), classes=traffic.cls[sel], boxes=gt[j, sel],
+                w.write_ground_truth(k, ids=np.flatnonzero(sel), classes=cls_all[sel], boxes=gt[j, sel],
                                      velocities=rvel[j, sel])
                 lo, hi = bounds[j], bounds[j + 1]
                 w.write_detections(k, classes=d_cls[lo:hi], boxes=d_boxes[lo:hi], scores=d_scores[lo:hi],
@@ -418,27 +565,30 @@ def run_route_batch(
                     w.write_event(k, ev.type, x_m=ev.x_m, y_m=ev.y_m, actor_id=ev.actor_id, penalty=ev.penalty,
                                   description=ev.description)
 
-            # --- termination ---
+            # --- termination (RouteCompletionTest, InRouteTest, ActorSpeedAboveThresholdTest, route timeout) ---
             still_s[ia] = np.where(speed < BLOCKED_SPEED_MPS, still_s[ia] + dt, 0.0)
-            ends = ((best_s[ia] >= length - 2.0) | (np.abs(lat) > ROUTE_DEVIATION_M) | (still_s[ia] >= blocked_s)
-                    | (t + dt > timeout_s) | (k == max_frames - 1))
+            to_end = np.hypot(pose[0] + EGO_CENTRE_X_M * np.cos(pose[2]) - route.xy[-1, 0],
+                              pose[1] + EGO_CENTRE_X_M * np.sin(pose[2]) - route.xy[-1, 1])
+            completed = (best_s[ia] > 0.99 * length) & (to_end < COMPLETION_DISTANCE_M)
+            ends = completed | deviated | (still_s[ia] > blocked_s) | (t + dt > timeout_s) | (k == max_frames - 1)
             for j in np.flatnonzero(ends).tolist():
                 e = ia[j]
-                status: str | None = None
-                kind = ""
-                if best_s[e] >= length - 2.0:
-                    status, kind, desc = "Completed", "route_completed", "Route completed"
-                elif abs(lat[j]) > ROUTE_DEVIATION_M:
+                if completed[j]:
+                    status, kind, desc = "Completed", "route_completed", "Destination was successfully reached"
+                elif deviated[j]:
                     status, kind = "Failed - Agent deviated from the route", "route_deviation"
-                    desc = f"Agent deviated from the route at (x={pose[0][j]:.1f}, y={pose[1][j]:.1f})"
-                elif still_s[e] >= blocked_s:
+                    desc = f"Agent deviated from the route at (x={pose[0][j]:.3f}, y={pose[1][j]:.3f}, z=0.0)"
+                elif still_s[e] > blocked_s:
                     status, kind = "Failed - Agent got blocked", "blocked"
-                    desc = f"Agent got blocked at (x={pose[0][j]:.1f}, y={pose[1][j]:.1f})"
-                elif t + dt > timeout_s or k == max_frames - 1:
+                    desc = f"Agent got blocked at (x={pose[0][j]:.3f}, y={pose[1][j]:.3f}, z=0.0)"
+                else:
                     status, kind, desc = "Failed - Agent timed out", "timeout", "Agent timed out"
-                if status is None:
-                    continue
-                ev = scores[e].termination(k, kind, float(pose[0][j]), float(pose[1][j]), desc)
+                x0, y0 = float(pose[0][j]), float(pose[1][j])
+                lane_ev = scores[e].outside_lanes(k, float(out_test.wrong_m[e]), float(out_test.total_m[e]), x0, y0)
+                if lane_ev is not None:
+                    writers[e].write_event(k, lane_ev.type, x_m=x0, y_m=y0, penalty=lane_ev.penalty,
+                                           description=lane_ev.description)
+                ev = scores[e].termination(k, kind, x0, y0, desc)
                 outcomes[e] = _finish(writers[e], specs[e], route, scores[e], ev, status, best_s[e], k, t)
                 running[e] = False
                 tracker.drop(e)
@@ -451,10 +601,68 @@ def run_route_batch(
             pin_all = np.zeros(b, dtype=bool)
             pin_all[ia] = pinned
             ego.speed = np.where(pin_all & active, 0.0, ego.speed)
+            if n_fol:
+                _move_followers(route, fol, ia[running[ia]], k, dt, s_ego, ego.speed, hist_s, hist_v, f_delay,
+                                f_on, f_k, f_timer, f_s, f_v, f_hit, ego_rear_back)
     finally:
         for w in writers:
             w.close()
     return [o for o in outcomes if o is not None]
+
+
+def _move_followers(route: Route, fol: Followers, idx: np.ndarray, k: int, dt: float, s_ego: np.ndarray,
+                    ego_speed: np.ndarray, hist_s: np.ndarray, hist_v: np.ndarray, f_delay: np.ndarray,
+                    f_on: np.ndarray, f_k: np.ndarray, f_timer: np.ndarray, f_s: np.ndarray, f_v: np.ndarray,
+                    f_hit: np.ndarray, ego_rear_back: float) -> None:
+    """Advance the followers of the episodes ``idx`` one frame (in place): spawn, IDM on the ego as it was one
+    reaction time ago, contact, turning off."""
+    n_fol = fol.count
+    # Spawn the next follower once its delay has passed and there is room behind the ego.
+    off = idx[~f_on[idx] & (f_k[idx] < n_fol)]
+    if off.size:
+        f_timer[off] -= dt
+        kk = np.minimum(f_k[off], n_fol - 1)
+        at = s_ego[off] - ego_rear_back - fol.spawn_gap_m[kk] - 0.5 * fol.size[kk, 0]
+        go = (f_timer[off] <= 0.0) & (at > 0.0)
+        sp = off[go]
+        f_on[sp] = True
+        f_s[sp] = at[go]
+        f_v[sp] = ego_speed[sp]
+    on = idx[f_on[idx]]
+    if on.size == 0:
+        return
+    kk = f_k[on]
+    half = 0.5 * fol.size[kk, 0]
+    h = hist_s.shape[1]
+    lag = (k - f_delay[kk]) % h
+    seen_s = np.where(k >= f_delay[kk], hist_s[on, lag], 0.0)
+    seen_v = np.where(k >= f_delay[kk], hist_v[on, lag], 0.0)
+    gap = np.maximum(seen_s - ego_rear_back - (f_s[on] + half), 0.1)
+    limit = np.interp(np.clip(f_s[on], 0.0, route.length_m), route.s, route.target_speed)
+    a_max, b_comf = 1.5, 3.0
+    v = f_v[on]
+    s_star = 2.0 + v * fol.headway_s[kk] + v * (v - seen_v) / (2.0 * np.sqrt(a_max * b_comf))
+    acc = a_max * (1.0 - (v / np.maximum(limit, 0.1)) ** 4 - (np.maximum(s_star, 0.0) / gap) ** 2)
+    acc = np.clip(acc, -fol.max_decel_mps2[kk], a_max)
+    v_new = np.maximum(v + acc * dt, 0.0)
+    s_new = f_s[on] + 0.5 * (v + v_new) * dt
+    # After a contact the follower is held behind the ego (it cannot drive through it); a slight overlap stays,
+    # so that a follower pushing against a standing ego is one continuous contact.
+    limit_s = s_ego[on] - ego_rear_back - half + 0.3
+    hit = f_hit[on] | (s_new > limit_s)
+    v_new = np.where(hit, np.minimum(v_new, ego_speed[on]), v_new)
+    s_new = np.where(hit, np.minimum(s_new, limit_s), s_new)
+    f_hit[on] = False
+    # Turn off at a junction it passes (where its driver wants to), or when left far behind.
+    js = route.junction_s
+    passed = (f_s[on][:, None] < js[None, :] + 5.0) & (s_new[:, None] >= js[None, :] + 5.0)
+    leaves = (passed & fol.leaves[kk]).any(axis=1) | (s_ego[on] - ego_rear_back - (s_new + half) > FOLLOWER_GIVE_UP_M)
+    f_s[on], f_v[on] = s_new, v_new
+    gone = on[leaves]
+    f_on[gone] = False
+    f_k[gone] += 1
+    nxt = np.minimum(f_k[gone], n_fol - 1)
+    f_timer[gone] = fol.delay_s[nxt]
 
 
 def _finish(writer: EpisodeWriter, spec: EpisodeSpec, route: Route, score: EpisodeScore, ev: Event, status: str,

@@ -1,10 +1,23 @@
-"""Towns and routes: procedurally generated road polylines with junctions, lane geometry and speed limits.
+"""Towns and routes: procedurally generated road polylines with junctions, lane geometry, speed limits,
+traffic lights and stop signs.
 
-A town is a style (block length, speed limit, traffic density); a route is a polyline through that town,
-sampled every metre: straight blocks joined at junctions, where the route goes straight on or turns left or
-right along a quarter circle. Target speeds are the town's limit on straights and the curve speed
-``sqrt(a_lat * radius)`` in turns. Lanes: the ego drives on the route centre line; the oncoming lane is
-``lane_width_m`` to the left, the parking lane beyond the right lane edge, sidewalks beyond that.
+A town is a style (block length, speed limit, traffic density, how its junctions are controlled); a route is a
+polyline through that town, sampled every metre: straight blocks joined at junctions, where the route goes
+straight on or turns left or right along a quarter circle. Target speeds are the town's limit on straights and
+the curve speed ``sqrt(a_lat * radius)`` in turns. Lanes: the ego drives on the route centre line; the oncoming
+lane is ``LANE_WIDTH_M`` to the left, the parking lane beyond the right lane edge, sidewalks beyond that.
+
+**Routes never cross themselves.** The route's heading stays within a quarter turn of its initial heading (a
+left turn is only taken while the route is not already heading left of its start, and likewise right), so the
+route advances monotonically along its initial direction. Two vertical runs are then separated by at least one
+straight block, and no two parts of a route come closer than ~0.7 blocks except consecutive ones; there is no
+junction where the route meets itself (there is none to give right of way at).
+
+**Junction control.** Each junction is uncontrolled, signalised or has a stop sign (probabilities per town).
+A traffic light cycles green -> yellow (``YELLOW_S``) -> red for the route's approach, with a green time and
+a phase offset drawn per junction; red lasts as long as the crossing road's green plus its yellow. Its stop
+line is ``STOP_LINE_BACK_M`` before the junction entry. A stop sign has the same stop line; its trigger
+volume is the ``STOP_ZONE_M`` before it. Light states are a pure function of time, never of the ego.
 
 Everything is a pure function of ``(seed, route_id)``, so every detector meets the same routes.
 """
@@ -17,7 +30,8 @@ import numpy as np
 
 from loopgap._typing import NDArrayFloat
 
-__all__ = ["LANE_WIDTH_M", "TOWNS", "Route", "Town", "make_route", "route_seed"]
+__all__ = ["CONTROL_LIGHT", "CONTROL_NONE", "CONTROL_STOP", "GREEN", "LANE_WIDTH_M", "RED", "STOP_LINE_BACK_M",
+           "STOP_ZONE_M", "TOWNS", "YELLOW", "YELLOW_S", "Route", "Town", "make_route", "route_seed"]
 
 #: Lane width; the oncoming lane's centre is this far left of the route.
 LANE_WIDTH_M = 3.5
@@ -25,6 +39,18 @@ LANE_WIDTH_M = 3.5
 SPACING_M = 1.0
 #: Comfortable lateral acceleration that sets curve speeds.
 LATERAL_ACCEL_MPS2 = 2.5
+#: Junction control codes.
+CONTROL_NONE, CONTROL_LIGHT, CONTROL_STOP = 0, 1, 2
+#: Light states.
+GREEN, YELLOW, RED = 0, 1, 2
+#: CARLA's default yellow time (``carla.TrafficLight.set_yellow_time`` defaults to 3 s in the 0.9 series).
+YELLOW_S = 3.0
+#: Green time of one approach, drawn per junction (the crossing road's green is drawn alike).
+GREEN_RANGE_S = (7.0, 13.0)
+#: Stop line distance before the junction entry (where crossing traffic passes).
+STOP_LINE_BACK_M = 5.0
+#: Length of a stop sign's trigger volume before its stop line.
+STOP_ZONE_M = 4.0
 
 
 @dataclass(frozen=True)
@@ -37,6 +63,8 @@ class Town:
         speed_mps: Speed limit on straights.
         traffic: Traffic density multiplier.
         turn_radius_m: Radius of turns at junctions.
+        p_light: Probability that a junction is signalised.
+        p_stop: Probability that a junction has a stop sign (the rest are uncontrolled).
     """
 
     name: str
@@ -44,16 +72,19 @@ class Town:
     speed_mps: float
     traffic: float
     turn_radius_m: float
+    p_light: float = 0.5
+    p_stop: float = 0.25
 
 
 #: Six towns, like Longest6's Town01-Town06 (small town, village, city, highway-ish loop, city, suburb).
+#: Small towns have more stop signs, cities more lights, the highway-ish Town04 and suburban Town06 fewer of both.
 TOWNS: tuple[Town, ...] = (
-    Town("Town01", 110.0, 8.3, 1.0, 9.0),
-    Town("Town02", 80.0, 8.3, 0.8, 8.0),
-    Town("Town03", 120.0, 9.7, 1.3, 10.0),
-    Town("Town04", 200.0, 12.5, 1.0, 14.0),
-    Town("Town05", 130.0, 9.7, 1.2, 10.0),
-    Town("Town06", 170.0, 11.1, 0.9, 12.0),
+    Town("Town01", 110.0, 8.3, 1.0, 9.0, 0.45, 0.30),
+    Town("Town02", 80.0, 8.3, 0.8, 8.0, 0.35, 0.40),
+    Town("Town03", 120.0, 9.7, 1.3, 10.0, 0.60, 0.20),
+    Town("Town04", 200.0, 12.5, 1.0, 14.0, 0.40, 0.15),
+    Town("Town05", 130.0, 9.7, 1.2, 10.0, 0.60, 0.20),
+    Town("Town06", 170.0, 11.1, 0.9, 12.0, 0.35, 0.25),
 )
 
 
@@ -70,6 +101,10 @@ class Route:
         target_speed: ``(R,)`` speed limit from each point on, m/s.
         junction_s: ``(J,)`` arc lengths of the junction centres.
         junction_turn: ``(J,)`` -1 right, 0 straight, +1 left.
+        junction_control: ``(J,)`` ``CONTROL_NONE``, ``CONTROL_LIGHT`` or ``CONTROL_STOP``.
+        light_green_s: ``(J,)`` green time of the route's approach (lights only).
+        light_cycle_s: ``(J,)`` full cycle (green + yellow + red).
+        light_offset_s: ``(J,)`` phase of the cycle at t = 0.
     """
 
     route_id: int
@@ -80,11 +115,28 @@ class Route:
     target_speed: NDArrayFloat
     junction_s: NDArrayFloat
     junction_turn: np.ndarray
+    junction_control: np.ndarray
+    light_green_s: NDArrayFloat
+    light_cycle_s: NDArrayFloat
+    light_offset_s: NDArrayFloat
 
     @property
     def length_m(self) -> float:
         """Length along the polyline."""
         return float(self.s[-1])
+
+    @property
+    def stop_line_s(self) -> NDArrayFloat:
+        """``(J,)`` arc length of each junction's stop line."""
+        return np.maximum(self.junction_s - STOP_LINE_BACK_M, 0.0)
+
+    def light_state(self, t_s: float) -> np.ndarray:
+        """``(J,)`` state (``GREEN``, ``YELLOW``, ``RED``) of every junction's light for the route's approach at
+        time ``t_s``; uncontrolled and stop-sign junctions read ``GREEN``."""
+        phase = np.mod(t_s + self.light_offset_s, self.light_cycle_s)
+        state = np.where(phase < self.light_green_s, GREEN,
+                         np.where(phase < self.light_green_s + YELLOW_S, YELLOW, RED))
+        return np.where(self.junction_control == CONTROL_LIGHT, state, GREEN)
 
     def at(self, s: NDArrayFloat, offset_m: NDArrayFloat | float = 0.0) -> tuple[NDArrayFloat, NDArrayFloat,
                                                                                      NDArrayFloat]:
@@ -125,8 +177,11 @@ def make_route(route_id: int, length_m: float, seed: int, town: Town | None = No
     s = rng.uniform(0.4, 1.0) * town.block_m
     arc = 0.5 * np.pi * town.turn_radius_m
     v_curve = min(town.speed_mps, float(np.sqrt(LATERAL_ACCEL_MPS2 * town.turn_radius_m)))
+    rel = 0  # quarter turns away from the initial heading; kept in {-1, 0, 1} so the route never crosses itself
     while s < length_m - 20.0:
-        turn = int(rng.choice([-1, 0, 1], p=[0.25, 0.5, 0.25]))
+        p = np.array([0.25 if rel > -1 else 0.0, 0.5, 0.25 if rel < 1 else 0.0])
+        turn = int(rng.choice([-1, 0, 1], p=p / p.sum()))
+        rel += turn
         junctions.append(s)
         turns.append(turn)
         if turn:
@@ -144,4 +199,14 @@ def make_route(route_id: int, length_m: float, seed: int, town: Town | None = No
     xy += rng.uniform(-500.0, 500.0, size=2)
     s_arr = np.arange(n) * SPACING_M
     s_arr[-1] = length_m
-    return Route(route_id, town, xy, s_arr, heading, speed, np.asarray(junctions), np.asarray(turns))
+    # Junction control, drawn after the geometry so that it changes nothing of it.
+    j = len(junctions)
+    u = rng.random(j)
+    control = np.where(u < town.p_light, CONTROL_LIGHT, np.where(u < town.p_light + town.p_stop, CONTROL_STOP,
+                                                                  CONTROL_NONE))
+    green = rng.uniform(*GREEN_RANGE_S, j)
+    cross_green = rng.uniform(*GREEN_RANGE_S, j)
+    cycle = green + cross_green + 2 * YELLOW_S
+    offset = rng.uniform(0.0, 1.0, j) * cycle
+    return Route(route_id, town, xy, s_arr, heading, speed, np.asarray(junctions, dtype=np.float64),
+                 np.asarray(turns, dtype=np.int64), control.astype(np.int64), green, cycle, offset)

@@ -25,7 +25,7 @@ import torch
 from loopgap.agent.planner import Planner, PlannerConfig, RulePlanner, load_torchscript_planner
 from loopgap.config import AgentConfig, SimConfig
 from loopgap.errors import SimError
-from loopgap.sim.detector import DEFAULT_MODELS, PROFILES
+from loopgap.sim.detector import DEFAULT_MODELS, get_profile, model_names
 from loopgap.sim.episode import EpisodeOutcome, EpisodeSpec, run_route_batch
 from loopgap.sim.routes import make_route
 from loopgap.sim.traffic import make_traffic
@@ -100,8 +100,11 @@ def episode_path(out_dir: str | Path, model: str, route_id: int, repetition: int
     return Path(out_dir) / model / f"route{route_id:02d}_rep{repetition}.mcap"
 
 
-def resolve_models(models: int | str | Sequence[str] | None) -> tuple[str, ...]:
-    """Model names from a count (the first N of the 16), a comma-separated string or a list.
+def resolve_models(models: int | str | Sequence[str] | None, seed: int = 0) -> tuple[str, ...]:
+    """Model names from a count, a comma-separated string or a list.
+
+    A count ``N <= 16`` is the first ``N`` study models; ``N > 16`` samples ``N`` profiles from the documented
+    prior (``docs/detector-profiles.md``) with ``seed``, named ``prior-s{seed}-{i:03d}``.
 
     Raises:
         SimError: An unknown name or an impossible count.
@@ -110,15 +113,17 @@ def resolve_models(models: int | str | Sequence[str] | None) -> tuple[str, ...]:
         return DEFAULT_MODELS
     if isinstance(models, int) or (isinstance(models, str) and models.strip().isdigit()):
         n = int(models)
-        if not 1 <= n <= len(DEFAULT_MODELS):
-            raise SimError("--models", f"a count must be in 1..{len(DEFAULT_MODELS)}, got {n}")
-        return DEFAULT_MODELS[:n]
+        if not 1 <= n <= 100_000:
+            raise SimError("--models", f"a count must be in 1..100000, got {n}")
+        return model_names(n, int(seed))
     names = [m.strip() for m in (models.split(",") if isinstance(models, str) else models) if m.strip()]
     if not names:
         raise SimError("--models", "no model named")
-    unknown = [m for m in names if m not in PROFILES]
-    if unknown:
-        raise SimError("--models", f"unknown model {unknown[0]!r} (known: {', '.join(PROFILES)})")
+    for m in names:
+        try:
+            get_profile(m)
+        except KeyError as exc:
+            raise SimError("--models", str(exc.args[0])) from None
     return tuple(dict.fromkeys(names))
 
 
@@ -219,7 +224,7 @@ def simulate_study(
                               ("seed", seed), ("repetitions", repetitions), ("jobs", jobs)) if v is not None}
     cfg = dataclasses.replace(base, **over)  # type: ignore[arg-type]
     agent = agent or AgentConfig()
-    names = resolve_models(models if models is not None else cfg.models)
+    names = resolve_models(models if models is not None else cfg.models, cfg.seed)
     if cfg.routes < 1:
         raise SimError("--routes", f"must be >= 1, got {cfg.routes}")
     if not cfg.route_length_m >= 50.0:

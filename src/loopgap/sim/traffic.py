@@ -4,9 +4,13 @@ pedestrians and parked cars, plus the "ghost" sites where detectors hallucinate 
 Two kinds of actors:
 
 * **Path actors** follow the route polyline at a lateral offset and ignore the ego: lead vehicles (ego lane,
-  IDM car-following with scheduled stops, i.e. jams and red lights ahead), oncoming vehicles (left lane,
-  reverse direction, constant speed) and parked cars (parking lane, static). Their motion does not depend on
+  IDM car-following; they stop at red lights, stop signs and the odd jam), oncoming vehicles (left lane,
+  reverse direction, constant speed) and parked cars (parking lane, static; ``ENCROACH_FRACTION`` of them
+  stand partly in the ego lane). Their motion does not depend on
   the ego, so it is precomputed once per route as a timetable shared by every detector's episode.
+* **Followers** come up behind the ego in its lane and follow it (IDM with a reaction time and a braking
+  limit), so an ego that brakes hard can be rear-ended; they turn off at junctions. Their parameters are
+  drawn per route, their motion is integrated per episode (:class:`Followers`).
 * **Movers** cross the route on a straight line once triggered by the ego: a vehicle at a junction starts so
   that it would meet an ego driving at the speed limit (the ego must yield, as in Longest6's junction
   scenarios); a pedestrian steps onto the road only when the ego is far enough away to clear the ego lane
@@ -24,9 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
-from loopgap.sim.routes import LANE_WIDTH_M, Route, route_seed
+from loopgap.sim.routes import CONTROL_LIGHT, CONTROL_STOP, LANE_WIDTH_M, RED, YELLOW, Route, route_seed
 
-__all__ = ["CAR", "PEDESTRIAN", "Traffic", "make_traffic"]
+__all__ = ["CAR", "PEDESTRIAN", "Followers", "Traffic", "make_traffic"]
 
 CAR, PEDESTRIAN = 0, 1
 KIND_LEAD, KIND_ONCOMING, KIND_PARKED, KIND_CROSSING, KIND_PEDESTRIAN = range(5)
@@ -38,6 +42,12 @@ SIDEWALK_RIGHT_M = -(0.5 * LANE_WIDTH_M + 3.5)
 SIDEWALK_LEFT_M = 1.5 * LANE_WIDTH_M + 2.0
 #: How far out on its road a crossing vehicle waits for its trigger.
 CROSS_START_M = 28.0
+#: Deceleration at which a lead vehicle still stops for a yellow light (otherwise it goes through).
+LIGHT_DECEL_MPS2 = 3.5
+#: Lead vehicles wait this long at a stop sign.
+STOP_SIGN_WAIT_S = (1.0, 2.5)
+#: Fraction of parked cars that stand badly, partly in the ego lane (the planner must nudge around them).
+ENCROACH_FRACTION = 0.15
 
 
 @dataclass(frozen=True)
@@ -61,6 +71,7 @@ class Traffic:
         clear_s: ``(M,)`` time a gap-accepting mover needs to clear the ego lane.
         ghost_xy: ``(G, 2)`` world positions of ghost sites; ``ghost_yaw`` ``(G,)``; ``ghost_size`` ``(G, 3)``;
         ghost_cls: ``(G,)`` class codes.
+        followers: The route's schedule of vehicles behind the ego.
         dt_s: Timetable step.
     """
 
@@ -84,6 +95,7 @@ class Traffic:
     ghost_yaw: NDArrayFloat
     ghost_size: NDArrayFloat
     ghost_cls: NDArrayInt
+    followers: Followers
     dt_s: float
 
     @property
@@ -112,7 +124,9 @@ class Traffic:
 def _idm_timetable(route: Route, s0: NDArrayFloat, v0: NDArrayFloat, length: NDArrayFloat,
                    stops: NDArrayFloat, waits: NDArrayFloat, frames: int, dt: float) -> tuple[NDArrayFloat,
                                                                                             NDArrayFloat]:
-    """IDM car-following of the lead vehicles (front first) with scheduled stops; ``(T, n)`` s and v."""
+    """IDM car-following of the lead vehicles (front first) with scheduled stops (stop signs, jams) and the
+    route's traffic lights (a lead stops at a red light, and at a yellow one if it can do so at
+    ``LIGHT_DECEL_MPS2``); ``(T, n)`` s and v."""
     n = s0.size
     s_tab = np.full((frames, n), np.nan)
     v_tab = np.zeros((frames, n))
@@ -125,6 +139,8 @@ def _idm_timetable(route: Route, s0: NDArrayFloat, v0: NDArrayFloat, length: NDA
     waited = np.zeros(n)
     idx = np.arange(n)
     end = route.length_m + 30.0
+    lights = route.junction_control == CONTROL_LIGHT
+    light_line = route.stop_line_s[lights]
     for k in range(frames):
         s_tab[k] = np.where(s <= route.length_m, s, np.nan)
         v_tab[k] = v
@@ -146,6 +162,15 @@ def _idm_timetable(route: Route, s0: NDArrayFloat, v0: NDArrayFloat, length: NDA
         done = at_stop & (waited >= wait_len)
         stop_i = stop_i + done
         waited = np.where(done, 0.0, waited)
+        if light_line.size:
+            state = route.light_state(k * dt)[lights]
+            gap_l = light_line[None, :] - (s + 0.5 * length)[:, None]
+            can_stop = v[:, None] ** 2 <= 2.0 * LIGHT_DECEL_MPS2 * np.maximum(gap_l, 0.0)
+            halt = (gap_l > -0.5) & ((state[None, :] == RED) | ((state[None, :] == YELLOW) & can_stop))
+            g_light = np.where(halt, np.maximum(gap_l, 0.0), np.inf).min(axis=1)
+            use_l = g_light < gap
+            gap = np.where(use_l, g_light, gap)
+            dv = np.where(use_l, v, dv)
         s_star = s_min + v * headway + v * dv / (2 * np.sqrt(a_max * b))
         acc = a_max * (1 - (v / np.maximum(want, 0.1)) ** 4 - (np.maximum(s_star, 0) / np.maximum(gap, 0.1)) ** 2)
         acc = np.clip(acc, -8.0, a_max)
@@ -155,6 +180,37 @@ def _idm_timetable(route: Route, s0: NDArrayFloat, v0: NDArrayFloat, length: NDA
         if (s > end).all():
             break  # every lead has left the route; the rest of the table stays NaN
     return s_tab, v_tab
+
+
+@dataclass(frozen=True)
+class Followers:
+    """Vehicles that come up behind the ego, one at a time (their motion depends on the ego, so the episode
+    loop integrates it; every parameter is drawn from the route's seed, so every detector meets the same
+    drivers).
+
+    Follower ``k`` appears ``delay_s[k]`` after follower ``k - 1`` left (the first one after the start),
+    ``spawn_gap_m[k]`` behind the ego at the ego's speed; it follows the ego by the IDM with time headway
+    ``headway_s[k]``, reacting to what the ego did ``reaction_s[k]`` ago, braking at most ``max_decel_mps2[k]``;
+    it turns off at the first junction it passes where ``leaves[k, j]``.
+
+    Attributes:
+        size: ``(K, 3)`` length, width, height.
+        delay_s, spawn_gap_m, headway_s, reaction_s, max_decel_mps2: ``(K,)``.
+        leaves: ``(K, J)`` bool.
+    """
+
+    size: NDArrayFloat
+    delay_s: NDArrayFloat
+    spawn_gap_m: NDArrayFloat
+    headway_s: NDArrayFloat
+    reaction_s: NDArrayFloat
+    max_decel_mps2: NDArrayFloat
+    leaves: NDArrayBool
+
+    @property
+    def count(self) -> int:
+        """Followers in the route's schedule."""
+        return int(self.delay_s.size)
 
 
 def make_traffic(route: Route, seed: int, frames: int, dt_s: float, density: float = 1.0,
@@ -188,11 +244,18 @@ def make_traffic(route: Route, seed: int, frames: int, dt_s: float, density: flo
     lead_v0 = limit * rng.uniform(0.6, 0.95, n_lead)
     lead_size = car_sizes(n_lead)
     n_stops = max(1, int(np.ceil(3 * km)))
-    stops = np.sort(rng.uniform(40.0, max(50.0, L - 10.0), (n_lead, n_stops)), axis=1)
-    keep = rng.random((n_lead, n_stops)) < 0.6 * min(dens, 1.5)
-    stops = np.where(keep, stops, np.inf)
-    stops = np.sort(stops, axis=1)
-    waits = rng.uniform(3.0, 10.0, (n_lead, n_stops))
+    jams = np.sort(rng.uniform(40.0, max(50.0, L - 10.0), (n_lead, n_stops)), axis=1)
+    # Jams are rarer now that lights stop traffic by themselves.
+    keep = rng.random((n_lead, n_stops)) < 0.25 * min(dens, 1.5)
+    jams = np.where(keep, jams, np.inf)
+    jam_waits = rng.uniform(3.0, 10.0, (n_lead, n_stops))
+    sign_line = route.stop_line_s[route.junction_control == CONTROL_STOP]
+    sign_waits = rng.uniform(*STOP_SIGN_WAIT_S, (n_lead, sign_line.size))
+    stops = np.concatenate([jams, np.broadcast_to(sign_line, (n_lead, sign_line.size))], axis=1)
+    waits = np.concatenate([jam_waits, sign_waits], axis=1)
+    order = np.argsort(stops, axis=1, kind="stable")
+    stops = np.take_along_axis(stops, order, axis=1)
+    waits = np.take_along_axis(waits, order, axis=1)
     lead_s, lead_v = _idm_timetable(route, lead_s0, lead_v0, lead_size[:, 0], stops, waits, frames, dt_s)
 
     # Oncoming: constant speed against the route, spawned over the expected duration.
@@ -222,9 +285,12 @@ def make_traffic(route: Route, seed: int, frames: int, dt_s: float, density: flo
     s_park = s_park[keep]
     n_park = s_park.size
     park_s = np.broadcast_to(s_park, (frames, n_park)).copy()
+    # Some stand badly: 0.8-1.6 m into the ego lane.
+    park_offset = PARKING_OFFSET_M + np.where(rng.random(n_park) < ENCROACH_FRACTION,
+                                              rng.uniform(0.8, 1.6, n_park), 0.0)
 
     n_path = n_lead + n_onc + n_park
-    path_offset = np.concatenate([np.zeros(n_lead), np.full(n_onc, LANE_WIDTH_M), np.full(n_park, PARKING_OFFSET_M)])
+    path_offset = np.concatenate([np.zeros(n_lead), np.full(n_onc, LANE_WIDTH_M), park_offset])
     path_reverse = np.concatenate([np.zeros(n_lead, bool), np.ones(n_onc, bool), rng.random(n_park) < 0.3])
     s_table = np.concatenate([lead_s, onc_s, park_s], axis=1)
     v_table = np.concatenate([lead_v, onc_v, np.zeros((frames, n_park))], axis=1)
@@ -271,6 +337,18 @@ def make_traffic(route: Route, seed: int, frames: int, dt_s: float, density: flo
     ghost_cls = (rng.random(n_ghost) < 0.15).astype(np.int64)
     ghost_size = np.where(ghost_cls[:, None] == PEDESTRIAN, np.array([0.5, 0.5, 1.7]), np.array([4.5, 1.9, 1.5]))
 
+    # Vehicles behind the ego, one at a time.
+    k_f = max(2, int(np.ceil(L / 100.0)))
+    followers = Followers(
+        size=car_sizes(k_f),
+        delay_s=rng.uniform(3.0, 25.0, k_f) / max(dens, 0.1),
+        spawn_gap_m=rng.uniform(12.0, 30.0, k_f),
+        headway_s=rng.uniform(0.6, 1.6, k_f),
+        reaction_s=rng.uniform(0.4, 1.2, k_f),
+        max_decel_mps2=rng.uniform(4.5, 7.5, k_f),
+        leaves=rng.random((k_f, route.junction_s.size)) < 0.5,
+    )
+
     # Drawn last, so that the fraction changes nothing else of the route's traffic.
     jaywalk = rng.random(n_ped) < jaywalkers
     v_ped_app = np.interp(np.maximum(ps - 25.0, 0.0), route.s, route.target_speed)
@@ -298,5 +376,6 @@ def make_traffic(route: Route, seed: int, frames: int, dt_s: float, density: flo
         ghost_yaw=np.mod(gh + rng.uniform(-0.3, 0.3, n_ghost) + np.pi, 2 * np.pi) - np.pi,
         ghost_size=ghost_size,
         ghost_cls=ghost_cls,
+        followers=followers,
         dt_s=dt_s,
     )

@@ -87,7 +87,8 @@ _COUNTS = [
     ("collisions", "collisions_vehicle + collisions_pedestrian + collisions_static (the study's #collisions)."),
     ("red_light", "Red-light infractions."),
     ("stop_sign", "Stop-sign infractions."),
-    ("outside_route_lanes", "Outside-route-lanes infractions (leaderboard only; 0 in loopgap logs)."),
+    ("outside_route_lanes", "Outside-route-lanes infractions (0 or 1 per route; its share of the route is in the "
+                            "infraction penalty as 1 - pct/100)."),
     ("route_deviation", "Route deviations (terminating)."),
     ("blocked", "Agent blocked (terminating)."),
     ("timeout", "Route timeout (terminating)."),
