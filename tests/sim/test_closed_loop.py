@@ -21,8 +21,11 @@ MODELS = "perfect,poor,blind,ghosts"
 @pytest.fixture(scope="module")
 def studies(tmp_path_factory: pytest.TempPathFactory) -> list[StudyResult]:
     out = tmp_path_factory.mktemp("closed_loop")
+    # No jaywalkers: the last test checks that cautious pedestrians are never hit.
+    sim = dataclasses.replace(SimConfig(), jaywalkers=0.0)
     return [
-        simulate_study(out / f"seed{s}", models=MODELS, routes=3, route_length_m=100.0, seed=s, jobs=1) for s in SEEDS
+        simulate_study(out / f"seed{s}", models=MODELS, routes=3, route_length_m=100.0, seed=s, jobs=1, sim=sim)
+        for s in SEEDS
     ]
 
 

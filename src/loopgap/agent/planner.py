@@ -23,7 +23,7 @@ The built-in :class:`RulePlanner` follows the route at its target speed (slowing
 keeps an IDM gap (Treiber et al. 2000) to the nearest object in its corridor, and yields to objects
 whose constant-velocity prediction enters the corridor within ``yield_horizon_s``: they count as a stopped
 obstacle where they would enter. It also moves laterally: when the nearest object in its lane is stopped
-within ``nudge_lookahead_m`` and the band beside it on the left (the oncoming lane) is free of every other
+within ``nudge_lookahead_m`` and is a vehicle, and the band beside it on the left (the oncoming lane) is free of every other
 object over the time the pass takes, it plans a path offset just far enough to clear it (ramping in over
 ``nudge_ramp_m``), passes at ``nudge_speed_mps`` and returns to its lane; once alongside, it completes the
 pass. Its path always blends from the ego's current lateral offset back to the planned one over
@@ -242,13 +242,15 @@ class RulePlanner(torch.nn.Module):
         b_half_along = torch.gather(half_along, 1, best).squeeze(1)
         b_half_across = torch.gather(half_across, 1, best).squeeze(1)
         b_speed = torch.gather(speed, 1, best).squeeze(1)
+        b_car = torch.gather(objects[:, :, 7], 1, best).squeeze(1) == 0.0
         off = b_lat + b_half_across + self.ego_half_width_m + self.nudge_margin
         rear = b_along - b_half_along
         front = b_along + b_half_along
         start = rear - self.nudge_ramp
         hold = rear - 1.0
         end = front + 2.0
-        cand = torch.isfinite(b_gap) & (b_gap < self.nudge_lookahead) & (b_speed < self.stopped) \
+        # Only vehicles are passed: a person in the lane is waited for.
+        cand = torch.isfinite(b_gap) & b_car & (b_gap < self.nudge_lookahead) & (b_speed < self.stopped) \
             & (off > 0.0) & (off <= self.nudge_max)
         # No pass across a stop (a zero target speed) or through a turn.
         reach = end + self.nudge_back + 5.0

@@ -227,8 +227,8 @@ PRIOR: tuple[PriorFactor, ...] = (
     _f("size_sigma", "loguniform", 0.02, 0.12, 1, "log-size error at close range, 2 % to 12 %"),
     _f("size_sigma_per_m", "loguniform", 0.0005, 0.005, 1, "growth of the size error with range"),
     _f("yaw_sigma_rad", "loguniform", 0.02, 0.15, 1, "heading noise, 1 to 9 degrees for cars"),
-    _f("flip_prob", "loguniform", 0.003, 0.15, 1, "heading flips by pi, rare for direction-aware heads, "
-       "frequent for symmetric ones"),
+    _f("flip_prob", "loguniform", 0.003, 0.45, 1, "heading flips by pi: rare for heads with a direction "
+       "classifier, up to nearly every other box for heads that regress an axis-symmetric angle"),
     _f("ghost_rate", "loguniform", 0.005, 0.2, 1, "how often a shared confusing site fools the detector"),
     _f("clutter_rate", "loguniform", 0.03, 1.0, 1, "transient, unstructured false positives per frame"),
     _f("phantom_per_km", "loguniform", 0.1, 5.0, 1, "the detector's own persistent hallucinations per km; "

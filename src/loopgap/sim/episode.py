@@ -511,7 +511,7 @@ def run_route_batch(
             hazard = (to_line > -1.0) & (
                 (is_light[None, :] & ((lights[None, :] == RED) | latch))
                 | (is_stop[None, :] & ~is_done))
-            stand = np.where(hazard, to_line - STOP_BEFORE_LINE_M, np.inf).min(axis=1)
+            stand = np.where(hazard, to_line - STOP_BEFORE_LINE_M, np.inf).min(axis=1, initial=np.inf)
 
             # --- planning (perception drives; ground truth is logged only) ---
             ahead_np = projector.ahead(s_ego[ia], pose)
@@ -596,11 +596,12 @@ def run_route_batch(
                     on_episode_done(outcomes[e])
 
             # --- move ---
-            active = running.copy()
-            ego.step(steer_all, thr_all, brk_all, dt, active=active)
             pin_all = np.zeros(b, dtype=bool)
             pin_all[ia] = pinned
-            ego.speed = np.where(pin_all & active, 0.0, ego.speed)
+            # A car in front stops the ego where it is (it cannot push through); it may still steer away.
+            active = running & ~(pin_all & (thr_all > 0) & (np.abs(steer_all) < 0.2))
+            ego.step(steer_all, thr_all, brk_all, dt, active=active)
+            ego.speed = np.where(pin_all & running, 0.0, ego.speed)
             if n_fol:
                 _move_followers(route, fol, ia[running[ia]], k, dt, s_ego, ego.speed, hist_s, hist_v, f_delay,
                                 f_on, f_k, f_timer, f_s, f_v, f_hit, ego_rear_back)

@@ -25,7 +25,7 @@ import torch
 from loopgap.agent.planner import Planner, PlannerConfig, RulePlanner, load_torchscript_planner
 from loopgap.config import AgentConfig, SimConfig
 from loopgap.errors import SimError
-from loopgap.sim.detector import DEFAULT_MODELS, get_profile, model_names
+from loopgap.sim.detector import DEFAULT_MODELS, PROFILES, get_profile, model_names
 from loopgap.sim.episode import EpisodeOutcome, EpisodeSpec, run_route_batch
 from loopgap.sim.routes import make_route
 from loopgap.sim.traffic import make_traffic
@@ -122,8 +122,9 @@ def resolve_models(models: int | str | Sequence[str] | None, seed: int = 0) -> t
     for m in names:
         try:
             get_profile(m)
-        except KeyError as exc:
-            raise SimError("--models", str(exc.args[0])) from None
+        except KeyError:
+            raise SimError("--models", f"unknown model {m!r} (known: {', '.join(PROFILES)}, or "
+                                       "prior-s<seed>-<i> for a profile sampled from the prior)") from None
     return tuple(dict.fromkeys(names))
 
 
