@@ -22,9 +22,9 @@ so every planner sees lights and stop signs the same way, never through the dete
 The built-in :class:`RulePlanner` follows the route at its target speed (slowing ahead of lower limits),
 keeps an IDM gap (Treiber et al. 2000) to the nearest object in its corridor, and yields to objects
 whose constant-velocity prediction enters the corridor within ``yield_horizon_s``: they count as a stopped
-obstacle where they would enter. It also moves laterally: when the nearest object in its lane is stopped
-within ``nudge_lookahead_m`` and is a vehicle, and the band beside it on the left (the oncoming lane) is free of every other
-object over the time the pass takes, it plans a path offset just far enough to clear it (ramping in over
+obstacle where they would enter. It also moves laterally: when the nearest object in its lane is a stopped
+vehicle within ``nudge_lookahead_m``, and the band beside it on the left (the oncoming lane) is free of every
+other object over the time the pass takes, it plans a path offset just far enough to clear it (ramping in over
 ``nudge_ramp_m``), passes at ``nudge_speed_mps`` and returns to its lane; once alongside, it completes the
 pass. Its path always blends from the ego's current lateral offset back to the planned one over
 ``return_m``. The corridor follows the planned path. The speed profile is rolled out with the IDM in fixed

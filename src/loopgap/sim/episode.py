@@ -32,10 +32,8 @@ from loopgap.logs.contract import CLASSES
 from loopgap.sim import foxglove as fox
 from loopgap.sim.detector import DetectorState, detect, get_profile, phantom_sites
 from loopgap.sim.lidar import synth_cloud
-from loopgap.sim.routes import (CONTROL_LIGHT, CONTROL_STOP, GREEN, LANE_WIDTH_M, RED, STOP_ZONE_M, YELLOW,
-                                Route)
-from loopgap.sim.scoring import (EpisodeScore, Event, InRouteTest, OutsideRouteLanesTest, RedLightTest,
-                                 StopTest)
+from loopgap.sim.routes import CONTROL_LIGHT, CONTROL_STOP, GREEN, LANE_WIDTH_M, RED, STOP_ZONE_M, YELLOW, Route
+from loopgap.sim.scoring import EpisodeScore, Event, InRouteTest, OutsideRouteLanesTest, RedLightTest, StopTest
 from loopgap.sim.traffic import PARKING_OFFSET_M, PEDESTRIAN, Followers, Traffic
 
 __all__ = ["EGO_LENGTH_M", "EGO_WIDTH_M", "EpisodeOutcome", "EpisodeSpec", "run_route_batch"]
