@@ -60,7 +60,7 @@ def run_seed(tmp: Path, seed: int, args: argparse.Namespace) -> dict[str, object
 
 
 def _wide(mm: pl.DataFrame) -> pl.DataFrame:
-    agg = mm.filter(pl.col("aggregation") == "route_mean") if "aggregation" in mm.columns else mm
+    agg = mm.filter(pl.col("aggregation") == "route_mean")
     return agg.pivot(on="metric", index="model", values="value", aggregate_function="first").sort("model")
 
 

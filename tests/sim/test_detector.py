@@ -20,9 +20,7 @@ from loopgap.sim.detector import (
     max_abs_spearman,
     model_names,
     named_design,
-    phantom_in_window,
     phantom_sites,
-    phantom_world_pose,
     profile_matrix,
     profile_table_markdown,
     sample_profiles,
@@ -224,19 +222,6 @@ def test_phantom_sites_follow_the_profile_and_the_seed() -> None:
     assert 0.05 < ph.cls.mean() < 0.3
     assert 0.2 < (ph.r_near == 0).mean() < 0.6 and np.all(ph.r_near < ph.r_far)
     assert len(phantom_sites(PERFECT, np.random.SeedSequence(7), 20000.0)) == 0
-
-
-def test_phantom_world_pose_and_window() -> None:
-    s = np.arange(0.0, 101.0)
-    xy = np.stack([np.zeros_like(s), s], axis=1)  # straight north
-    ph = Phantoms(s_m=np.array([10.0, 50.5]), offset_m=np.array([2.0, -1.0]), yaw_rel=np.array([0.0, np.pi / 2]),
-                  size=np.ones((2, 3)), cls=np.zeros(2, np.int64), r_near=np.array([0.0, 5.0]),
-                  r_far=np.array([30.0, 40.0]), score_logit=np.zeros(2))
-    pos, yaw = phantom_world_pose(ph, s, xy, np.full_like(s, np.pi / 2))
-    np.testing.assert_allclose(pos, [[-2.0, 10.0], [1.0, 50.5]], atol=1e-12)
-    np.testing.assert_allclose(yaw, [np.pi / 2, np.pi], atol=1e-12)
-    np.testing.assert_array_equal(phantom_in_window(ph, np.array([[2.0, 2.0], [31.0, 31.0]])),
-                                  [[True, False], [False, True]])
 
 
 def test_valid_phantom_beyond_own_count_is_refused() -> None:

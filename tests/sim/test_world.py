@@ -7,7 +7,9 @@ import pytest
 
 from loopgap.errors import SimError
 from loopgap.sim import DEFAULT_MODELS, PROFILES, resolve_models
-from loopgap.sim.routes import TOWNS, make_route
+from loopgap.sim.detector import Phantoms, phantom_sites
+from loopgap.sim.episode import _PhantomTable
+from loopgap.sim.routes import CONTROL_NONE, TOWNS, Route, make_route
 from loopgap.sim.traffic import KIND_CROSSING, KIND_LEAD, KIND_ONCOMING, KIND_PARKED, KIND_PEDESTRIAN, make_traffic
 
 
@@ -61,3 +63,23 @@ def test_sixteen_models_named_like_the_study() -> None:
     assert resolve_models("perfect, blind") == ("perfect", "blind")
     with pytest.raises(SimError, match="unknown model"):
         resolve_models("nope@1h")
+
+
+def test_phantoms_are_placed_on_the_route_and_seen_in_their_window() -> None:
+    s = np.arange(0.0, 101.0)
+    z = np.zeros(0)
+    route = Route(0, TOWNS[0], np.stack([np.zeros_like(s), s], axis=1), s, np.full_like(s, np.pi / 2),
+                  np.full_like(s, 8.0), z, z.astype(np.int64), np.full(0, CONTROL_NONE), z, z, z)  # straight north
+    ph = Phantoms(s_m=np.array([10.0, 50.5]), offset_m=np.array([2.0, -1.0]), yaw_rel=np.array([0.0, np.pi / 2]),
+                  size=np.ones((2, 3)), cls=np.zeros(2, np.int64), r_near=np.array([0.0, 5.0]),
+                  r_far=np.array([30.0, 40.0]), score_logit=np.zeros(2))
+    none = phantom_sites(PROFILES["perfect"], np.random.SeedSequence(0), 100.0)  # perfect has no phantoms
+    table = _PhantomTable.build(route, [ph, none])
+    # 2 m left of a northbound route is 2 m west.
+    np.testing.assert_allclose(table.xy[0], [[-2.0, 10.0], [1.0, 50.5]], atol=1e-12)
+    np.testing.assert_allclose(table.yaw[0], [np.pi / 2, np.pi], atol=1e-12)
+    np.testing.assert_array_equal(table.in_window(np.array([0, 0]), np.array([[2.0, 2.0], [31.0, 31.0]])),
+                                  [[True, False], [False, True]])
+    # The second episode has no phantoms: its padded slots are never visible.
+    assert table.counts == [2, 0]
+    assert not table.in_window(np.array([1]), np.zeros((1, 2))).any()

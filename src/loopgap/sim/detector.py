@@ -72,9 +72,7 @@ __all__ = [
     "max_abs_spearman",
     "model_names",
     "named_design",
-    "phantom_in_window",
     "phantom_sites",
-    "phantom_world_pose",
     "prior_table_markdown",
     "profile_matrix",
     "profile_table_markdown",
@@ -580,31 +578,6 @@ def phantom_sites(profile: DetectorProfile, seed_seq: np.random.SeedSequence, le
     o = np.argsort(s, kind="stable")
     return Phantoms(s_m=s[o], offset_m=offset[o], yaw_rel=yaw[o], size=size[o], cls=ped[o].astype(np.int64),
                     r_near=r_near[o], r_far=r_far[o], score_logit=score[o])
-
-
-def phantom_world_pose(ph: Phantoms, route_s: NDArrayFloat, route_xy: NDArrayFloat,
-                       route_heading: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
-    """World positions and yaws of phantoms on a route polyline.
-
-    Args:
-        ph: The sites.
-        route_s: ``(N,)`` arc length of the route samples (increasing).
-        route_xy: ``(N, 2)`` their world positions.
-        route_heading: ``(N,)`` their headings.
-
-    Returns:
-        ``xy (P, 2)`` and ``yaw (P,)`` in the world frame.
-    """
-    h = np.unwrap(route_heading)
-    hx = np.interp(ph.s_m, route_s, h)
-    x = np.interp(ph.s_m, route_s, route_xy[:, 0]) - np.sin(hx) * ph.offset_m
-    y = np.interp(ph.s_m, route_s, route_xy[:, 1]) + np.cos(hx) * ph.offset_m
-    return np.stack([x, y], axis=1), _wrap(hx + ph.yaw_rel)
-
-
-def phantom_in_window(ph: Phantoms, range_m: NDArrayFloat) -> NDArrayBool:
-    """``(..., P)`` whether each phantom is inside its visibility window at sensor ranges ``range_m`` ``(..., P)``."""
-    return (range_m >= ph.r_near) & (range_m <= ph.r_far)
 
 
 # --------------------------------------------------------------------------------------------------- detect

@@ -30,10 +30,18 @@ from loopgap.geometry import bev_area_intersection_pairs
 from loopgap.logs import EpisodeMeta, EpisodeWriter
 from loopgap.logs.contract import CLASSES
 from loopgap.sim import foxglove as fox
-from loopgap.sim.detector import DetectorState, detect, get_profile, phantom_sites
+from loopgap.sim.detector import DetectorState, Phantoms, detect, get_profile, phantom_sites
 from loopgap.sim.lidar import synth_cloud
 from loopgap.sim.routes import CONTROL_LIGHT, CONTROL_STOP, GREEN, LANE_WIDTH_M, RED, STOP_ZONE_M, YELLOW, Route
-from loopgap.sim.scoring import EpisodeScore, Event, InRouteTest, OutsideRouteLanesTest, RedLightTest, StopTest
+from loopgap.sim.scoring import (
+    STOP_SPEED_MPS,
+    EpisodeScore,
+    Event,
+    InRouteTest,
+    OutsideRouteLanesTest,
+    RedLightTest,
+    StopTest,
+)
 from loopgap.sim.traffic import PARKING_OFFSET_M, PEDESTRIAN, Followers, Traffic
 
 __all__ = ["EGO_LENGTH_M", "EGO_WIDTH_M", "EpisodeOutcome", "EpisodeSpec", "run_route_batch"]
@@ -43,7 +51,6 @@ EGO_WIDTH_M = 2.1
 EGO_HEIGHT_M = 1.5
 #: Rear axle (the ego frame's origin) to the box centre.
 EGO_CENTRE_X_M = 1.4
-ROUTE_DEVIATION_M = 30.0
 #: Beyond this lateral offset the ego is on the kerb (a static collision).
 KERB_OFFSET_M = 5.0
 BLOCKED_SPEED_MPS = 0.1
@@ -253,27 +260,9 @@ def run_route_batch(
     size = np.concatenate([traffic.size, fol.size])
 
     # Persistent false positives: world-anchored, one set per (route, detector).
-    phantoms = [phantom_sites(p, phantom_seed(seed, route.route_id, sp.model), length)
-                for p, sp in zip(profiles, specs, strict=True)]
-    n_ph = [int(ph.s_m.size) for ph in phantoms]
-    n_p = max(n_ph, default=0)
-    ph_xy = np.zeros((b, n_p, 2))
-    ph_yaw = np.zeros((b, n_p))
-    ph_size = np.ones((b, n_p, 3))
-    ph_cls = np.zeros((b, n_p), np.int64)
-    ph_near = np.zeros((b, n_p))
-    ph_far = np.full((b, n_p), -1.0)
-    ph_logit = np.zeros((b, n_p))
-    for e, ph in enumerate(phantoms):
-        q = n_ph[e]
-        if q:
-            x, y, h = route.at(ph.s_m, ph.offset_m)
-            ph_xy[e, :q, 0], ph_xy[e, :q, 1] = x, y
-            ph_yaw[e, :q] = h + ph.yaw_rel
-            ph_size[e, :q] = ph.size
-            ph_cls[e, :q] = ph.cls
-            ph_near[e, :q], ph_far[e, :q] = ph.r_near, ph.r_far
-            ph_logit[e, :q] = ph.score_logit
+    phantoms = _PhantomTable.build(route, [phantom_sites(p, phantom_seed(seed, route.route_id, sp.model), length)
+                                           for p, sp in zip(profiles, specs, strict=True)])
+    n_ph = phantoms.counts
 
     det_state = DetectorState(profiles, rngs, n_act, n_ghost, n_ph)
     tracker = Tracker(trk_cfg, dt, n_scenes=b)
@@ -297,6 +286,7 @@ def run_route_batch(
 
     # Leaderboard criteria (loopgap.sim.scoring).
     line = route.stop_line_s
+    line_x, line_y, _ = route.at(line)  # where infractions are reported (the light's or sign's stop line)
     is_light = route.junction_control == CONTROL_LIGHT
     is_stop = route.junction_control == CONTROL_STOP
     red_test = RedLightTest(line, is_light, b, 0.4 * LANE_WIDTH_M)
@@ -329,17 +319,7 @@ def run_route_batch(
     ego_box = np.array([[EGO_CENTRE_X_M, 0.0, EGO_LENGTH_M, EGO_WIDTH_M, 0.0]])
     ego_rear_back = 0.5 * EGO_LENGTH_M - EGO_CENTRE_X_M  # rear bumper behind the rear axle
 
-    # Followers: one at a time per episode, on the route behind the ego.
-    f_on = np.zeros(b, dtype=bool)
-    f_k = np.zeros(b, dtype=np.int64)
-    f_timer = np.full(b, fol.delay_s[0] if n_fol else np.inf)
-    f_s = np.zeros(b)
-    f_v = np.zeros(b)
-    f_hit = np.zeros(b, dtype=bool)
-    hist_n = int(np.ceil(float(fol.reaction_s.max(initial=0.0)) / dt)) + 2
-    hist_s = np.zeros((b, hist_n))
-    hist_v = np.zeros((b, hist_n))
-    f_delay = np.round(fol.reaction_s / dt).astype(np.int64) if n_fol else np.zeros(0, np.int64)
+    followers = _FollowerState(fol, b, dt)
 
     try:
         for k in range(max_frames):
@@ -353,8 +333,7 @@ def run_route_batch(
             progress = np.maximum(s_ego[ia] - best_s[ia], 0.0)
             best_s[ia] = np.maximum(best_s[ia], s_ego[ia])
             speed = ego.speed[ia]
-            hist_s[ia, k % hist_n] = s_ego[ia]
-            hist_v[ia, k % hist_n] = speed
+            followers.record(ia, k, s_ego[ia], speed)
 
             # --- world at this frame ---
             pb, pv, pp = traffic.path_state(route, k)
@@ -379,18 +358,7 @@ def run_route_batch(
                 mxy = np.zeros((na, 0, 2))
                 mvel = np.zeros((na, 0, 2))
                 m_present = np.zeros((na, 0), dtype=bool)
-            fxy = np.zeros((na, n_fol, 2))
-            fyaw = np.zeros((na, n_fol))
-            fvel = np.zeros((na, n_fol, 2))
-            f_present = np.zeros((na, n_fol), dtype=bool)
-            on = np.flatnonzero(f_on[ia])
-            if on.size:
-                fx, fy, fh = route.at(f_s[ia[on]])
-                col = f_k[ia[on]]
-                fxy[on, col, 0], fxy[on, col, 1], fyaw[on, col] = fx, fy, fh
-                fvel[on, col, 0] = f_v[ia[on]] * np.cos(fh)
-                fvel[on, col, 1] = f_v[ia[on]] * np.sin(fh)
-                f_present[on, col] = True
+            fxy, fyaw, fvel, f_present = followers.world(route, ia)
             wxy = np.concatenate([np.broadcast_to(pb[None, :, :2], (na, n_path, 2)), mxy, fxy], axis=1)
             wyaw = np.concatenate([np.broadcast_to(pb[None, :, 6], (na, n_path)),
                                    np.broadcast_to(mover_yaw[None, :], (na, m)), fyaw], axis=1)
@@ -431,7 +399,7 @@ def run_route_batch(
                     if is_ped:
                         removed[e, a_id] = True  # knocked over: out of the scene
                     elif a_id >= n_tr:
-                        f_hit[e] = True  # rear-ended: the follower cannot drive through the ego
+                        followers.hit[e] = True  # rear-ended: the follower cannot drive through the ego
                     elif rel[j, a_id, 0] > EGO_CENTRE_X_M:
                         pinned[j] = True  # the ego cannot drive through a car
             kerb = np.abs(lat) > KERB_OFFSET_M
@@ -442,20 +410,18 @@ def run_route_batch(
                     new_events[j].append(ev)
             lights = route.light_state(t)
             tail = s_ego[ia] + tail_back
-            for j, jn in red_test.step(ia, tail_prev[ia], tail, lat, lights == RED):
-                lx, ly, _ = route.at(np.array([line[jn]]))
-                new_events[j].append(scores[ia[j]].infraction(
-                    k, "red_light", float(lx[0]), float(ly[0]),
-                    f"Agent ran a red light {jn} at (x={lx[0]:.3f}, y={ly[0]:.3f}, z=0.0)", actor_id=int(jn)))
-            tail_prev[ia] = tail
             s_centre = s_ego[ia] + EGO_CENTRE_X_M
             along_lane = (np.abs(lat) < 0.5 * LANE_WIDTH_M) & (np.cos(_wrap(pose[2] - np.interp(
                 s_ego[ia], route.s, route.heading))) > 0.0)
-            for j, jn in stop_test.step(ia, s_centre, speed, along_lane):
-                lx, ly, _ = route.at(np.array([line[jn]]))
+            ran = [("red_light", "Agent ran a red light {id}", hit)
+                   for hit in red_test.step(ia, tail_prev[ia], tail, lat, lights == RED)]
+            ran += [("stop_sign", "Agent ran a stop with id={id}", hit)
+                    for hit in stop_test.step(ia, s_centre, speed, along_lane)]
+            tail_prev[ia] = tail
+            for kind, what, (j, jn) in ran:
+                lx, ly = float(line_x[jn]), float(line_y[jn])
                 new_events[j].append(scores[ia[j]].infraction(
-                    k, "stop_sign", float(lx[0]), float(ly[0]),
-                    f"Agent ran a stop with id={jn} at (x={lx[0]:.3f}, y={ly[0]:.3f}, z=0.0)", actor_id=int(jn)))
+                    k, kind, lx, ly, what.format(id=jn) + f" at (x={lx:.3f}, y={ly:.3f}, z=0.0)", actor_id=int(jn)))
             in_junction = ((s_centre[:, None] >= j_lo[None, :]) & (s_centre[:, None] <= j_hi[None, :])).any(axis=1)
             out_test.step(ia, progress, lat, in_junction)
             deviated = route_test.step(ia, progress, np.abs(lat))
@@ -471,17 +437,10 @@ def run_route_batch(
             gh[..., 2] = 0.5 * traffic.ghost_size[None, gcols, 2]
             gh[..., 3:6] = traffic.ghost_size[None, gcols]
             gh[..., 6] = gyaw_all[:, gcols]
-            prel, pyaw = _to_ego(ph_xy[ia], ph_yaw[ia], pose)
-            pd = np.hypot(prel[..., 0], prel[..., 1])
-            p_valid = (pd >= ph_near[ia]) & (pd <= ph_far[ia])
-            pboxes = np.zeros((na, n_p, 7))
-            pboxes[..., :2] = prel
-            pboxes[..., 2] = 0.5 * ph_size[ia][..., 2]
-            pboxes[..., 3:6] = ph_size[ia]
-            pboxes[..., 6] = pyaw
+            pboxes, p_valid = phantoms.boxes(ia, pose)
             raw_boxes, raw_cls, raw_scores, raw_ep = detect(
                 det_state, ia, gt[:, acols], rvel[:, acols], cls_all[acols], near[:, acols], gh,
-                traffic.ghost_cls[gcols], acols, gcols, pboxes, ph_cls[ia], ph_logit[ia], p_valid, dt)
+                traffic.ghost_cls[gcols], acols, gcols, pboxes, phantoms.cls[ia], phantoms.logit[ia], p_valid, dt)
             keep = postprocess(raw_boxes, raw_scores, raw_cls, post_cfg, groups=raw_ep)
             d_boxes, d_cls, d_scores, d_ep = raw_boxes[keep], raw_cls[keep], raw_scores[keep], raw_ep[keep]
             bounds = np.searchsorted(d_ep, np.arange(na + 1))
@@ -495,7 +454,7 @@ def run_route_batch(
             front = s_ego[ia] + EGO_CENTRE_X_M + 0.5 * EGO_LENGTH_M
             to_line = line[None, :] - front[:, None]
             is_done = stop_done[ia]
-            is_done |= is_stop[None, :] & (speed[:, None] < 0.1) & (to_line < STOP_DONE_M) & (to_line > -1.0)
+            is_done |= is_stop[None, :] & (speed[:, None] < STOP_SPEED_MPS) & (to_line < STOP_DONE_M) & (to_line > -1.0)
             stop_done[ia] = is_done
             # A yellow light is stopped for if that is possible at the comfortable deceleration when it is first
             # seen; the decision then holds until the light is green again (else braking itself would flip it).
@@ -600,68 +559,159 @@ def run_route_batch(
             active = running & ~(pin_all & (thr_all > 0) & (np.abs(steer_all) < 0.2))
             ego.step(steer_all, thr_all, brk_all, dt, active=active)
             ego.speed = np.where(pin_all & running, 0.0, ego.speed)
-            if n_fol:
-                _move_followers(route, fol, ia[running[ia]], k, dt, s_ego, ego.speed, hist_s, hist_v, f_delay,
-                                f_on, f_k, f_timer, f_s, f_v, f_hit, ego_rear_back)
+            followers.step(route, ia[running[ia]], k, s_ego, ego.speed, ego_rear_back)
     finally:
         for w in writers:
             w.close()
     return [o for o in outcomes if o is not None]
 
 
-def _move_followers(route: Route, fol: Followers, idx: np.ndarray, k: int, dt: float, s_ego: np.ndarray,
-                    ego_speed: np.ndarray, hist_s: np.ndarray, hist_v: np.ndarray, f_delay: np.ndarray,
-                    f_on: np.ndarray, f_k: np.ndarray, f_timer: np.ndarray, f_s: np.ndarray, f_v: np.ndarray,
-                    f_hit: np.ndarray, ego_rear_back: float) -> None:
-    """Advance the followers of the episodes ``idx`` one frame (in place): spawn, IDM on the ego as it was one
-    reaction time ago, contact, turning off."""
-    n_fol = fol.count
-    # Spawn the next follower once its delay has passed and there is room behind the ego.
-    off = idx[~f_on[idx] & (f_k[idx] < n_fol)]
-    if off.size:
-        f_timer[off] -= dt
-        kk = np.minimum(f_k[off], n_fol - 1)
-        at = s_ego[off] - ego_rear_back - fol.spawn_gap_m[kk] - 0.5 * fol.size[kk, 0]
-        go = (f_timer[off] <= 0.0) & (at > 0.0)
-        sp = off[go]
-        f_on[sp] = True
-        f_s[sp] = at[go]
-        f_v[sp] = ego_speed[sp]
-    on = idx[f_on[idx]]
-    if on.size == 0:
-        return
-    kk = f_k[on]
-    half = 0.5 * fol.size[kk, 0]
-    h = hist_s.shape[1]
-    lag = (k - f_delay[kk]) % h
-    seen_s = np.where(k >= f_delay[kk], hist_s[on, lag], 0.0)
-    seen_v = np.where(k >= f_delay[kk], hist_v[on, lag], 0.0)
-    gap = np.maximum(seen_s - ego_rear_back - (f_s[on] + half), 0.1)
-    limit = np.interp(np.clip(f_s[on], 0.0, route.length_m), route.s, route.target_speed)
-    a_max, b_comf = 1.5, 3.0
-    v = f_v[on]
-    s_star = 2.0 + v * fol.headway_s[kk] + v * (v - seen_v) / (2.0 * np.sqrt(a_max * b_comf))
-    acc = a_max * (1.0 - (v / np.maximum(limit, 0.1)) ** 4 - (np.maximum(s_star, 0.0) / gap) ** 2)
-    acc = np.clip(acc, -fol.max_decel_mps2[kk], a_max)
-    v_new = np.maximum(v + acc * dt, 0.0)
-    s_new = f_s[on] + 0.5 * (v + v_new) * dt
-    # After a contact the follower is held behind the ego (it cannot drive through it); a slight overlap stays,
-    # so that a follower pushing against a standing ego is one continuous contact.
-    limit_s = s_ego[on] - ego_rear_back - half + 0.3
-    hit = f_hit[on] | (s_new > limit_s)
-    v_new = np.where(hit, np.minimum(v_new, ego_speed[on]), v_new)
-    s_new = np.where(hit, np.minimum(s_new, limit_s), s_new)
-    f_hit[on] = False
-    # Turn off at a junction it passes (where its driver wants to), or when left far behind.
-    js = route.junction_s
-    passed = (f_s[on][:, None] < js[None, :] + 5.0) & (s_new[:, None] >= js[None, :] + 5.0)
-    leaves = (passed & fol.leaves[kk]).any(axis=1) | (s_ego[on] - ego_rear_back - (s_new + half) > FOLLOWER_GIVE_UP_M)
-    f_s[on], f_v[on] = s_new, v_new
-    gone = on[leaves]
-    f_on[gone] = False
-    f_k[gone] += 1
-    nxt = np.minimum(f_k[gone], n_fol - 1)
-    f_timer[gone] = fol.delay_s[nxt]
+class _PhantomTable:
+    """Every episode's persistent false positives in the world frame, padded to the batch's largest count
+    (padding slots have an empty range window, so they are never visible).
+
+    Attributes:
+        counts: ``B`` each episode's own number of phantoms.
+        xy, yaw, size, cls, r_near, r_far, logit: ``(B, P, ...)`` padded arrays.
+    """
+
+    def __init__(self, counts: list[int], xy: np.ndarray, yaw: np.ndarray, size: np.ndarray, cls: np.ndarray,
+                 r_near: np.ndarray, r_far: np.ndarray, logit: np.ndarray) -> None:
+        self.counts, self.xy, self.yaw, self.size, self.cls = counts, xy, yaw, size, cls
+        self.r_near, self.r_far, self.logit = r_near, r_far, logit
+
+    @classmethod
+    def build(cls, route: Route, phantoms: Sequence[Phantoms]) -> _PhantomTable:
+        """Place each episode's phantoms (route frame: arc length, lateral offset, relative yaw) on ``route``."""
+        b = len(phantoms)
+        counts = [len(ph) for ph in phantoms]
+        n = max(counts, default=0)
+        t = cls(counts, np.zeros((b, n, 2)), np.zeros((b, n)), np.ones((b, n, 3)), np.zeros((b, n), np.int64),
+                np.zeros((b, n)), np.full((b, n), -1.0), np.zeros((b, n)))
+        for e, ph in enumerate(phantoms):
+            q = counts[e]
+            if q:
+                x, y, h = route.at(ph.s_m, ph.offset_m)
+                t.xy[e, :q, 0], t.xy[e, :q, 1] = x, y
+                t.yaw[e, :q] = h + ph.yaw_rel
+                t.size[e, :q] = ph.size
+                t.cls[e, :q] = ph.cls
+                t.r_near[e, :q], t.r_far[e, :q] = ph.r_near, ph.r_far
+                t.logit[e, :q] = ph.score_logit
+        return t
+
+    def in_window(self, idx: np.ndarray, range_m: np.ndarray) -> np.ndarray:
+        """``(len(idx), P)`` whether each phantom of the episodes ``idx`` is visible at sensor range ``range_m``."""
+        return (range_m >= self.r_near[idx]) & (range_m <= self.r_far[idx])
+
+    def boxes(self, idx: np.ndarray, pose: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray,
+                                                                                              np.ndarray]:
+        """Boxes ``(len(idx), P, 7)`` of the episodes ``idx`` in their ego frames, and which are visible."""
+        rel, yaw = _to_ego(self.xy[idx], self.yaw[idx], pose)
+        out = np.zeros((*rel.shape[:2], 7))
+        out[..., :2] = rel
+        out[..., 2] = 0.5 * self.size[idx][..., 2]
+        out[..., 3:6] = self.size[idx]
+        out[..., 6] = yaw
+        return out, self.in_window(idx, np.hypot(rel[..., 0], rel[..., 1]))
+
+
+class _FollowerState:
+    """The followers of ``B`` episodes, one at a time per episode, on the route behind the ego (parameters from
+    the route's :class:`~loopgap.sim.traffic.Followers` schedule; motion integrated here, as it depends on the ego).
+
+    Args:
+        fol: The route's schedule.
+        batch: Number of episodes.
+        dt: Frame period.
+    """
+
+    def __init__(self, fol: Followers, batch: int, dt: float) -> None:
+        self.fol, self.dt = fol, dt
+        self.on = np.zeros(batch, dtype=bool)
+        self.k = np.zeros(batch, dtype=np.int64)  # which follower of the schedule is (or comes) next
+        self.timer = np.full(batch, fol.delay_s[0] if fol.count else np.inf)
+        self.s = np.zeros(batch)
+        self.v = np.zeros(batch)
+        self.hit = np.zeros(batch, dtype=bool)  # touched the ego this frame
+        hist = int(np.ceil(float(fol.reaction_s.max(initial=0.0)) / dt)) + 2
+        self.hist_s = np.zeros((batch, hist))
+        self.hist_v = np.zeros((batch, hist))
+        self.delay = np.round(fol.reaction_s / dt).astype(np.int64)
+
+    def record(self, idx: np.ndarray, frame: int, s_ego: np.ndarray, speed: np.ndarray) -> None:
+        """Remember where the egos ``idx`` were at ``frame`` (followers react to it one reaction time later)."""
+        self.hist_s[idx, frame % self.hist_s.shape[1]] = s_ego
+        self.hist_v[idx, frame % self.hist_v.shape[1]] = speed
+
+    def world(self, route: Route, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """World positions ``(len(idx), K, 2)``, yaws, velocities and presence of every follower slot."""
+        na, n = idx.size, self.fol.count
+        xy, yaw, vel = np.zeros((na, n, 2)), np.zeros((na, n)), np.zeros((na, n, 2))
+        present = np.zeros((na, n), dtype=bool)
+        on = np.flatnonzero(self.on[idx])
+        if on.size:
+            x, y, h = route.at(self.s[idx[on]])
+            col = self.k[idx[on]]
+            xy[on, col, 0], xy[on, col, 1], yaw[on, col] = x, y, h
+            vel[on, col, 0] = self.v[idx[on]] * np.cos(h)
+            vel[on, col, 1] = self.v[idx[on]] * np.sin(h)
+            present[on, col] = True
+        return xy, yaw, vel, present
+
+    def step(self, route: Route, idx: np.ndarray, frame: int, s_ego: np.ndarray, ego_speed: np.ndarray,
+             ego_rear_back: float) -> None:
+        """Advance the followers of the episodes ``idx`` one frame: spawn, IDM on the ego as it was one reaction
+        time ago, contact, turning off."""
+        fol, dt = self.fol, self.dt
+        n_fol = fol.count
+        if n_fol == 0:
+            return
+        # Spawn the next follower once its delay has passed and there is room behind the ego.
+        off = idx[~self.on[idx] & (self.k[idx] < n_fol)]
+        if off.size:
+            self.timer[off] -= dt
+            kk = np.minimum(self.k[off], n_fol - 1)
+            at = s_ego[off] - ego_rear_back - fol.spawn_gap_m[kk] - 0.5 * fol.size[kk, 0]
+            go = (self.timer[off] <= 0.0) & (at > 0.0)
+            sp = off[go]
+            self.on[sp] = True
+            self.s[sp] = at[go]
+            self.v[sp] = ego_speed[sp]
+        on = idx[self.on[idx]]
+        if on.size == 0:
+            return
+        kk = self.k[on]
+        half = 0.5 * fol.size[kk, 0]
+        lag = (frame - self.delay[kk]) % self.hist_s.shape[1]
+        seen_s = np.where(frame >= self.delay[kk], self.hist_s[on, lag], 0.0)
+        seen_v = np.where(frame >= self.delay[kk], self.hist_v[on, lag], 0.0)
+        gap = np.maximum(seen_s - ego_rear_back - (self.s[on] + half), 0.1)
+        limit = np.interp(np.clip(self.s[on], 0.0, route.length_m), route.s, route.target_speed)
+        a_max, b_comf = 1.5, 3.0
+        v = self.v[on]
+        s_star = 2.0 + v * fol.headway_s[kk] + v * (v - seen_v) / (2.0 * np.sqrt(a_max * b_comf))
+        acc = a_max * (1.0 - (v / np.maximum(limit, 0.1)) ** 4 - (np.maximum(s_star, 0.0) / gap) ** 2)
+        acc = np.clip(acc, -fol.max_decel_mps2[kk], a_max)
+        v_new = np.maximum(v + acc * dt, 0.0)
+        s_new = self.s[on] + 0.5 * (v + v_new) * dt
+        # After a contact the follower is held behind the ego (it cannot drive through it); a slight overlap
+        # stays, so that a follower pushing against a standing ego is one continuous contact.
+        limit_s = s_ego[on] - ego_rear_back - half + 0.3
+        hit = self.hit[on] | (s_new > limit_s)
+        v_new = np.where(hit, np.minimum(v_new, ego_speed[on]), v_new)
+        s_new = np.where(hit, np.minimum(s_new, limit_s), s_new)
+        self.hit[on] = False
+        # Turn off at a junction it passes (where its driver wants to), or when left far behind.
+        js = route.junction_s
+        passed = (self.s[on][:, None] < js[None, :] + 5.0) & (s_new[:, None] >= js[None, :] + 5.0)
+        behind = s_ego[on] - ego_rear_back - (s_new + half)
+        leaves = (passed & fol.leaves[kk]).any(axis=1) | (behind > FOLLOWER_GIVE_UP_M)
+        self.s[on], self.v[on] = s_new, v_new
+        gone = on[leaves]
+        self.on[gone] = False
+        self.k[gone] += 1
+        self.timer[gone] = fol.delay_s[np.minimum(self.k[gone], n_fol - 1)]
 
 
 def _finish(writer: EpisodeWriter, spec: EpisodeSpec, route: Route, score: EpisodeScore, ev: Event, status: str,

@@ -146,7 +146,6 @@ class EpisodeScore:
     counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
         ("collisions_vehicle", "collisions_pedestrian", "collisions_static", "red_light", "stop_sign",
          "route_deviation", "blocked", "timeout"), 0))
-    outside_pct: float = 0.0
     collisions: CollisionTest = field(default_factory=CollisionTest)
 
     def collision(self, frame: int, t_s: float, kind: str, actor_id: int, x_m: float, y_m: float) -> Event | None:
@@ -181,7 +180,6 @@ class EpisodeScore:
         if not wrong_m > 0 or not total_m > 0:
             return None
         pct = min(100.0, 100.0 * wrong_m / total_m)
-        self.outside_pct = pct
         pen = 1.0 - pct / 100.0
         self.penalty *= pen
         desc = (f"Agent went outside its route lanes for about {wrong_m:.3f} meters "
