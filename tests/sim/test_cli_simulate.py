@@ -23,3 +23,18 @@ def test_simulate_command_unknown_model(tmp_path: Path) -> None:
     res = CliRunner().invoke(command, ["--out", str(tmp_path), "--models", "yolo@1h"])
     assert res.exit_code != 0
     assert "unknown model 'yolo@1h'" in str(res.exception)
+
+
+def test_summary_keeps_sampled_names_whole_in_a_piped_terminal(tmp_path: Path) -> None:
+    # Regression: piped output is 80 columns wide and cut every sampled name to "prior-…", which made the
+    # sampled profiles (prior-s3-000, prior-s3-001, ...) indistinguishable.
+    from rich.console import Console
+
+    from loopgap.sim import resolve_models, simulate_study, summary_table
+
+    names = resolve_models(18, seed=3)
+    res = simulate_study(tmp_path, models=names, routes=1, route_length_m=50.0, seed=3, jobs=1)
+    console = Console(width=80, record=True)
+    console.print(summary_table(res))
+    text = console.export_text()
+    assert all(n in text for n in names)
