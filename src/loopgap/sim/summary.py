@@ -54,13 +54,13 @@ def summary_table(result: StudyResult) -> Table:
     width = max((len(m) for m in result.models), default=5)
     table.add_column("model", no_wrap=True, min_width=width)
     # Short headers, explained in the caption, so that the table fits 80 columns without cutting them.
-    for name in ("eps.", "DS", "RC", "IS", "#col.", "v/p/s", "done"):
+    for name in ("eps.", "mean DS", "mean RC", "mean IS", "#col.", "v/p/s", "done"):
         table.add_column(name, justify="right", no_wrap=True)
     for s in result.by_model():
         table.add_row(s.model, str(s.episodes), f"{s.mean_ds:.1f}", f"{s.mean_rc:.1f}", f"{s.mean_is:.3f}",
                       str(s.collisions), f"{s.collisions_vehicle}/{s.collisions_pedestrian}/{s.collisions_static}",
                       f"{s.completed}/{s.episodes}")
-    table.caption = ("DS, RC, IS: means over the model's episodes; #col.: collisions, v/p/s: with vehicles / "
+    table.caption = ("eps.: episodes; #col.: collisions, v/p/s: with vehicles / "
                      "pedestrians / static; done: routes completed. "
                      f"{result.frames} frames in {result.wall_s:.1f} s "
                      f"({result.frames / max(result.wall_s, 1e-9):.0f} frames/s)")
