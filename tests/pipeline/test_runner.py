@@ -218,3 +218,55 @@ def test_status_reports_staleness(study_store: Path) -> None:
     recompute(study_store, CFG)
     after = runner.invoke(cli, ["status", "--store", str(study_store)])
     assert "up to date: 15 episode(s)" in after.output
+
+
+def test_group_mean_is_the_mean_and_independent_of_row_order() -> None:
+    """Regression (issue 11, defect 11): polars' group_by mean summed each group in thread order, so two
+    ``recompute --force`` runs differed by up to 2.2e-16 in 69 of 2,916 model_metrics rows."""
+    rng = np.random.default_rng(7)
+    n = 20_000
+    df = pl.DataFrame({"g": rng.integers(0, 300, n), "k": rng.integers(0, 3, n).astype(str),
+                       "i": np.arange(n), "v": rng.normal(size=n) * 10.0 ** rng.integers(-8, 8, n)})
+    df = df.with_columns(pl.when(pl.col("i") % 17 == 0).then(None).otherwise(pl.col("v")).alias("v"))
+    df = pl.concat([df, pl.DataFrame({"g": [999], "k": ["x"], "i": [n], "v": [None]},
+                                     schema=df.schema)])  # an all-null group
+    first = stages.group_mean(df, ["g", "k"], ["v"], order=["i"]).to_arrow()
+    for seed in range(5):
+        shuffled = df.sample(fraction=1.0, shuffle=True, seed=seed)
+        again = stages.group_mean(shuffled, ["g", "k"], ["v"], order=["i"]).to_arrow()
+        assert again.equals(first), "bit-identical whatever order the rows arrive in"
+    got = pl.from_arrow(first)
+    want = df.group_by("g", "k").agg(pl.col("v").mean()).sort("g", "k")
+    assert got.select("g", "k").equals(want.select("g", "k"))
+    assert got["v"].is_null().to_list() == want["v"].is_null().to_list() and got["v"][-1] is None
+    np.testing.assert_allclose(got["v"].drop_nulls().to_numpy(), want["v"].drop_nulls().to_numpy(),
+                               rtol=1e-12, atol=1e-300)
+
+
+def test_aggregate_is_byte_identical_whatever_the_row_order(recomputed: tuple[Path, RecomputeReport]) -> None:
+    """Regression (issue 11, defect 11): ``model_metrics`` depended on the order episode rows were read in."""
+    root = recomputed[0]
+    store = open_store(root)
+    rows = store.table("episode_metrics").collect()
+    kwargs = {"episodes": store.table("episodes").collect(), "outcomes": store.table("outcomes").collect(),
+              "matches": {}, "cfg": CFG.metrics}
+    first = stages.aggregate(episode_rows=rows, **kwargs)
+    for seed in range(3):
+        again = stages.aggregate(episode_rows=rows.sample(fraction=1.0, shuffle=True, seed=seed), **kwargs)
+        assert again.model_metrics.equals(first.model_metrics)
+        for name, values in first.routes.offline.items():
+            assert again.routes.offline[name].tobytes() == values.tobytes(), name
+
+
+@pytest.mark.filterwarnings(UNDEFINED)
+def test_recompute_force_twice_and_across_jobs_gives_byte_identical_files(study_store: Path) -> None:
+    def derived_bytes() -> dict[str, bytes]:
+        d = study_store / "derived"
+        return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*.parquet"))
+                if "_state" not in p.parts}
+
+    recompute(study_store, CFG, force=True)
+    first = derived_bytes()
+    assert any(k.startswith("model_metrics") for k in first)
+    recompute(study_store, CFG, force=True, jobs=2)
+    assert derived_bytes() == first

@@ -249,9 +249,8 @@ def aggregate(
                          on="episode_id", how="inner")
     metric_cols = sorted(c for c in per_ep.columns
                          if c not in {"episode_id", "model", "route_id", *OUTCOME_COLUMNS.values()})
-    per_route = (per_ep.group_by("model", "route_id")
-                 .agg([pl.col(c).cast(pl.Float64).mean() for c in [*metric_cols, *OUTCOME_COLUMNS.values()]])
-                 .sort("model", "route_id"))
+    per_route = group_mean(per_ep, ["model", "route_id"], [*metric_cols, *OUTCOME_COLUMNS.values()],
+                           order=["episode_id"])
     routes = RouteTable(
         models=tuple(per_route["model"].to_list()),
         routes=tuple(str(r) for r in per_route["route_id"].to_list()),
@@ -265,9 +264,9 @@ def aggregate(
     n_routes = per_route.group_by("model").agg(pl.len().alias("n_routes"))
     n_eps = per_ep.group_by("model").agg(pl.len().alias("n_episodes"))
     counts = n_routes.join(n_eps, on="model")
-    route_long = long.group_by("model", "route_id", "metric", "class", "distance_bin").agg(pl.col("value").mean())
-    mean_rows = (route_long.group_by("model", "metric", "class", "distance_bin")
-                 .agg(pl.col("value").mean())
+    route_long = group_mean(long, ["model", "route_id", "metric", "class", "distance_bin"], ["value"],
+                            order=["episode_id"])
+    mean_rows = (group_mean(route_long, ["model", "metric", "class", "distance_bin"], ["value"], order=["route_id"])
                  .with_columns(pl.lit("route_mean").alias("aggregation")))
     outcome_rows = pl.DataFrame({
         "model": list(models.models) * len(OUTCOME_COLUMNS),
@@ -285,6 +284,35 @@ def aggregate(
         pl.col("n_routes").fill_null(0).cast(pl.Int64), pl.col("n_episodes").fill_null(0).cast(pl.Int64))
     rows = rows.sort("model", "aggregation", "metric", "class", "distance_bin")
     return Aggregates(model_metrics=rows.to_arrow(), models=models, routes=routes, excluded=tuple(excluded))
+
+
+def group_mean(df: pl.DataFrame, keys: Sequence[str], values: Sequence[str], order: Sequence[str]) -> pl.DataFrame:
+    """The mean of each ``values`` column per ``keys`` group, nulls skipped (polars' ``mean`` semantics).
+
+    A polars ``group_by(...).mean()`` sums each group in whatever order its threads met the rows, so the
+    last bit of a mean changed from run to run (2.2e-16 in 69 of 2,916 ``model_metrics`` rows). Here the
+    rows are sorted by ``keys`` then ``order`` (which must make the order total) and each group is summed
+    in that order, so the result is byte-identical across runs, thread counts and ``--jobs``.
+
+    Returns one row per group, sorted by ``keys``, with the ``keys`` and ``values`` columns (Float64).
+    """
+    if df.height == 0:
+        return pl.DataFrame({**{k: df[k] for k in keys}, **{v: pl.Series(v, [], pl.Float64) for v in values}})
+    df = df.sort([*keys, *order], maintain_order=True)
+    starts = np.flatnonzero(df.select(pl.struct(list(keys)).is_first_distinct()).to_series().to_numpy())
+    out = {k: df[k].gather(starts) for k in keys}
+    for col in values:
+        v = df[col].cast(pl.Float64)
+        valid = v.is_not_null().to_numpy()
+        x = np.where(valid, v.fill_null(0.0).to_numpy(), 0.0)
+        n = np.add.reduceat(valid.astype(np.int64), starts)
+        total = np.add.reduceat(x, starts)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = total / n
+        series = pl.Series(col, mean, pl.Float64)
+        empty = np.flatnonzero(n == 0)
+        out[col] = series.scatter(empty, None) if empty.size else series
+    return pl.DataFrame(out)
 
 
 def _pooled_rows(usable: pl.DataFrame, matches: Mapping[str, Matches], cfg: MetricsConfig) -> pl.DataFrame:
