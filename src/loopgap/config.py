@@ -52,6 +52,11 @@ class IngestConfig:
     jobs: int = 0
     #: Topic table for logs not written by loopgap: table name -> topic in the foreign log.
     adapter_topics: dict[str, str] = field(default_factory=dict)
+    #: Largest uncompressed size a chunk may declare, in MiB: what one file may make a worker allocate.
+    max_chunk_uncompressed_mb: int = 1024
+    #: A chunk may also declare at most this many times its file's size (zstd packs 1 GiB of zeros in 40 KB;
+    #: real episode chunks expand 3-10 times).
+    max_chunk_ratio: int = 256
 
 
 @dataclass(frozen=True)
