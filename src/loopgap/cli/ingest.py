@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import click
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -26,8 +27,10 @@ def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs:
     """Ingest MCAP episode logs (and CARLA leaderboard results JSON) into the Parquet store.
 
     PATHS are files or directories, searched recursively for *.mcap and *.json. Files already in the
-    store (same content hash) are skipped. A bad file gets one line saying what is wrong and is
-    quarantined; the batch goes on. Exits 3 when any file was quarantined.
+    store (same content hash) are skipped, and so are copies of a file given in the same run (each named
+    as a duplicate of the first). A bad file gets one line saying what is wrong and is quarantined; the
+    batch goes on. Exits 3 when any file was quarantined or vanished during the run, or a directory could
+    not be read.
 
     \b
     Example:
@@ -46,27 +49,34 @@ def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs:
         def progress(done: int, total: int, outcome: FileOutcome) -> None:
             bar.update(task, completed=done, total=total, name=outcome.path.rsplit("/", 1)[-1])
             if outcome.action == "quarantined":
-                bar.console.print(f"[red]quarantined[/red] {outcome.error}", markup=True, soft_wrap=True)
+                bar.console.print(f"[red]quarantined[/red] {escape(outcome.error)}", markup=True, soft_wrap=True)
                 problems.append(outcome)
+            elif outcome.action in ("duplicate", "vanished"):
+                bar.console.print(f"[yellow]{outcome.action}[/yellow] {escape(outcome.error)}", soft_wrap=True)
             elif outcome.status == "incomplete" and outcome.action != "skipped":
-                bar.console.print(f"[yellow]incomplete[/yellow] {outcome.path}: {outcome.error}", soft_wrap=True)
+                bar.console.print(f"[yellow]incomplete[/yellow] {escape(outcome.path)}: {escape(outcome.error)}",
+                                  soft_wrap=True)
 
         report = ingest_paths(list(paths), root, jobs=cfg.ingest.jobs if jobs is None else jobs, replace=replace,
                               model=model, adapter_topics=cfg.ingest.adapter_topics, progress=progress)
+    for line in report.unreadable:
+        console.print(f"[yellow]unreadable[/yellow] {escape(line)}", soft_wrap=True)
     for d in report.empty:
-        console.print(f"[yellow]empty[/yellow] {d}: no *.mcap or *.json files found")
+        console.print(f"[yellow]empty[/yellow] {escape(d)}: no *.mcap or *.json files found")
     for f in report.files:
         if f.action == "ignored":
-            console.print(f"ignored {f.path}: {f.notes[0]}")
+            console.print(f"ignored {escape(f.path)}: {escape(f.notes[0])}")
         elif f.kind == "leaderboard" and f.action == "ingested":
-            console.print(f"leaderboard {f.path} (model {f.model}): " + "; ".join(f.notes))
+            console.print(escape(f"leaderboard {f.path} (model {f.model}): " + "; ".join(f.notes)))
     if not report.files:
         raise IngestError(", ".join(paths), "nothing to ingest (no *.mcap or *.json files)")
     out = Console(highlight=False)
-    summary = Table("files", "n", title=f"store {report.root}", title_justify="left")
+    summary = Table("files", "n", title=f"store {escape(report.root)}", title_justify="left")
     for label, n in (("ingested", report.count("ingested") + report.count("replaced")),
                      ("  of which replaced", report.count("replaced")),
                      ("skipped (unchanged)", report.count("skipped")),
+                     ("duplicate (copy in this run)", report.count("duplicate")),
+                     ("vanished (removed while running)", report.count("vanished")),
                      ("incomplete", report.incomplete), ("quarantined", report.quarantined),
                      ("ignored", report.count("ignored"))):
         summary.add_row(label, str(n))

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import stat
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -47,7 +48,7 @@ from loopgap.store.manifest import Manifest, ManifestEntry
 from loopgap.store.schemas import BASE_TABLES, SCHEMA_VERSION
 
 #: What happened to one input file.
-Action = str  # "ingested" | "replaced" | "skipped" | "quarantined" | "ignored"
+Action = str  # "ingested" | "replaced" | "skipped" | "duplicate" | "quarantined" | "vanished" | "ignored"
 
 
 @dataclass(frozen=True)
@@ -56,13 +57,14 @@ class FileOutcome:
 
     Attributes:
         path: The file.
-        action: ``ingested``, ``replaced``, ``skipped`` (already stored), ``quarantined`` or ``ignored``
-            (a JSON file that is not a leaderboard results file).
+        action: ``ingested``, ``replaced``, ``skipped`` (already stored), ``duplicate`` (same content as an
+            earlier file of this run, which ``error`` names), ``quarantined``, ``vanished`` (removed after the
+            walk, before it was read) or ``ignored`` (a JSON file that is not a leaderboard results file).
         kind: ``mcap`` or ``leaderboard``.
         status: Stored status: ``ok``, ``incomplete`` or ``quarantined`` (empty when ignored).
         source_id: The content hash (``episode_id`` of a log); for a file skipped by the size/mtime check,
             the stored one.
-        error: One line: why it was quarantined or is incomplete.
+        error: One line: why it was quarantined, is incomplete, a duplicate or vanished.
         rows: Rows written per table.
         size_bytes: File size.
         model: Episode or leaderboard model.
@@ -85,7 +87,17 @@ class FileOutcome:
 
 @dataclass(frozen=True)
 class IngestReport:
-    """The result of :func:`ingest_paths`."""
+    """The result of :func:`ingest_paths`.
+
+    Attributes:
+        files: What happened to every input file.
+        empty: Directories without input files.
+        seconds: Wall time.
+        bytes_read: Bytes of the files read.
+        root: The store.
+        healed: Files :func:`heal` removed.
+        unreadable: One line per directory that could not be listed (its files were not seen).
+    """
 
     files: tuple[FileOutcome, ...]
     empty: tuple[str, ...]
@@ -93,6 +105,7 @@ class IngestReport:
     bytes_read: int
     root: str
     healed: int = 0
+    unreadable: tuple[str, ...] = ()
 
     def count(self, action: str) -> int:
         """Files with that action."""
@@ -124,8 +137,12 @@ class IngestReport:
 
     @property
     def exit_code(self) -> int:
-        """3 when any file was quarantined (a partial result), else 0."""
-        return 3 if self.quarantined else 0
+        """3 (a partial result) when a file was quarantined or vanished, or a directory could not be read; else 0.
+
+        Like ``rsync`` and ``du``, a file or directory the run could not read makes the exit code non-zero,
+        so a script notices what was left out.
+        """
+        return 3 if self.quarantined or self.count("vanished") or self.unreadable else 0
 
 
 ProgressFn = Callable[[int, int, FileOutcome], None]
@@ -133,26 +150,87 @@ ProgressFn = Callable[[int, int, FileOutcome], None]
 
 # --- walking ------------------------------------------------------------------------------------------------
 
+#: What ``stat`` calls each kind of file that is not a regular file, for the line that refuses it.
+_NOT_REGULAR = ((stat.S_ISFIFO, "a named pipe"), (stat.S_ISCHR, "a character device"),
+                (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
 
-def walk(paths: list[str | Path]) -> tuple[list[Path], list[str], list[Path]]:
-    """Input files under the paths (sorted, de-duplicated), paths with none, and paths that do not exist."""
+
+def _not_regular(mode: int) -> str:
+    kind = next((name for test, name in _NOT_REGULAR if test(mode)), "not a file")
+    return f"not a regular file ({kind})"
+
+
+@dataclass(frozen=True)
+class Walk:
+    """The input files under the paths, and what could not be walked.
+
+    Attributes:
+        files: Regular ``*.mcap`` and ``*.json`` files (resolved, sorted, each once).
+        empty: Directories holding none.
+        refused: ``(path, problem)`` for a named path that does not exist or is not a regular file or
+            directory, and for a ``*.mcap`` or ``*.json`` entry that is not a regular file (a named pipe, a
+            device): reading it would block or never end.
+        unreadable: One line per directory that could not be listed: its files were not seen.
+    """
+
+    files: list[Path]
+    empty: list[str]
+    refused: list[tuple[Path, str]]
+    unreadable: list[str]
+
+
+def walk(paths: list[str | Path]) -> Walk:
+    """Input files under the paths (searched recursively, symbolic links to directories not followed).
+
+    A directory that cannot be listed is reported, as ``du`` and ``rsync`` do, rather than skipped silently;
+    an entry that vanishes while the walk runs was never there.
+    """
     files: dict[str, Path] = {}
     empty: list[str] = []
-    missing: list[Path] = []
+    refused: list[tuple[Path, str]] = []
+    unreadable: list[str] = []
+
+    def cannot_list(exc: OSError) -> None:
+        if not isinstance(exc, FileNotFoundError):
+            unreadable.append(f"{exc.filename}: cannot read directory ({exc.strerror}); its files were not ingested")
+
     for raw in paths:
         p = Path(raw)
-        if p.is_file():
+        try:
+            mode = p.stat().st_mode
+        except FileNotFoundError:
+            refused.append((p, "no such file or directory"))
+            continue
+        except OSError as exc:
+            refused.append((p, f"cannot access ({exc.strerror})"))
+            continue
+        if stat.S_ISREG(mode):
             files[str(p.resolve())] = p.resolve()
-        elif p.is_dir():
-            found = [q for q in p.rglob("*") if q.suffix in (".mcap", ".json") and q.is_file()
-                     and not q.name.startswith(".")]
-            if not found:
-                empty.append(str(p))
-            for q in found:
-                files[str(q.resolve())] = q.resolve()
-        else:
-            missing.append(p)
-    return [files[k] for k in sorted(files)], empty, missing
+            continue
+        if not stat.S_ISDIR(mode):
+            refused.append((p, _not_regular(mode)))
+            continue
+        found, seen_unreadable = 0, len(unreadable)
+        for top, _, names in os.walk(p, onerror=cannot_list):
+            for name in names:
+                if name.startswith(".") or not name.endswith((".mcap", ".json")):
+                    continue
+                q = Path(top, name)
+                try:
+                    mode = q.stat().st_mode
+                except FileNotFoundError:
+                    continue
+                except OSError as exc:
+                    refused.append((q, f"cannot access ({exc.strerror})"))
+                    continue
+                found += 1
+                if stat.S_ISREG(mode):
+                    files[str(q.resolve())] = q.resolve()
+                else:
+                    refused.append((q, _not_regular(mode)))
+        if not found and len(unreadable) == seen_unreadable:
+            empty.append(str(p))
+    return Walk([files[k] for k in sorted(files)], empty, refused, unreadable)
 
 
 # --- worker side --------------------------------------------------------------------------------------------
@@ -168,6 +246,7 @@ class _Work:
     source_id: str = ""
     kind: str = "mcap"
     skipped: bool = False
+    vanished: bool = False
     error: str = ""
     status: str = ""
     model: str | None = None
@@ -188,8 +267,14 @@ def _episode_provenance(t: pa.Table, path: str, size: int) -> pa.Table:
 
 
 def _process(path: str, root: str, known: frozenset[str], adapter_topics: dict[str, str]) -> _Work:
-    """Worker: hash, convert and stage one log (leaderboard files are handled by the parent)."""
-    st = Path(path).stat()
+    """Worker: hash, convert and stage one log (leaderboard files are handled by the parent).
+
+    Never raises for one file's sake: an error raised here would be re-raised in the parent and end the batch.
+    """
+    try:
+        st = Path(path).stat()
+    except FileNotFoundError:
+        return _Work(path=path, size=0, mtime_ns=0, vanished=True)
     work = _Work(path=path, size=st.st_size, mtime_ns=st.st_mtime_ns)
     try:
         with LogFile(path, set(HEAVY_TOPICS)) as log:
@@ -218,6 +303,9 @@ def _process(path: str, root: str, known: frozenset[str], adapter_topics: dict[s
         discard(work.parts)
         work.parts = []
         work.error = f"{path}: cannot ingest ({type(exc).__name__}: {exc})"
+    if work.error and not os.path.lexists(path):
+        # Removed after the stat but before it could be opened: nothing was read, so nothing to quarantine.
+        return _Work(path=path, size=0, mtime_ns=0, vanished=True)
     if work.error and not work.source_id:
         # Not even MCAP: the manifest still records it, under the hash of its bytes.
         try:
@@ -302,6 +390,8 @@ class _Committer:
                            size_bytes=work.size, model=entry.model, route_id=entry.route_id)
 
     def commit_episode(self, work: _Work) -> FileOutcome:
+        if work.vanished:
+            return _vanished(work.path, work.kind)
         if work.error:
             return self.quarantine(work, work.error)
         if work.skipped:
@@ -326,10 +416,13 @@ class _Committer:
                            error, rows, work.size, work.model, work.route_id, tuple(work.notes))
 
     def commit_leaderboard(self, path: Path, model: str | None) -> tuple[FileOutcome, int]:
-        st = path.stat()
-        work = _Work(path=str(path), size=st.st_size, mtime_ns=st.st_mtime_ns, kind="leaderboard")
+        work = _Work(path=str(path), size=0, mtime_ns=0, kind="leaderboard")
         try:
+            st = path.stat()
+            work.size, work.mtime_ns = st.st_size, st.st_mtime_ns
             buf = path.read_bytes()
+        except FileNotFoundError:
+            return _vanished(str(path), "leaderboard"), 0
         except OSError as exc:
             return self.quarantine(work, f"{path}: cannot read ({exc.strerror})"), 0
         work.source_id = hashlib.sha256(buf).hexdigest()
@@ -399,9 +492,9 @@ def ingest_paths(
     """
     t0 = time.perf_counter()
     root = Path(root)
-    files, empty, missing = walk(paths)
+    found = walk(paths)
     outcomes: list[FileOutcome] = []
-    total = len(files) + len(missing)
+    total = len(found.files) + len(found.refused)
     bytes_read = 0
     with store_lock(root):
         healed = heal(root)
@@ -409,18 +502,26 @@ def ingest_paths(
         committer = _Committer(root, manifest, replace)
         committer.changed = healed > 0
 
-        def done(outcome: FileOutcome) -> None:
+        def done(outcome: FileOutcome) -> FileOutcome:
             outcomes.append(outcome)
             if progress is not None:
                 progress(len(outcomes), total, outcome)
+            return outcome
 
-        for p in missing:
-            done(FileOutcome(str(p), "quarantined", "", "quarantined", error=f"{p}: no such file or directory"))
+        for p, problem in found.refused:
+            done(FileOutcome(str(p), "quarantined", "", "quarantined", error=f"{p}: {problem}"))
         by_path = manifest.by_path()
-        logs, boards = [], []
-        for f in files:
+        logs: list[Path] = []
+        boards: list[Path] = []
+        sizes: dict[Path, int] = {}
+        for f in found.files:
             entry = by_path.get(str(f))
-            st = f.stat()
+            try:
+                st = f.stat()
+            except FileNotFoundError:
+                done(_vanished(str(f), "mcap" if f.suffix == ".mcap" else "leaderboard"))
+                continue
+            sizes[f] = st.st_size
             if entry is not None and entry.status != "quarantined" and entry.schema_version == SCHEMA_VERSION \
                     and entry.size_bytes == st.st_size and entry.mtime_ns == st.st_mtime_ns:
                 done(FileOutcome(str(f), "skipped", entry.kind, entry.status, entry.source_id, entry.error,
@@ -429,22 +530,91 @@ def ingest_paths(
                 boards.append(f)
             else:
                 logs.append(f)
-        known = frozenset(e.source_id for e in manifest.entries.values() if e.status != "quarantined")
-        for work in _run_workers(logs, root, known, dict(adapter_topics or {}), jobs):
-            if not work.skipped:
-                bytes_read += work.size
-            done(committer.commit_episode(work))
+        # One worker would stage two copies of one content under one temporary name, so copies never reach
+        # the workers: the first (in path order) is ingested and the others are reported as its duplicates.
+        # Should that first file vanish before it is read, its copies are tried in the next round.
+        while logs:
+            copies = _copies(logs, sizes, _log_id)
+            known = frozenset(e.source_id for e in manifest.entries.values() if e.status != "quarantined")
+            result: dict[str, FileOutcome] = {}
+            for work in _run_workers([f for f in logs if f not in copies], root, known, dict(adapter_topics or {}),
+                                     jobs):
+                if not work.skipped:
+                    bytes_read += work.size
+                result[work.path] = done(committer.commit_episode(work))
+            logs = [f for f, first in copies.items() if result[str(first)].action == "vanished"]
+            for f, first in copies.items():
+                if f not in logs:
+                    done(_duplicate(f, result[str(first)]))
         # Leaderboard files come after the logs of the same run, so that their records can match them.
+        copies = _copies(boards, sizes, _bytes_id)
+        result = {}
         for f in boards:
+            if f in copies and result[str(copies[f])].action != "vanished":
+                done(_duplicate(f, result[str(copies[f])]))
+                continue
             outcome, n = committer.commit_leaderboard(f, model)
             bytes_read += n
-            done(outcome)
+            result[str(f)] = done(outcome)
         if committer.changed or not (root / "catalog.duckdb").is_file():
             from loopgap.store.catalog import refresh_catalog  # DuckDB only in the parent, only here
 
             refresh_catalog(root)
-    return IngestReport(tuple(outcomes), tuple(empty), time.perf_counter() - t0,
-                        bytes_read, str(root), healed)
+    return IngestReport(tuple(outcomes), tuple(found.empty), time.perf_counter() - t0,
+                        bytes_read, str(root), healed, tuple(found.unreadable))
+
+
+def _log_id(path: Path) -> str | None:
+    """The ``source_id`` a worker would give a log; the bytes' hash for a file that is not MCAP."""
+    try:
+        with LogFile(str(path), set(HEAVY_TOPICS)) as log:
+            return log.source_id
+    except Exception:  # noqa: BLE001, S110 - the worker says what is wrong with it; here only its identity counts
+        pass
+    return _bytes_id(path)
+
+
+def _bytes_id(path: Path) -> str | None:
+    """SHA-256 of a file's bytes (the ``source_id`` of a leaderboard file); None if it cannot be read."""
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def _copies(files: list[Path], sizes: dict[Path, int], content_id: Callable[[Path], str | None]) -> dict[Path, Path]:
+    """Each file whose content equals that of an earlier one in ``files`` (path order) -> the earliest such file.
+
+    Equal content means equal size, so only files that share their size with another are hashed.
+    """
+    by_size: dict[int, list[Path]] = {}
+    for f in files:
+        by_size.setdefault(sizes[f], []).append(f)
+    out: dict[Path, Path] = {}
+    for group in by_size.values():
+        if len(group) < 2:
+            continue
+        first: dict[str, Path] = {}
+        for f in group:
+            sid = content_id(f)
+            if sid is None:
+                continue
+            if sid in first:
+                out[f] = first[sid]
+            else:
+                first[sid] = f
+    return out
+
+
+def _duplicate(path: Path, first: FileOutcome) -> FileOutcome:
+    return FileOutcome(str(path), "duplicate", first.kind, first.status, first.source_id,
+                       f"{path}: same content as {first.path} ({first.action} in this run); not ingested twice",
+                       size_bytes=first.size_bytes, model=first.model, route_id=first.route_id)
+
+
+def _vanished(path: str, kind: str) -> FileOutcome:
+    return FileOutcome(path, "vanished", kind, error=f"{path}: vanished before it was read (removed or renamed "
+                       "while ingest ran); skipped")
 
 
 _KNOWN: frozenset[str] = frozenset()
