@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+import os
 from pathlib import Path
 from typing import Any
 
@@ -167,3 +169,79 @@ def test_missing_path_is_reported_and_the_batch_goes_on(tmp_path: Path, make_epi
     report = ingest_paths([tmp_path / "nope", tmp_path / "ok.mcap"], tmp_path / "s")
     assert [f.action for f in report.files] == ["quarantined", "ingested"]
     assert "no such file" in report.files[0].error
+
+
+# --- issue 11, defect 10: what the walk cannot read is reported, not skipped or misnamed -----------------------
+
+
+def _deny(monkeypatch: pytest.MonkeyPatch, locked: Path) -> None:
+    """Listing ``locked`` fails with EACCES (as for a directory without read permission, which root ignores)."""
+    scandir = os.scandir
+
+    def guarded(path: Any = ".") -> Any:
+        if Path(path) == locked:
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
+        return scandir(path)
+
+    monkeypatch.setattr(os, "scandir", guarded)
+
+
+def test_unreadable_subdirectory_is_reported_and_exits_3_11(tmp_path: Path, make_episode: Any,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    d = tmp_path / "in"
+    (d / "locked").mkdir(parents=True)
+    make_episode(d / "good.mcap")
+    make_episode(d / "locked" / "hidden.mcap", route_id=4)
+    _deny(monkeypatch, d / "locked")
+    line = f"{d / 'locked'}: cannot read directory (Permission denied); its files were not ingested"
+    report = ingest_paths([d], tmp_path / "s")
+    assert [f.action for f in report.files] == ["ingested"]
+    assert report.unreadable == (line,)
+    assert report.exit_code == 3
+    res = CliRunner().invoke(cli, ["ingest", str(d), "--store", str(tmp_path / "s2")])
+    assert res.exit_code == 3, res.output
+    assert f"unreadable {line}" in res.output.splitlines()
+
+
+def test_directory_with_only_an_unreadable_subdirectory_is_not_called_empty_11(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    d = tmp_path / "in"
+    (d / "locked").mkdir(parents=True)
+    _deny(monkeypatch, d / "locked")
+    res = CliRunner().invoke(cli, ["ingest", str(d), "--store", str(tmp_path / "s")])
+    assert res.exit_code == 1, res.output
+    assert "cannot read directory (Permission denied)" in res.output
+    assert "empty" not in res.output
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root reads a directory whatever its permissions")
+def test_unreadable_subdirectory_by_its_permissions_11(tmp_path: Path, make_episode: Any) -> None:
+    d = tmp_path / "in"
+    (d / "locked").mkdir(parents=True)
+    make_episode(d / "good.mcap")
+    (d / "locked").chmod(0)
+    try:
+        report = ingest_paths([d], tmp_path / "s")
+    finally:
+        (d / "locked").chmod(0o755)
+    assert report.exit_code == 3
+    assert report.unreadable == (f"{d / 'locked'}: cannot read directory (Permission denied); its files were "
+                                 "not ingested",)
+
+
+def test_fifo_and_device_are_named_for_what_they_are_11(tmp_path: Path, make_episode: Any) -> None:
+    d = tmp_path / "in"
+    d.mkdir()
+    make_episode(d / "good.mcap")
+    os.mkfifo(d / "pipe.mcap")  # inside a walked directory: opening it would block for ever
+    os.mkfifo(tmp_path / "named.mcap")
+    report = ingest_paths([d, tmp_path / "named.mcap", "/dev/zero", tmp_path / "nope"], tmp_path / "s")
+    errors = {f.path: f.error for f in report.files if f.action == "quarantined"}
+    assert errors == {
+        str(d / "pipe.mcap"): f"{d / 'pipe.mcap'}: not a regular file (a named pipe)",
+        str(tmp_path / "named.mcap"): f"{tmp_path / 'named.mcap'}: not a regular file (a named pipe)",
+        "/dev/zero": "/dev/zero: not a regular file (a character device)",
+        str(tmp_path / "nope"): f"{tmp_path / 'nope'}: no such file or directory",
+    }
+    assert [Path(f.path).name for f in report.files if f.action == "ingested"] == ["good.mcap"]
+    assert report.exit_code == 3
