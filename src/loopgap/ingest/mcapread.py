@@ -1,15 +1,23 @@
 """Reading the raw messages ingest needs out of an MCAP file held in memory, as fast as Python allows.
 
-A whole file (one with a summary) is read through its chunk index: only the chunks that hold a wanted channel
-are decompressed, and their records are walked with ``struct`` on a memoryview, which costs about a third of
+A whole file whose summary holds everything (its CRC matches; chunk, metadata and message indexes; every
+channel and schema) is read through its chunk index: only the chunks that hold a wanted channel are
+decompressed, and their records are walked with ``struct`` on a memoryview, which costs about a third of
 what mcap's own ``iter_messages`` spends building a record object per message. Chunks that hold only the
 LiDAR channel are never decompressed: each message's byte size comes from the chunk's MessageIndex (the
 distance between consecutive message offsets) and its point count is inferred from that size (see
 :func:`lidar_points_from_size`), checked once per file against one decoded message.
 
-A file without a summary (the recorder crashed) is salvaged with mcap's non-seeking reader in file order:
-every message of every complete chunk is kept, reading stops at the first broken record, and the caller
-sorts. A CRC mismatch or a chunk that does not decompress is an error, not a salvage.
+Every other file is read through its data section in file order, schemas and channels taken from the records
+there: an unchunked file, a summary without indexes or without the channels (``repeat_channels=False``, which
+the MCAP spec allows) is read whole and is complete. A file is salvaged (``truncated``) only when it is not
+whole: no valid footer, a summary whose CRC does not match or that does not parse, or a data section that
+ends before its DataEnd record; every complete chunk is kept and the caller sorts. A chunk CRC or data-section
+CRC mismatch, or a chunk that does not decompress, is an error, not a salvage.
+
+Memory is bounded by the file, not by what it declares: a chunk may declare at most
+``[ingest] max_chunk_ratio`` times the file's size (and ``max_chunk_uncompressed_mb``) uncompressed, and it
+is decompressed through a stream that stops one byte past the declared size.
 """
 
 from __future__ import annotations
@@ -21,22 +29,30 @@ import mmap
 import os
 import struct
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader, SeekingReader
-from mcap.records import ChunkIndex
+from mcap.reader import SeekingReader
+from mcap.records import Channel, ChunkIndex, Metadata, Schema
 from mcap.stream_reader import CRCValidationError
 from mcap.summary import Summary
 
+from loopgap.config import IngestConfig
 from loopgap.errors import CorruptLogError
 from loopgap.logs.contract import METADATA_NAME
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+_OP_FOOTER = 0x02
+_OP_SCHEMA = 0x03
+_OP_CHANNEL = 0x04
 _OP_MESSAGE = 0x05
 _OP_CHUNK = 0x06
 _OP_MESSAGE_INDEX = 0x07
+_OP_METADATA = 0x0C
+_OP_DATA_END = 0x0F
 # Message record: opcode (1) + length (8) + channel id (2) + sequence (4) + log time (8) + publish time (8).
 _MESSAGE_HEADER = 31
 _U64 = struct.Struct("<Q")
@@ -44,6 +60,12 @@ _U32 = struct.Struct("<I")
 _REC = struct.Struct("<BQ")
 _MSG = struct.Struct("<HIQQ")
 _CHUNK_HEAD = struct.Struct("<QQQI")
+# Footer record (opcode, length, summary start, summary offset start, summary CRC) and the closing magic.
+_FOOTER = struct.Struct("<BQQQI")
+_TAIL = _FOOTER.size + len(MCAP_MAGIC)
+# DataEnd record (opcode, length, data section CRC), right before the summary (or the footer).
+_DATA_END = struct.Struct("<BQI")
+_SUMMARY_ERRORS = (McapError, CRCValidationError, ValueError, EOFError, MemoryError, struct.error, OSError)
 
 
 @dataclass(frozen=True)
@@ -68,9 +90,12 @@ class RawLog:
         channels: Channels by topic.
         payloads: Message bytes per topic, in file order.
         log_times: Log times per topic, parallel to ``payloads``.
+        publish_times: Publish times per topic, parallel to ``payloads``.
+        sequences: Sequence numbers per topic, parallel to ``payloads``.
         sizes: For skipped (heavy) topics: log times and data sizes of their messages, from the indexes.
-        truncated: No summary: the file was salvaged.
-        stop_reason: Why a salvage stopped.
+        truncated: The file is not whole (cut, or its summary is damaged): what its complete chunks held was
+            salvaged.
+        stop_reason: Why a salvage stopped, or why the file was salvaged.
         heavy_sample: One decoded payload of each skipped topic, to check size-based inference against.
     """
 
@@ -78,6 +103,8 @@ class RawLog:
     channels: dict[str, ChannelInfo] = field(default_factory=dict)
     payloads: dict[str, list[bytes]] = field(default_factory=dict)
     log_times: dict[str, list[int]] = field(default_factory=dict)
+    publish_times: dict[str, list[int]] = field(default_factory=dict)
+    sequences: dict[str, list[int]] = field(default_factory=dict)
     sizes: dict[str, tuple[list[int], list[int]]] = field(default_factory=dict)
     truncated: bool = False
     stop_reason: str = ""
@@ -86,14 +113,88 @@ class RawLog:
     end_ns: int | None = None
 
 
-def _summary(buf: bytes, path: str) -> Summary | None:
+def _new_raw(topics: set[str], heavy: set[str]) -> RawLog:
+    raw = RawLog(metadata=None)
+    for t in topics:
+        raw.payloads[t] = []
+        raw.log_times[t] = []
+        raw.publish_times[t] = []
+        raw.sequences[t] = []
+    for t in heavy:
+        raw.sizes[t] = ([], [])
+    return raw
+
+
+def chunk_limit(file_size: int, limits: IngestConfig | None = None) -> int:
+    """The largest uncompressed size a chunk of a file of ``file_size`` bytes may declare."""
+    limits = limits or IngestConfig()
+    return min(limits.max_chunk_uncompressed_mb << 20, limits.max_chunk_ratio * file_size)
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """How to read a file, decided from its footer and summary alone.
+
+    ``summary`` is set when the file can be read through its chunk index; otherwise the data section is read
+    in file order, and ``salvage`` (when set) says why the file does not count as whole even if that read
+    reaches the DataEnd record.
+    """
+
+    summary: Summary | None
+    salvage: str = ""
+    data_end: int | None = None
+    data_crc: int = 0
+
+
+def _indexable(summary: Summary) -> bool:
+    """The summary alone says where every message is and what its channel and schema are."""
+    if not summary.chunk_indexes:
+        return False
+    ids: set[int] = set()
+    unindexed = False
+    for ci in summary.chunk_indexes:
+        ids.update(ci.message_index_offsets)
+        unindexed = unindexed or not ci.message_index_offsets
+    stats = summary.statistics
+    if not ids <= summary.channels.keys():
+        return False
+    if unindexed and (stats is None or stats.channel_count > len(summary.channels)):
+        return False  # a chunk without a MessageIndex may hold channels the summary does not repeat
+    if not summary.metadata_indexes and (stats is None or stats.metadata_count):
+        return False  # the metadata records are only found by reading the data section
+    return all(ch.schema_id == 0 or ch.schema_id in summary.schemas for ch in summary.channels.values())
+
+
+def _plan(buf: bytes | mmap.mmap, validate_crcs: bool, get_summary: Callable[[], Summary | None]) -> _Plan:
+    n = len(buf)
+    if n < len(MCAP_MAGIC) + _TAIL or buf[n - len(MCAP_MAGIC):] != MCAP_MAGIC:
+        return _Plan(None, "no footer")
+    opcode, length, start, _offsets, crc = _FOOTER.unpack_from(buf, n - _TAIL)
+    if opcode != _OP_FOOTER or length != _FOOTER.size - 9 or start > n - _TAIL or 0 < start < len(MCAP_MAGIC):
+        return _Plan(None, "footer record damaged")
+    data_end, data_crc = None, 0
+    end_of_data = start or n - _TAIL
+    if end_of_data >= len(MCAP_MAGIC) + _DATA_END.size:
+        op, dlen, dcrc = _DATA_END.unpack_from(buf, end_of_data - _DATA_END.size)
+        if op == _OP_DATA_END and dlen == 4:
+            data_end, data_crc = end_of_data - _DATA_END.size, dcrc
+    if validate_crcs and crc:
+        # The CRC covers the summary and the footer up to its own field (the spec's summary_crc).
+        with memoryview(buf) as mv:
+            actual = zlib.crc32(mv[end_of_data:n - len(MCAP_MAGIC) - 4])
+        if actual != crc:
+            return _Plan(None, f"summary CRC mismatch (expected {crc:#010x}, got {actual:#010x}): the summary "
+                         "was ignored and the data section read instead", data_end, data_crc)
+    if start == 0:
+        return _Plan(None, "", data_end, data_crc)
     try:
-        summary = SeekingReader(io.BytesIO(buf)).get_summary()
-    except (McapError, CRCValidationError, ValueError, EOFError, MemoryError, struct.error):
-        return None
-    if summary is None or not summary.chunk_indexes:
-        return None
-    return summary
+        summary = get_summary()
+    except _SUMMARY_ERRORS as exc:
+        return _Plan(None, f"summary unreadable ({type(exc).__name__}): the data section was read instead",
+                     data_end, data_crc)
+    if summary is None or not _indexable(summary):
+        return _Plan(None, "", data_end, data_crc)
+    return _Plan(summary, "", data_end, data_crc)
 
 
 def _channels(summary: Summary) -> dict[int, ChannelInfo]:
@@ -111,6 +212,7 @@ class _Chunk:
 
     offset: int
     start: int
+    end: int
     usize: int
     crc: int
     compression: str
@@ -118,54 +220,110 @@ class _Chunk:
     data: memoryview
 
 
-def _chunk(buf: memoryview, ci: ChunkIndex, path: str) -> _Chunk:
-    off = ci.chunk_start_offset
-    opcode, _length = _REC.unpack_from(buf, off)
-    if opcode != _OP_CHUNK:
-        raise CorruptLogError(path, f"chunk index points at offset {off}, which holds no chunk")
-    start, _end, usize, crc = _CHUNK_HEAD.unpack_from(buf, off + 9)
-    p = off + 9 + _CHUNK_HEAD.size
-    (clen,) = _U32.unpack_from(buf, p)
-    compression = bytes(buf[p + 4:p + 4 + clen]).decode()
-    p += 4 + clen
-    (rlen,) = _U64.unpack_from(buf, p)
-    return _Chunk(off, start, usize, crc, compression, p + 8, buf[p + 8:p + 8 + rlen])
-
-
-def _decompress(buf: memoryview, ci: ChunkIndex, path: str, validate_crcs: bool) -> tuple[bytes, int]:
-    """The uncompressed records of a chunk, and the chunk's message start time."""
-    c = _chunk(buf, ci, path)
-    off, usize, crc, compression, data = c.offset, c.usize, c.crc, c.compression, c.data
+def _chunk(buf: memoryview, off: int, path: str) -> _Chunk:
     try:
-        if compression == "zstd":
-            records = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
-        elif compression == "lz4":
+        opcode, length = _REC.unpack_from(buf, off)
+        if opcode != _OP_CHUNK:
+            raise CorruptLogError(path, f"chunk index points at offset {off}, which holds no chunk")
+        start, end, usize, crc = _CHUNK_HEAD.unpack_from(buf, off + 9)
+        p = off + 9 + _CHUNK_HEAD.size
+        (clen,) = _U32.unpack_from(buf, p)
+        compression = bytes(buf[p + 4:p + 4 + clen]).decode()
+        p += 4 + clen
+        (rlen,) = _U64.unpack_from(buf, p)
+    except (struct.error, UnicodeDecodeError) as exc:
+        raise CorruptLogError(path, f"corrupt chunk at offset {off}: {exc}") from None
+    if p + 8 + rlen > min(off + 9 + length, len(buf)):
+        raise CorruptLogError(path, f"corrupt chunk at offset {off}: its records run past the chunk's end")
+    return _Chunk(off, start, end, usize, crc, compression, p + 8, buf[p + 8:p + 8 + rlen])
+
+
+def _check_size(offset: int, usize: int, path: str, cap: int) -> None:
+    if usize > cap:
+        raise CorruptLogError(path, f"chunk at offset {offset} declares {usize} bytes uncompressed, more than "
+                              f"this file may hold ({cap} bytes: [ingest] max_chunk_ratio times the file's size, "
+                              "at most max_chunk_uncompressed_mb)")
+
+
+def _records(c: _Chunk, path: str, validate_crcs: bool, cap: int) -> bytes:
+    """The uncompressed records of a chunk, never more than its declared size (itself at most ``cap``)."""
+    _check_size(c.offset, c.usize, path, cap)
+    off, usize, data = c.offset, c.usize, c.data
+    try:
+        # Streams that stop one byte past the declared size: a frame that declares (or holds) more than
+        # its chunk says is refused after usize + 1 bytes, whatever its own header claims.
+        if c.compression == "zstd":
+            records = zstandard.ZstdDecompressor().stream_reader(data).read(usize + 1)
+        elif c.compression == "lz4":
             import lz4.frame
 
-            records = lz4.frame.decompress(data)
-        elif compression == "":
+            records = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=usize + 1)
+        elif c.compression == "":
             records = bytes(data)
         else:
-            raise CorruptLogError(path, f"chunk at offset {off}: unsupported compression {compression!r}")
+            raise CorruptLogError(path, f"chunk at offset {off}: unsupported compression {c.compression!r}")
     except CorruptLogError:
         raise
     except Exception as exc:  # zstd/lz4 errors share no base class
         raise CorruptLogError(path, f"corrupt chunk at offset {off}: {type(exc).__name__}: {exc}") from None
     if len(records) != usize:
-        raise CorruptLogError(path, f"corrupt chunk at offset {off}: {len(records)} bytes, expected {usize}")
-    if validate_crcs and crc != 0 and zlib.crc32(records) != crc:
+        raise CorruptLogError(path, f"corrupt chunk at offset {off}: "
+                              f"{'more than' if len(records) > usize else len(records)} bytes, expected {usize}")
+    if validate_crcs and c.crc != 0 and zlib.crc32(records) != c.crc:
         raise CorruptLogError(path, f"corrupt chunk at offset {off}: CRC mismatch")
-    return records, c.start
+    return records
+
+
+def _decompress(buf: memoryview, ci: ChunkIndex, path: str, validate_crcs: bool) -> bytes:
+    """The uncompressed records of the chunk a chunk index points at.
+
+    The index's size was held to the file's limit (:func:`_read_indexed`); the chunk must declare the same.
+    """
+    c = _chunk(buf, ci.chunk_start_offset, path)
+    if c.usize != ci.uncompressed_size:
+        raise CorruptLogError(path, f"corrupt chunk at offset {c.offset}: declares {c.usize} bytes uncompressed, "
+                              f"its index {ci.uncompressed_size}")
+    return _records(c, path, validate_crcs, ci.uncompressed_size)
+
+
+class _Found:
+    """Schemas and channels met in the data section, when the summary does not hold them."""
+
+    def __init__(self, raw: RawLog, topics: set[str], heavy: set[str], wanted: dict[int, str],
+                 heavy_ids: dict[int, str]) -> None:
+        self.raw, self.topics, self.heavy = raw, topics, heavy
+        self.wanted, self.heavy_ids = wanted, heavy_ids
+        self.schemas: dict[int, Schema] = {}
+
+    def record(self, opcode: int, data: bytes) -> None:
+        stream = ReadDataStream(io.BytesIO(data))
+        if opcode == _OP_SCHEMA:
+            schema = Schema.read(stream)
+            self.schemas[schema.id] = schema
+            return
+        ch = Channel.read(stream)
+        if ch.id in self.wanted or ch.id in self.heavy_ids:
+            return  # a channel repeated in a later chunk
+        sc = self.schemas.get(ch.schema_id)
+        self.raw.channels.setdefault(ch.topic, ChannelInfo(
+            ch.id, ch.topic, ch.message_encoding, dict(ch.metadata), sc.name if sc else "",
+            sc.encoding if sc else "", sc.data if sc else b""))
+        if ch.topic in self.topics:
+            self.wanted[ch.id] = ch.topic
+        elif ch.topic in self.heavy:
+            self.heavy_ids[ch.id] = ch.topic
 
 
 def _walk(records: bytes, wanted: dict[int, str], raw: RawLog, path: str,
-          heavy: dict[int, str] | None = None) -> None:
+          heavy: dict[int, str] | None = None, found: _Found | None = None) -> None:
     """Append every wanted message of a chunk's records to ``raw`` (and measure the heavy ones).
 
     ``records`` is the decompressed ``bytes``: slicing it copies a payload in one step, where a memoryview
-    slice and ``tobytes`` took two (about 1 ms per 400-frame episode).
+    slice and ``tobytes`` took two (about 1 ms per 400-frame episode). With ``found``, the chunk's schema
+    and channel records add to ``wanted`` and ``heavy`` as they come (the summary did not repeat them).
     """
-    heavy = heavy or {}
+    if heavy is None:
+        heavy = {}  # not ``heavy or {}``: channels found in this chunk must land in the caller's dict
     n = len(records)
     p = 0
     unpack_rec = _REC.unpack_from
@@ -178,16 +336,23 @@ def _walk(records: bytes, wanted: dict[int, str], raw: RawLog, path: str,
         if end > n:
             raise CorruptLogError(path, "corrupt chunk: record runs past the chunk's end")
         if opcode == _OP_MESSAGE:
-            cid, _seq, log_time, _pub = unpack_msg(records, p + 9)
+            cid, seq, log_time, pub = unpack_msg(records, p + 9)
             topic = wanted.get(cid)
             if topic is not None:
                 raw.payloads[topic].append(records[p + _MESSAGE_HEADER:end])
                 raw.log_times[topic].append(log_time)
+                raw.publish_times[topic].append(pub)
+                raw.sequences[topic].append(seq)
             elif cid in heavy:
                 times, sizes = raw.sizes[heavy[cid]]
                 times.append(log_time)
                 sizes.append(end - p - _MESSAGE_HEADER)
                 raw.heavy_sample.setdefault(heavy[cid], records[p + _MESSAGE_HEADER:end])
+        elif found is not None and opcode in (_OP_SCHEMA, _OP_CHANNEL):
+            try:
+                found.record(opcode, records[p + 9:end])
+            except (McapError, struct.error, UnicodeDecodeError) as exc:
+                raise CorruptLogError(path, f"corrupt chunk: bad schema or channel record ({exc})") from None
         p = end
 
 
@@ -217,7 +382,7 @@ def _index_sizes(buf: memoryview, ci: ChunkIndex, cid: int, times: list[int], si
         sizes.append(ends[o] - o - _MESSAGE_HEADER)
 
 
-def _first_message(buf: memoryview, ci: ChunkIndex, cid: int, path: str) -> bytes | None:
+def _first_message(buf: memoryview, ci: ChunkIndex, cid: int, path: str, cap: int) -> bytes | None:
     """The payload of a channel's first message in a chunk, decompressing only the chunk's head.
 
     The sample cloud checks the size rule; decompressing its whole ~4 MiB chunk (and checking the CRC) cost
@@ -227,13 +392,16 @@ def _first_message(buf: memoryview, ci: ChunkIndex, cid: int, path: str) -> byte
     if not entries:
         return None
     start = min(entries[1::2])
-    c = _chunk(buf, ci, path)
+    c = _chunk(buf, ci.chunk_start_offset, path)
+    _check_size(c.offset, c.usize, path, cap)
+    if start + _MESSAGE_HEADER > c.usize:
+        return None
     try:
         if c.compression == "zstd":
             reader = zstandard.ZstdDecompressor().stream_reader(c.data)
             parts = [reader.read(start + 9)]
             (length,) = _U64.unpack_from(parts[0], start + 1)
-            want, have = start + 9 + length, len(parts[0])
+            want, have = min(start + 9 + length, c.usize), len(parts[0])
             while have < want and (more := reader.read(want - have)):
                 parts.append(more)
                 have += len(more)
@@ -241,7 +409,7 @@ def _first_message(buf: memoryview, ci: ChunkIndex, cid: int, path: str) -> byte
         elif c.compression == "":
             records = bytes(c.data)
         else:
-            records, _ = _decompress(buf, ci, path, validate_crcs=True)
+            records = _records(c, path, True, cap)
     except CorruptLogError:
         raise
     except Exception as exc:  # zstd errors share no base class
@@ -258,18 +426,19 @@ class LogFile:
 
     The hash is SHA-256 over the file's bytes, except that the compressed records of a chunk holding only
     heavy (LiDAR) messages are stood for by that chunk's header, which carries the CRC-32 of the
-    uncompressed records; so a LiDAR log is identified without reading its clouds. A file without a summary
-    (or a heavy chunk without a CRC) is hashed byte for byte.
+    uncompressed records; so a LiDAR log is identified without reading its clouds. A file read through its
+    data section (or a heavy chunk without a CRC) is hashed byte for byte.
 
     Args:
         path: The file.
         heavy: Topics whose chunks are not read when they hold nothing else.
+        limits: ``[ingest]`` settings bounding a chunk's declared size (defaults when None).
 
     Raises:
         CorruptLogError: Cannot open, empty, or not MCAP.
     """
 
-    def __init__(self, path: str, heavy: set[str]) -> None:
+    def __init__(self, path: str, heavy: set[str], limits: IngestConfig | None = None) -> None:
         self.path = path
         self.heavy = heavy
         try:
@@ -284,12 +453,10 @@ class LogFile:
             self._mm = mmap.mmap(self._fh.fileno(), 0, access=mmap.ACCESS_READ)
             if self._mm[:len(MCAP_MAGIC)] != MCAP_MAGIC:
                 raise CorruptLogError(path, "not an MCAP file (bad magic bytes)")
+            self._cap = chunk_limit(size, limits)
             self._reader = SeekingReader(self._fh)
-            try:
-                summary = self._reader.get_summary()
-            except (McapError, CRCValidationError, ValueError, EOFError, MemoryError, struct.error):
-                summary = None
-            self.summary = summary if summary is not None and summary.chunk_indexes else None
+            self._plan = _plan(self._mm, True, self._reader.get_summary)
+            self.summary = self._plan.summary
             self.source_id = self._hash()
         except BaseException:
             self.close()
@@ -308,7 +475,7 @@ class LogFile:
         with memoryview(self._mm) as mv:
             pos = 0
             for ci in sorted(self._heavy_chunks(), key=lambda c: c.chunk_start_offset):
-                c = _chunk(mv, ci, self.path)
+                c = _chunk(mv, ci.chunk_start_offset, self.path)
                 if c.crc == 0 or c.offset < pos:
                     continue
                 h.update(mv[pos:c.data_offset])
@@ -319,8 +486,10 @@ class LogFile:
     def read(self, topics: set[str], *, validate_crcs: bool = True) -> RawLog:
         """The messages of ``topics`` and the sizes of the heavy topics (see :func:`read_raw`)."""
         assert self._mm is not None  # noqa: S101 - set in __init__
-        if self.summary is None:
-            return _salvage(self._mm[:], self.path, topics, self.heavy, validate_crcs)
+        plan = self._plan if validate_crcs else _plan(self._mm, False, self._reader.get_summary)
+        if plan.summary is None:
+            with memoryview(self._mm) as mv:
+                return _scan(mv, plan, self.path, topics, self.heavy, validate_crcs, self._cap)
         metadata = None
         try:
             for record in self._reader.iter_metadata():
@@ -330,7 +499,7 @@ class LogFile:
         except (McapError, ValueError, EOFError, struct.error):
             metadata = None
         with memoryview(self._mm) as mv:
-            return _read_indexed(mv, self.summary, metadata, self.path, topics, self.heavy, validate_crcs)
+            return _read_indexed(mv, plan, metadata, self.path, topics, self.heavy, validate_crcs, self._cap)
 
     def close(self) -> None:
         """Release the mapping and the file."""
@@ -347,7 +516,8 @@ class LogFile:
         self.close()
 
 
-def read_raw(buf: bytes, path: str, topics: set[str], heavy: set[str], *, validate_crcs: bool = True) -> RawLog:
+def read_raw(buf: bytes, path: str, topics: set[str], heavy: set[str], *, validate_crcs: bool = True,
+             limits: IngestConfig | None = None) -> RawLog:
     """Read the messages of ``topics`` and the sizes of ``heavy`` topics from an MCAP file in memory.
 
     Args:
@@ -356,58 +526,71 @@ def read_raw(buf: bytes, path: str, topics: set[str], heavy: set[str], *, valida
         topics: Topics whose payloads are wanted.
         heavy: Topics whose messages are only measured (their chunks are not decompressed when they hold
             nothing else).
-        validate_crcs: Check chunk CRCs.
+        validate_crcs: Check the summary, data section and chunk CRCs.
+        limits: ``[ingest]`` settings bounding a chunk's declared size (defaults when None).
 
     Returns:
         The raw log.
 
     Raises:
-        CorruptLogError: Not an MCAP file, a corrupt chunk, or a CRC mismatch.
+        CorruptLogError: Not an MCAP file, a corrupt chunk, a chunk declaring more than the limits allow, or a
+            chunk or data section CRC mismatch.
     """
     if buf[:len(MCAP_MAGIC)] != MCAP_MAGIC:
         raise CorruptLogError(path, "empty file" if not buf else "not an MCAP file (bad magic bytes)")
-    summary = _summary(buf, path)
-    if summary is None:
-        return _salvage(buf, path, topics, heavy, validate_crcs)
-    return _read_indexed(memoryview(buf), summary, _metadata(buf), path, topics, heavy, validate_crcs)
+    cap = chunk_limit(len(buf), limits)
+    plan = _plan(buf, validate_crcs, lambda: SeekingReader(io.BytesIO(buf)).get_summary())
+    if plan.summary is None:
+        return _scan(memoryview(buf), plan, path, topics, heavy, validate_crcs, cap)
+    return _read_indexed(memoryview(buf), plan, _metadata(buf), path, topics, heavy, validate_crcs, cap)
 
 
-def _read_indexed(mv: memoryview, summary: Summary, metadata: dict[str, str] | None, path: str, topics: set[str],
-                  heavy: set[str], validate_crcs: bool) -> RawLog:
-    raw = RawLog(metadata=metadata)
+def _read_indexed(mv: memoryview, plan: _Plan, metadata: dict[str, str] | None, path: str, topics: set[str],
+                  heavy: set[str], validate_crcs: bool, cap: int) -> RawLog:
+    summary = plan.summary
+    assert summary is not None  # noqa: S101 - the plan chose the index
+    raw = _new_raw(topics, heavy)
+    raw.metadata = metadata
     by_id = _channels(summary)
     raw.channels = {ch.topic: ch for ch in by_id.values()}
     wanted = {cid: ch.topic for cid, ch in by_id.items() if ch.topic in topics}
     heavy_ids = {cid: ch.topic for cid, ch in by_id.items() if ch.topic in heavy}
-    for t in topics:
-        raw.payloads[t] = []
-        raw.log_times[t] = []
-    for t in heavy:
-        raw.sizes[t] = ([], [])
     stats = summary.statistics
     if stats is not None and stats.message_count:
         raw.start_ns, raw.end_ns = stats.message_start_time, stats.message_end_time
+    elif stats is None:
+        raw.start_ns = min(ci.message_start_time for ci in summary.chunk_indexes)
+        raw.end_ns = max(ci.message_end_time for ci in summary.chunk_indexes)
+    skipped = False
     try:
         for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
             cids = set(ci.message_index_offsets)
             if cids & wanted.keys() or not cids:
                 # A heavy message that shares a chunk with wanted ones is measured while walking.
-                records, _ = _decompress(mv, ci, path, validate_crcs)
-                _walk(records, wanted, raw, path, heavy_ids)
+                _check_size(ci.chunk_start_offset, ci.uncompressed_size, path, cap)
+                _walk(_decompress(mv, ci, path, validate_crcs), wanted, raw, path, heavy_ids)
                 continue
+            skipped = True
             for cid in cids & heavy_ids.keys():
                 topic = heavy_ids[cid]
-                if topic in raw.heavy_sample:
-                    _index_sizes(mv, ci, cid, *raw.sizes[topic])
-                else:
+                _index_sizes(mv, ci, cid, *raw.sizes[topic])
+                if topic not in raw.heavy_sample:
                     # One cloud per file is decoded, to check the size-based point count against.
-                    _index_sizes(mv, ci, cid, *raw.sizes[topic])
-                    sample = _first_message(mv, ci, cid, path)
+                    sample = _first_message(mv, ci, cid, path, cap)
                     if sample is not None:
                         raw.heavy_sample[topic] = sample
     except (struct.error, IndexError) as exc:
         raise CorruptLogError(path, f"corrupt index: {exc}") from None
+    if validate_crcs and plan.data_crc and plan.data_end is not None and not skipped:
+        # Checked only where every chunk was read anyway: a LiDAR log's clouds are never touched.
+        _check_data_crc(mv, plan.data_end, plan.data_crc, path)
     return raw
+
+
+def _check_data_crc(mv: memoryview, data_end: int, expected: int, path: str) -> None:
+    actual = zlib.crc32(mv[:data_end])
+    if actual != expected:
+        raise CorruptLogError(path, f"data section CRC mismatch (expected {expected:#010x}, got {actual:#010x})")
 
 
 def _metadata(buf: bytes) -> dict[str, str] | None:
@@ -420,41 +603,59 @@ def _metadata(buf: bytes) -> dict[str, str] | None:
     return None
 
 
-def _salvage(buf: bytes, path: str, topics: set[str], heavy: set[str], validate_crcs: bool) -> RawLog:
-    raw = RawLog(metadata=None, truncated=True)
-    for t in topics:
-        raw.payloads[t] = []
-        raw.log_times[t] = []
-    for t in heavy:
-        raw.sizes[t] = ([], [])
-    reader = NonSeekingReader(io.BytesIO(buf), validate_crcs=validate_crcs)
-    try:
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
-            if channel.topic not in raw.channels:
-                raw.channels[channel.topic] = ChannelInfo(
-                    channel.id, channel.topic, channel.message_encoding, dict(channel.metadata),
-                    schema.name if schema else "", schema.encoding if schema else "", schema.data if schema else b"")
-            log_time = int(message.log_time)
-            raw.start_ns = log_time if raw.start_ns is None else min(raw.start_ns, log_time)
-            raw.end_ns = log_time if raw.end_ns is None else max(raw.end_ns, log_time)
-            if channel.topic in topics:
-                raw.payloads[channel.topic].append(message.data)
-                raw.log_times[channel.topic].append(log_time)
-            elif channel.topic in heavy:
-                raw.sizes[channel.topic][0].append(log_time)
-                raw.sizes[channel.topic][1].append(len(message.data))
-                raw.heavy_sample.setdefault(channel.topic, message.data)
-    except CRCValidationError as exc:
-        raise CorruptLogError(path, f"corrupt chunk: {exc}") from None
-    except Exception as exc:  # noqa: BLE001 - a cut chunk fails in mcap, zstd or struct alike: stop there
-        raw.stop_reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-    try:
-        for record in NonSeekingReader(io.BytesIO(buf)).iter_metadata():
-            if record.name == METADATA_NAME:
-                raw.metadata = dict(record.metadata)
-                break
-    except Exception:  # noqa: BLE001, S110 - metadata is best effort on a damaged file
-        pass
+def _scan(mv: memoryview, plan: _Plan, path: str, topics: set[str], heavy: set[str], validate_crcs: bool,
+          cap: int) -> RawLog:
+    """Read the data section in file order, up to its DataEnd record or to where the file is cut."""
+    raw = _new_raw(topics, heavy)
+    wanted: dict[int, str] = {}
+    heavy_ids: dict[int, str] = {}
+    found = _Found(raw, topics, heavy, wanted, heavy_ids)
+    n = len(mv)
+    p = len(MCAP_MAGIC)
+    stop = ""
+    while True:
+        if p + 9 > n:
+            stop = f"the file ends inside a record header at offset {p}"
+            break
+        opcode, length = _REC.unpack_from(mv, p)
+        end = p + 9 + length
+        if end > n:
+            stop = f"the record at offset {p} runs past the end of the file"
+            break
+        if opcode == _OP_DATA_END:
+            if validate_crcs:
+                (crc,) = _U32.unpack_from(mv, p + 9) if length >= 4 else (0,)
+                if crc:
+                    _check_data_crc(mv, p, crc, path)
+            break
+        if opcode == _OP_FOOTER:
+            stop = f"no DataEnd record before the footer at offset {p}"
+            break
+        try:
+            if opcode == _OP_CHUNK:
+                c = _chunk(mv, p, path)
+                _walk(_records(c, path, validate_crcs, cap), wanted, raw, path, heavy_ids, found)
+                if c.start or c.end:
+                    raw.start_ns = c.start if raw.start_ns is None else min(raw.start_ns, c.start)
+                    raw.end_ns = c.end if raw.end_ns is None else max(raw.end_ns, c.end)
+            elif opcode == _OP_MESSAGE:
+                # An unchunked file: the records of one chunk, laid out in the data section.
+                _walk(bytes(mv[p:end]), wanted, raw, path, heavy_ids, found)
+                (log_time,) = _U64.unpack_from(mv, p + 9 + 6)
+                raw.start_ns = log_time if raw.start_ns is None else min(raw.start_ns, log_time)
+                raw.end_ns = log_time if raw.end_ns is None else max(raw.end_ns, log_time)
+            elif opcode in (_OP_SCHEMA, _OP_CHANNEL):
+                _walk(bytes(mv[p:end]), wanted, raw, path, heavy_ids, found)
+            elif opcode == _OP_METADATA and raw.metadata is None:
+                record = Metadata.read(ReadDataStream(io.BytesIO(bytes(mv[p + 9:end]))))
+                if record.name == METADATA_NAME:
+                    raw.metadata = dict(record.metadata)
+        except (McapError, struct.error, UnicodeDecodeError) as exc:
+            stop = f"bad record at offset {p}: {type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+            break
+        p = end
+    raw.truncated = bool(stop or plan.salvage)
+    raw.stop_reason = stop or plan.salvage
     return raw
 
 
