@@ -255,6 +255,39 @@ class ReportConfig:
             raise ValueError(f"figure_dpi must be >= 50, got {self.figure_dpi}")
 
 
+#: Units a ``query.memory_limit`` may use (DuckDB's own; powers of 1000 or of 1024).
+MEMORY_UNITS = ("KB", "MB", "GB", "TB", "KiB", "MiB", "GiB", "TiB")
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    """Limits of every SQL query over a store: ``loopgap query`` and ``Store.sql`` (docs/security.md)."""
+
+    #: A query still running after this many seconds is interrupted (``loopgap query --timeout``).
+    timeout_s: float = 60.0
+    #: DuckDB's memory cap per query, with a unit (``"4GiB"``); "" means half of the memory this process may
+    #: use (its cgroup's limit when that is below the machine's RAM).
+    memory_limit: str = ""
+    #: DuckDB threads per query; 0 means every core this process may run on.
+    threads: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.timeout_s < float("inf"):
+            raise ValueError(f"timeout_s must be a positive number of seconds, got {self.timeout_s}")
+        if self.threads < 0:
+            raise ValueError(f"threads must be >= 0 (0: every core), got {self.threads}")
+        if self.memory_limit:
+            number = self.memory_limit.rstrip("KMGTiBb")
+            unit = self.memory_limit[len(number):]
+            try:
+                ok = float(number) > 0 and unit in MEMORY_UNITS
+            except ValueError:
+                ok = False
+            if not ok:
+                raise ValueError(f"memory_limit must be a size such as '4GiB' or '512MB' (units: "
+                                 f"{', '.join(MEMORY_UNITS)}), got {self.memory_limit!r}")
+
+
 @dataclass(frozen=True)
 class AppConfig:
     """The whole configuration; the CLI builds it once and passes slices down."""
@@ -266,6 +299,7 @@ class AppConfig:
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     correlate: CorrelateConfig = field(default_factory=CorrelateConfig)
     report: ReportConfig = field(default_factory=ReportConfig)
+    query: QueryConfig = field(default_factory=QueryConfig)
 
 
 @dataclass(frozen=True)

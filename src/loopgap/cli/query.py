@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.table import Table
 
 from loopgap.cli._common import loaded_config
-from loopgap.queries import FORMATS, render, run_query
+from loopgap.queries import FORMATS, render, run_query, write_result
 
 
 @click.command(name="query")
@@ -20,9 +20,12 @@ from loopgap.queries import FORMATS, render, run_query
 @click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
               help="Write the result to this file instead of stdout (required for parquet on a terminal).")
 @click.option("--max-rows", default=50, show_default=True, help="Rows shown by --format table.")
+@click.option("--timeout", "timeout_s", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Interrupt the query after this many seconds (default: query.timeout_s, 60).")
 @click.pass_context
-def command(ctx: click.Context, sql: str, store: str | None, fmt: str, out: str | None, max_rows: int) -> None:
-    """Run one SQL statement over the store's tables (DuckDB, read-only).
+def command(ctx: click.Context, sql: str, store: str | None, fmt: str, out: str | None, max_rows: int,
+            timeout_s: float | None) -> None:
+    """Run one read-only SQL statement over the store's tables (DuckDB, sandboxed: docs/security.md).
 
     Every table of `loopgap schema` is a view: episodes, frames, ground_truth, detections, tracks,
     waypoints, events, outcomes, the derived tables, and manifest.
@@ -33,8 +36,8 @@ def command(ctx: click.Context, sql: str, store: str | None, fmt: str, out: str 
       loopgap query "from outcomes" --format csv --out outcomes.csv
       loopgap query "from frames" --format parquet --out frames.parquet
     """
-    root = store or loaded_config(ctx).config.store.root
-    table = run_query(root, sql)
+    config = loaded_config(ctx).config
+    table = run_query(store or config.store.root, sql, config.query, timeout_s)
     if fmt == "table" and out is None:
         console = Console()
         view = Table(*table.schema.names, show_lines=False)
@@ -46,8 +49,7 @@ def command(ctx: click.Context, sql: str, store: str | None, fmt: str, out: str 
         return
     data = render(table, "csv" if fmt == "table" else fmt)
     if out is not None:
-        with open(out, "wb") as fh:
-            fh.write(data)
+        write_result(data, out)
         click.echo(f"{table.num_rows} rows written to {out}", err=True)
     else:
         sys.stdout.buffer.write(data)

@@ -326,17 +326,30 @@ def _remove_parts(root: Path, entry: ManifestEntry) -> None:
 def heal(root: str | Path) -> int:
     """Repair what a killed run left behind; returns how many files were removed.
 
-    Removes temporary files, parts of base tables that no manifest entry owns, and the superseded episode of
-    an unfinished ``--replace``. Call it with the store lock held.
+    Removes temporary files (the catalog's too), parts of base tables that no manifest entry owns, and the
+    superseded episode of an unfinished ``--replace``. Call it with the store lock held.
+
+    Raises:
+        StoreError: A manifest entry cannot be parsed: its parts would look like orphans, so nothing is removed.
     """
+    from loopgap.errors import StoreError
+    from loopgap.store.layout import catalog_temporaries
+
     root = Path(root)
-    n = sweep_temporaries(root, BASE_TABLES)
     mdir = manifest_dir(root)
+    manifest = Manifest(root)
+    if manifest.damaged:
+        path, why = min(manifest.damaged.items())
+        raise StoreError(root, f"manifest entry {path.name} is damaged ({why}); nothing was changed: restore "
+                         f"it, or move it out of {mdir} to have its file ingested again")
+    n = sweep_temporaries(root, BASE_TABLES)
+    for tmp in catalog_temporaries(root):
+        tmp.unlink(missing_ok=True)
+        n += 1
     if mdir.is_dir():
         for tmp in mdir.glob(f".*{TMP_SUFFIX}"):
             tmp.unlink(missing_ok=True)
             n += 1
-    manifest = Manifest(root)
     for entry in list(manifest.entries.values()):
         old = manifest.entries.get(entry.replaces or "")
         if old is not None and old.source_id != entry.source_id:

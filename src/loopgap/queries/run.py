@@ -1,13 +1,14 @@
 """Run one SQL statement over a store's views and render the result.
 
-The connection is DuckDB's read-only mode on ``catalog.duckdb``, so a query cannot create, change or drop
-anything in the catalog. Errors come back as one line (DuckDB's first line) in a
-:class:`~loopgap.errors.QueryError`.
+The query runs in the store's sandbox (:mod:`loopgap.store.sandbox`, docs/security.md): one read-only
+statement over the store's own tables, with a timeout and a memory cap. Errors and refusals come back as one
+line in a :class:`~loopgap.errors.QueryError`.
 """
 
 from __future__ import annotations
 
 import io
+import os
 from pathlib import Path
 
 import orjson
@@ -15,22 +16,48 @@ import pyarrow as pa
 import pyarrow.csv as pcsv
 import pyarrow.parquet as pq
 
-from loopgap.errors import QueryError
+from loopgap.config import QueryConfig
+from loopgap.errors import LoopgapError, QueryError
 from loopgap.store import open_store
 
 FORMATS = ("table", "csv", "json", "parquet")
 
 
-def run_query(root: str | Path | None, sql: str) -> pa.Table:
+def run_query(root: str | Path | None, sql: str, cfg: QueryConfig | None = None,
+              timeout_s: float | None = None) -> pa.Table:
     """Run ``sql`` over the store at ``root`` (default ``$LOOPGAP_STORE`` or ``./loopgap-store``).
+
+    Args:
+        root: Store root.
+        sql: One read-only statement.
+        cfg: Limits (the ``[query]`` section).
+        timeout_s: Overrides ``cfg.timeout_s``.
 
     Raises:
         StoreError: No store there.
-        QueryError: The query failed.
+        QueryError: The query was refused or failed.
     """
     if not sql.strip():
         raise QueryError("empty query")
-    return open_store(root).sql(sql)
+    return open_store(root, cfg).sql(sql, timeout_s=timeout_s)
+
+
+def write_result(data: bytes, out: str | Path) -> None:
+    """Write a rendered result to ``out`` atomically (a hidden temporary name beside it, then a rename).
+
+    Raises:
+        LoopgapError: The directory is missing or not writable, or ``out`` is a directory (one line).
+    """
+    out = Path(out)
+    if not out.parent.is_dir():
+        raise LoopgapError(f"{out}: cannot write: directory {out.parent} does not exist")
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_bytes(data)
+        tmp.replace(out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise LoopgapError(f"{out}: cannot write ({exc.strerror or exc})") from None
 
 
 def render(table: pa.Table, fmt: str) -> bytes:

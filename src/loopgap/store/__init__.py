@@ -12,11 +12,12 @@ from loopgap.store.schemas import BASE_TABLES, DERIVED_TABLES, SCHEMA_VERSION, T
 
 if TYPE_CHECKING:
     from loopgap.store.api import Store, open_store
-    from loopgap.store.catalog import ensure_catalog, refresh_catalog
+    from loopgap.store.catalog import refresh_catalog
+    from loopgap.store.sandbox import SandboxedConnection
 
 # The reading side (polars, DuckDB) loads on first use, so that ingest workers start without it.
 _LAZY = {"Store": "loopgap.store.api", "open_store": "loopgap.store.api",
-         "ensure_catalog": "loopgap.store.catalog", "refresh_catalog": "loopgap.store.catalog"}
+         "refresh_catalog": "loopgap.store.catalog", "SandboxedConnection": "loopgap.store.sandbox"}
 
 
 def __getattr__(name: str) -> Any:
@@ -33,10 +34,10 @@ __all__ = [
     "TABLES",
     "Manifest",
     "ManifestEntry",
+    "SandboxedConnection",
     "Store",
     "TableSpec",
     "conform",
-    "ensure_catalog",
     "open_store",
     "refresh_catalog",
     "spec",

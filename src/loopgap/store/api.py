@@ -1,18 +1,22 @@
-"""The Python API of a store: ``open_store(path).table("detections")`` and ``.sql("select ...")``."""
+"""The Python API of a store: ``open_store(path).table("detections")`` and ``.sql("select ...")``.
+
+SQL runs in the sandbox of :mod:`loopgap.store.sandbox` (docs/security.md): one read-only statement over the
+store's tables, with a timeout and a memory cap, and nothing written anywhere.
+"""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-import duckdb
 import polars as pl
 import pyarrow as pa
 
-from loopgap.errors import QueryError, StoreError
-from loopgap.store.catalog import ensure_catalog
-from loopgap.store.layout import CATALOG_FILE, manifest_dir, table_files, table_glob
+from loopgap.config import QueryConfig
+from loopgap.errors import StoreError
+from loopgap.store.layout import CATALOG_FILE, manifest_dir, table_files
 from loopgap.store.manifest import Manifest
+from loopgap.store.sandbox import SandboxedConnection
 from loopgap.store.schemas import TABLES, polars_schema, spec
 
 
@@ -21,10 +25,12 @@ class Store:
 
     Args:
         root: The store root (must exist).
+        query: Limits of :meth:`sql` and :meth:`connect` (the ``[query]`` section; default its defaults).
     """
 
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, root: str | Path, query: QueryConfig | None = None) -> None:
         self.root = Path(root)
+        self.query = query or QueryConfig()
 
     def table(self, name: str) -> pl.LazyFrame:
         """A table as a polars LazyFrame with the schema's dtypes (empty if nothing was written yet).
@@ -34,44 +40,42 @@ class Store:
         """
         spec(name)
         schema = polars_schema(name)
-        if not table_files(self.root, name):
+        files = table_files(self.root, name)
+        if not files:
             return pl.LazyFrame(schema=schema)
-        return pl.scan_parquet(table_glob(self.root, name), hive_partitioning=False, schema=schema)
+        # The files themselves, not a glob: a root such as ``st[ab]`` would glob another store's parts.
+        return pl.scan_parquet([str(p) for p in files], hive_partitioning=False, schema=schema, glob=False)
 
-    def connect(self) -> duckdb.DuckDBPyConnection:
-        """A read-only DuckDB connection to ``catalog.duckdb`` (rebuilt first if out of date)."""
-        catalog = ensure_catalog(self.root)
-        try:
-            return duckdb.connect(str(catalog), read_only=True)
-        except duckdb.Error as exc:
-            raise StoreError(self.root, f"cannot open {catalog.name}: {_first_line(exc)}") from None
+    def connect(self) -> SandboxedConnection:
+        """A sandboxed DuckDB connection over the tables present now (see :mod:`loopgap.store.sandbox`).
 
-    def sql(self, query: str, params: dict[str, object] | None = None) -> pa.Table:
-        """Run SQL over the table views on a read-only connection.
+        Raises:
+            QueryError: DuckDB cannot open the store's files.
+        """
+        return SandboxedConnection(self.root, self.query)
+
+    def sql(self, query: str, params: dict[str, object] | None = None, *,
+            timeout_s: float | None = None) -> pa.Table:
+        """Run one read-only SQL statement over the table views, in the sandbox.
 
         Args:
             query: One SQL statement; tables are named as in :data:`~loopgap.store.schemas.TABLES`.
             params: DuckDB named parameters (``$name`` in the query).
+            timeout_s: Overrides ``[query] timeout_s`` for this call.
 
         Returns:
             The result as an Arrow table.
 
         Raises:
-            QueryError: The query failed (message: DuckDB's first line).
+            QueryError: The query was refused, failed, timed out or ran out of memory (one line).
         """
-        con = self.connect()
-        try:
-            rel = con.sql(query, params=params) if params else con.sql(query)
-            result = rel.to_arrow_table() if rel is not None else pa.table({})
-        except duckdb.Error as exc:
-            raise QueryError(_first_line(exc)) from None
-        finally:
-            con.close()
-        return result
+        with self.connect() as con:
+            return con.sql(query, params, timeout_s=timeout_s)
 
-    def sql_polars(self, query: str, params: dict[str, object] | None = None) -> pl.DataFrame:
+    def sql_polars(self, query: str, params: dict[str, object] | None = None, *,
+                   timeout_s: float | None = None) -> pl.DataFrame:
         """:meth:`sql` as a polars DataFrame."""
-        return pl.DataFrame(self.sql(query, params))
+        return pl.DataFrame(self.sql(query, params, timeout_s=timeout_s))
 
     def manifest(self) -> Manifest:
         """The manifest, loaded now."""
@@ -85,11 +89,6 @@ class Store:
                 for name in TABLES}
 
 
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
-
-
 def default_root() -> str:
     """``$LOOPGAP_STORE`` or ``./loopgap-store``."""
     from loopgap.config import STORE_ENV, StoreConfig
@@ -97,11 +96,12 @@ def default_root() -> str:
     return os.environ.get(STORE_ENV) or StoreConfig().root
 
 
-def open_store(path: str | Path | None = None) -> Store:
+def open_store(path: str | Path | None = None, query: QueryConfig | None = None) -> Store:
     """Open an existing store.
 
     Args:
         path: Store root; default ``$LOOPGAP_STORE`` or ``./loopgap-store``.
+        query: Limits of its SQL (the ``[query]`` section).
 
     Returns:
         The store.
@@ -113,4 +113,4 @@ def open_store(path: str | Path | None = None) -> Store:
     markers = (manifest_dir(root), root / "tables", root / "derived", root / CATALOG_FILE)
     if not (root.is_dir() and any(m.exists() for m in markers)):
         raise StoreError(root, "no store here (run `loopgap ingest LOGS --store PATH` first)")
-    return Store(root)
+    return Store(root, query)

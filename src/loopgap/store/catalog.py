@@ -1,26 +1,40 @@
 """``<root>/catalog.duckdb``: one DuckDB view per table (and ``manifest``), so any DuckDB client can query
 the store (``duckdb loopgap-store/catalog.duckdb -c "from detections limit 5"``).
 
-Views read every part through a glob, so parts added later show up without a refresh. A table that has no
-part yet gets an empty view with the right column types (a glob that matches nothing is an error in
-DuckDB); :func:`ensure_catalog` rebuilds the catalog when that changes. The catalog is built under a
-temporary name and renamed into place, so a client holding the old file open never blocks a rebuild.
-View DDL cannot take parameters, so paths are embedded as SQL string literals with quotes doubled.
+The catalog's views read every part through a glob, so parts added later show up without a refresh. A table
+that has no part yet gets an empty view with the right column types (a glob that matches nothing is an error
+in DuckDB); ingest and recompute rebuild the catalog, under the store's lock, when that changes. The catalog
+is built under a temporary name and renamed into place, so a client holding the old file open never blocks a
+rebuild. View DDL cannot take parameters, so paths are embedded as SQL string literals with quotes doubled,
+and escaped as globs (:func:`~loopgap.store.layout.glob_escape`), so a root like ``st[ab]`` reads only
+itself.
+
+``loopgap query`` and :meth:`~loopgap.store.Store.sql` do not read the catalog: they build the same views in
+memory over the files present (:mod:`loopgap.store.sandbox`), so a query never writes into a store.
 """
 
 from __future__ import annotations
 
-import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import duckdb
 import orjson
 import pyarrow as pa
 
-from loopgap.store.layout import CATALOG_FILE, TMP_SUFFIX, manifest_dir, table_files, table_glob
+from loopgap.store.io import atomic_write_bytes
+from loopgap.store.layout import (
+    CATALOG_FILE,
+    CATALOG_STATE_FILE,
+    glob_escape,
+    manifest_dir,
+    manifest_files,
+    table_files,
+    table_glob,
+    temp_path,
+)
 from loopgap.store.schemas import SCHEMA_VERSION, TABLES, spec
 
-_STATE_FILE = ".catalog.json"
 _MANIFEST_COLUMNS = {
     "source_id": "VARCHAR", "kind": "VARCHAR", "path": "VARCHAR", "size_bytes": "BIGINT", "mtime_ns": "BIGINT",
     "schema_version": "INTEGER", "status": "VARCHAR", "error": "VARCHAR", "ingested_at": "VARCHAR",
@@ -54,66 +68,99 @@ def _ident(name: str) -> str:
     return '"' + name.replace('"', '""') + '"'
 
 
-def view_sql(root: str | Path, table: str, has_files: bool) -> str:
-    """The SELECT behind a table's view."""
+#: Where a view reads from: a glob (the catalog), a list of files (a query's snapshot), or nothing yet.
+Source = str | Sequence[str] | None
+
+
+def _paths_literal(source: str | Sequence[str]) -> str:
+    if isinstance(source, str):
+        return _literal(source)
+    return "[" + ", ".join(_literal(p) for p in source) + "]"
+
+
+def view_sql(table: str, source: Source) -> str:
+    """The SELECT behind a table's view.
+
+    Args:
+        table: Table name.
+        source: An escaped glob (:func:`~loopgap.store.layout.table_glob`), a list of escaped file paths, or
+            None for a table without parts (an empty, typed view).
+    """
     s = spec(table)
     cols = ", ".join(_ident(f.name) for f in s.schema)
-    if has_files:
-        return (f"SELECT {cols} FROM read_parquet({_literal(table_glob(root, table))}, "
+    if source is not None and (isinstance(source, str) or len(source)):
+        return (f"SELECT {cols} FROM read_parquet({_paths_literal(source)}, "
                 "hive_partitioning = false, union_by_name = true)")
     typed = ", ".join(f"CAST(NULL AS {duckdb_type(f.type)}) AS {_ident(f.name)}" for f in s.schema)
     return f"SELECT {typed} WHERE false"
 
 
-def _manifest_sql(root: str | Path, has_files: bool) -> str:
-    if has_files:
+def _manifest_sql(source: Source) -> str:
+    if source is not None and (isinstance(source, str) or len(source)):
         cols = ", ".join(f"{_literal(k)}: {_literal(v)}" for k, v in _MANIFEST_COLUMNS.items())
-        glob = str(manifest_dir(root).resolve() / "*.json")
-        return f"SELECT * FROM read_json({_literal(glob)}, format = 'auto', columns = {{{cols}}})"
+        return f"SELECT * FROM read_json({_paths_literal(source)}, format = 'auto', columns = {{{cols}}})"
     typed = ", ".join(f"CAST(NULL AS {v}) AS {_ident(k)}" for k, v in _MANIFEST_COLUMNS.items())
     return f"SELECT {typed} WHERE false"
 
 
 def _state(root: str | Path) -> dict[str, object]:
     present = {name: bool(table_files(root, name)) for name in TABLES}
-    present["manifest"] = any(manifest_dir(root).glob("*.json")) if manifest_dir(root).is_dir() else False
+    present["manifest"] = bool(manifest_files(root))
     return {"root": str(Path(root).resolve()), "schema_version": SCHEMA_VERSION, "present": present}
 
 
-def create_views(con: duckdb.DuckDBPyConnection, root: str | Path, present: dict[str, bool]) -> None:
-    """Create (or replace) the view of every table, and ``manifest``, on a connection."""
+def create_views(con: duckdb.DuckDBPyConnection, sources: Mapping[str, Source]) -> None:
+    """Create (or replace) the view of every table, and ``manifest``, on a connection.
+
+    Args:
+        con: The connection.
+        sources: Per table name, and ``manifest``, where its view reads from (see :func:`view_sql`).
+    """
     for name in TABLES:
-        con.execute(f"CREATE OR REPLACE VIEW {_ident(name)} AS {view_sql(root, name, present[name])}")
-    con.execute(f"CREATE OR REPLACE VIEW manifest AS {_manifest_sql(root, present['manifest'])}")
+        con.execute(f"CREATE OR REPLACE VIEW {_ident(name)} AS {view_sql(name, sources.get(name))}")
+    con.execute(f"CREATE OR REPLACE VIEW manifest AS {_manifest_sql(sources.get('manifest'))}")
+
+
+def catalog_sources(root: str | Path, present: Mapping[str, bool]) -> dict[str, Source]:
+    """The catalog's sources: a glob per table that has parts, so parts added later show up."""
+    root = Path(root)
+    out: dict[str, Source] = {name: table_glob(root, name) if present[name] else None for name in TABLES}
+    out["manifest"] = glob_escape(manifest_dir(root).resolve()) + "/*.json" if present["manifest"] else None
+    return out
 
 
 def refresh_catalog(root: str | Path) -> Path:
-    """Rebuild ``catalog.duckdb`` from :data:`~loopgap.store.schemas.TABLES` and the parts present."""
+    """Rebuild ``catalog.duckdb`` from :data:`~loopgap.store.schemas.TABLES` and the parts present.
+
+    Call it with the store's lock held (ingest and recompute do): it writes into the store, and a killed
+    refresh leaves temporaries that only :func:`loopgap.ingest.heal` may sweep.
+    """
     root = Path(root)
     state = _state(root)
     final = root / CATALOG_FILE
-    tmp = root / f".{CATALOG_FILE}.{os.getpid()}{TMP_SUFFIX}"
+    tmp = temp_path(final)
     tmp.unlink(missing_ok=True)
     con = duckdb.connect(str(tmp))
     try:
-        create_views(con, root, state["present"])  # type: ignore[arg-type]
+        create_views(con, catalog_sources(root, state["present"]))  # type: ignore[arg-type]
         con.execute("CHECKPOINT")
     finally:
         con.close()
     Path(str(tmp) + ".wal").unlink(missing_ok=True)
     tmp.replace(final)
-    (root / _STATE_FILE).write_bytes(orjson.dumps(state))
+    atomic_write_bytes(root / CATALOG_STATE_FILE, orjson.dumps(state))
     return final
 
 
-def ensure_catalog(root: str | Path) -> Path:
-    """The catalog, rebuilt first if it is missing or out of date (a table gained its first part)."""
+def catalog_is_current(root: str | Path) -> bool:
+    """Whether ``catalog.duckdb`` exists and matches the store (same root, schema, tables with parts).
+
+    A store that was moved, or a table that gained its first part outside ingest, makes it stale until the
+    next ``loopgap ingest`` or ``recompute``; queries never read it, so they are not affected.
+    """
     root = Path(root)
-    final = root / CATALOG_FILE
     try:
-        old = orjson.loads((root / _STATE_FILE).read_bytes())
+        old = orjson.loads((root / CATALOG_STATE_FILE).read_bytes())
     except (OSError, orjson.JSONDecodeError):
-        old = None
-    if not final.is_file() or old != _state(root):
-        return refresh_catalog(root)
-    return final
+        return False
+    return (root / CATALOG_FILE).is_file() and old == _state(root)

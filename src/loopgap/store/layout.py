@@ -10,6 +10,9 @@
 Partition values are percent-encoded (``/`` and ``=`` cannot appear in a directory name), but every Parquet
 file also holds its partition columns, so readers never parse directory names (``hive_partitioning=false``).
 Temporary files start with ``.`` and end in ``.tmp``; no reader's glob matches them.
+
+A root may hold any character, glob characters included (``st[ab]``), so a path handed to DuckDB, which
+expands ``*``, ``?`` and ``[`` in every path it reads, goes through :func:`glob_escape` first.
 """
 
 from __future__ import annotations
@@ -23,8 +26,11 @@ from loopgap.store.schemas import spec
 
 MANIFEST_DIR = "manifest"
 CATALOG_FILE = "catalog.duckdb"
+CATALOG_STATE_FILE = ".catalog.json"
 LOCK_FILE = ".lock"
 TMP_SUFFIX = ".tmp"
+#: DuckDB's glob characters, each replaced by a one-character class that matches only itself.
+_GLOB_ESCAPES = {"[": "[[]", "*": "[*]", "?": "[?]"}
 
 
 def temp_path(final: Path) -> Path:
@@ -62,10 +68,16 @@ def part_path(root: str | Path, table: str, name: str, partition: Mapping[str, s
     return partition_dir(root, table, partition) / f"{name}.parquet"
 
 
+def glob_escape(path: str | Path) -> str:
+    """``path`` as a DuckDB glob that matches exactly that path (``st[ab]`` -> ``st[[]ab]``)."""
+    return "".join(_GLOB_ESCAPES.get(c, c) for c in str(path))
+
+
 def table_glob(root: str | Path, table: str) -> str:
-    """Glob matching every part of a table (absolute)."""
+    """DuckDB glob matching every part of a table (absolute; the root escaped, so it is taken literally)."""
     depth = len(spec(table).partition_by)
-    return str(Path(root).resolve() / table_dir("", table) / "/".join(["*"] * depth + ["*.parquet"]))
+    pattern = "/".join(["*"] * depth + ["*.parquet"])
+    return glob_escape(Path(root).resolve() / table_dir("", table)) + "/" + pattern
 
 
 def table_files(root: str | Path, table: str) -> list[Path]:
@@ -77,3 +89,19 @@ def table_files(root: str | Path, table: str) -> list[Path]:
 def manifest_dir(root: str | Path) -> Path:
     """The manifest directory."""
     return Path(root) / MANIFEST_DIR
+
+
+def manifest_files(root: str | Path) -> list[Path]:
+    """Every manifest entry file, sorted."""
+    d = manifest_dir(root)
+    return sorted(d.glob("*.json")) if d.is_dir() else []
+
+
+def catalog_temporaries(root: str | Path) -> list[Path]:
+    """Files a killed catalog refresh left: the catalog's and its state's temporary names, and DuckDB's WAL."""
+    root = Path(root)
+    out: list[Path] = []
+    for name in (CATALOG_FILE, CATALOG_STATE_FILE):
+        out += root.glob(f".{name}.*{TMP_SUFFIX}")
+        out += root.glob(f".{name}.*{TMP_SUFFIX}.wal")
+    return sorted(out)

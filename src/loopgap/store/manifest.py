@@ -18,7 +18,7 @@ from typing import Any, Literal
 import orjson
 
 from loopgap.store.io import atomic_write_bytes
-from loopgap.store.layout import manifest_dir
+from loopgap.store.layout import manifest_dir, manifest_files
 
 Status = Literal["ok", "incomplete", "quarantined"]
 Kind = Literal["mcap", "leaderboard"]
@@ -81,6 +81,16 @@ class ManifestEntry:
         return cls(**{k: v for k, v in raw.items() if k in names})
 
 
+def _reason(exc: BaseException) -> str:
+    if isinstance(exc, orjson.JSONDecodeError):
+        return "not JSON"
+    if isinstance(exc, OSError):
+        return f"cannot read ({exc.strerror or exc})"
+    if isinstance(exc, AttributeError):
+        return "not a JSON object"
+    return f"not a manifest entry ({str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__})"
+
+
 class Manifest:
     """The manifest of one store, loaded into memory.
 
@@ -92,13 +102,19 @@ class Manifest:
         self.root = Path(root)
         self.dir = manifest_dir(root)
         self.entries: dict[str, ManifestEntry] = {}
-        if self.dir.is_dir():
-            for p in self.dir.glob("*.json"):
-                try:
-                    entry = ManifestEntry.from_json(p.read_bytes())
-                except (orjson.JSONDecodeError, TypeError):
-                    continue  # a hand-damaged entry is as good as none: its file gets re-ingested
-                self.entries[entry.source_id] = entry
+        #: Entry files that cannot be parsed, with why. Readers skip them; :func:`loopgap.ingest.heal` refuses
+        #: to run while there are any, since it would take that entry's parts for orphans and delete them.
+        self.damaged: dict[Path, str] = {}
+        for p in manifest_files(root):
+            try:
+                entry = ManifestEntry.from_json(p.read_bytes())
+            except (OSError, ValueError, TypeError, AttributeError) as exc:
+                self.damaged[p] = _reason(exc)
+                continue
+            if entry.source_id != p.stem:
+                self.damaged[p] = f"it names source_id {str(entry.source_id)[:80]!r}, not its file name"
+                continue
+            self.entries[entry.source_id] = entry
         self._identities = {e.identity: e for e in self.entries.values()
                             if e.identity is not None and e.status != "quarantined"}
 
