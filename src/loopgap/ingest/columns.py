@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from array import array
 from dataclasses import dataclass
+from itertools import chain
 from operator import itemgetter
 
 import numpy as np
@@ -138,6 +139,34 @@ def _struct_type(scal: list[FieldSpec], cols: list[FieldSpec]) -> pa.StructType:
                       for f in (*scal, *cols)])
 
 
+#: Python types pyarrow turns into a field's type although JSON says otherwise: it truncates 2.5 to an int64
+#: 2 and reads ``true`` as 1.0, where the contract wants an integer, or a number that is not a boolean.
+_LAX = {"int": (float, bool), "float": (bool,)}
+
+
+def _exact_numbers(spec: TopicSpec, payloads: list[bytes], msgs: list, fields: list[FieldSpec]) -> None:
+    """Refuse a numeric value of a type pyarrow would convert without a word (see :data:`_LAX`).
+
+    A set of the values' types is built in C, so this costs about 40 ns per value, on the orjson paths only.
+    A value that cannot be looked at here (a key missing, a list that is not one) is left to the conversion,
+    which fails on it.
+
+    Raises:
+        MessageError: The first bad message, located by the contract's own check.
+    """
+    for f in fields:
+        lax = _LAX.get(f.dtype)
+        if lax is None:
+            continue
+        try:
+            values = map(itemgetter(f.name), msgs)
+            types = set(map(type, chain.from_iterable(values) if f.column else values))
+        except (KeyError, TypeError):
+            continue
+        if not types.isdisjoint(lax):
+            raise _locate(spec, payloads, f"{f.name}: expected {f.dtype} values")
+
+
 def _by_struct(spec: TopicSpec, payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldSpec]) -> _Parsed | None:
     """Every field of every message in one pyarrow struct conversion per batch of messages.
 
@@ -151,10 +180,12 @@ def _by_struct(spec: TopicSpec, payloads: list[bytes], scal: list[FieldSpec], co
         orjson.JSONDecodeError: A payload is not JSON.
     """
     st = _struct_type(scal, cols)
+    fields = [*scal, *cols]
     loads = orjson.loads
     parts = []
     for i in range(0, len(payloads), _BATCH):
         msgs = list(map(loads, payloads[i:i + _BATCH]))
+        _exact_numbers(spec, payloads, msgs, fields)
         try:
             parts.append(pa.array(msgs, type=st))
         except (TypeError, ValueError, OverflowError, pa.ArrowException):
@@ -186,6 +217,17 @@ class _Unusual(Exception):
     """The simdjson path met something it leaves to the orjson paths."""
 
 
+def _no_booleans(values: list) -> list:
+    """``values``, unless one is a boolean, which the orjson paths refuse in a number list.
+
+    Raises:
+        _Unusual: A boolean (``array("d")``, like pyarrow, would read it as 1.0 or 0.0).
+    """
+    if bool in set(map(type, values)):
+        raise _Unusual
+    return values
+
+
 def _floats_with_nulls(values: list) -> bytes:
     """A float list's values as doubles, NaN for each null.
 
@@ -198,6 +240,9 @@ def _floats_with_nulls(values: list) -> bytes:
 
 def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldSpec], n_keys: int) -> _Parsed | None:
     """Numeric lists copied straight from the parsed JSON into buffers; None for anything unusual.
+
+    A boolean where a number belongs, or a fraction where an integer does, is unusual: the orjson paths
+    refuse it (:func:`_exact_numbers`).
 
     The per-message work is a handful of C calls: parse, then for each list its length and one buffer
     copy. A float list holding a null cannot be copied; it is read through a list
@@ -250,7 +295,7 @@ def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldS
                 if len(arr) != n:
                     raise _Unusual
                 if nullable and nulls_here:
-                    add(_floats_with_nulls(arr.as_list()))
+                    add(_floats_with_nulls(_no_booleans(arr.as_list())))
                     with_nulls[k] = True
                     continue
                 try:
@@ -258,7 +303,7 @@ def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldS
                 except (TypeError, ValueError):
                     if kind != "d":
                         raise _Unusual from None
-                    add(_floats_with_nulls(arr.as_list()))  # a bool, an int past int64, or a null
+                    add(_floats_with_nulls(_no_booleans(arr.as_list())))  # an int past int64, or a null
                     with_nulls[k] = True
             for add, name in str_get:
                 values = doc[name].as_list()
@@ -273,6 +318,9 @@ def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldS
         doc = arr = None
     lengths = np.array(lengths_list, dtype=np.int64)
     try:
+        for f, vals in zip(scal, scal_vals, strict=True):
+            if f.dtype in _LAX and not set(map(type, vals)).isdisjoint(_LAX[f.dtype]):
+                return None
         scalars = {f.name: pa.array(vals, type=_ARROW[f.dtype]) for f, vals in zip(scal, scal_vals, strict=True)}
         flat: dict[str, np.ndarray | pa.Array] = {}
         for f, chunks, nulls in zip(num, bufs, with_nulls, strict=True):
@@ -292,6 +340,7 @@ def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldS
 def _by_field(spec: TopicSpec, payloads: list[bytes], msgs: list, scal: list[FieldSpec],
               cols: list[FieldSpec]) -> _Parsed:
     """One pyarrow conversion per field; locates the first bad message and field."""
+    _exact_numbers(spec, payloads, msgs, [*scal, *cols])
     n = len(payloads)
     try:
         scalars = {f.name: pa.array(list(map(itemgetter(f.name), msgs)), type=_ARROW[f.dtype]) for f in scal}

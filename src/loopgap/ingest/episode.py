@@ -148,7 +148,7 @@ def convert(log: LogFile | bytes, path: str, episode_id: str,
     if native:
         try:
             meta = c.EpisodeMeta.from_metadata(raw.metadata)  # type: ignore[arg-type]
-            contract_version = int(raw.metadata.get("contract_version", str(c.CONTRACT_VERSION)))  # type: ignore[union-attr]
+            contract_version = c.contract_version_of(raw.metadata)  # type: ignore[arg-type]
         except (KeyError, ValueError) as exc:
             raise CorruptLogError(path, f"metadata record {c.METADATA_NAME!r}: bad or missing key {exc}") from None
         if contract_version > c.CONTRACT_VERSION:
@@ -205,6 +205,8 @@ def _sorted_payloads(raw: RawLog, topic: str) -> list[bytes]:
 def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, str], path: str) -> None:
     meta = out.meta
     decoded = {spec.topic: decode_topic(spec, _sorted_payloads(raw, spec.topic)) for spec in DECODED_TOPICS}
+    for topic, d in decoded.items():
+        _check_log_times(topic, d, raw.log_times.get(topic, []))
     if raw.truncated:
         decoded = _cut_at_last_whole_frame(decoded, adapted)
     ego = decoded[c.EGO_STATE.topic].messages
@@ -245,6 +247,9 @@ def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, 
                 bt = boxes[table].column("timestamp_ns").to_numpy()
                 stamps[np.searchsorted(fr, bf)] = bt
         frames_t = pa.table({"frame_idx": pa.array(fr), "timestamp_ns": pa.array(stamps)})
+    if not frames_t.num_rows:
+        raise CorruptLogError(path, "the episode has no frames (no message on "
+                              + (f"{c.EGO_STATE.topic})" if not adapted else f"{', '.join(adapted.values())})"))
     fidx = frames_t.column("frame_idx").to_numpy()
     cols = {name: frames_t.column(name) for name in frames_t.schema.names}
     cols["n_ground_truth"] = pa.array(_counts_on(fidx, *per_msg["ground_truth"]))
@@ -289,6 +294,23 @@ def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, 
     route = decoded[c.ROUTE.topic]
     tables["episodes"] = _episode_row(raw, out, episode_id, frames_table.num_rows, route)
     out.tables = tables
+
+
+def _check_log_times(topic: str, decoded: Decoded, log_times: list[int]) -> None:
+    """``timestamp_ns`` must equal the message's MCAP log time (the contract), message for message.
+
+    Raises:
+        MessageError: The first message where they differ.
+    """
+    if not decoded.num_messages:
+        return
+    stamps = decoded.messages.column("timestamp_ns").to_numpy()
+    times = np.sort(np.asarray(log_times, dtype=np.int64), kind="stable")  # the order the payloads were sorted in
+    bad = stamps != times
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise MessageError(topic, int(decoded.frames[i]), "timestamp_ns",
+                           f"{int(stamps[i])} differs from the MCAP log_time {int(times[i])}")
 
 
 def _cut_at_last_whole_frame(decoded: dict[str, Decoded], adapted: dict[str, str]) -> dict[str, Decoded]:

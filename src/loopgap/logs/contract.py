@@ -23,6 +23,7 @@ The episode identity lives in one MCAP Metadata record named :data:`METADATA_NAM
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Final, Literal
 
@@ -337,19 +338,49 @@ class EpisodeMeta:
 
         Raises:
             KeyError: A required key is missing.
-            ValueError: A number does not parse.
+            ValueError: A value does not parse, or is out of its range (a route or repetition below 0, a
+                frame rate that is not a finite number > 0); the message names the key and its value.
         """
+        hz = data["hz"]
+        try:
+            rate = float(hz)
+        except ValueError:
+            rate = math.nan
+        if not (math.isfinite(rate) and rate > 0):
+            raise ValueError(f"'hz' = {hz!r} (must be a finite number > 0)")
         return cls(
             model=data["model"],
-            route_id=int(data["route_id"]),
+            route_id=_metadata_int(data, "route_id", None, 0),
             town=data.get("town", ""),
-            repetition=int(data.get("repetition", "0")),
-            hz=float(data["hz"]),
+            repetition=_metadata_int(data, "repetition", "0", 0),
+            hz=rate,
             detector=data.get("detector", ""),
             planner=data.get("planner", ""),
             source=data.get("source", ""),
-            seed=int(data.get("seed", "-1")),
+            seed=_metadata_int(data, "seed", "-1", None),
         )
+
+
+def _metadata_int(data: dict[str, str], key: str, default: str | None, minimum: int | None) -> int:
+    """An integer of the metadata record; ``default`` None makes the key required."""
+    raw = data[key] if default is None else data.get(key, default)
+    try:
+        value = int(raw)
+    except ValueError:
+        value = None
+    if value is None or (minimum is not None and value < minimum):
+        want = "an integer" + (f" >= {minimum}" if minimum is not None else "")
+        raise ValueError(f"{key!r} = {raw!r} (must be {want})")
+    return value
+
+
+def contract_version_of(data: dict[str, str]) -> int:
+    """The ``contract_version`` of a metadata record's map (this version when the key is absent).
+
+    Raises:
+        ValueError: Not an integer >= 1 (the message names the key and its value).
+    """
+    return _metadata_int(data, "contract_version", str(CONTRACT_VERSION), 1)
 
 
 _JSON_TYPES: Final = {"int": "integer", "float": "number", "str": "string", "bool": "boolean"}
