@@ -86,3 +86,38 @@ def test_config_error_is_one_line_exit_1(tmp_path: Path) -> None:
     res = CliRunner().invoke(cli, ["--config", str(path), "config", "show"])
     assert res.exit_code == 1
     assert res.output.strip() == f"loopgap: error: {path}: config key 'sim.routes': expected an integer, got str 'x'"
+
+
+# --- issue 11, defect 10 --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("[metrics]\nmax_range_m = -1.0\n", "config key 'metrics': max_range_m must be > 0 (inf for no limit), got -1.0"),
+    ("[metrics]\nmax_range_m = 0\n", "config key 'metrics': max_range_m must be > 0 (inf for no limit), got 0.0"),
+    ("[metrics]\nmax_range_m = nan\n", "config key 'metrics.max_range_m': expected a number, got nan"),
+    ("[sim]\nhz = nan\n", "config key 'sim.hz': expected a number, got nan"),
+])
+def test_impossible_numbers_are_refused_11(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "loopgap.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert str(info.value) == f"{path}: {message}"
+    assert load_config(_written(tmp_path, "[metrics]\nmax_range_m = inf\n")).config.metrics.max_range_m == float("inf")
+
+
+def _written(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "other.toml"
+    path.write_text(text)
+    return path
+
+
+def test_binary_config_file_is_one_line_11(tmp_path: Path) -> None:
+    path = tmp_path / "loopgap.toml"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR\xff\xfe")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert str(info.value) == f"{path}: config key '-': not valid TOML: not UTF-8 text (byte 0x89 at offset 0)"
+    res = CliRunner().invoke(cli, ["--config", str(path), "config", "show"])
+    assert res.exit_code == 1
+    assert res.output == f"loopgap: error: {info.value}\n"

@@ -20,6 +20,7 @@ default and a ``#:`` comment that says what it is and in which unit.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tomllib
 import types
@@ -164,6 +165,8 @@ class MetricsConfig:
     absent_class: str = "devkit"
 
     def __post_init__(self) -> None:
+        if not self.max_range_m > 0:  # also refuses nan, which would keep no object at all
+            raise ValueError(f"max_range_m must be > 0 (inf for no limit), got {self.max_range_m}")
         if self.nds_weighting not in ("study", "devkit"):
             raise ValueError(f"nds_weighting must be 'study' or 'devkit', got {self.nds_weighting!r}")
         if self.absent_class not in ("devkit", "skip"):
@@ -322,6 +325,8 @@ def _coerce(value: Any, hint: Any, key: str, source: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(key, f"expected a number, got {type(value).__name__} {value!r}", source)
+        if math.isnan(value):  # TOML has a nan literal; no setting means "not a number"
+            raise ConfigError(key, "expected a number, got nan", source)
         return float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -435,6 +440,9 @@ def load_config(path: str | Path | None = None) -> LoadedConfig:
         raise ConfigError("-", "file not found", path) from exc
     except OSError as exc:
         raise ConfigError("-", f"cannot read ({exc.strerror})", path) from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError("-", f"not valid TOML: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
+                          f"{exc.start})", path) from exc
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
