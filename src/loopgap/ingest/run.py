@@ -5,10 +5,13 @@ Order of a run, each step safe to interrupt with ``kill -9``:
 1. Take ``<root>/.lock`` (one writer at a time) and :func:`heal` what a killed run left: temporary files,
    parts without a manifest entry (a run killed between its renames and its manifest write), and the old
    episode of a ``--replace`` that did not finish.
-2. Walk the paths for ``*.mcap`` and ``*.json``. A file whose path, size and mtime match a manifest entry is
-   skipped without being read; any other file is hashed (SHA-256 of its bytes = ``episode_id``), and
-   skipped if that content is already stored.
-3. Workers convert each file and write its parts under temporary names (nothing visible yet).
+2. Walk the paths for ``*.mcap`` and ``*.json`` (a directory that cannot be listed, or an entry that is not a
+   regular file, is reported). A file whose path, size and mtime match a manifest entry is skipped without
+   being read; any other file is hashed (SHA-256 of its bytes = ``episode_id``), and skipped if that content
+   is already stored. Files of equal size are hashed in the parent first: of several with one content, only
+   the first in path order goes on, the others are reported as its duplicates.
+3. Workers convert each file and write its parts under temporary names (nothing visible yet). A file
+   removed since the walk is reported as vanished; the batch goes on.
 4. The parent commits results in path order: identity check ((model, route, repetition) stored with other
    content is refused unless ``--replace``), rename the parts into place (``episodes`` last), then write the
    manifest entry. A file that fails anywhere is quarantined: its manifest entry records the reason and the
