@@ -179,7 +179,7 @@ def _deny(monkeypatch: pytest.MonkeyPatch, locked: Path) -> None:
     scandir = os.scandir
 
     def guarded(path: Any = ".") -> Any:
-        if Path(path) == locked:
+        if isinstance(path, str | os.PathLike) and Path(path) == locked:
             raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
         return scandir(path)
 
