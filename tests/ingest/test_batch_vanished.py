@@ -7,7 +7,9 @@ after the walk, just before a file's worker is handed it (in the parent's pool a
 
 from __future__ import annotations
 
+import os
 import shutil
+import signal
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -131,3 +133,29 @@ def test_file_removed_after_the_walk_11(tmp_path: Path, batch: Path, monkeypatch
     assert lines == [f"vanished {p}: vanished before it was read (removed or renamed while ingest ran); skipped"
                      for p in gone]
     assert open_store(root).sql("select count(*) as n from episodes").to_pylist() == [{"n": 3}]
+
+
+def test_a_killed_worker_ends_no_batch_11(tmp_path: Path, batch: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The same path as a vanished file's error once was: whatever a worker raises reaches the parent. A worker
+    # killed outright breaks the pool; the files it leaves are reported and the next run ingests them.
+    class KillingPool(ProcessPoolExecutor):
+        submitted = 0
+
+        def submit(self, fn: Any, /, *args: Any, **kwargs: Any) -> Any:
+            KillingPool.submitted += 1
+            if KillingPool.submitted == 3:
+                os.kill(next(iter(self._processes)), signal.SIGKILL)
+            return super().submit(fn, *args, **kwargs)
+
+    monkeypatch.setattr(ingest_run, "ProcessPoolExecutor", KillingPool)
+    root = tmp_path / "store"
+    res = CliRunner().invoke(cli, ["ingest", str(batch.parent), "--store", str(root), "--jobs", "2"])
+    assert res.exception is None or isinstance(res.exception, SystemExit), res.output
+    died = [ln for ln in res.output.splitlines() if "a worker process died" in ln]
+    assert died and all(ln.startswith("quarantined ") for ln in died), res.output
+    assert res.exit_code == 3
+    monkeypatch.undo()
+    again = ingest_paths([batch.parent], root, jobs=2)
+    assert again.exit_code == 0
+    assert open_store(root).sql("select count(*) as n from episodes").to_pylist() == [{"n": 4}]
+    assert [p for p in root.rglob(f"*{TMP_SUFFIX}")] == []

@@ -27,6 +27,7 @@ import stat
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from multiprocessing import get_context
@@ -663,10 +664,21 @@ def _run_workers(logs: list[Path], root: Path, known: frozenset[str], adapter_to
         pending: dict[int, Future[_Work]] = {}
         nxt = 0
         window = 2 * jobs
+        died = ""
         for i in range(len(logs)):
-            while len(pending) < window and nxt < len(logs):
-                pending[nxt] = pool.submit(_process_in_worker, str(logs[nxt]), str(root), adapter_topics)
-                nxt += 1
-            yield pending.pop(i).result()
+            if not died:
+                try:
+                    while len(pending) < window and nxt < len(logs):
+                        pending[nxt] = pool.submit(_process_in_worker, str(logs[nxt]), str(root), adapter_topics)
+                        nxt += 1
+                    work = pending.pop(i).result()
+                except BrokenProcessPool as exc:
+                    # A worker killed (the OOM killer, a signal) takes the pool with it. What is committed stays;
+                    # the files not converted yet are reported, recorded nowhere, and retried by the next run.
+                    died = f"not converted: a worker process died ({exc}); retried on the next run"
+                else:
+                    yield work
+                    continue
+            yield _Work(path=str(logs[i]), size=0, mtime_ns=0, error=f"{logs[i]}: {died}")
 
 
