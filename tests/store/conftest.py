@@ -10,7 +10,6 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import SimpleNamespace
@@ -20,9 +19,6 @@ import pytest
 
 from loopgap.ingest import ingest_paths
 from loopgap.logs import EpisodeMeta, EpisodeWriter
-
-#: The unprivileged user a root test run drops to, so that a store it does not own is really read-only.
-NOBODY = 65534
 
 
 def write_log(path: Path, model: str, route_id: int, seed: int, frames: int = 12) -> None:
@@ -45,7 +41,7 @@ def write_log(path: Path, model: str, route_id: int, seed: int, frames: int = 12
                            velocities=np.zeros((2, 2)), ages=[k] * 2, hits=[4] * 2)
             w.write_waypoints(k, np.column_stack([np.arange(1, 5) * 2.0, np.zeros(4)]))
             w.write_waypoints(k, np.column_stack([np.arange(1, 5) * 2.0, np.zeros(4)]), given="ground_truth")
-        w.write_outcome(frames - 1, status="Completed", driving_score=50.0 + seed, route_completion=100.0,
+        w.write_outcome(frames - 1, status="Completed", driving_score=float(seed % 100), route_completion=100.0,
                         infraction_penalty=0.5, route_length_m=100.0, duration_s=frames / 10)
 
 
@@ -63,13 +59,13 @@ def snapshot(root: Path) -> dict[str, str]:
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def loopgap(*args: str, cwd: Path | None = None, user: int | None = None,
-            env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+def loopgap(*args: str, cwd: Path | None = None, env: dict[str, str] | None = None,
+            ) -> subprocess.CompletedProcess[str]:
     """The real CLI in a fresh process (tracebacks and exit codes exactly as a user sees them)."""
     full_env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2] / "src"), **(env or {})}
     full_env.pop("LOOPGAP_STORE", None)
     return subprocess.run([sys.executable, "-m", "loopgap", *args], capture_output=True, text=True, cwd=cwd,
-                          env=full_env, user=user, timeout=300, check=False)
+                          env=full_env, timeout=300, check=False)
 
 
 def ingested(root: Path, models: tuple[str, ...] = ("pp@1", "cp@2"), seed: int = 0) -> Path:
@@ -98,35 +94,34 @@ def store_kit() -> SimpleNamespace:
     return SimpleNamespace(ingested=ingested, snapshot=snapshot, loopgap=loopgap, cli=cli, make_logs=make_logs)
 
 
-@pytest.fixture
-def shared_dir() -> Iterator[Path]:
-    """A directory every user may enter (pytest's own are private to their owner), removed afterwards."""
-    d = Path(tempfile.mkdtemp(prefix="loopgap-shared-"))
-    d.chmod(0o755)
-    try:
-        yield d
-    finally:
-        for p in [d, *d.rglob("*")]:
-            if not p.is_symlink():
-                p.chmod(0o755)
-        shutil.rmtree(d)
+#: Capabilities that let root ignore permission bits; dropped so that root meets a read-only store as others do.
+_OVERRIDES = "-dac_override,-dac_read_search,-fowner"
 
 
 @pytest.fixture
-def as_reader() -> Callable[..., subprocess.CompletedProcess[str]]:
-    """Run the CLI as a user for whom a store under ``shared_dir`` is read-only.
+def as_reader() -> Iterator[Callable[..., subprocess.CompletedProcess[str]]]:
+    """Run the CLI on a store made read-only (chmod a-w) by a user who cannot write it.
 
-    As root, that is ``nobody`` on a store root owns (root ignores permission bits, so chmod alone would not
-    do); otherwise the caller's own user, after the store has been made read-only with chmod.
+    Root ignores permission bits, so as root the CLI runs under ``setpriv`` without the capabilities that do
+    that (and without the one that would let it chmod the store back).
     """
+    made: list[Path] = []
 
     def run(*args: str, store: Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
-        if os.geteuid() == 0:
-            for p in [store, *store.rglob("*")]:
-                p.chmod(0o755 if p.is_dir() else 0o644)
-            return loopgap(*args, cwd=cwd, user=NOBODY, env={"HOME": str(store.parent)})
         for p in [*store.rglob("*"), store]:
             p.chmod(0o555 if p.is_dir() else 0o444)
-        return loopgap(*args, cwd=cwd)
+        made.append(store)
+        if os.geteuid() != 0:
+            return loopgap(*args, cwd=cwd)
+        if shutil.which("setpriv") is None:
+            pytest.skip("running as root without setpriv: cannot make a store read-only for this user")
+        env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2] / "src")}
+        env.pop("LOOPGAP_STORE", None)
+        return subprocess.run(["setpriv", "--bounding-set", _OVERRIDES, "--inh-caps", _OVERRIDES, sys.executable,
+                               "-m", "loopgap", *args], capture_output=True, text=True, cwd=cwd, env=env,
+                              timeout=300, check=False)
 
-    return run
+    yield run
+    for store in made:
+        for p in [store, *store.rglob("*")]:
+            p.chmod(0o755 if p.is_dir() else 0o644)

@@ -15,6 +15,8 @@ memory over the files present (:mod:`loopgap.store.sandbox`), so a query never w
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -140,13 +142,23 @@ def refresh_catalog(root: str | Path) -> Path:
     final = root / CATALOG_FILE
     tmp = temp_path(final)
     tmp.unlink(missing_ok=True)
-    con = duckdb.connect(str(tmp))
+    # DuckDB names a database's WAL by inserting ".wal" before the first "?" of its path, so a root such as
+    # "st?" cannot hold an open database: the catalog is then built elsewhere and copied in.
+    outside = "?" in str(tmp.resolve())
+    build = Path(tempfile.mkdtemp(prefix="loopgap-catalog-")) / CATALOG_FILE if outside else tmp
     try:
-        create_views(con, catalog_sources(root, state["present"]))  # type: ignore[arg-type]
-        con.execute("CHECKPOINT")
+        con = duckdb.connect(str(build))
+        try:
+            create_views(con, catalog_sources(root, state["present"]))  # type: ignore[arg-type]
+            con.execute("CHECKPOINT")
+        finally:
+            con.close()
+        Path(str(build) + ".wal").unlink(missing_ok=True)
+        if outside:
+            shutil.copyfile(build, tmp)
     finally:
-        con.close()
-    Path(str(tmp) + ".wal").unlink(missing_ok=True)
+        if outside:
+            shutil.rmtree(build.parent, ignore_errors=True)
     tmp.replace(final)
     atomic_write_bytes(root / CATALOG_STATE_FILE, orjson.dumps(state))
     return final
