@@ -266,9 +266,10 @@ def _records(c: _Chunk, path: str, validate_crcs: bool, cap: int) -> bytes:
         raise
     except Exception as exc:  # zstd/lz4 errors share no base class
         raise CorruptLogError(path, f"corrupt chunk at offset {off}: {type(exc).__name__}: {exc}") from None
-    if len(records) != usize:
-        raise CorruptLogError(path, f"corrupt chunk at offset {off}: "
-                              f"{'more than' if len(records) > usize else len(records)} bytes, expected {usize}")
+    if len(records) > usize:
+        raise CorruptLogError(path, f"corrupt chunk at offset {off}: holds more than the {usize} bytes it declares")
+    if len(records) < usize:
+        raise CorruptLogError(path, f"corrupt chunk at offset {off}: {len(records)} bytes, expected {usize}")
     if validate_crcs and c.crc != 0 and zlib.crc32(records) != c.crc:
         raise CorruptLogError(path, f"corrupt chunk at offset {off}: CRC mismatch")
     return records

@@ -1,27 +1,58 @@
 """File-level validation of episode logs against the contract (``loopgap validate``, in the spirit of
 ``mcap doctor``).
 
-Checks, per file: the MCAP magic; a summary (else the file is truncated and is checked as far as it can be
-salvaged); the episode Metadata record; the required topics; known schema names and versions; every message
-against its schema (:func:`~loopgap.logs.validation.check_message`: fields, lengths, NaNs, impossible boxes,
-unknown classes); strictly increasing frame indices; ``timestamp_ns`` equal to the log time; and exactly one
-outcome.
+Checks, per file: the MCAP magic; the footer and the summary's CRC; the data section, read in file order with
+mcap's own stream reader (chunk and data-section CRCs checked) and schemas and channels taken from its
+records, so that a file is whole when that read reaches the footer, whatever options its writer used, and is
+truncated (checked as far as it can be salvaged) otherwise; the episode Metadata record; the required topics;
+known schema names and versions; every message against its schema
+(:func:`~loopgap.logs.validation.check_message`: fields, lengths, NaNs, impossible boxes, unknown classes);
+strictly increasing frame indices; ``timestamp_ns`` equal to the log time; and exactly one outcome.
 """
 
 from __future__ import annotations
 
+import io
+import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import orjson
+from mcap.records import Channel, DataEnd, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader
 
 from loopgap.errors import LogReadError
 from loopgap.logs import contract as c
-from loopgap.logs.reader import read_log
+from loopgap.logs.reader import MCAP_MAGIC, LogContents, RawMessage, check_magic
 from loopgap.logs.validation import check_messages
 
 #: At most this many problems are reported per (topic, field, kind); the rest are counted.
 MAX_REPEATS = 3
+
+# Footer record (opcode, length, summary start, summary offset start, summary CRC), then the closing magic.
+_FOOTER = struct.Struct("<BQQQI")
+FOOTER_SIZE = _FOOTER.size + len(MCAP_MAGIC)
+
+
+def read_footer(buf: bytes | memoryview) -> tuple[int, int] | None:
+    """The footer's summary start and summary CRC, or None when the file does not end in an intact footer."""
+    n = len(buf)
+    if n < len(MCAP_MAGIC) + FOOTER_SIZE or bytes(buf[n - len(MCAP_MAGIC):]) != MCAP_MAGIC:
+        return None
+    opcode, length, start, _offsets, crc = _FOOTER.unpack_from(buf, n - FOOTER_SIZE)
+    if opcode != 0x02 or length != _FOOTER.size - 9 or start > n - FOOTER_SIZE or 0 < start < len(MCAP_MAGIC):
+        return None
+    return start, crc
+
+
+def summary_crc_problem(buf: bytes | memoryview, summary_start: int, crc: int) -> str:
+    """Why the summary fails its CRC (the spec's summary_crc: summary and footer up to that field), or ''."""
+    if not crc:
+        return ""
+    n = len(buf)
+    actual = zlib.crc32(buf[summary_start or n - FOOTER_SIZE:n - len(MCAP_MAGIC) - 4])
+    return "" if actual == crc else f"summary CRC mismatch (expected {crc:#010x}, got {actual:#010x})"
 
 
 @dataclass
@@ -79,7 +110,7 @@ def validate_file(path: str | Path) -> FileReport:
     """
     report = FileReport(path=str(path))
     try:
-        contents = read_log(path)
+        contents = _read(str(path))
     except LogReadError as exc:
         report.errors.append(exc.problem)
         return report
@@ -87,8 +118,11 @@ def validate_file(path: str | Path) -> FileReport:
     report.messages = len(contents.messages)
     if contents.truncated:
         reason = f" ({contents.stop_reason})" if contents.stop_reason else ""
-        report.errors.append(f"truncated file: no summary; salvaged {len(contents.messages)} messages from "
-                             f"complete chunks{reason}")
+        report.errors.append(f"truncated file: salvaged {len(contents.messages)} messages from complete "
+                             f"chunks{reason}")
+    footer = read_footer(contents.buf)
+    if footer is not None and (problem := summary_crc_problem(contents.buf, *footer)):
+        report.errors.append(f"{problem}: the summary does not describe the data section")
     if contents.metadata is None:
         report.errors.append(f"missing metadata record '{c.METADATA_NAME}'")
     else:
@@ -168,6 +202,57 @@ def validate_file(path: str | Path) -> FileReport:
     elif outcomes > 1:
         report.errors.append(f"{c.OUTCOME.topic}: {outcomes} outcomes, expected exactly one")
     return report
+
+
+@dataclass
+class _Contents(LogContents):
+    buf: bytes = b""
+
+
+def _read(path: str) -> _Contents:
+    """Every message in file order, then sorted by log time; ``truncated`` unless the footer is reached.
+
+    mcap's stream reader takes schemas and channels from the data section, so a summary that does not repeat
+    them (or has no indexes, or no chunks at all) reads like any other.
+    """
+    try:
+        with open(path, "rb") as f:
+            check_magic(f, path)
+            buf = f.read()
+    except OSError as exc:
+        raise LogReadError(path, f"cannot read ({exc.strerror})") from None
+    out = _Contents(path=path, metadata=None, buf=buf)
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    data_end = False
+    try:
+        for record in StreamReader(io.BytesIO(buf), validate_crcs=True, record_size_limit=len(buf)).records:
+            if isinstance(record, Message):
+                ch = channels.get(record.channel_id)
+                if ch is None:
+                    raise LogReadError(path, f"message on channel {record.channel_id} before its channel record")
+                sc = schemas.get(ch.schema_id)
+                out.messages.append(RawMessage(ch.topic, record.log_time, record.data, sc.name if sc else "",
+                                               sc.data if sc else b""))
+            elif isinstance(record, Channel) and not data_end:
+                channels.setdefault(record.id, record)
+                sc = schemas.get(record.schema_id)
+                out.schemas.setdefault(record.topic, (sc.name, sc.data) if sc else ("", b""))
+            elif isinstance(record, Schema) and not data_end:
+                schemas.setdefault(record.id, record)
+            elif isinstance(record, Metadata) and out.metadata is None and record.name == c.METADATA_NAME:
+                out.metadata = dict(record.metadata)
+            elif isinstance(record, DataEnd):
+                data_end = True  # the summary repeats schemas and channels; the data section's are the ones
+    except CRCValidationError as exc:
+        raise LogReadError(path, f"corrupt chunk: {exc}") from None
+    except LogReadError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a cut file fails in mcap, struct or the decompressor alike
+        out.truncated = True
+        out.stop_reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    out.messages.sort(key=lambda m: m.log_time)
+    return out
 
 
 def _schema_problem(spec: c.TopicSpec, name: str, data: bytes) -> str:
