@@ -21,6 +21,7 @@ from loopgap.ingest import ingest_paths
 from loopgap.store import open_store
 from loopgap.store.layout import manifest_dir, table_files
 from loopgap.store.sandbox import memory_limit
+from loopgap.store.schemas import TABLES
 
 
 @pytest.fixture(scope="module")
@@ -148,6 +149,15 @@ def test_ordinary_queries_still_work(attack: SimpleNamespace) -> None:
                 "with m as (select model from episodes) select count(*) from m", "values (1)",
                 "select count(*) from manifest", "select $x + 1 as y"):
         store.sql(sql, {"x": 1} if "$x" in sql else None)
+    # Views are bound when a query names them; SQL handed to a table function as a string sees them too.
+    n = store.sql("select count(*) as n from detections").column("n")[0].as_py()
+    assert n > 0
+    assert store.sql("select count(*) as n from query_table('detections')").column("n").to_pylist() == [n]
+    assert store.sql("select count(*) as n from query('select * from detections')").column("n").to_pylist() == [n]
+    with store.connect() as con:
+        assert con.sql("select count(*) as n from (show tables)").column("n")[0].as_py() == len(TABLES) + 1
+        assert con.sql("with d as (select * from main.detections) select count(*) as n from d").column(
+            "n").to_pylist() == [n]
     # Reading the store's own part by path is reading the store.
     assert store.sql(_sql("select count(*) as n from read_parquet('{part}')", attack)).num_rows == 1
     assert store.sql("select 1 as a; -- a trailing comment").column("a").to_pylist() == [1]

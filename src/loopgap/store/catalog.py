@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 
 import duckdb
@@ -111,16 +111,21 @@ def _state(root: str | Path) -> dict[str, object]:
     return {"root": str(Path(root).resolve()), "schema_version": SCHEMA_VERSION, "present": present}
 
 
-def create_views(con: duckdb.DuckDBPyConnection, sources: Mapping[str, Source]) -> None:
+def create_views(con: duckdb.DuckDBPyConnection, sources: Mapping[str, Source],
+                 only: Collection[str] | None = None) -> None:
     """Create (or replace) the view of every table, and ``manifest``, on a connection.
 
     Args:
         con: The connection.
-        sources: Per table name, and ``manifest``, where its view reads from (see :func:`view_sql`).
+        sources: Per table name, and ``manifest``, where its view reads from (see :func:`view_sql`); a name
+            left out gets an empty view.
+        only: Create these views only (default: all).
     """
     for name in TABLES:
-        con.execute(f"CREATE OR REPLACE VIEW {_ident(name)} AS {view_sql(name, sources.get(name))}")
-    con.execute(f"CREATE OR REPLACE VIEW manifest AS {_manifest_sql(sources.get('manifest'))}")
+        if only is None or name in only:
+            con.execute(f"CREATE OR REPLACE VIEW {_ident(name)} AS {view_sql(name, sources.get(name))}")
+    if only is None or "manifest" in only:
+        con.execute(f"CREATE OR REPLACE VIEW manifest AS {_manifest_sql(sources.get('manifest'))}")
 
 
 def catalog_sources(root: str | Path, present: Mapping[str, bool]) -> dict[str, Source]:

@@ -28,6 +28,7 @@ from pathlib import Path
 from types import TracebackType
 
 import duckdb
+import orjson
 import pyarrow as pa
 
 from loopgap.config import QueryConfig
@@ -128,6 +129,21 @@ def _size_bytes(con: duckdb.DuckDBPyConnection) -> int:
         return 1 << 62
 
 
+def _refs(node: object, names: set[str], functions: set[str]) -> None:
+    """Table names and table functions anywhere in a ``json_serialize_sql`` tree."""
+    if isinstance(node, dict):
+        kind = node.get("type")
+        if kind == "BASE_TABLE" and node.get("schema_name") in ("", "main", None):
+            names.add(str(node.get("table_name")))
+        elif kind == "TABLE_FUNCTION":
+            functions.add(str(node.get("function", {}).get("function_name")))
+        for value in node.values():
+            _refs(value, names, functions)
+    elif isinstance(node, list):
+        for value in node:
+            _refs(value, names, functions)
+
+
 class SandboxedConnection:
     """A DuckDB connection over one store's tables, closed off as the module docstring says.
 
@@ -154,6 +170,8 @@ class SandboxedConnection:
             # DuckDB checks the path as written and, for a glob, each file it expands to: an escaped name
             # (``st[[]ab]``) and the file it names (``st[ab]``) must both be allowed.
             allowed += escaped + [str(p) for p in files if str(p) not in escaped]
+        self._sources = sources
+        self._bound: set[str] = set()
         self._con = duckdb.connect(":memory:")
         self._lock = threading.Lock()
         self._running = False
@@ -163,7 +181,9 @@ class SandboxedConnection:
                                    ("autoload_known_extensions", False), ("python_enable_replacements", False),
                                    ("allowed_paths", allowed), ("enable_external_access", False)):
                 self._con.execute(f"SET {setting} = $v", {"v": value})
-            create_views(self._con, sources)
+            # Typed empty views now, real ones when a query names them (:meth:`_bind`): DuckDB binds a view,
+            # reading every part's footer, when it is created, which for all tables costs more than most queries.
+            create_views(self._con, {})
             self._con.execute("SET lock_configuration = true")
             self._max_bytes = _size_bytes(self._con)
         except duckdb.Error as exc:
@@ -189,6 +209,10 @@ class SandboxedConnection:
         timeout = timeout_s if timeout_s is not None else self.cfg.timeout_s
         if not 0 < timeout < float("inf"):
             raise QueryError(f"timeout must be a positive number of seconds, got {timeout}")
+        try:
+            self._bind(query)
+        except duckdb.Error as exc:
+            raise QueryError(f"cannot open the store's tables: {first_line(exc)}") from None
         timer = threading.Timer(timeout, self._interrupt)
         timer.daemon = True
         with self._lock:
@@ -220,6 +244,23 @@ class SandboxedConnection:
             timer.cancel()
             with self._lock:
                 self._running = False
+
+    def _bind(self, query: str) -> None:
+        """Give every table ``query`` reads its real view (DuckDB's parse tree names them)."""
+        pending = set(self._sources) - self._bound
+        if not pending:
+            return
+        row = self._con.execute("SELECT json_serialize_sql($q)", {"q": query}).fetchall()[0]
+        tree = orjson.loads(row[0])
+        names: set[str] = set()
+        functions: set[str] = set()
+        _refs(tree, names, functions)
+        # A table function may run SQL given as a string (query, query_table), whose tables the tree does
+        # not show: then every table gets its view.
+        wanted = pending if tree.get("error") or functions else pending & names
+        if wanted:
+            create_views(self._con, {name: self._sources[name] for name in wanted}, only=wanted)
+            self._bound |= wanted
 
     def _interrupt(self) -> None:
         # Under the lock, so that a timer firing as its query ends cannot interrupt the next one.
