@@ -52,6 +52,31 @@ def test_errors_name_the_key(doc: dict, message: str) -> None:
     assert str(info.value).startswith("x.toml: ")
 
 
+@pytest.mark.parametrize(
+    ("query", "message"),
+    [
+        ({"timeout_s": 0}, "timeout_s must be a positive number of seconds"),
+        ({"timeout_s": -1}, "timeout_s must be a positive number of seconds"),
+        ({"timeout_s": float("nan")}, "query.timeout_s"),
+        ({"timeout_s": float("inf")}, "timeout_s must be a positive number of seconds"),
+        ({"threads": -1}, "threads must be >= 0"),
+        ({"memory_limit": "lots"}, "memory_limit must be a size such as '4GiB'"),
+        ({"memory_limit": "4XB"}, "memory_limit must be a size"),
+        ({"memory_limit": "-1GB"}, "memory_limit must be a size"),
+        ({"memory_limit": 4}, "config key 'query.memory_limit': expected str"),
+    ],
+)
+def test_query_limits_are_checked_issue11(query: dict, message: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        config_from_dict({"query": query}, "x.toml")
+    assert message in str(info.value) and "\n" not in str(info.value)
+
+
+def test_query_defaults() -> None:
+    cfg = AppConfig().query
+    assert (cfg.timeout_s, cfg.memory_limit, cfg.threads) == (60.0, "", 0)
+
+
 def test_bad_toml_and_missing_file(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[sim\nroutes = 3\n")
