@@ -5,7 +5,7 @@ BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: install demo test bench lint clean
+.PHONY: install demo test fuzz bench lint clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,16 @@ demo: $(STAMP)
 test: $(STAMP)
 	@$(BIN)/python -m pytest $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc
+
+# The fuzz suite and the kill test at full size (1,200 damaged logs, 50 kills; CI runs a few hundred cases
+# within `make test`). The totals are printed at the end and kept in $(FUZZ_REPORT).
+FUZZ_REPORT ?= .pytest_cache/fuzz-report.json
+fuzz: $(STAMP)
+	@LOOPGAP_FUZZ=full LOOPGAP_FUZZ_REPORT=$(FUZZ_REPORT) $(BIN)/python -m pytest tests/fuzz $(PYTEST_ARGS); rc=$$?; \
+	$(BIN)/python -c "import json, sys; a = json.load(open(sys.argv[1]))['all']; print('make fuzz:', \
+	', '.join(f'{k} {a.get(k, 0)}' for k in ('cases', 'kills', 'tracebacks', 'lost good files', \
+	'half-visible states', 'escapes', 'unclear messages', 'silent corruption', 'valid files refused', \
+	'listed violations accepted', 'reruns unlike a clean run')))" $(FUZZ_REPORT); exit $$rc
 
 bench: $(STAMP)
 	@set -e; for f in benchmarks/bench_*.py; do echo "== $$f"; $(BIN)/python $$f; done
