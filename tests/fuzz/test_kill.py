@@ -170,7 +170,7 @@ def test_sigkill_at_random_points_then_rerun_matches_a_clean_run(fuzz_kit: Simpl
             counts["reruns unlike a clean run"] += 1
             failures.append(f"kill {i} ({mode}, {after:.3f} s after the lock), rerun: {(diff + problems)[:4]}")
         shutil.rmtree(store, ignore_errors=True)
-    kit.TOTALS.add("kill -9", **{k: counts[k] for k in ("kills", "half-visible states",
+    kit.TOTALS.add("kill -9", **{k: counts[k] for k in ("kills", "half-visible states", "left processes running",
                                                          "reruns unlike a clean run")})
     report = (f"{n} kills (work phase: " + ", ".join(f"{m} {s:.2f} s" for m, s in ks.work_s.items()) + "); "
               + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
