@@ -27,8 +27,9 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from loopgap.errors import CorruptLogError
 from loopgap.ingest import ingest_paths
 from loopgap.ingest.mcapread import LogFile, read_raw
-from loopgap.logs import validate_file
+from loopgap.logs import read_log, validate_file
 from loopgap.logs.contract import METADATA_NAME
+from loopgap.store import open_store
 
 TOPICS = {"/a", "/b", "/no_schema"}
 HEAVY = {"/heavy"}
@@ -70,6 +71,24 @@ def _assert_same(buf: bytes, path: Path | None, what: str, metadata: dict[str, s
         assert {t: (ch.schema_name, ch.schema_encoding) for t, ch in raw.channels.items()} == _schemas(buf), what
         if metadata is not None:
             assert raw.metadata == metadata, what
+    if path is not None:
+        _assert_read_log_same(path, ref, what, metadata)
+
+
+def _assert_read_log_same(path: Path, ref: dict[str, list[tuple[int, int, int, bytes]]], what: str,
+                          metadata: dict[str, str] | None) -> None:
+    """The public ``read_log`` (validate's reader) gives every message, in log-time order, and calls it whole.
+
+    Regression (issue 11, defect 12, in loopgap.logs): it refused a chunked file whose summary does not repeat
+    the channels, and called an unchunked or index-less file truncated.
+    """
+    log = read_log(path)
+    assert not log.truncated, f"{what}: read_log calls it truncated ({log.stop_reason})"
+    for topic, msgs in ref.items():
+        want = sorted(((t, d) for t, _, _, d in msgs), key=lambda m: m[0])
+        assert [(m.log_time, m.data) for m in log.messages if m.topic == topic] == want, f"{what}: {topic}"
+    if metadata is not None:
+        assert log.metadata == metadata, what
 
 
 def _mcap_file(**options: Any) -> bytes:
@@ -220,14 +239,32 @@ def test_flipped_summary_byte_is_not_a_silent_ok(tmp_path: Path, make_episode: A
     bad = tmp_path / "runs" / "ep.mcap"
     bad.write_bytes(_rename_in_summary(buf, b"/planner/waypoints_gt", b"/planner/waypoints_gu"))
     raw = read_raw(bad.read_bytes(), str(bad), {"/planner/waypoints_gt"}, set())
-    assert raw.truncated and "summary CRC mismatch" in raw.stop_reason
-    # Salvaged through the data section: every message is there, under its real name.
+    assert "summary CRC mismatch" in raw.summary_problem
+    # Read through the data section: every message is there, under its real name.
     assert len(raw.payloads["/planner/waypoints_gt"]) == 20
     assert "/planner/waypoints_gu" not in raw.channels
     (f,) = ingest_paths([tmp_path / "runs"], tmp_path / "store").files
     assert f.status == "incomplete" and "summary CRC mismatch" in f.error
     report = validate_file(bad)
     assert not report.ok and any("summary CRC mismatch" in e for e in report.errors)
+
+
+def test_summary_crc_mismatch_is_its_own_note_not_truncated_11(tmp_path: Path, make_episode: Any) -> None:
+    # Follow-up of defect 3: a summary CRC mismatch was stored as "truncated, salvaged complete chunks (summary
+    # CRC mismatch ...)" with truncated = true, though the data section was read to its end.
+    make_episode(tmp_path / "good.mcap", frames=20)
+    (tmp_path / "runs").mkdir()
+    bad = tmp_path / "runs" / "ep.mcap"
+    bad.write_bytes(_rename_in_summary((tmp_path / "good.mcap").read_bytes(), b"/planner/waypoints_gt",
+                                       b"/planner/waypoints_gu"))
+    raw = read_raw(bad.read_bytes(), str(bad), {"/planner/waypoints_gt"}, set())
+    assert not raw.truncated and raw.stop_reason == ""
+    (f,) = ingest_paths([tmp_path / "runs"], tmp_path / "store").files
+    assert f.status == "incomplete"  # its summary is damaged: left out of the correlations
+    assert "salvaged" not in f.error and f.error.startswith("damaged summary (summary CRC mismatch"), f.error
+    assert "the file is not truncated; its data section was read instead of the summary" in f.error
+    episodes = open_store(tmp_path / "store").sql("select truncated, status from episodes")
+    assert episodes.to_pylist() == [{"truncated": False, "status": "incomplete"}]
 
 
 def test_summary_crc_is_checked_on_the_footer_alone_too(tmp_path: Path) -> None:
@@ -237,7 +274,7 @@ def test_summary_crc_is_checked_on_the_footer_alone_too(tmp_path: Path) -> None:
     assert _summary_start(bytes(buf)) == 0
     buf[-8 - 12] ^= 1  # summary_offset_start, covered by the CRC
     raw = read_raw(bytes(buf), "f", TOPICS, HEAVY)
-    assert raw.truncated and "summary CRC mismatch" in raw.stop_reason
+    assert not raw.truncated and "summary CRC mismatch" in raw.summary_problem
 
 
 def test_data_section_crc_mismatch_is_an_error() -> None:

@@ -58,7 +58,8 @@ def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs:
                                   soft_wrap=True)
 
         report = ingest_paths(list(paths), root, jobs=cfg.ingest.jobs if jobs is None else jobs, replace=replace,
-                              model=model, adapter_topics=cfg.ingest.adapter_topics, progress=progress)
+                              model=model, adapter_topics=cfg.ingest.adapter_topics, limits=cfg.ingest,
+                              progress=progress)
     for line in report.unreadable:
         console.print(f"[yellow]unreadable[/yellow] {escape(line)}", soft_wrap=True)
     for d in report.empty:

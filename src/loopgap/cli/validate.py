@@ -6,27 +6,36 @@ import json
 
 import click
 from rich.console import Console
+from rich.markup import escape
 
-from loopgap.logs.validate import validate_files
+from loopgap.cli._common import loaded_config
+from loopgap.logs.validate import validate_paths
 
 
 @click.command(name="validate")
 @click.argument("paths", nargs=-1, required=True, type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object per file (a JSON list).")
 @click.option("--quiet", "-q", is_flag=True, help="Print only the files with errors.")
-def command(paths: tuple[str, ...], as_json: bool, quiet: bool) -> None:
+@click.pass_context
+def command(ctx: click.Context, paths: tuple[str, ...], as_json: bool, quiet: bool) -> None:
     """Check episode logs against the contract, in the spirit of `mcap doctor`.
 
     PATHS are MCAP files or directories (searched recursively for *.mcap). Per file it reports
     missing required topics, unknown schema versions, non-monotonic frame indices, NaNs, impossible
-    boxes, unknown classes, a missing outcome, and truncation. Exits 1 when any file has an error.
+    boxes, unknown classes, a missing outcome, and truncation. A chunk may declare at most [ingest]
+max_chunk_uncompressed_mb (and max_chunk_ratio times its file's size) uncompressed, as in ingest.
+Exits 1 when any file has an error (a named pipe or device among them), else 3 when a directory
+could not be read.
 
     \b
     Example:
       loopgap validate runs/                 # every log below runs/
       loopgap validate ep.mcap --json | jq '.[0].errors'
     """
-    reports = validate_files(list(paths))
+    run = validate_paths(list(paths), loaded_config(ctx).config.ingest)
+    reports = run.files
+    for line in run.unreadable:
+        Console(stderr=True, highlight=False).print(f"[yellow]unreadable[/yellow] {escape(line)}", soft_wrap=True)
     if as_json:
         click.echo(json.dumps([r.to_dict() for r in reports], indent=2))
     else:
@@ -43,5 +52,4 @@ def command(paths: tuple[str, ...], as_json: bool, quiet: bool) -> None:
                 console.print(f"      [yellow]warning[/yellow]: {w}")
         bad = sum(not r.ok for r in reports)
         console.print(f"{len(reports) - bad} of {len(reports)} files valid")
-    if any(not r.ok for r in reports):
-        raise SystemExit(1)
+    ctx.exit(run.exit_code)

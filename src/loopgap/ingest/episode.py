@@ -40,11 +40,17 @@ class EpisodeTables:
     truncated: bool = False
     has_outcome: bool = False
     notes: list[str] = field(default_factory=list)
+    #: Why the file's summary was not used (see :attr:`RawLog.summary_problem`), or ''.
+    summary_problem: str = ""
 
     @property
     def status(self) -> str:
-        """``ok``, or ``incomplete`` for a truncated file or one without an outcome."""
-        return "incomplete" if self.truncated or not self.has_outcome else "ok"
+        """``ok``, or ``incomplete`` for a truncated file, one whose summary is damaged or one without an outcome.
+
+        A damaged summary leaves the data it describes unconfirmed, so such an episode stays out of the
+        correlations though every message of its data section was read.
+        """
+        return "incomplete" if self.truncated or self.summary_problem or not self.has_outcome else "ok"
 
 
 def _schema_version(ch_schema_data: bytes, ch_metadata: dict[str, str]) -> int | None:
@@ -166,9 +172,13 @@ def convert(log: LogFile | bytes, path: str, episode_id: str,
                    if t not in raw.channels and t != c.OUTCOME.topic and t not in adapted_native]
         if missing:
             raise CorruptLogError(path, f"required topics missing: {', '.join(missing)}")
-    out = EpisodeTables(meta=meta, contract_version=contract_version, truncated=raw.truncated)
+    out = EpisodeTables(meta=meta, contract_version=contract_version, truncated=raw.truncated,
+                        summary_problem=raw.summary_problem)
     if raw.truncated:
         out.notes.append(f"truncated, salvaged complete chunks ({raw.stop_reason or 'no summary'})")
+    if raw.summary_problem:
+        out.notes.append(f"damaged summary ({raw.summary_problem}): the file is not truncated; its data section "
+                         "was read instead of the summary")
     try:
         _build(raw, out, episode_id, adapted, path)
     except MessageError as exc:

@@ -11,9 +11,10 @@ distance between consecutive message offsets) and its point count is inferred fr
 Every other file is read through its data section in file order, schemas and channels taken from the records
 there: an unchunked file, a summary without indexes or without the channels (``repeat_channels=False``, which
 the MCAP spec allows) is read whole and is complete. A file is salvaged (``truncated``) only when it is not
-whole: no valid footer, a summary whose CRC does not match or that does not parse, or a data section that
-ends before its DataEnd record; every complete chunk is kept and the caller sorts. A chunk CRC or data-section
-CRC mismatch, or a chunk that does not decompress, is an error, not a salvage.
+whole: no valid footer, or a data section that ends before its DataEnd record; every complete chunk is kept
+and the caller sorts. A summary whose CRC does not match or that does not parse is not used either, but the
+file is not truncated for it: its data section is read instead, and ``summary_problem`` says why. A chunk
+CRC or data-section CRC mismatch, or a chunk that does not decompress, is an error, not a salvage.
 
 Memory is bounded by the file, not by what it declares: a chunk may declare at most
 ``[ingest] max_chunk_ratio`` times the file's size (and ``max_chunk_uncompressed_mb``) uncompressed, and it
@@ -34,7 +35,7 @@ from dataclasses import dataclass, field
 
 import zstandard
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
+from mcap.exceptions import McapError, UnsupportedCompressionError
 from mcap.reader import SeekingReader
 from mcap.records import Channel, ChunkIndex, Metadata, Schema
 from mcap.stream_reader import CRCValidationError
@@ -43,6 +44,7 @@ from mcap.summary import Summary
 from loopgap.config import IngestConfig
 from loopgap.errors import CorruptLogError
 from loopgap.logs.contract import METADATA_NAME
+from loopgap.logs.reader import chunk_limit, chunk_size_problem, decompress
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_FOOTER = 0x02
@@ -93,9 +95,11 @@ class RawLog:
         publish_times: Publish times per topic, parallel to ``payloads``.
         sequences: Sequence numbers per topic, parallel to ``payloads``.
         sizes: For skipped (heavy) topics: log times and data sizes of their messages, from the indexes.
-        truncated: The file is not whole (cut, or its summary is damaged): what its complete chunks held was
-            salvaged.
+        truncated: The file is not whole (cut before its DataEnd record, or its footer is damaged): what its
+            complete chunks held was salvaged.
         stop_reason: Why a salvage stopped, or why the file was salvaged.
+        summary_problem: Why the summary was not used though the file ends in an intact footer (a summary
+            CRC mismatch, or a summary that does not parse); the data section was read instead.
         heavy_sample: One decoded payload of each skipped topic, to check size-based inference against.
     """
 
@@ -108,6 +112,7 @@ class RawLog:
     sizes: dict[str, tuple[list[int], list[int]]] = field(default_factory=dict)
     truncated: bool = False
     stop_reason: str = ""
+    summary_problem: str = ""
     heavy_sample: dict[str, bytes] = field(default_factory=dict)
     start_ns: int | None = None
     end_ns: int | None = None
@@ -125,12 +130,6 @@ def _new_raw(topics: set[str], heavy: set[str]) -> RawLog:
     return raw
 
 
-def chunk_limit(file_size: int, limits: IngestConfig | None = None) -> int:
-    """The largest uncompressed size a chunk of a file of ``file_size`` bytes may declare."""
-    limits = limits or IngestConfig()
-    return min(limits.max_chunk_uncompressed_mb << 20, limits.max_chunk_ratio * file_size)
-
-
 @dataclass(frozen=True)
 class _Plan:
     """How to read a file, decided from its footer and summary alone.
@@ -144,6 +143,9 @@ class _Plan:
     salvage: str = ""
     data_end: int | None = None
     data_crc: int = 0
+    #: Why the summary was not used though the footer is intact (its CRC, or it does not parse): the file is
+    #: not truncated, so reaching the DataEnd record makes its data section whole.
+    summary_problem: str = ""
 
 
 def _indexable(summary: Summary) -> bool:
@@ -183,15 +185,14 @@ def _plan(buf: bytes | mmap.mmap, validate_crcs: bool, get_summary: Callable[[],
         with memoryview(buf) as mv:
             actual = zlib.crc32(mv[end_of_data:n - len(MCAP_MAGIC) - 4])
         if actual != crc:
-            return _Plan(None, f"summary CRC mismatch (expected {crc:#010x}, got {actual:#010x}): the summary "
-                         "was ignored and the data section read instead", data_end, data_crc)
+            return _Plan(None, "", data_end, data_crc,
+                         f"summary CRC mismatch (expected {crc:#010x}, got {actual:#010x})")
     if start == 0:
         return _Plan(None, "", data_end, data_crc)
     try:
         summary = get_summary()
     except _SUMMARY_ERRORS as exc:
-        return _Plan(None, f"summary unreadable ({type(exc).__name__}): the data section was read instead",
-                     data_end, data_crc)
+        return _Plan(None, "", data_end, data_crc, f"summary unreadable ({type(exc).__name__})")
     if summary is None or not _indexable(summary):
         return _Plan(None, "", data_end, data_crc)
     return _Plan(summary, "", data_end, data_crc)
@@ -239,10 +240,8 @@ def _chunk(buf: memoryview, off: int, path: str) -> _Chunk:
 
 
 def _check_size(offset: int, usize: int, path: str, cap: int) -> None:
-    if usize > cap:
-        raise CorruptLogError(path, f"chunk at offset {offset} declares {usize} bytes uncompressed, more than "
-                              f"this file may hold ({cap} bytes: [ingest] max_chunk_ratio times the file's size, "
-                              "at most max_chunk_uncompressed_mb)")
+    if problem := chunk_size_problem(usize, cap):
+        raise CorruptLogError(path, f"chunk at offset {offset} {problem}")
 
 
 def _records(c: _Chunk, path: str, validate_crcs: bool, cap: int) -> bytes:
@@ -250,20 +249,9 @@ def _records(c: _Chunk, path: str, validate_crcs: bool, cap: int) -> bytes:
     _check_size(c.offset, c.usize, path, cap)
     off, usize, data = c.offset, c.usize, c.data
     try:
-        # Streams that stop one byte past the declared size: a frame that declares (or holds) more than
-        # its chunk says is refused after usize + 1 bytes, whatever its own header claims.
-        if c.compression == "zstd":
-            records = zstandard.ZstdDecompressor().stream_reader(data).read(usize + 1)
-        elif c.compression == "lz4":
-            import lz4.frame
-
-            records = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=usize + 1)
-        elif c.compression == "":
-            records = bytes(data)
-        else:
-            raise CorruptLogError(path, f"chunk at offset {off}: unsupported compression {c.compression!r}")
-    except CorruptLogError:
-        raise
+        records = decompress(c.compression, data, usize)
+    except UnsupportedCompressionError:
+        raise CorruptLogError(path, f"chunk at offset {off}: unsupported compression {c.compression!r}") from None
     except Exception as exc:  # zstd/lz4 errors share no base class
         raise CorruptLogError(path, f"corrupt chunk at offset {off}: {type(exc).__name__}: {exc}") from None
     if len(records) > usize:
@@ -657,6 +645,7 @@ def _scan(mv: memoryview, plan: _Plan, path: str, topics: set[str], heavy: set[s
         p = end
     raw.truncated = bool(stop or plan.salvage)
     raw.stop_reason = stop or plan.salvage
+    raw.summary_problem = plan.summary_problem
     return raw
 
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import stat
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -35,6 +34,7 @@ from pathlib import Path
 
 import pyarrow as pa
 
+from loopgap.config import IngestConfig
 from loopgap.errors import LoopgapError
 from loopgap.ingest.episode import HEAVY_TOPICS, convert
 from loopgap.ingest.leaderboard import (
@@ -45,6 +45,8 @@ from loopgap.ingest.leaderboard import (
     parse_leaderboard,
 )
 from loopgap.ingest.mcapread import LogFile
+from loopgap.logs.walk import Walk
+from loopgap.logs.walk import walk as walk_paths
 from loopgap.store.io import StagedPart, commit, discard, stage, sweep_temporaries
 from loopgap.store.layout import TMP_SUFFIX, manifest_dir, part_path, table_files
 from loopgap.store.lock import store_lock
@@ -154,87 +156,9 @@ ProgressFn = Callable[[int, int, FileOutcome], None]
 
 # --- walking ------------------------------------------------------------------------------------------------
 
-#: What ``stat`` calls each kind of file that is not a regular file, for the line that refuses it.
-_NOT_REGULAR = ((stat.S_ISFIFO, "a named pipe"), (stat.S_ISCHR, "a character device"),
-                (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
-
-
-def _not_regular(mode: int) -> str:
-    kind = next((name for test, name in _NOT_REGULAR if test(mode)), "not a file")
-    return f"not a regular file ({kind})"
-
-
-@dataclass(frozen=True)
-class Walk:
-    """The input files under the paths, and what could not be walked.
-
-    Attributes:
-        files: Regular ``*.mcap`` and ``*.json`` files (resolved, sorted, each once).
-        empty: Directories holding none.
-        refused: ``(path, problem)`` for a named path that does not exist or is not a regular file or
-            directory, and for a ``*.mcap`` or ``*.json`` entry that is not a regular file (a named pipe, a
-            device): reading it would block or never end.
-        unreadable: One line per directory that could not be listed: its files were not seen.
-    """
-
-    files: list[Path]
-    empty: list[str]
-    refused: list[tuple[Path, str]]
-    unreadable: list[str]
-
-
 def walk(paths: list[str | Path]) -> Walk:
-    """Input files under the paths (searched recursively, symbolic links to directories not followed).
-
-    A directory that cannot be listed is reported, as ``du`` and ``rsync`` do, rather than skipped silently;
-    an entry that vanishes while the walk runs was never there.
-    """
-    files: dict[str, Path] = {}
-    empty: list[str] = []
-    refused: list[tuple[Path, str]] = []
-    unreadable: list[str] = []
-
-    def cannot_list(exc: OSError) -> None:
-        if not isinstance(exc, FileNotFoundError):
-            unreadable.append(f"{exc.filename}: cannot read directory ({exc.strerror}); its files were not ingested")
-
-    for raw in paths:
-        p = Path(raw)
-        try:
-            mode = p.stat().st_mode
-        except FileNotFoundError:
-            refused.append((p, "no such file or directory"))
-            continue
-        except OSError as exc:
-            refused.append((p, f"cannot access ({exc.strerror})"))
-            continue
-        if stat.S_ISREG(mode):
-            files[str(p.resolve())] = p.resolve()
-            continue
-        if not stat.S_ISDIR(mode):
-            refused.append((p, _not_regular(mode)))
-            continue
-        found, seen_unreadable = 0, len(unreadable)
-        for top, _, names in os.walk(p, onerror=cannot_list):
-            for name in names:
-                if name.startswith(".") or not name.endswith((".mcap", ".json")):
-                    continue
-                q = Path(top, name)
-                try:
-                    mode = q.stat().st_mode
-                except FileNotFoundError:
-                    continue
-                except OSError as exc:
-                    refused.append((q, f"cannot access ({exc.strerror})"))
-                    continue
-                found += 1
-                if stat.S_ISREG(mode):
-                    files[str(q.resolve())] = q.resolve()
-                else:
-                    refused.append((q, _not_regular(mode)))
-        if not found and len(unreadable) == seen_unreadable:
-            empty.append(str(p))
-    return Walk([files[k] for k in sorted(files)], empty, refused, unreadable)
+    """The ``*.mcap`` and ``*.json`` files under the paths (see :func:`loopgap.logs.walk.walk`)."""
+    return walk_paths(paths, (".mcap", ".json"), done="ingested")
 
 
 # --- worker side --------------------------------------------------------------------------------------------
@@ -270,7 +194,8 @@ def _episode_provenance(t: pa.Table, path: str, size: int) -> pa.Table:
         "ingested_at", pa.array([_now()], pa.timestamp("us", tz="UTC")))
 
 
-def _process(path: str, root: str, known: frozenset[str], adapter_topics: dict[str, str]) -> _Work:
+def _process(path: str, root: str, known: frozenset[str], adapter_topics: dict[str, str],
+             limits: IngestConfig | None = None) -> _Work:
     """Worker: hash, convert and stage one log (leaderboard files are handled by the parent).
 
     Never raises for one file's sake: an error raised here would be re-raised in the parent and end the batch.
@@ -281,7 +206,7 @@ def _process(path: str, root: str, known: frozenset[str], adapter_topics: dict[s
         return _Work(path=path, size=0, mtime_ns=0, vanished=True)
     work = _Work(path=path, size=st.st_size, mtime_ns=st.st_mtime_ns)
     try:
-        with LogFile(path, set(HEAVY_TOPICS)) as log:
+        with LogFile(path, set(HEAVY_TOPICS), limits) as log:
             work.source_id = log.source_id
             if work.source_id in known:
                 work.skipped = True
@@ -488,6 +413,7 @@ def ingest_paths(
     replace: bool = False,
     model: str | None = None,
     adapter_topics: dict[str, str] | None = None,
+    limits: IngestConfig | None = None,
     progress: ProgressFn | None = None,
 ) -> IngestReport:
     """Ingest MCAP episode logs and CARLA leaderboard results into a store.
@@ -499,6 +425,7 @@ def ingest_paths(
         replace: Replace a stored episode whose identity (model, route, repetition) arrives with new content.
         model: Model of leaderboard results files (default: each file's directory name).
         adapter_topics: ``[ingest] adapter_topics``.
+        limits: ``[ingest]`` settings bounding a chunk's declared size (defaults when None).
         progress: Called after each file as ``progress(done, total, outcome)``.
 
     Returns:
@@ -555,7 +482,7 @@ def ingest_paths(
             known = frozenset(e.source_id for e in manifest.entries.values() if e.status != "quarantined")
             result: dict[str, FileOutcome] = {}
             for work in _run_workers([f for f in logs if f not in copies], root, known, dict(adapter_topics or {}),
-                                     jobs):
+                                     jobs, limits):
                 if not work.skipped:
                     bytes_read += work.size
                 result[work.path] = done(committer.commit_episode(work))
@@ -643,17 +570,17 @@ def _init_worker(known: frozenset[str]) -> None:
     _KNOWN = known
 
 
-def _process_in_worker(path: str, root: str, adapter_topics: dict[str, str]) -> _Work:
-    return _process(path, root, _KNOWN, adapter_topics)
+def _process_in_worker(path: str, root: str, adapter_topics: dict[str, str], limits: IngestConfig | None) -> _Work:
+    return _process(path, root, _KNOWN, adapter_topics, limits)
 
 
 def _run_workers(logs: list[Path], root: Path, known: frozenset[str], adapter_topics: dict[str, str],
-                 jobs: int) -> Iterator[_Work]:
+                 jobs: int, limits: IngestConfig | None) -> Iterator[_Work]:
     """Results in path order; at most ``jobs`` files in flight, so memory is bounded per file."""
     jobs = jobs or (os.cpu_count() or 1)
     if jobs <= 1 or len(logs) <= 1:
         for p in logs:
-            yield _process(str(p), str(root), known, adapter_topics)
+            yield _process(str(p), str(root), known, adapter_topics, limits)
         return
     # Not fork: the parent may hold polars/DuckDB thread pools, which do not survive a fork. A forkserver
     # imports the worker side once (pyarrow, mcap; not polars or DuckDB) and forks each worker from it.
@@ -669,7 +596,8 @@ def _run_workers(logs: list[Path], root: Path, known: frozenset[str], adapter_to
             if not died:
                 try:
                     while len(pending) < window and nxt < len(logs):
-                        pending[nxt] = pool.submit(_process_in_worker, str(logs[nxt]), str(root), adapter_topics)
+                        pending[nxt] = pool.submit(_process_in_worker, str(logs[nxt]), str(root), adapter_topics,
+                                                    limits)
                         nxt += 1
                     work = pending.pop(i).result()
                 except BrokenProcessPool as exc:

@@ -1,23 +1,33 @@
-"""Reading episode logs: the seeking reader when the file is whole, salvage when it is truncated.
+"""Reading episode logs: the data section in file order, whatever options the file's writer used.
 
-A file whose recorder crashed has no summary or footer. mcap's seeking reader then fails on the footer, and its
-non-seeking reader in log-time order yields nothing, because it sorts before yielding. The recipe here
-(FIELD-NOTES §7): try the summary; without one, scan with the non-seeking reader in file order, keep every
-message of every complete chunk, stop at the first broken record, and sort by log time ourselves.
+mcap's stream reader walks the records as they were written, so schemas and channels come from the data
+section (a summary that does not repeat them, has no indexes, or a file without chunks reads like any other),
+and a file whose recorder crashed (no summary or footer) yields every record up to the cut: the file is whole
+when the read reaches its DataEnd record and truncated (salvaged as far as it goes) otherwise. Messages are
+sorted by log time afterwards, where mcap's non-seeking reader in log-time order would sort before yielding
+anything (FIELD-NOTES §7).
+
+Memory is bounded by the file, not by what it declares: a chunk may declare at most ``[ingest]
+max_chunk_ratio`` times the file's size (and ``max_chunk_uncompressed_mb``) uncompressed, and is decompressed
+through a stream that stops one byte past its declared size (:func:`chunk_limit`, :func:`decompress`; ingest's
+reader uses them too).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+import dataclasses
+import io
+import zlib
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
-from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader, SeekingReader
-from mcap.records import Channel, Schema
-from mcap.stream_reader import CRCValidationError
+from mcap.exceptions import UnsupportedCompressionError
+from mcap.records import Channel, Chunk, DataEnd, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 
+from loopgap.config import IngestConfig
 from loopgap.errors import LogReadError
 from loopgap.logs.contract import METADATA_NAME
 
@@ -46,6 +56,8 @@ class LogContents:
     #: Why reading stopped early (the exception text), for a truncated or corrupt file.
     stop_reason: str = ""
     schemas: dict[str, tuple[str, bytes]] = field(default_factory=dict)
+    #: Why the records after the DataEnd record (the summary) could not be read; the data section is whole.
+    summary_problem: str = ""
 
 
 def check_magic(stream: BinaryIO, path: str) -> None:
@@ -57,104 +69,162 @@ def check_magic(stream: BinaryIO, path: str) -> None:
         raise LogReadError(path, what)
 
 
-def _has_summary(stream: BinaryIO) -> bool:
+def chunk_limit(file_size: int, limits: IngestConfig | None = None) -> int:
+    """The largest uncompressed size a chunk of a file of ``file_size`` bytes may declare."""
+    limits = limits or IngestConfig()
+    return min(limits.max_chunk_uncompressed_mb << 20, limits.max_chunk_ratio * file_size)
+
+
+def chunk_size_problem(usize: int, cap: int) -> str:
+    """Why a chunk declaring ``usize`` bytes uncompressed is refused under the limit ``cap``, or ''."""
+    if usize <= cap:
+        return ""
+    return (f"declares {usize} bytes uncompressed, more than this file may hold ({cap} bytes: [ingest] "
+            "max_chunk_ratio times the file's size, at most max_chunk_uncompressed_mb)")
+
+
+def decompress(compression: str, data: bytes | memoryview, usize: int) -> bytes:
+    """A chunk's records, never more than one byte past its declared uncompressed size ``usize``.
+
+    The streams stop at ``usize + 1`` bytes: a frame that declares (or holds) more than its chunk says is cut
+    there whatever its own header claims, so the caller sees the excess without allocating it.
+
+    Raises:
+        UnsupportedCompressionError: Neither zstd, lz4 nor none. The decompressors' own errors (which share no
+            base class) pass through.
+    """
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().stream_reader(data).read(usize + 1)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=usize + 1)
+    if compression == "":
+        return bytes(data)
+    raise UnsupportedCompressionError(compression)
+
+
+def load(path: str | Path) -> bytes:
+    """A log's bytes, once it is known to start with the MCAP magic.
+
+    Raises:
+        LogReadError: Cannot be read, empty, or not MCAP.
+    """
+    path = str(path)
     try:
-        summary = SeekingReader(stream).get_summary()
-    except (McapError, CRCValidationError, ValueError, EOFError, OSError, MemoryError):
-        return False
-    finally:
-        stream.seek(0)
-    return summary is not None and bool(summary.chunk_indexes)
+        with open(path, "rb") as f:
+            check_magic(f, path)
+            return f.read()
+    except OSError as exc:
+        raise LogReadError(path, f"cannot read ({exc.strerror})") from None
 
 
-def _schema_of(schema: Schema | None) -> tuple[str, bytes]:
-    return ("", b"") if schema is None else (schema.name, schema.data)
+def parse(buf: bytes, path: str, topics: Iterable[str] | None = None, *, validate_crcs: bool = True,
+          limits: IngestConfig | None = None) -> LogContents:
+    """Every message of a log held in memory (optionally only some topics), salvaging a truncated file.
+
+    Args:
+        buf: The file's bytes (from :func:`load`).
+        path: For error messages.
+        topics: Keep only these topics' messages (``schemas`` still names every topic's schema).
+        validate_crcs: Check chunk and data-section CRCs; a mismatch is an error, not a salvage.
+        limits: ``[ingest]`` settings bounding a chunk's declared size (defaults when None).
+
+    Returns:
+        The contents, messages in log-time order; ``truncated`` unless the read reached the DataEnd record.
+
+    Raises:
+        LogReadError: A chunk or data-section CRC mismatch, a chunk over the size limit or that does not
+            decompress to its declared size, a message before its channel.
+    """
+    wanted = None if topics is None else set(topics)
+    cap = chunk_limit(len(buf), limits)
+    out = LogContents(path=path, metadata=None)
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    data_end = False
+
+    def take(record: object) -> None:
+        if isinstance(record, Message):
+            ch = channels.get(record.channel_id)
+            if ch is None:
+                raise LogReadError(path, f"message on channel {record.channel_id} before its channel record")
+            if wanted is None or ch.topic in wanted:
+                sc = schemas.get(ch.schema_id)
+                out.messages.append(RawMessage(ch.topic, record.log_time, record.data, sc.name if sc else "",
+                                               sc.data if sc else b""))
+        elif isinstance(record, Channel) and not data_end:
+            channels.setdefault(record.id, record)
+            sc = schemas.get(record.schema_id)
+            out.schemas.setdefault(record.topic, (sc.name, sc.data) if sc else ("", b""))
+        elif isinstance(record, Schema) and not data_end:
+            schemas.setdefault(record.id, record)
+        elif isinstance(record, Metadata) and out.metadata is None and record.name == METADATA_NAME:
+            out.metadata = dict(record.metadata)
+
+    try:
+        for record in StreamReader(io.BytesIO(buf), emit_chunks=True, validate_crcs=validate_crcs,
+                                   record_size_limit=len(buf)).records:
+            if isinstance(record, Chunk):
+                for inner in breakup_chunk(_unpacked(record, path, cap, validate_crcs)):
+                    take(inner)
+            elif isinstance(record, DataEnd):
+                data_end = True  # the summary repeats schemas and channels; the data section's are the ones
+            else:
+                take(record)
+    except CRCValidationError as exc:
+        raise LogReadError(path, f"corrupt chunk: {exc}") from None
+    except LogReadError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a cut file fails in mcap, struct or the decompressor alike
+        reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        if data_end:
+            out.summary_problem = f"summary unreadable ({reason})"
+        else:
+            out.truncated = True
+            out.stop_reason = reason
+    out.messages.sort(key=lambda m: m.log_time)
+    return out
 
 
-def read_log(path: str | Path, topics: Iterable[str] | None = None, *, validate_crcs: bool = True) -> LogContents:
+def _unpacked(chunk: Chunk, path: str, cap: int, validate_crcs: bool) -> Chunk:
+    """The chunk with its records decompressed (bounded) and CRC-checked, for mcap's ``breakup_chunk``."""
+    usize = chunk.uncompressed_size
+    if problem := chunk_size_problem(usize, cap):
+        raise LogReadError(path, f"chunk {problem}")
+    try:
+        records = decompress(chunk.compression, chunk.data, usize)
+    except UnsupportedCompressionError:
+        raise LogReadError(path, f"chunk: unsupported compression {chunk.compression!r}") from None
+    except Exception as exc:  # noqa: BLE001 - zstd/lz4 errors share no base class
+        raise LogReadError(path, f"corrupt chunk: {type(exc).__name__}: {exc}") from None
+    if len(records) != usize:
+        held = "more than" if len(records) > usize else f"{len(records)} bytes, not"
+        raise LogReadError(path, f"corrupt chunk: holds {held} the {usize} bytes it declares")
+    if validate_crcs and chunk.uncompressed_crc and zlib.crc32(records) != chunk.uncompressed_crc:
+        raise CRCValidationError(chunk.uncompressed_crc, zlib.crc32(records), chunk)
+    return dataclasses.replace(chunk, compression="", data=records, uncompressed_crc=0)
+
+
+def read_log(path: str | Path, topics: Iterable[str] | None = None, *, validate_crcs: bool = True,
+             limits: IngestConfig | None = None) -> LogContents:
     """Read a log's metadata and messages (optionally only some topics), salvaging a truncated file.
+
+    The one reader of ``loopgap validate`` (:func:`load`, then :func:`parse`).
 
     Args:
         path: The MCAP file.
-        topics: Keep only these topics (chunks without them are skipped when the file has a summary).
-        validate_crcs: Check chunk CRCs; a mismatch is an error, not a salvage.
+        topics: Keep only these topics.
+        validate_crcs: Check chunk and data-section CRCs; a mismatch is an error, not a salvage.
+        limits: ``[ingest]`` settings bounding a chunk's declared size (defaults when None).
 
     Returns:
         The contents, messages in log-time order; ``truncated`` is set when the file had to be salvaged.
 
     Raises:
-        LogReadError: Not an MCAP file, or a corrupt chunk (CRC mismatch, bad compression).
+        LogReadError: Not an MCAP file, or a corrupt chunk (CRC mismatch, bad compression, over the limit).
     """
     path = str(path)
-    wanted = None if topics is None else set(topics)
-    try:
-        stream = open(path, "rb")  # noqa: SIM115 - closed below
-    except OSError as exc:
-        raise LogReadError(path, f"cannot open ({exc.strerror})") from exc
-    with stream:
-        check_magic(stream, path)
-        if _has_summary(stream):
-            return _read_whole(stream, path, wanted, validate_crcs)
-        return _salvage(stream, path, wanted, validate_crcs)
-
-
-def _read_whole(stream: BinaryIO, path: str, wanted: set[str] | None, validate_crcs: bool) -> LogContents:
-    reader = SeekingReader(stream, validate_crcs=validate_crcs)
-    try:
-        metadata = _metadata(reader.iter_metadata())
-        out = LogContents(path=path, metadata=metadata)
-        # File order, then a stable sort: chunks are written in time order, so the sort is nearly free,
-        # where mcap's log-time merge pays a heap comparison per message.
-        for schema, channel, message in reader.iter_messages(topics=list(wanted) if wanted is not None else None,
-                                                             log_time_order=False):
-            out.messages.append(_raw(schema, channel, message.log_time, message.data))
-        out.messages.sort(key=lambda m: m.log_time)
-        summary = reader.get_summary()
-        if summary is not None:
-            for ch in summary.channels.values():
-                out.schemas[ch.topic] = _schema_of(summary.schemas.get(ch.schema_id))
-    except CRCValidationError as exc:
-        raise LogReadError(path, f"corrupt chunk: {exc}") from exc
-    except McapError as exc:
-        raise LogReadError(path, f"corrupt file: {type(exc).__name__}: {exc}") from exc
-    except Exception as exc:  # zstd/lz4 decompression errors have no common base class
-        raise LogReadError(path, f"corrupt chunk: {type(exc).__name__}: {exc}") from exc
-    return out
-
-
-def _salvage(stream: BinaryIO, path: str, wanted: set[str] | None, validate_crcs: bool) -> LogContents:
-    out = LogContents(path=path, metadata=None, truncated=True)
-    reader = NonSeekingReader(stream, validate_crcs=validate_crcs)
-    it: Iterator = reader.iter_messages(log_time_order=False)
-    try:
-        for schema, channel, message in it:
-            out.schemas.setdefault(channel.topic, _schema_of(schema))
-            if wanted is None or channel.topic in wanted:
-                out.messages.append(_raw(schema, channel, message.log_time, message.data))
-    except CRCValidationError as exc:
-        raise LogReadError(path, f"corrupt chunk: {exc}") from exc
-    except (McapError, EOFError, ValueError, MemoryError) as exc:
-        out.stop_reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-    except Exception as exc:  # a chunk cut in the middle fails in the decompressor
-        out.stop_reason = f"{type(exc).__name__}: {exc}"
-    # Metadata is written first, so a truncated file normally still has it; read it with a fresh scan that
-    # stops at the first data record.
-    stream.seek(0)
-    try:
-        out.metadata = _metadata(NonSeekingReader(stream).iter_metadata())
-    except Exception:  # noqa: BLE001 - metadata is best effort on a damaged file
-        out.metadata = None
-    out.messages.sort(key=lambda m: m.log_time)
-    return out
-
-
-def _metadata(records: Iterable) -> dict[str, str] | None:
-    for record in records:
-        if record.name == METADATA_NAME:
-            return dict(record.metadata)
-    return None
-
-
-def _raw(schema: Schema | None, channel: Channel, log_time: int, data: bytes) -> RawMessage:
-    name, sdata = _schema_of(schema)
-    return RawMessage(channel.topic, log_time, data, name, sdata)
+    return parse(load(path), path, topics, validate_crcs=validate_crcs, limits=limits)

@@ -12,20 +12,19 @@ strictly increasing frame indices; ``timestamp_ns`` equal to the log time; and e
 
 from __future__ import annotations
 
-import io
 import struct
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import orjson
-from mcap.records import Channel, DataEnd, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader
 
+from loopgap.config import IngestConfig
 from loopgap.errors import LogReadError
 from loopgap.logs import contract as c
-from loopgap.logs.reader import MCAP_MAGIC, LogContents, RawMessage, check_magic
+from loopgap.logs.reader import MCAP_MAGIC, load, parse
 from loopgap.logs.validation import check_messages
+from loopgap.logs.walk import NO_SUCH_PATH, walk
 
 #: At most this many problems are reported per (topic, field, kind); the rest are counted.
 MAX_REPEATS = 3
@@ -99,18 +98,20 @@ class _Collector:
                 self.report.errors.append(f"{topic} field '{fld}': {kind} ({n - MAX_REPEATS} more like this)")
 
 
-def validate_file(path: str | Path) -> FileReport:
+def validate_file(path: str | Path, limits: IngestConfig | None = None) -> FileReport:
     """Validate one log.
 
     Args:
         path: The MCAP file.
+        limits: ``[ingest]`` settings bounding a chunk's declared size (defaults when None).
 
     Returns:
         The report; ``report.ok`` is False when the file breaks the contract.
     """
     report = FileReport(path=str(path))
     try:
-        contents = _read(str(path))
+        buf = load(path)
+        contents = parse(buf, str(path), limits=limits)
     except LogReadError as exc:
         report.errors.append(exc.problem)
         return report
@@ -120,22 +121,27 @@ def validate_file(path: str | Path) -> FileReport:
         reason = f" ({contents.stop_reason})" if contents.stop_reason else ""
         report.errors.append(f"truncated file: salvaged {len(contents.messages)} messages from complete "
                              f"chunks{reason}")
-    footer = read_footer(contents.buf)
-    if footer is not None and (problem := summary_crc_problem(contents.buf, *footer)):
+    footer = read_footer(buf)
+    if footer is not None and (problem := summary_crc_problem(buf, *footer)):
         report.errors.append(f"{problem}: the summary does not describe the data section")
+    elif contents.summary_problem:
+        report.errors.append(f"{contents.summary_problem}: the data section is whole, the summary is damaged")
     if contents.metadata is None:
         report.errors.append(f"missing metadata record '{c.METADATA_NAME}'")
     else:
         try:
             meta = c.EpisodeMeta.from_metadata(contents.metadata)
             report.model, report.route_id = meta.model, meta.route_id
-            if not meta.hz > 0:
-                report.errors.append(f"metadata: hz must be > 0, got {meta.hz}")
         except (KeyError, ValueError) as exc:
             report.errors.append(f"metadata record '{c.METADATA_NAME}': bad or missing key {exc}")
-        version = contents.metadata.get("contract_version")
-        if version is not None and version != str(c.CONTRACT_VERSION):
-            report.errors.append(f"metadata: unknown contract_version {version!r} (supported: {c.CONTRACT_VERSION})")
+        try:
+            version = c.contract_version_of(contents.metadata)
+        except ValueError as exc:
+            report.errors.append(f"metadata record '{c.METADATA_NAME}': bad key {exc}")
+        else:
+            if version != c.CONTRACT_VERSION:
+                report.errors.append(f"metadata: unknown contract_version {version} "
+                                     f"(supported: {c.CONTRACT_VERSION})")
 
     present = set(contents.schemas) | {m.topic for m in contents.messages}
     for topic in c.REQUIRED_TOPICS:
@@ -204,57 +210,6 @@ def validate_file(path: str | Path) -> FileReport:
     return report
 
 
-@dataclass
-class _Contents(LogContents):
-    buf: bytes = b""
-
-
-def _read(path: str) -> _Contents:
-    """Every message in file order, then sorted by log time; ``truncated`` unless the footer is reached.
-
-    mcap's stream reader takes schemas and channels from the data section, so a summary that does not repeat
-    them (or has no indexes, or no chunks at all) reads like any other.
-    """
-    try:
-        with open(path, "rb") as f:
-            check_magic(f, path)
-            buf = f.read()
-    except OSError as exc:
-        raise LogReadError(path, f"cannot read ({exc.strerror})") from None
-    out = _Contents(path=path, metadata=None, buf=buf)
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    data_end = False
-    try:
-        for record in StreamReader(io.BytesIO(buf), validate_crcs=True, record_size_limit=len(buf)).records:
-            if isinstance(record, Message):
-                ch = channels.get(record.channel_id)
-                if ch is None:
-                    raise LogReadError(path, f"message on channel {record.channel_id} before its channel record")
-                sc = schemas.get(ch.schema_id)
-                out.messages.append(RawMessage(ch.topic, record.log_time, record.data, sc.name if sc else "",
-                                               sc.data if sc else b""))
-            elif isinstance(record, Channel) and not data_end:
-                channels.setdefault(record.id, record)
-                sc = schemas.get(record.schema_id)
-                out.schemas.setdefault(record.topic, (sc.name, sc.data) if sc else ("", b""))
-            elif isinstance(record, Schema) and not data_end:
-                schemas.setdefault(record.id, record)
-            elif isinstance(record, Metadata) and out.metadata is None and record.name == c.METADATA_NAME:
-                out.metadata = dict(record.metadata)
-            elif isinstance(record, DataEnd):
-                data_end = True  # the summary repeats schemas and channels; the data section's are the ones
-    except CRCValidationError as exc:
-        raise LogReadError(path, f"corrupt chunk: {exc}") from None
-    except LogReadError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - a cut file fails in mcap, struct or the decompressor alike
-        out.truncated = True
-        out.stop_reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-    out.messages.sort(key=lambda m: m.log_time)
-    return out
-
-
 def _schema_problem(spec: c.TopicSpec, name: str, data: bytes) -> str:
     if name != spec.schema_name:
         return f"{spec.topic} schema: expected '{spec.schema_name}', got '{name}'"
@@ -269,21 +224,47 @@ def _schema_problem(spec: c.TopicSpec, name: str, data: bytes) -> str:
     return ""
 
 
-def validate_files(paths: list[str | Path]) -> list[FileReport]:
-    """Validate several logs; directories are searched recursively for ``*.mcap``.
+@dataclass(frozen=True)
+class Validation:
+    """The result of :func:`validate_paths`.
+
+    Attributes:
+        files: One report per file found (or named), a path that is not a regular file among them.
+        unreadable: One line per directory that could not be listed: its files were not validated.
+    """
+
+    files: list[FileReport]
+    unreadable: tuple[str, ...] = ()
+
+    @property
+    def exit_code(self) -> int:
+        """1 when a file has an error; else 3 (a partial result) when a directory could not be read; else 0."""
+        if any(not r.ok for r in self.files):
+            return 1
+        return 3 if self.unreadable else 0
+
+
+def validate_paths(paths: list[str | Path], limits: IngestConfig | None = None) -> Validation:
+    """Validate logs; directories are searched recursively for ``*.mcap`` by ingest's walk.
+
+    A directory that cannot be listed is reported, and an entry that is not a regular file (a named pipe, a
+    device) is a failed report saying so, never opened.
 
     Raises:
-        LogReadError: A named path does not exist, or a directory holds no ``*.mcap`` file.
+        LogReadError: A named path does not exist, or a directory holds no ``*.mcap`` file (and none that
+            could not be read).
     """
-    files: list[Path] = []
-    for p in map(Path, paths):
-        if p.is_dir():
-            found = sorted(p.rglob("*.mcap"))
-            if not found:
-                raise LogReadError(p, "directory contains no *.mcap files")
-            files.extend(found)
-        elif p.exists():
-            files.append(p)
-        else:
-            raise LogReadError(p, "no such file or directory")
-    return [validate_file(f) for f in files]
+    found = walk(paths, (".mcap",), done="validated")
+    for p, problem in found.refused:
+        if problem == NO_SUCH_PATH:
+            raise LogReadError(p, problem)
+    if found.empty:
+        raise LogReadError(found.empty[0], "directory contains no *.mcap files")
+    refused = {str(p): FileReport(path=str(p), errors=[problem]) for p, problem in found.refused}
+    reports = [validate_file(f, limits) for f in found.files]
+    return Validation(sorted([*reports, *refused.values()], key=lambda r: r.path), tuple(found.unreadable))
+
+
+def validate_files(paths: list[str | Path], limits: IngestConfig | None = None) -> list[FileReport]:
+    """The reports of :func:`validate_paths` (without its list of unreadable directories)."""
+    return validate_paths(paths, limits).files

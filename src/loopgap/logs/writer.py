@@ -19,6 +19,7 @@ wall-clock time or random id is written.
 from __future__ import annotations
 
 import base64
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
@@ -146,8 +147,9 @@ class EpisodeWriter:
         flush_every_frames: int = 100,
         compression: str = "zstd",
     ) -> None:
-        if not meta.hz > 0:
-            raise LogFormatError("metadata", None, "hz", f"must be > 0, got {meta.hz}")
+        if not (math.isfinite(meta.hz) and meta.hz > 0):
+            # inf passed ``hz > 0``, gave every frame log time 0, and the reader refuses the record it wrote.
+            raise LogFormatError("metadata", None, "hz", f"must be a finite number > 0, got {meta.hz}")
         self.meta = meta
         self._own_stream = not hasattr(path, "write")
         self._path = str(path) if self._own_stream else "<stream>"
