@@ -18,15 +18,16 @@ from loopgap.sim import simulate_study
 from loopgap.sim.detector import DetectorProfile, get_profile
 from loopgap.sim.episode import EpisodeSpec, run_route_batch
 from loopgap.sim.routes import CONTROL_NONE, make_route
-from loopgap.sim.traffic import KIND_PARKED, make_traffic
+from loopgap.sim.traffic import KIND_LEAD, KIND_PARKED, make_traffic
 
 SRC = Path(__file__).resolve().parents[2] / "src" / "loopgap"
 SIM = dataclasses.replace(SimConfig(), jaywalkers=0.0)
 
 
-def _lone_parked_car(route_len: float, s_car: float, offset: float):  # type: ignore[no-untyped-def]
-    """A straight, uncontrolled route whose only actor is a car parked at ``s_car``, ``offset`` left of the
-    centre (no followers: the schedule is pushed past the episode)."""
+def _lone_parked_car(route_len: float, s_car: float, offset: float, kind: int = KIND_PARKED):  # type: ignore[no-untyped-def]
+    """A straight, uncontrolled route whose only actor is a car standing at ``s_car``, ``offset`` left of the
+    centre (no followers: the schedule is pushed past the episode). ``kind``: a parked car (a static mesh in
+    CARLA's towns) or a stopped lead vehicle (an actor)."""
     route = make_route(0, route_len, seed=0)
     route = dataclasses.replace(route, junction_control=np.full(route.junction_s.size, CONTROL_NONE))
     frames = int((SIM.timeout_s_per_m * route_len + SIM.timeout_offset_s) * SIM.hz) + 2
@@ -34,7 +35,7 @@ def _lone_parked_car(route_len: float, s_car: float, offset: float):  # type: ig
     n = 1
     fol = dataclasses.replace(t.followers, delay_s=np.full(t.followers.count, 1e9))
     return route, dataclasses.replace(
-        t, cls=np.zeros(n, np.int64), size=np.array([[4.6, 2.0, 1.5]]), kind=np.array([KIND_PARKED]), n_path=n,
+        t, cls=np.zeros(n, np.int64), size=np.array([[4.6, 2.0, 1.5]]), kind=np.array([kind]), n_path=n,
         path_offset=np.array([offset]), path_reverse=np.zeros(n, bool), s_table=np.full((frames, n), s_car),
         v_table=np.zeros((frames, n)), p0=np.zeros((0, 2)), u=np.zeros((0, 2)), speed=np.zeros(0),
         path_len=np.zeros(0), trigger_s=np.zeros(0), conflict_s=np.zeros(0), gap_accept=np.zeros(0, bool),
@@ -42,15 +43,23 @@ def _lone_parked_car(route_len: float, s_car: float, offset: float):  # type: ig
         ghost_cls=np.zeros(0, np.int64), followers=fol)
 
 
-def test_a_pinned_ego_counts_one_collision(tmp_path: Path) -> None:
-    # A blind detector drives into a car parked in the middle of its lane and stands against it until it is
+@pytest.mark.parametrize(("kind", "counted", "penalty"), [
+    # A stopped car is an actor: CollisionTest remembers its id, and the registered location does the rest.
+    (KIND_LEAD, "collisions_vehicle", 0.60),
+    # A parked car is a static mesh of the town: a fake actor "static.vehicle" with id 0, never the last id,
+    # so only the registered location keeps a standing ego from counting again.
+    (KIND_PARKED, "collisions_static", 0.65),
+])
+def test_a_pinned_ego_counts_one_collision(tmp_path: Path, kind: int, counted: str, penalty: float) -> None:
+    # A blind detector drives into a car standing in the middle of its lane and stays against it until it is
     # blocked (48 s at 400 m): one continuous contact, counted once by CollisionTest's rules.
-    route, traffic = _lone_parked_car(400.0, 60.0, 0.0)
+    route, traffic = _lone_parked_car(400.0, 60.0, 0.0, kind)
     spec = EpisodeSpec("blind", 0, tmp_path / "pinned.mcap")
     (out,) = run_route_batch(route, traffic, [spec], seed=0, sim=SIM, agent=AgentConfig(), planner=RulePlanner())
     assert out.status == "Failed - Agent got blocked"
-    assert out.collisions_vehicle == 1
-    assert out.infraction_penalty == pytest.approx(0.6)
+    counts = {name: getattr(out, name) for name in ("collisions_vehicle", "collisions_pedestrian", "collisions_static")}
+    assert counts == {name: int(name == counted) for name in counts}
+    assert out.infraction_penalty == pytest.approx(penalty)
 
 
 def test_the_planner_passes_a_badly_parked_car(tmp_path: Path) -> None:

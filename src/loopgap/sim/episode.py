@@ -42,7 +42,7 @@ from loopgap.sim.scoring import (
     RedLightTest,
     StopTest,
 )
-from loopgap.sim.traffic import PARKING_OFFSET_M, PEDESTRIAN, Followers, Traffic
+from loopgap.sim.traffic import KIND_PARKED, PARKING_OFFSET_M, PEDESTRIAN, Followers, Traffic
 
 __all__ = ["EGO_LENGTH_M", "EGO_WIDTH_M", "EpisodeOutcome", "EpisodeSpec", "run_route_batch"]
 
@@ -257,6 +257,11 @@ def run_route_batch(
     n_tr, n_fol = traffic.num_actors, fol.count
     n_act, n_ghost = n_tr + n_fol, traffic.ghost_xy.shape[0]
     cls_all = np.concatenate([traffic.cls, np.zeros(n_fol, np.int64)])
+    # Parked cars stand for the parked vehicles baked into CARLA's towns: static meshes, not actors
+    # (carla-simulator/carla#2343). The collision sensor reports such a mesh as a fake actor with id 0 and
+    # type "static.<tag>" ("static.vehicle"; ActorRegistry.cpp, FindOrFake/MakeView), which CollisionTest
+    # counts as a static collision and never remembers as its last id.
+    map_static = np.concatenate([traffic.kind == KIND_PARKED, np.zeros(n_fol, bool)])
     size = np.concatenate([traffic.size, fol.size])
 
     # Persistent false positives: world-anchored, one set per (route, detector).
@@ -392,8 +397,11 @@ def run_route_batch(
                 for j, a_id in zip(bi[hit].tolist(), ai[hit].tolist(), strict=True):
                     e = ia[j]
                     is_ped = cls_all[a_id] == PEDESTRIAN
-                    kind = "collision_pedestrian" if is_ped else "collision_vehicle"
-                    ev = scores[e].collision(k, t, kind, a_id, float(pose[0][j]), float(pose[1][j]))
+                    if map_static[a_id]:
+                        kind, other_id = "collision_static", -1
+                    else:
+                        kind, other_id = ("collision_pedestrian" if is_ped else "collision_vehicle"), a_id
+                    ev = scores[e].collision(k, t, kind, other_id, float(pose[0][j]), float(pose[1][j]))
                     if ev is not None:
                         new_events[j].append(ev)
                     if is_ped:
