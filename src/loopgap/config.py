@@ -74,6 +74,10 @@ class AgentConfig:
     tracker_max_misses: int = 2
     #: The planner: ``rule`` (the built-in IDM planner) or the path of a TorchScript planner file.
     planner: str = "rule"
+    #: Whether the planner is told about stop signs. The study's PlanT has privileged access to the ego lane
+    #: and the traffic-light state only (paper, section 3), so by default it stops for red lights but not for
+    #: stop signs; ``true`` gives it the stop sign as a second privileged hazard.
+    obey_stop_signs: bool = False
 
 
 @dataclass(frozen=True)
@@ -111,8 +115,15 @@ class SimConfig:
     #: pedestrian per 2.5 km, roughly one per Longest6 route. The default planner, like PlanT, does not see
     #: pedestrians, so these collisions depend on the detector only through the ego's speed.
     jaywalkers: float = 0.05
+    #: Multiplier of a stop-sign infraction. Longest6 as PlanT scores it (``statistics_manager_local.py`` with
+    #: ``BENCHMARK=longest6``) lists the infraction but multiplies by 1.0; the leaderboard 1.0 default is 0.8.
+    stop_sign_penalty: float = 1.0
     #: Worker processes of ``loopgap simulate``; 0 means one per core.
     jobs: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.stop_sign_penalty <= 1.0:
+            raise ValueError(f"stop_sign_penalty must be in [0, 1], got {self.stop_sign_penalty}")
 
 
 @dataclass(frozen=True)

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from mcap.reader import make_reader
 
 from loopgap.agent.planner import PlannerConfig, RulePlanner
 from loopgap.config import AgentConfig, SimConfig
@@ -17,19 +19,20 @@ from loopgap.sim import episode as episode_mod
 from loopgap.sim import simulate_study
 from loopgap.sim.detector import DetectorProfile, get_profile
 from loopgap.sim.episode import EpisodeSpec, run_route_batch
-from loopgap.sim.routes import CONTROL_NONE, make_route
-from loopgap.sim.traffic import KIND_LEAD, KIND_PARKED, make_traffic
+from loopgap.sim.routes import CONTROL_NONE, CONTROL_STOP, make_route
+from loopgap.sim.traffic import KIND_LEAD, KIND_PARKED, PARKING_OFFSET_M, make_traffic
 
 SRC = Path(__file__).resolve().parents[2] / "src" / "loopgap"
 SIM = dataclasses.replace(SimConfig(), jaywalkers=0.0)
 
 
-def _lone_parked_car(route_len: float, s_car: float, offset: float, kind: int = KIND_PARKED):  # type: ignore[no-untyped-def]
+def _lone_parked_car(route_len: float, s_car: float, offset: float, kind: int = KIND_PARKED,  # type: ignore[no-untyped-def]
+                     control: int = CONTROL_NONE):
     """A straight, uncontrolled route whose only actor is a car standing at ``s_car``, ``offset`` left of the
     centre (no followers: the schedule is pushed past the episode). ``kind``: a parked car (a static mesh in
     CARLA's towns) or a stopped lead vehicle (an actor)."""
     route = make_route(0, route_len, seed=0)
-    route = dataclasses.replace(route, junction_control=np.full(route.junction_s.size, CONTROL_NONE))
+    route = dataclasses.replace(route, junction_control=np.full(route.junction_s.size, control))
     frames = int((SIM.timeout_s_per_m * route_len + SIM.timeout_offset_s) * SIM.hz) + 2
     t = make_traffic(route, 0, frames, 0.1, 0.0)
     n = 1
@@ -68,6 +71,37 @@ def test_the_planner_passes_a_badly_parked_car(tmp_path: Path) -> None:
     spec = EpisodeSpec("perfect", 0, tmp_path / "nudge.mcap")
     (out,) = run_route_batch(route, traffic, [spec], seed=0, sim=SIM, agent=AgentConfig(), planner=RulePlanner())
     assert out.status == "Completed" and out.collisions == 0
+
+
+def _outcome_message(path: Path) -> dict:  # type: ignore[type-arg]
+    with path.open("rb") as f:
+        (msg,) = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/episode/outcome"])]
+    return msg  # type: ignore[no-any-return]
+
+
+@pytest.mark.parametrize(("obey", "penalty", "ran", "infraction_penalty"), [
+    # The study's PlanT knows the lights but not the stop signs: it drives through, and Longest6 lists the
+    # infraction without a penalty (PlanT's statistics_manager_local.py, BENCHMARK=longest6).
+    (False, 1.0, True, 1.0),
+    # Leaderboard 1.0's scoring of the same drive: x 0.8 per sign.
+    (False, 0.8, True, None),
+    # Told about stop signs, the planner stops inside the trigger volume and nothing is counted.
+    (True, 0.8, False, 1.0),
+])
+def test_stop_signs_follow_plants_inputs_and_the_benchmarks_penalty(
+        tmp_path: Path, obey: bool, penalty: float, ran: bool, infraction_penalty: float | None) -> None:
+    route, traffic = _lone_parked_car(300.0, 1e4, PARKING_OFFSET_M, control=CONTROL_STOP)
+    signs = int(np.count_nonzero((route.stop_line_s > 5.0) & (route.stop_line_s < route.length_m - 5.0)))
+    assert signs >= 1, "the route must pass at least one stop sign"
+    sim = dataclasses.replace(SIM, stop_sign_penalty=penalty)
+    spec = EpisodeSpec("perfect", 0, tmp_path / "stop.mcap")
+    (out,) = run_route_batch(route, traffic, [spec], seed=0, sim=sim, agent=AgentConfig(obey_stop_signs=obey),
+                             planner=RulePlanner())
+    assert out.status == "Completed" and out.collisions == 0
+    counted = _outcome_message(spec.path)["stop_sign"]
+    assert counted == (signs if ran else 0)
+    want = penalty ** counted if infraction_penalty is None else infraction_penalty
+    assert out.infraction_penalty == pytest.approx(want)
 
 
 def test_more_persistent_false_positives_cost_route_completion(tmp_path: Path,

@@ -275,7 +275,7 @@ def run_route_batch(
     ego = BicycleModel(VehicleConfig(), np.full(b, route.xy[0, 0]), np.full(b, route.xy[0, 1]),
                        np.full(b, route.heading[0]), np.zeros(b))
     projector = _Projector(route)
-    scores = [EpisodeScore() for _ in specs]
+    scores = [EpisodeScore(stop_sign_penalty=sim.stop_sign_penalty) for _ in specs]
     writers = []
     for sp in specs:
         sp.path.parent.mkdir(parents=True, exist_ok=True)
@@ -475,7 +475,7 @@ def run_route_batch(
                                       & (to_line > -1.0) & (to_line < float(ROUTE_POINTS)))
             hazard = (to_line > -1.0) & (
                 (is_light[None, :] & ((lights[None, :] == RED) | latch))
-                | (is_stop[None, :] & ~is_done))
+                | (is_stop[None, :] & ~is_done & agent.obey_stop_signs))
             stand = np.where(hazard, to_line - STOP_BEFORE_LINE_M, np.inf).min(axis=1, initial=np.inf)
 
             # --- planning (perception drives; ground truth is logged only) ---

@@ -36,7 +36,9 @@ route timeout              ``0.8 s/m x length + 5 s`` of simulated time; ends th
 =========================  ================================================================================
 
 Penalties multiply (pedestrian 0.50, vehicle 0.60, static 0.65, red light 0.70, stop sign 0.80, outside lanes
-``1 - pct/100``); route deviation, blocked and timeout carry none. Driving score = RC x penalty.
+``1 - pct/100``); route deviation, blocked and timeout carry none. Driving score = RC x penalty. The stop-sign
+penalty is a setting: Longest6, as PlanT's ``statistics_manager_local.py`` scores it (``BENCHMARK=longest6``),
+lists stop-sign infractions but multiplies by 1.0, and that is the default.
 
 Nothing here looks at detector parameters or metrics: the outcome is what the driving did. The per-frame
 criteria are vectorised over the episodes of a batch; the collision test is per episode because contacts are
@@ -63,7 +65,8 @@ __all__ = [
     "StopTest",
 ]
 
-#: Leaderboard 1.0 penalty multipliers per event type (``statistics_manager.py``).
+#: Leaderboard 1.0 penalty multipliers per event type (``statistics_manager.py``); ``EpisodeScore`` may
+#: override the stop sign's (Longest6: 1.0).
 PENALTIES = {
     "collision_pedestrian": 0.50,
     "collision_vehicle": 0.60,
@@ -147,6 +150,8 @@ class EpisodeScore:
         ("collisions_vehicle", "collisions_pedestrian", "collisions_static", "red_light", "stop_sign",
          "route_deviation", "blocked", "timeout"), 0))
     collisions: CollisionTest = field(default_factory=CollisionTest)
+    #: Multiplier of a stop-sign infraction (leaderboard 1.0: 0.80; Longest6: 1.0, the infraction still listed).
+    stop_sign_penalty: float = PENALTIES["stop_sign"]
 
     def collision(self, frame: int, t_s: float, kind: str, actor_id: int, x_m: float, y_m: float) -> Event | None:
         """Register a contact; returns the event if it counts (else ``None``).
@@ -170,7 +175,7 @@ class EpisodeScore:
     def infraction(self, frame: int, kind: str, x_m: float, y_m: float, description: str,
                    actor_id: int = -1) -> Event:
         """A red-light or stop-sign infraction (the location is the light's or sign's)."""
-        pen = PENALTIES[kind]
+        pen = self.stop_sign_penalty if kind == "stop_sign" else PENALTIES[kind]
         self.penalty *= pen
         self.counts[kind] += 1
         return Event(frame, kind, actor_id, x_m, y_m, pen, description)
