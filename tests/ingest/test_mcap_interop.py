@@ -358,6 +358,39 @@ def test_chunk_bomb_is_refused_with_bounded_memory(tmp_path: Path, declared: int
     assert int(out[-1]) < 64, f"peak RSS grew by {out[-1]} MiB"
 
 
+_VALIDATE_BOMB_SCRIPT = textwrap.dedent("""
+    import resource, sys
+    from loopgap.logs import validate_file
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    report = validate_file(sys.argv[1])
+    print(*[e.replace(" ", "_") for e in report.errors[:1]], end=" ")
+    print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) // 1024)
+""")
+
+
+@pytest.mark.parametrize(("declared", "actual"), [(3 << 29, 3 << 29), (4096, 3 << 28)],
+                         ids=["declares-1.5GiB", "declares-4KiB-holds-768MiB"])
+def test_validate_refuses_a_chunk_bomb_with_bounded_memory_11(tmp_path: Path, declared: int, actual: int) -> None:
+    # Regression (issue 11, defect 9 in `loopgap validate`): mcap's stream reader decompressed the chunk
+    # to its full size before anything was checked. Now the same bound as ingest's applies.
+    p = tmp_path / "bomb.mcap"
+    p.write_bytes(_bomb(declared, actual))
+    out = subprocess.run([sys.executable, "-c", _VALIDATE_BOMB_SCRIPT, str(p)], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert len(out) == 2 and "declares" in out[0], out
+    assert int(out[-1]) < 64, f"peak RSS grew by {out[-1]} MiB"
+
+
+def test_validate_reads_chunk_limits_from_config(tmp_path: Path) -> None:
+    from loopgap.config import IngestConfig
+
+    p = tmp_path / "f.mcap"
+    p.write_bytes(_mcap_file(compression=CompressionType.ZSTD, chunk_size=1 << 20))
+    assert not any("declares" in e for e in validate_file(p).errors)
+    (problem,) = [e for e in validate_file(p, IngestConfig(max_chunk_ratio=1)).errors if "declares" in e]
+    assert "max_chunk_ratio" in problem
+
+
 def test_chunk_limit_is_configurable(tmp_path: Path) -> None:
     from loopgap.config import IngestConfig
 

@@ -165,3 +165,15 @@ def test_exception_inside_context_still_leaves_a_readable_file(tmp_path: Path) -
         crash()
     by_topic, _, _ = _read_all(path)
     assert len(by_topic["/ego/state"]) == 1
+
+
+@pytest.mark.parametrize("hz", [float("inf"), float("nan"), 0.0, -10.0])
+def test_frame_rate_must_be_finite_and_positive_11(hz: float) -> None:
+    # Regression (issue 11, defect 6 of the follow-ups): `if not meta.hz > 0` let inf through, and the log it
+    # wrote (every frame at log time 0) was then refused by the reader's EpisodeMeta.from_metadata.
+    meta = EpisodeMeta(model="m@1", route_id=0, town="T", hz=hz)
+    with pytest.raises(LogFormatError) as info:
+        EpisodeWriter(io.BytesIO(), meta)
+    assert info.value.field == "hz" and "finite number > 0" in info.value.problem
+    with pytest.raises(ValueError, match="finite number > 0"):
+        c.EpisodeMeta.from_metadata(meta.to_metadata())
