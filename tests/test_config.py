@@ -121,6 +121,11 @@ def test_config_error_is_one_line_exit_1(tmp_path: Path) -> None:
     ("[metrics]\nmax_range_m = 0\n", "config key 'metrics': max_range_m must be > 0 (inf for no limit), got 0.0"),
     ("[metrics]\nmax_range_m = nan\n", "config key 'metrics.max_range_m': expected a number, got nan"),
     ("[sim]\nhz = nan\n", "config key 'sim.hz': expected a number, got nan"),
+    ("[ingest]\nmax_chunk_ratio = 0\n", "config key 'ingest': max_chunk_ratio must be an integer >= 1, got 0"),
+    ("[ingest]\nmax_chunk_uncompressed_mb = -5\n",
+     "config key 'ingest': max_chunk_uncompressed_mb must be an integer >= 1, got -5"),
+    ("[ingest]\njobs = -1\n", "config key 'ingest': jobs must be >= 0 (0: one per core), got -1"),
+    ("[sim]\nstop_sign_penalty = 1.5\n", "config key 'sim': stop_sign_penalty must be in [0, 1], got 1.5"),
 ])
 def test_impossible_numbers_are_refused_11(tmp_path: Path, text: str, message: str) -> None:
     path = tmp_path / "loopgap.toml"

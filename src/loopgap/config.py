@@ -59,6 +59,14 @@ class IngestConfig:
     #: real episode chunks expand 3-10 times).
     max_chunk_ratio: int = 256
 
+    def __post_init__(self) -> None:
+        # 0 or less would quarantine every log, which is never what a user means.
+        for name in ("max_chunk_uncompressed_mb", "max_chunk_ratio"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)}")
+        if self.jobs < 0:
+            raise ValueError(f"jobs must be >= 0 (0: one per core), got {self.jobs}")
+
 
 @dataclass(frozen=True)
 class AgentConfig:
