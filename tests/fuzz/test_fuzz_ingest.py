@@ -153,10 +153,10 @@ class Source:
     """A good log prepared for damage."""
 
     index: int
-    data: bytes
-    records: tuple[Rec, ...]
-    summary_start: int
-    events: tuple[Any, ...]
+    data: bytes = field(repr=False)
+    records: tuple[Rec, ...] = field(repr=False, default=())
+    summary_start: int = 0
+    events: tuple[Any, ...] = field(repr=False, default=())
 
 
 @dataclass
@@ -173,10 +173,10 @@ class Damage:
         invalid: A contract violation issue 11 lists (defect 10): it must be quarantined.
     """
 
-    data: bytes
-    recipe: str
-    source: int
-    kind: str
+    data: bytes = field(repr=False)
+    recipe: str = ""
+    source: int = 0
+    kind: str = ""
     strict: bool = False
     covered: bool = False
     summary_crc: bool = False
@@ -308,7 +308,8 @@ def record_damage(draw: st.DrawFn, src: Source) -> Damage:
         value = getattr(r, name)
         bit = draw(st.integers(0, 7))
         if isinstance(value, int):
-            new: Any = value ^ (1 << draw(st.integers(0, 15 if name in ("id", "schema_id", "channel_id") else 62)))
+            width = {"id": 16, "schema_id": 16, "channel_id": 16, "sequence": 32}.get(name, 64)
+            new: Any = value ^ (1 << draw(st.integers(0, width - 1)))
         elif isinstance(value, dict):
             if not value:
                 return Damage(rewrite(recs, opts), f"rewrite with {opts}", src.index, "identity", strict=True)
