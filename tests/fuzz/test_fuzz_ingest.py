@@ -330,8 +330,9 @@ def record_damage(draw: st.DrawFn, src: Source) -> Damage:
             raw = _flip(raw, draw(st.integers(0, len(raw) - 1)), bit)
             new = raw if isinstance(value, bytes) else raw.decode(errors="replace")
         recs[i] = type(r)(**{**r.__dict__, name: new})
-        return Damage(rewrite(recs, opts), f"record {i} ({type(r).__name__}): flip bit {bit} in {name}; "
-                      f"writer {opts}", src.index, kind)
+        what = f"{name} {value} -> {new}" if isinstance(value, int) else f"bit {bit} in {name}"
+        return Damage(rewrite(recs, opts), f"record {i} ({type(r).__name__}): flip {what}; writer {opts}",
+                      src.index, kind)
     if kind == "duplicate":
         i = draw(st.integers(0, len(recs) - 1))
         j = draw(st.sampled_from([i + 1, len(recs), 0]))
