@@ -13,6 +13,7 @@ Also: two ``recompute --force`` runs give byte-identical derived files (issue 11
 
 from __future__ import annotations
 
+import contextlib
 import os
 import random
 import shutil
@@ -44,6 +45,20 @@ def _command(mode: str, store: Path, logs: list[Path]) -> list[str]:
     if mode == "recompute":
         return [*cmd, "recompute", "--store", str(store)]
     return [*cmd, "ingest", *map(str, logs), "--store", str(store), *(["--replace"] if mode == "replace" else [])]
+
+
+def _alive_in_group(pgid: int) -> list[int]:
+    """Processes of group ``pgid`` that still run (zombies do not: nothing here may reap them)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:
+            continue
+        fields = text[text.rindex(")") + 2:].split()  # state, ppid, pgrp, ...
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
 
 
 def _holds_lock(pid: int) -> bool:
@@ -90,12 +105,14 @@ def _run(mode: str, store: Path, logs: list[Path], *, kill_after: float | None =
             os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         took = time.monotonic() - t_lock
-        time.sleep(0.3)
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)  # the group of the process just killed: only what it started
-            orphans = True
-        except ProcessLookupError:
-            orphans = False
+        # What the command started must go with it (loopgap._procs.die_with_parent): give the kernel and the
+        # forkserver a moment, then count and end whatever of the group is left.
+        until = time.monotonic() + 3.0
+        while (orphans := bool(_alive_in_group(proc.pid))) and time.monotonic() < until:
+            time.sleep(0.05)
+        if orphans:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)  # the group of the process just killed: only what it started
         return took, landed, orphans
 
 
@@ -156,6 +173,8 @@ def test_sigkill_at_random_points_then_rerun_matches_a_clean_run(fuzz_kit: Simpl
         after = rng.uniform(0.0, ks.work_s[mode])
         _, landed, orphans = _run(mode, store, ks.batch[mode], kill_after=after)
         counts["left processes running"] += orphans
+        if orphans:
+            failures.append(f"kill {i} ({mode}, {after:.3f} s after the lock): processes it started outlived it")
         counts["kills"] += 1
         counts[f"kills of {mode}"] += 1
         counts["landed before the end" if landed else "ended before the kill"] += 1

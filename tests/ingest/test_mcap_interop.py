@@ -170,8 +170,9 @@ def test_foxglove_sdk_file_reads_as_mcap_reads_it(tmp_path: Path, compression: A
                                                             repeat_schemas, indexes, statistics)))
 
 
-def _rewrite(src: Path, dst: Path, **options: Any) -> None:
-    """The same log (schemas, channels, metadata, messages) through mcap's Writer with other options."""
+def _rewrite(src: Path, dst: Path, *, log_time: Any = None, **options: Any) -> None:
+    """The same log (schemas, channels, metadata, messages) through mcap's Writer with other options;
+    ``log_time(i, t)`` may change the log time of message ``i``."""
     buf = src.read_bytes()
     w = Writer(str(dst), **options)
     w.start()
@@ -180,14 +181,31 @@ def _rewrite(src: Path, dst: Path, **options: Any) -> None:
         w.add_metadata(m.name, m.metadata)
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
-    for schema, ch, msg in NonSeekingReader(io.BytesIO(buf)).iter_messages(log_time_order=False):
+    for i, (schema, ch, msg) in enumerate(NonSeekingReader(io.BytesIO(buf)).iter_messages(log_time_order=False)):
         if ch.id not in channel_ids:
             if schema is not None and schema.id not in schema_ids:
                 schema_ids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
             channel_ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding,
                                                     schema_ids[schema.id] if schema else 0, ch.metadata)
-        w.add_message(channel_ids[ch.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        t = msg.log_time if log_time is None else log_time(i, msg.log_time)
+        w.add_message(channel_ids[ch.id], t, msg.data, msg.publish_time, msg.sequence)
     w.finish()
+
+
+def test_log_time_beyond_int64_is_one_clear_line(tmp_path: Path, make_episode: Any) -> None:
+    # Regression (fuzz suite): MCAP log times are uint64; one >= 2**63 gave "cannot ingest (OverflowError:
+    # Python int too large to convert to C long)". The good file beside it is still ingested.
+    make_episode(tmp_path / "orig.mcap", frames=10)
+    (tmp_path / "runs").mkdir()
+    _rewrite(tmp_path / "orig.mcap", tmp_path / "runs" / "late.mcap",
+             log_time=lambda i, t: t | (1 << 63) if i == 5 else t)
+    _rewrite(tmp_path / "orig.mcap", tmp_path / "runs" / "good.mcap", chunk_size=4096)
+    files = {Path(f.path).name: f for f in ingest_paths([tmp_path / "runs"], tmp_path / "store").files}
+    assert files["good.mcap"].status == "ok"
+    bad = files["late.mcap"]
+    assert bad.action == "quarantined"
+    assert "beyond the int64 range of timestamp_ns" in bad.error and "Error" not in bad.error, bad.error
+    assert "\n" not in bad.error
 
 
 @pytest.mark.parametrize("options", [
@@ -197,6 +215,10 @@ def _rewrite(src: Path, dst: Path, **options: Any) -> None:
     {"index_types": IndexType.NONE},
     {"index_types": IndexType.CHUNK, "use_statistics": False},
     {"enable_data_crcs": True, "compression": CompressionType.LZ4},
+    # Regression (fuzz suite): no Statistics and small chunks, the first of them holding only the messages
+    # logged at time 0 (one message per chunk here), which declares start 0 and end 0 and was skipped:
+    # start_ns came out as 1e8.
+    {"use_statistics": False, "index_types": IndexType.NONE, "chunk_size": 1},
 ], ids=repr)
 def test_simulator_log_rewritten_by_mcap_ingests_ok_and_validates(tmp_path: Path, make_episode: Any,
                                                                   options: dict[str, Any]) -> None:
@@ -210,6 +232,9 @@ def test_simulator_log_rewritten_by_mcap_ingests_ok_and_validates(tmp_path: Path
     assert (f.action, f.status, f.error) == ("ingested", "ok", "")
     (o,) = ingest_paths([tmp_path / "orig.mcap"], tmp_path / "store0").files
     assert f.rows == o.rows
+    times = [open_store(tmp_path / st).table("episodes").select("start_ns", "end_ns").collect().rows()
+             for st in ("store", "store0")]
+    assert times[0] == times[1]
     report = validate_file(log)
     assert report.ok, report.errors
     assert not report.truncated

@@ -142,6 +142,14 @@ def test_killed_catalog_refresh_leaves_temporaries_that_heal_sweeps_issue11(
     assert len(list(root.glob(".catalog.duckdb.*"))) == 2
     ingest_paths([store_kit.make_logs(tmp_path / "more", ("zz@9",), seed=9)], root)
     assert not list(root.glob(".catalog.duckdb.*"))
+    # And through recompute, which does not heal: its own refresh sweeps them under the lock (the fuzz
+    # suite's kill test found them left behind a killed recompute, kill 17 of 50).
+    subprocess.run([sys.executable, "-c", script, str(root)], capture_output=True, check=False,
+                   env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2] / "src")})
+    assert len(list(root.glob(".catalog.duckdb.*"))) == 2
+    res = store_kit.loopgap("recompute", "--store", str(root))
+    assert res.returncode == 0, res.stderr
+    assert not list(root.glob(".catalog.duckdb.*"))
 
 
 def test_query_out_into_a_missing_directory_is_one_line_issue11(tmp_path: Path, store_kit: SimpleNamespace) -> None:

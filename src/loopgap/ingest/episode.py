@@ -147,6 +147,7 @@ def convert(log: LogFile | bytes, path: str, episode_id: str,
     if raw.truncated and not any(raw.payloads.values()):
         raise CorruptLogError(path, "truncated before the first complete chunk; nothing to salvage"
                               + (f" ({raw.stop_reason})" if raw.stop_reason else ""))
+    _check_log_time_range(raw, path)
     # Adapters replace a native topic only where the native topic is absent.
     adapted = {table: topic for table, topic in adapter_topics.items()
                if topic in raw.channels and ADAPTABLE[table].topic not in raw.channels}
@@ -203,8 +204,32 @@ def _check_versions(raw: RawLog, path: str) -> None:
                                   f"{spec.schema_name} (supported: {', '.join(map(str, supported))})")
 
 
+#: ``timestamp_ns`` is an int64 column; MCAP log times are uint64.
+_MAX_LOG_TIME_NS = (1 << 63) - 1
+
+
+def _check_log_time_range(raw: RawLog, path: str) -> None:
+    """Refuse log times that ``timestamp_ns`` (int64) cannot hold; a valid MCAP may use all of uint64.
+
+    Raises:
+        CorruptLogError: The first such time, with its topic when a message has it.
+    """
+    for topic, times in raw.log_times.items():
+        if times and max(times) > _MAX_LOG_TIME_NS:
+            i = next(i for i, x in enumerate(times) if x > _MAX_LOG_TIME_NS)
+            raise CorruptLogError(path, f"topic {topic}: message {i} has log time {times[i]} ns, beyond the int64 "
+                                  f"range of timestamp_ns (max {_MAX_LOG_TIME_NS})")
+    for name in ("start_ns", "end_ns"):
+        value = getattr(raw, name)
+        if value is not None and value > _MAX_LOG_TIME_NS:
+            raise CorruptLogError(path, f"a message has log time {value} ns, beyond the int64 range of "
+                                  f"timestamp_ns (max {_MAX_LOG_TIME_NS})")
+
+
 def _sorted_payloads(raw: RawLog, topic: str) -> list[bytes]:
-    """A topic's payloads in log-time order (chunks are read in file order, which need not be time order)."""
+    """A topic's payloads in log-time order (chunks are read in file order, which need not be time order).
+
+    """
     payloads, times = raw.payloads.get(topic, []), raw.log_times.get(topic, [])
     t = np.asarray(times, dtype=np.int64)
     if t.size > 1 and (np.diff(t) < 0).any():

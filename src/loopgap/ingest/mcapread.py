@@ -304,8 +304,10 @@ class _Found:
 
 
 def _walk(records: bytes, wanted: dict[int, str], raw: RawLog, path: str,
-          heavy: dict[int, str] | None = None, found: _Found | None = None) -> None:
+          heavy: dict[int, str] | None = None, found: _Found | None = None) -> bool:
     """Append every wanted message of a chunk's records to ``raw`` (and measure the heavy ones).
+
+    Returns whether the records hold any message (of any channel).
 
     ``records`` is the decompressed ``bytes``: slicing it copies a payload in one step, where a memoryview
     slice and ``tobytes`` took two (about 1 ms per 400-frame episode). With ``found``, the chunk's schema
@@ -317,6 +319,7 @@ def _walk(records: bytes, wanted: dict[int, str], raw: RawLog, path: str,
     p = 0
     unpack_rec = _REC.unpack_from
     unpack_msg = _MSG.unpack_from
+    messages = False
     while p < n:
         if p + 9 > n:
             raise CorruptLogError(path, "corrupt chunk: record header runs past the chunk's end")
@@ -325,6 +328,7 @@ def _walk(records: bytes, wanted: dict[int, str], raw: RawLog, path: str,
         if end > n:
             raise CorruptLogError(path, "corrupt chunk: record runs past the chunk's end")
         if opcode == _OP_MESSAGE:
+            messages = True
             cid, seq, log_time, pub = unpack_msg(records, p + 9)
             topic = wanted.get(cid)
             if topic is not None:
@@ -343,6 +347,7 @@ def _walk(records: bytes, wanted: dict[int, str], raw: RawLog, path: str,
             except (McapError, struct.error, UnicodeDecodeError) as exc:
                 raise CorruptLogError(path, f"corrupt chunk: bad schema or channel record ({exc})") from None
         p = end
+    return messages
 
 
 def _index_entries(buf: memoryview, ci: ChunkIndex, cid: int) -> tuple[int, ...] | None:
@@ -623,8 +628,9 @@ def _scan(mv: memoryview, plan: _Plan, path: str, topics: set[str], heavy: set[s
         try:
             if opcode == _OP_CHUNK:
                 c = _chunk(mv, p, path)
-                _walk(_records(c, path, validate_crcs, cap), wanted, raw, path, heavy_ids, found)
-                if c.start or c.end:
+                # A chunk's declared times count only if it holds messages: one of schemas and channels
+                # declares 0 and 0. Messages logged at time 0 make a real chunk declare 0 too.
+                if _walk(_records(c, path, validate_crcs, cap), wanted, raw, path, heavy_ids, found):
                     raw.start_ns = c.start if raw.start_ns is None else min(raw.start_ns, c.start)
                     raw.end_ns = c.end if raw.end_ns is None else max(raw.end_ns, c.end)
             elif opcode == _OP_MESSAGE:

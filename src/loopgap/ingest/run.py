@@ -34,6 +34,7 @@ from pathlib import Path
 
 import pyarrow as pa
 
+from loopgap._procs import die_with
 from loopgap.config import IngestConfig
 from loopgap.errors import LoopgapError
 from loopgap.ingest.episode import HEAVY_TOPICS, convert
@@ -564,10 +565,11 @@ def _vanished(path: str, kind: str) -> FileOutcome:
 _KNOWN: frozenset[str] = frozenset()
 
 
-def _init_worker(known: frozenset[str]) -> None:
+def _init_worker(known: frozenset[str], command_pid: int) -> None:
     """Pool initializer: the stored content hashes, sent once per worker rather than once per file."""
     global _KNOWN  # noqa: PLW0603 - per-process constant of the worker
     _KNOWN = known
+    die_with(command_pid)
 
 
 def _process_in_worker(path: str, root: str, adapter_topics: dict[str, str], limits: IngestConfig | None) -> _Work:
@@ -587,7 +589,7 @@ def _run_workers(logs: list[Path], root: Path, known: frozenset[str], adapter_to
     ctx = get_context("forkserver")
     ctx.set_forkserver_preload(["loopgap.ingest.run"])
     with ProcessPoolExecutor(max_workers=min(jobs, len(logs)), mp_context=ctx, initializer=_init_worker,
-                             initargs=(known,)) as pool:
+                             initargs=(known, os.getpid())) as pool:
         pending: dict[int, Future[_Work]] = {}
         nxt = 0
         window = 2 * jobs

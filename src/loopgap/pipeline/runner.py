@@ -31,6 +31,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from loopgap._procs import die_with
 from loopgap.config import AppConfig, MetricsConfig
 from loopgap.errors import StoreError
 from loopgap.pipeline import stages
@@ -334,7 +335,8 @@ def recompute(
             # (the children deadlock). A forkserver that preloads this module starts workers quickly.
             ctx = get_context("forkserver")
             ctx.set_forkserver_preload(["loopgap.pipeline.runner"])
-            with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx) as pool:
+            with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx,
+                                     initializer=die_with, initargs=(os.getpid(),)) as pool:
                 futures = {pool.submit(_run_task, str(root), t, cfg.metrics): t for t in tasks}
                 for fut, t in futures.items():
                     fut.result()

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from loopgap._procs import die_with
 from loopgap.agent.planner import Planner, PlannerConfig, RulePlanner, load_torchscript_planner
 from loopgap.config import AgentConfig, SimConfig
 from loopgap.errors import SimError
@@ -173,9 +174,10 @@ def _run_unit(unit: _Unit, on_done: Callable[[EpisodeOutcome], None] | None = No
                            on_episode_done=on_done)
 
 
-def _worker_init() -> None:
+def _worker_init(command_pid: int) -> None:
     # Small tensors: threads only add overhead, and the processes already share the cores.
     torch.set_num_threads(1)
+    die_with(command_pid)
 
 
 def simulate_study(
@@ -256,7 +258,8 @@ def simulate_study(
         # fork: workers inherit the imported modules (fast start, works from any __main__); the parent has run
         # no torch op, so no OpenMP pool exists to be broken by the fork.
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        with cf.ProcessPoolExecutor(n_jobs, mp_context=ctx, initializer=_worker_init) as pool:
+        with cf.ProcessPoolExecutor(n_jobs, mp_context=ctx, initializer=_worker_init,
+                                    initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(_run_unit, u) for u in units]
             for fut in cf.as_completed(futures):
                 res = fut.result()

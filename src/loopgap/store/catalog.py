@@ -28,6 +28,7 @@ from loopgap.store.io import atomic_write_bytes
 from loopgap.store.layout import (
     CATALOG_FILE,
     CATALOG_STATE_FILE,
+    catalog_temporaries,
     glob_escape,
     manifest_dir,
     manifest_files,
@@ -139,14 +140,16 @@ def catalog_sources(root: str | Path, present: Mapping[str, bool]) -> dict[str, 
 def refresh_catalog(root: str | Path) -> Path:
     """Rebuild ``catalog.duckdb`` from :data:`~loopgap.store.schemas.TABLES` and the parts present.
 
-    Call it with the store's lock held (ingest and recompute do): it writes into the store, and a killed
-    refresh leaves temporaries that only :func:`loopgap.ingest.heal` may sweep.
+    Call it with the store's lock held (ingest and recompute do): it writes into the store. The temporaries
+    of an earlier refresh that was killed (another pid's name, so never overwritten by this one) are swept
+    first; under the lock no other refresh can be running.
     """
     root = Path(root)
     state = _state(root)
     final = root / CATALOG_FILE
     tmp = temp_path(final)
-    tmp.unlink(missing_ok=True)
+    for leftover in catalog_temporaries(root):
+        leftover.unlink(missing_ok=True)
     # DuckDB names a database's WAL by inserting ".wal" before the first "?" of its path, so a root such as
     # "st?" cannot hold an open database: the catalog is then built elsewhere and copied in.
     outside = "?" in str(tmp.resolve())
