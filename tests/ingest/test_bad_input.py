@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import errno
 import os
 from pathlib import Path
 from typing import Any
@@ -174,25 +173,13 @@ def test_missing_path_is_reported_and_the_batch_goes_on(tmp_path: Path, make_epi
 # --- issue 11, defect 10: what the walk cannot read is reported, not skipped or misnamed -----------------------
 
 
-def _deny(monkeypatch: pytest.MonkeyPatch, locked: Path) -> None:
-    """Listing ``locked`` fails with EACCES (as for a directory without read permission, which root ignores)."""
-    scandir = os.scandir
-
-    def guarded(path: Any = ".") -> Any:
-        if isinstance(path, str | os.PathLike) and Path(path) == locked:
-            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
-        return scandir(path)
-
-    monkeypatch.setattr(os, "scandir", guarded)
-
-
 def test_unreadable_subdirectory_is_reported_and_exits_3_11(tmp_path: Path, make_episode: Any,
-                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+                                                            deny_listing: Any) -> None:
     d = tmp_path / "in"
     (d / "locked").mkdir(parents=True)
     make_episode(d / "good.mcap")
     make_episode(d / "locked" / "hidden.mcap", route_id=4)
-    _deny(monkeypatch, d / "locked")
+    deny_listing(d / "locked")
     line = f"{d / 'locked'}: cannot read directory (Permission denied); its files were not ingested"
     report = ingest_paths([d], tmp_path / "s")
     assert [f.action for f in report.files] == ["ingested"]
@@ -204,10 +191,10 @@ def test_unreadable_subdirectory_is_reported_and_exits_3_11(tmp_path: Path, make
 
 
 def test_directory_with_only_an_unreadable_subdirectory_is_not_called_empty_11(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        tmp_path: Path, deny_listing: Any) -> None:
     d = tmp_path / "in"
     (d / "locked").mkdir(parents=True)
-    _deny(monkeypatch, d / "locked")
+    deny_listing(d / "locked")
     res = CliRunner().invoke(cli, ["ingest", str(d), "--store", str(tmp_path / "s")])
     assert res.exit_code == 1, res.output
     assert "cannot read directory (Permission denied)" in res.output

@@ -6,7 +6,6 @@ Regressions: the old rglob walk skipped an unreadable directory silently (exit 0
 
 from __future__ import annotations
 
-import errno
 import json
 import os
 import subprocess
@@ -21,18 +20,6 @@ from loopgap.cli import cli
 from loopgap.logs.validate import validate_paths
 
 
-def _deny(monkeypatch: pytest.MonkeyPatch, locked: Path) -> None:
-    """Listing ``locked`` fails with EACCES (as for a directory without read permission, which root ignores)."""
-    scandir = os.scandir
-
-    def guarded(path: Any = ".") -> Any:
-        if isinstance(path, str | os.PathLike) and Path(path) == locked:
-            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
-        return scandir(path)
-
-    monkeypatch.setattr(os, "scandir", guarded)
-
-
 def _tree(tmp_path: Path, episode_factory: Any) -> Path:
     d = tmp_path / "in"
     (d / "locked").mkdir(parents=True)
@@ -42,9 +29,9 @@ def _tree(tmp_path: Path, episode_factory: Any) -> Path:
 
 
 def test_unreadable_subdirectory_is_reported_and_exits_3(tmp_path: Path, episode_factory: Any,
-                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+                                                         deny_listing: Any) -> None:
     d = _tree(tmp_path, episode_factory)
-    _deny(monkeypatch, d / "locked")
+    deny_listing(d / "locked")
     line = f"{d / 'locked'}: cannot read directory (Permission denied); its files were not validated"
     run = validate_paths([d])
     assert [(Path(r.path).name, r.ok) for r in run.files] == [("good.mcap", True)]
@@ -57,10 +44,10 @@ def test_unreadable_subdirectory_is_reported_and_exits_3(tmp_path: Path, episode
 
 
 def test_only_an_unreadable_subdirectory_is_not_called_empty(tmp_path: Path,
-                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+                                                             deny_listing: Any) -> None:
     d = tmp_path / "in"
     (d / "locked").mkdir(parents=True)
-    _deny(monkeypatch, d / "locked")
+    deny_listing(d / "locked")
     res = CliRunner().invoke(cli, ["validate", str(d)])
     assert res.exit_code == 3, res.output
     assert "cannot read directory (Permission denied)" in res.output
@@ -68,10 +55,10 @@ def test_only_an_unreadable_subdirectory_is_not_called_empty(tmp_path: Path,
 
 
 def test_an_invalid_file_outranks_an_unreadable_directory(tmp_path: Path, episode_factory: Any,
-                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+                                                          deny_listing: Any) -> None:
     d = _tree(tmp_path, episode_factory)
     (d / "bad.mcap").write_bytes(b"not mcap")
-    _deny(monkeypatch, d / "locked")
+    deny_listing(d / "locked")
     assert validate_paths([d]).exit_code == 1
 
 
