@@ -201,19 +201,22 @@ def test_directory_with_only_an_unreadable_subdirectory_is_not_called_empty_11(
     assert "empty" not in res.output
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root reads a directory whatever its permissions")
-def test_unreadable_subdirectory_by_its_permissions_11(tmp_path: Path, make_episode: Any) -> None:
+def test_unreadable_subdirectory_by_its_permissions_11(tmp_path: Path, make_episode: Any,
+                                                       unprivileged_cli: Any) -> None:
+    # A real chmod 0, met by a process that obeys permission bits (as root: without the override).
     d = tmp_path / "in"
     (d / "locked").mkdir(parents=True)
     make_episode(d / "good.mcap")
     (d / "locked").chmod(0)
     try:
-        report = ingest_paths([d], tmp_path / "s")
+        res = unprivileged_cli("ingest", str(d), "--store", str(tmp_path / "s"), "--jobs", "1")
     finally:
         (d / "locked").chmod(0o755)
-    assert report.exit_code == 3
-    assert report.unreadable == (f"{d / 'locked'}: cannot read directory (Permission denied); its files were "
-                                 "not ingested",)
+    assert res.returncode == 3, res.stdout + res.stderr
+    assert "Traceback" not in res.stderr
+    assert (f"{d / 'locked'}: cannot read directory (Permission denied); its files were not ingested"
+            in res.stdout + res.stderr)
+    assert ingest_paths([d], tmp_path / "s").files[0].action == "skipped", "the readable file was ingested"
 
 
 def test_fifo_and_device_are_named_for_what_they_are_11(tmp_path: Path, make_episode: Any) -> None:

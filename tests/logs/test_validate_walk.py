@@ -13,7 +13,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import pytest
 from click.testing import CliRunner
 
 from loopgap.cli import cli
@@ -62,15 +61,19 @@ def test_an_invalid_file_outranks_an_unreadable_directory(tmp_path: Path, episod
     assert validate_paths([d]).exit_code == 1
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root reads a directory whatever its permissions")
-def test_unreadable_subdirectory_by_its_permissions(tmp_path: Path, episode_factory: Any) -> None:
+def test_unreadable_subdirectory_by_its_permissions(tmp_path: Path, episode_factory: Any,
+                                                    unprivileged_cli: Any) -> None:
+    # A real chmod 0, met by a process that obeys permission bits (as root: without the override).
     d = _tree(tmp_path, episode_factory)
     (d / "locked").chmod(0)
     try:
-        run = validate_paths([d])
+        res = unprivileged_cli("validate", str(d))
     finally:
         (d / "locked").chmod(0o755)
-    assert run.exit_code == 3 and len(run.unreadable) == 1
+    out = res.stdout + res.stderr
+    assert res.returncode == 3, out
+    assert "Traceback" not in out
+    assert out.count("cannot read directory (Permission denied)") == 1, out
 
 
 def test_fifo_and_device_are_named_not_opened(tmp_path: Path, episode_factory: Any) -> None:

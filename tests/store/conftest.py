@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import shutil
 import subprocess
 import sys
 from collections.abc import Callable, Iterator
@@ -94,32 +93,18 @@ def store_kit() -> SimpleNamespace:
     return SimpleNamespace(ingested=ingested, snapshot=snapshot, loopgap=loopgap, cli=cli, make_logs=make_logs)
 
 
-#: Capabilities that let root ignore permission bits; dropped so that root meets a read-only store as others do.
-_OVERRIDES = "-dac_override,-dac_read_search,-fowner"
-
-
 @pytest.fixture
-def as_reader() -> Iterator[Callable[..., subprocess.CompletedProcess[str]]]:
-    """Run the CLI on a store made read-only (chmod a-w) by a user who cannot write it.
-
-    Root ignores permission bits, so as root the CLI runs under ``setpriv`` without the capabilities that do
-    that (and without the one that would let it chmod the store back).
-    """
+def as_reader(unprivileged_cli: Callable[..., subprocess.CompletedProcess[str]],
+              ) -> Iterator[Callable[..., subprocess.CompletedProcess[str]]]:
+    """Run the CLI on a store made read-only (chmod a-w) by a user who cannot write it (as root: without the
+    capabilities that ignore permission bits, see ``unprivileged_cli``)."""
     made: list[Path] = []
 
     def run(*args: str, store: Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
         for p in [*store.rglob("*"), store]:
             p.chmod(0o555 if p.is_dir() else 0o444)
         made.append(store)
-        if os.geteuid() != 0:
-            return loopgap(*args, cwd=cwd)
-        if shutil.which("setpriv") is None:
-            pytest.skip("running as root without setpriv: cannot make a store read-only for this user")
-        env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2] / "src")}
-        env.pop("LOOPGAP_STORE", None)
-        return subprocess.run(["setpriv", "--bounding-set", _OVERRIDES, "--inh-caps", _OVERRIDES, sys.executable,
-                               "-m", "loopgap", *args], capture_output=True, text=True, cwd=cwd, env=env,
-                              timeout=300, check=False)
+        return unprivileged_cli(*args, cwd=cwd)
 
     yield run
     for store in made:
