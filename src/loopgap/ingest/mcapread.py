@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import zstandard
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError, UnsupportedCompressionError
+from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Channel, ChunkIndex, Metadata, Schema
 from mcap.stream_reader import CRCValidationError
@@ -44,7 +44,7 @@ from mcap.summary import Summary
 from loopgap.config import IngestConfig
 from loopgap.errors import CorruptLogError
 from loopgap.logs.contract import METADATA_NAME
-from loopgap.logs.reader import chunk_limit, chunk_size_problem, decompress
+from loopgap.logs.reader import ChunkProblem, chunk_limit, chunk_records, chunk_size_problem
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_FOOTER = 0x02
@@ -241,26 +241,15 @@ def _chunk(buf: memoryview, off: int, path: str) -> _Chunk:
 
 def _check_size(offset: int, usize: int, path: str, cap: int) -> None:
     if problem := chunk_size_problem(usize, cap):
-        raise CorruptLogError(path, f"chunk at offset {offset} {problem}")
+        raise CorruptLogError(path, ChunkProblem(problem, corrupt=False).describe(f" at offset {offset}"))
 
 
 def _records(c: _Chunk, path: str, validate_crcs: bool, cap: int) -> bytes:
     """The uncompressed records of a chunk, never more than its declared size (itself at most ``cap``)."""
-    _check_size(c.offset, c.usize, path, cap)
-    off, usize, data = c.offset, c.usize, c.data
     try:
-        records = decompress(c.compression, data, usize)
-    except UnsupportedCompressionError:
-        raise CorruptLogError(path, f"chunk at offset {off}: unsupported compression {c.compression!r}") from None
-    except Exception as exc:  # zstd/lz4 errors share no base class
-        raise CorruptLogError(path, f"corrupt chunk at offset {off}: {type(exc).__name__}: {exc}") from None
-    if len(records) > usize:
-        raise CorruptLogError(path, f"corrupt chunk at offset {off}: holds more than the {usize} bytes it declares")
-    if len(records) < usize:
-        raise CorruptLogError(path, f"corrupt chunk at offset {off}: {len(records)} bytes, expected {usize}")
-    if validate_crcs and c.crc != 0 and zlib.crc32(records) != c.crc:
-        raise CorruptLogError(path, f"corrupt chunk at offset {off}: CRC mismatch")
-    return records
+        return chunk_records(c.compression, c.data, c.usize, c.crc, cap, validate_crcs=validate_crcs)
+    except ChunkProblem as exc:
+        raise CorruptLogError(path, exc.describe(f" at offset {c.offset}")) from None
 
 
 def _decompress(buf: memoryview, ci: ChunkIndex, path: str, validate_crcs: bool) -> bytes:

@@ -36,7 +36,7 @@ import pyarrow as pa
 
 from loopgap._procs import die_with
 from loopgap.config import IngestConfig
-from loopgap.errors import LoopgapError
+from loopgap.errors import LoopgapError, StoreError
 from loopgap.ingest.episode import HEAVY_TOPICS, convert
 from loopgap.ingest.leaderboard import (
     LeaderboardSummary,
@@ -49,7 +49,7 @@ from loopgap.ingest.mcapread import LogFile
 from loopgap.logs.walk import Walk
 from loopgap.logs.walk import walk as walk_paths
 from loopgap.store.io import StagedPart, commit, discard, stage, sweep_temporaries
-from loopgap.store.layout import TMP_SUFFIX, manifest_dir, part_path, table_files
+from loopgap.store.layout import TMP_SUFFIX, catalog_temporaries, manifest_dir, part_path, table_files
 from loopgap.store.lock import store_lock
 from loopgap.store.manifest import Manifest, ManifestEntry
 from loopgap.store.schemas import BASE_TABLES, SCHEMA_VERSION
@@ -262,9 +262,6 @@ def heal(root: str | Path) -> int:
     Raises:
         StoreError: A manifest entry cannot be parsed: its parts would look like orphans, so nothing is removed.
     """
-    from loopgap.errors import StoreError
-    from loopgap.store.layout import catalog_temporaries
-
     root = Path(root)
     mdir = manifest_dir(root)
     manifest = Manifest(root)

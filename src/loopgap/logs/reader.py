@@ -106,6 +106,49 @@ def decompress(compression: str, data: bytes | memoryview, usize: int) -> bytes:
     raise UnsupportedCompressionError(compression)
 
 
+class ChunkProblem(Exception):
+    """What is wrong with a chunk (a phrase: the caller names the file and the chunk).
+
+    Attributes:
+        corrupt: The chunk is damaged (it does not decompress to what it declares, or fails its CRC), as
+            opposed to refused (over the size limit, or an unsupported compression).
+    """
+
+    def __init__(self, problem: str, *, corrupt: bool) -> None:
+        super().__init__(problem)
+        self.corrupt = corrupt
+
+    def describe(self, where: str = "") -> str:
+        """The one-line error: ``chunk<where>: <problem>``, prefixed "corrupt" when the chunk is damaged."""
+        return f"{'corrupt ' if self.corrupt else ''}chunk{where}: {self}"
+
+
+def chunk_records(compression: str, data: bytes | memoryview, usize: int, crc: int, cap: int, *,
+                  validate_crcs: bool) -> bytes:
+    """A chunk's uncompressed records: held to the size limit ``cap``, decompressed with a bound, and checked
+    against the declared size ``usize`` and (when ``validate_crcs`` and ``crc`` is not 0) the CRC.
+
+    Raises:
+        ChunkProblem: Why the records cannot be had.
+    """
+    if problem := chunk_size_problem(usize, cap):
+        raise ChunkProblem(problem, corrupt=False)
+    try:
+        records = decompress(compression, data, usize)
+    except UnsupportedCompressionError:
+        raise ChunkProblem(f"unsupported compression {compression!r}", corrupt=False) from None
+    except Exception as exc:  # noqa: BLE001 - zstd/lz4 errors share no base class
+        raise ChunkProblem(f"{type(exc).__name__}: {exc}", corrupt=True) from None
+    if len(records) != usize:
+        held = "more than" if len(records) > usize else f"{len(records)} bytes, not"
+        raise ChunkProblem(f"holds {held} the {usize} bytes it declares", corrupt=True)
+    if validate_crcs and crc:
+        actual = zlib.crc32(records)
+        if actual != crc:
+            raise ChunkProblem(f"CRC mismatch (expected {crc:#010x}, got {actual:#010x})", corrupt=True)
+    return records
+
+
 def load(path: str | Path) -> bytes:
     """A log's bytes, once it is known to start with the MCAP magic.
 
@@ -190,21 +233,12 @@ def parse(buf: bytes, path: str, topics: Iterable[str] | None = None, *, validat
 
 
 def _unpacked(chunk: Chunk, path: str, cap: int, validate_crcs: bool) -> Chunk:
-    """The chunk with its records decompressed (bounded) and CRC-checked, for mcap's ``breakup_chunk``."""
-    usize = chunk.uncompressed_size
-    if problem := chunk_size_problem(usize, cap):
-        raise LogReadError(path, f"chunk {problem}")
+    """The chunk with its records decompressed (bounded) and checked, for mcap's ``breakup_chunk``."""
     try:
-        records = decompress(chunk.compression, chunk.data, usize)
-    except UnsupportedCompressionError:
-        raise LogReadError(path, f"chunk: unsupported compression {chunk.compression!r}") from None
-    except Exception as exc:  # noqa: BLE001 - zstd/lz4 errors share no base class
-        raise LogReadError(path, f"corrupt chunk: {type(exc).__name__}: {exc}") from None
-    if len(records) != usize:
-        held = "more than" if len(records) > usize else f"{len(records)} bytes, not"
-        raise LogReadError(path, f"corrupt chunk: holds {held} the {usize} bytes it declares")
-    if validate_crcs and chunk.uncompressed_crc and zlib.crc32(records) != chunk.uncompressed_crc:
-        raise CRCValidationError(chunk.uncompressed_crc, zlib.crc32(records), chunk)
+        records = chunk_records(chunk.compression, chunk.data, chunk.uncompressed_size, chunk.uncompressed_crc,
+                                cap, validate_crcs=validate_crcs)
+    except ChunkProblem as exc:
+        raise LogReadError(path, exc.describe()) from None
     return dataclasses.replace(chunk, compression="", data=records, uncompressed_crc=0)
 
 
