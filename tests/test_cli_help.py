@@ -35,6 +35,9 @@ def test_subcommand_help_has_an_example(path: tuple[str, ...]) -> None:
     assert res.exit_code == 0, res.output
     assert "Example:" in res.output
     assert f"loopgap {' '.join(path)}" in res.output, "the example should show the command itself"
+    # A docstring line written at column 0 stops click from dedenting the rest (validate's help was shifted
+    # by four spaces, with gaps inside its sentences).
+    assert "\n  Example:\n" in res.output, res.output
 
 
 def test_usage_error_exits_2(capsys: pytest.CaptureFixture[str]) -> None:

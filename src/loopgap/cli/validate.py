@@ -23,9 +23,9 @@ def command(ctx: click.Context, paths: tuple[str, ...], as_json: bool, quiet: bo
     PATHS are MCAP files or directories (searched recursively for *.mcap). Per file it reports
     missing required topics, unknown schema versions, non-monotonic frame indices, NaNs, impossible
     boxes, unknown classes, a missing outcome, and truncation. A chunk may declare at most [ingest]
-max_chunk_uncompressed_mb (and max_chunk_ratio times its file's size) uncompressed, as in ingest.
-Exits 1 when any file has an error (a named pipe or device among them), else 3 when a directory
-could not be read.
+    max_chunk_uncompressed_mb (and max_chunk_ratio times its file's size) uncompressed, as in ingest.
+    Exits 1 when any file has an error (a named pipe or device among them), else 3 when a directory
+    could not be read.
 
     \b
     Example:
