@@ -36,10 +36,8 @@ def die_with(pid: int) -> None:
             while True:
                 try:
                     os.kill(pid, 0)
-                except ProcessLookupError:
-                    break
-                except PermissionError:
-                    pass  # it exists, under another user: a reused pid cannot be ours, but keep waiting
+                except (ProcessLookupError, PermissionError):
+                    break  # gone, or the pid now belongs to another user's process: the command has ended
                 time.sleep(_POLL_S)
         os._exit(1)
 
