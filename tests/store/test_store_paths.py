@@ -166,3 +166,18 @@ def test_query_out_into_a_missing_directory_is_one_line_issue11(tmp_path: Path, 
                             "--format", "csv", "--out", str(out))
     assert code == 0 and out.read_text().splitlines() == ['"model"', '"cp@2"', '"pp@1"']
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
+
+
+def test_ingest_brings_a_moved_stores_catalog_up_to_date(tmp_path: Path, store_kit: SimpleNamespace) -> None:
+    # catalog.duckdb (for outside DuckDB clients) reads the parts by absolute globs: after a move it pointed at
+    # the old place until something changed, though catalog_is_current knew it was stale.
+    import duckdb
+
+    store_kit.ingested(tmp_path / "store").rename(tmp_path / "moved")
+    report = ingest_paths([tmp_path / "store-logs"], tmp_path / "moved")
+    assert {f.action for f in report.files} == {"skipped"}
+    con = duckdb.connect(str(tmp_path / "moved" / "catalog.duckdb"), read_only=True)
+    try:
+        assert con.sql("select count(*) from episodes").fetchall() == [(2,)]
+    finally:
+        con.close()

@@ -498,9 +498,9 @@ def ingest_paths(
             outcome, n = committer.commit_leaderboard(f, model)
             bytes_read += n
             result[str(f)] = done(outcome)
-        if committer.changed or not (root / "catalog.duckdb").is_file():
-            from loopgap.store.catalog import refresh_catalog  # DuckDB only in the parent, only here
+        from loopgap.store.catalog import catalog_is_current, refresh_catalog  # DuckDB only in the parent
 
+        if committer.changed or not catalog_is_current(root):
             refresh_catalog(root)
     return IngestReport(tuple(outcomes), tuple(found.empty), time.perf_counter() - t0,
                         bytes_read, str(root), healed, tuple(found.unreadable))
