@@ -62,3 +62,14 @@ def test_sql_is_read_only_and_errors_are_one_line(tmp_path: Path) -> None:
 def test_open_store_refuses_a_missing_store(tmp_path: Path) -> None:
     with pytest.raises(StoreError, match="no store here"):
         open_store(tmp_path / "nope")
+
+
+def test_atomic_write_leaves_no_temporary_when_the_rename_fails(tmp_path: Path) -> None:
+    from loopgap.store.io import atomic_write_bytes
+
+    (tmp_path / "taken").mkdir()
+    with pytest.raises(OSError):
+        atomic_write_bytes(tmp_path / "taken", b"x")  # a directory stands where the file would go
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"]
+    atomic_write_bytes(tmp_path / "f", b"x")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f", "taken"]

@@ -8,7 +8,6 @@ line in a :class:`~loopgap.errors.QueryError`.
 from __future__ import annotations
 
 import io
-import os
 from pathlib import Path
 
 import orjson
@@ -19,6 +18,7 @@ import pyarrow.parquet as pq
 from loopgap.config import QueryConfig
 from loopgap.errors import LoopgapError, QueryError
 from loopgap.store import open_store
+from loopgap.store.io import atomic_write_bytes
 
 FORMATS = ("table", "csv", "json", "parquet")
 
@@ -49,14 +49,11 @@ def write_result(data: bytes, out: str | Path) -> None:
         LoopgapError: The directory is missing or not writable, or ``out`` is a directory (one line).
     """
     out = Path(out)
-    if not out.parent.is_dir():
+    if not out.parent.is_dir():  # checked first: a missing directory is the user's typo, not to be created
         raise LoopgapError(f"{out}: cannot write: directory {out.parent} does not exist")
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     try:
-        tmp.write_bytes(data)
-        tmp.replace(out)
+        atomic_write_bytes(out, data)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise LoopgapError(f"{out}: cannot write ({exc.strerror or exc})") from None
 
 

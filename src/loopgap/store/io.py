@@ -157,10 +157,10 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = temp_path(path)
     try:
         tmp.write_bytes(data)
+        tmp.replace(path)  # fails, e.g., where ``path`` is a directory: the temporary must not stay behind
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    tmp.replace(path)
 
 
 def read_table(path: str | Path) -> pa.Table:
