@@ -37,7 +37,7 @@ def test_recompute_fills_episode_metrics_for_every_episode(recomputed: tuple[Pat
     assert len(per_episode) == 1 and per_episode[0] > 100, "every episode gets the same full set of rows"
     for metric in ("AP", "AOS", "ID-AP", "NDS", "ATE", "ASE", "AOE", "AVE", "ID-NDS", "NDS-noTP", "ADE", "FDE"):
         assert metric in set(rows["metric"]), metric
-    assert set(rows["distance_bin"]) == {"all", "0-20", "20-40", "40-50"}
+    assert set(rows["distance_bin"]) == {"all", "0-20m", "20-40m", "40-50m"}
     assert report.models == 5 and report.correlations > 0 and report.excluded == 0
 
 

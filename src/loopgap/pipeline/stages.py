@@ -33,7 +33,7 @@ from loopgap.pipeline.correlate import ExcludedEpisode, ModelTable, RouteTable, 
 from loopgap.pipeline.metrics import BoxSet, Matches, concat_matches, encode_classes, evaluate_episode, summarize
 
 #: Bump when a stage's output would change for the same inputs and configuration; it forces a recompute.
-CODE_VERSION = "1"
+CODE_VERSION = "2"  # 2: distance-bin labels carry their unit ("0-20m", was "0-20")
 #: Online outcomes, as named in the correlations, and the ``outcomes`` column each comes from.
 OUTCOME_COLUMNS: Mapping[str, str] = {
     "DS": "driving_score",
@@ -163,7 +163,7 @@ def _column_expr() -> pl.Expr:
     """The name a (metric, class, bin) row takes in the correlations, as a polars expression over ``metric``,
     ``class`` and ``distance_bin``: ``AP`` (class mean, whole range), ``AP@0-20m``, ``AP[car]``."""
     cls = pl.when(pl.col("class") != "all").then(pl.lit("[") + pl.col("class") + pl.lit("]")).otherwise(pl.lit(""))
-    dist = (pl.when(pl.col("distance_bin") != "all").then(pl.lit("@") + pl.col("distance_bin") + pl.lit("m"))
+    dist = (pl.when(pl.col("distance_bin") != "all").then(pl.lit("@") + pl.col("distance_bin"))
             .otherwise(pl.lit("")))
     return pl.col("metric") + cls + dist
 

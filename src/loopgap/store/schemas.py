@@ -205,11 +205,71 @@ EPISODE_METRICS = _schema("Offline metrics per episode, long format (written by 
     _f("config_hash", _STR, "", "Hash of the metric configuration that produced the value.", categorical=True),
 ])
 
+MATCHES = _schema(
+    "Which detection matched which ground truth: one row per detection and per ground truth of an episode, per "
+    "protocol (kitti: 3D IoU, nuscenes: BEV centre distance) and distance bin, as the metric kernels matched "
+    "them (written by the pipeline; model_metrics' pooled rows are summarised from it). A box appears in the "
+    "'all' bin and in the bin of its distance, if it is evaluated (known class, within range).", [
+        _f("episode_id", _STR, "", "SHA-256 (hex) of the MCAP file's bytes.", categorical=True),
+        _f("model", _STR, "", "Detector profile.", categorical=True),
+        _f("route_id", _I32, "1", "Route index."),
+        _f("protocol", _STR, "", "kitti (ground truth takes the free detection of largest 3D IoU, in array "
+           "order, every detection admitted) or nuscenes (detections by descending score take the nearest "
+           "free ground truth); see docs/metrics.md.", categorical=True),
+        _f("distance_bin", _STR, "", "Range bin the boxes were matched in, such as '0-20m', or 'all' (whole "
+           "range); boxes are filtered by bin before matching.", categorical=True),
+        _f("side", _STR, "", "detection or ground_truth: which table the row's box comes from.",
+           categorical=True),
+        _f("frame_idx", _I64, "1", "Frame of the box (both partners of a match share it)."),
+        _f("row_idx", _I64, "1", "Row of the box in the episode's detections or ground_truth part, from 0 "
+           "(the order ingest wrote them, which is the log's order)."),
+        _f("class", _STR, "", "Object class of the box (partners share it).", categorical=True),
+        _f("gt_id", _I64, "1", "Actor id of the ground truth: the row's own (side ground_truth) or its "
+           "partner's (side detection); null for an unmatched detection.", nullable=True),
+        _f("partner_row_idx", _I64, "1", "row_idx of the matched partner on the other side; null: unmatched.",
+           nullable=True),
+        _f("tp", pa.bool_(), "", "Matched: a true positive detection, or a ground truth found."),
+        _f("score", _F64, "1", "Detection confidence; null on ground-truth rows.", nullable=True),
+        _f("dist_m", _F64, "m", "BEV distance of the box to the ego.", frame="ego"),
+        _f("weight", _F64, "1", "Inverse-distance weight 1 / max(dist_m, id_min_distance_m) ** id_power."),
+        _f("iou", _F64, "1", "kitti: 3D IoU of the match; null when unmatched or on nuscenes rows.",
+           nullable=True),
+        _f("iou_threshold", _F64, "1", "kitti: the class's minimum overlap (a match needs iou > it); null on "
+           "nuscenes rows.", nullable=True),
+        _f("center_dist_m", _F64, "m", "nuscenes: BEV centre distance of the match (the ATE term); null when "
+           "unmatched or on kitti rows.", nullable=True),
+        _f("center_dist_threshold_m", _F64, "m", "nuscenes: a match needs center_dist_m < it; null on kitti "
+           "rows.", nullable=True),
+        _f("gt_weight", _F64, "1", "nuscenes detection rows: weight of the matched ground truth; null "
+           "otherwise.", nullable=True),
+        _f("scale_err", _F64, "1", "nuscenes detection rows: ASE term, 1 - IoU of the sizes aligned; null "
+           "otherwise.", nullable=True),
+        _f("orient_err_rad", _F64, "rad", "nuscenes detection rows: AOE term, smallest yaw difference; null "
+           "otherwise.", nullable=True),
+        _f("vel_err_mps", _F64, "m/s", "nuscenes detection rows: AVE term, L2 velocity difference; null when "
+           "unmatched, a velocity is unknown, or otherwise.", nullable=True),
+        _f("pass1_tp", pa.bool_(), "", "kitti detection rows: true positive of KITTI's first pass (threshold "
+           "discovery); null otherwise.", nullable=True),
+        _f("pass1_gt_weight", _F64, "1", "kitti detection rows: weight of the first-pass ground truth; null "
+           "otherwise.", nullable=True),
+        _f("d_tp", _F64, "1", "kitti detection rows: change of the true-positive count when the score "
+           "threshold reaches this detection's score (sum over score >= t = KITTI's count at t).",
+           nullable=True),
+        _f("d_fp", _F64, "1", "kitti detection rows: same for false positives.", nullable=True),
+        _f("d_sim", _F64, "1", "kitti detection rows: same for the summed orientation similarity "
+           "(1 + cos dyaw) / 2.", nullable=True),
+        _f("d_tp_w", _F64, "1", "kitti detection rows: same for the summed weight of matched ground truths.",
+           nullable=True),
+        _f("d_fp_w", _F64, "1", "kitti detection rows: same for the summed weight of false positives.",
+           nullable=True),
+        _f("config_hash", _STR, "", "Hash of the metric configuration the matching ran with.", categorical=True),
+    ])
+
 MODEL_METRICS = _schema("Per-model aggregates: a metric or outcome averaged over the model's routes.", [
     _f("model", _STR, "", "Detector profile.", categorical=True),
     _f("metric", _STR, "", "Metric or outcome name.", categorical=True),
     _f("class", _STR, "", "Object class, or 'all'.", categorical=True),
-    _f("distance_bin", _STR, "", "Range bin, or 'all'.", categorical=True),
+    _f("distance_bin", _STR, "", "Range bin such as '0-20m', or 'all'.", categorical=True),
     _f("aggregation", _STR, "", "route_mean (mean over routes of the per-route mean; the study's protocol), "
        "route_sum (#collisions: total over routes) or pooled (summarised over all the model's matches).",
        categorical=True),
@@ -284,6 +344,8 @@ TABLES: Final[dict[str, TableSpec]] = {s.name: s for s in (
     TableSpec("waypoints", WAYPOINTS, "base", ("model",), (*_FK, "given", "waypoint_idx")),
     TableSpec("events", EVENTS, "base", ("model",), (*_FK, "type")),
     TableSpec("outcomes", OUTCOMES, "base", ("model",), ("source_id", "model", "route_id", "repetition")),
+    TableSpec("matches", MATCHES, "derived", ("model",),
+              ("episode_id", "protocol", "distance_bin", "side", "row_idx", "config_hash")),
     TableSpec("episode_metrics", EPISODE_METRICS, "derived", ("model",),
               ("episode_id", "metric", "class", "distance_bin", "config_hash")),
     TableSpec("model_metrics", MODEL_METRICS, "derived", (),

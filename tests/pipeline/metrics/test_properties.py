@@ -173,5 +173,5 @@ def test_distance_bin_equals_evaluating_only_its_boxes(scene: Scene, args: dict[
     d = det.take((det.dist_m >= 20) & (det.dist_m < 40))
     alone = _values(g, d)
     for (metric, cls, dbin), value in full.items():
-        if dbin == "20-40":
+        if dbin == "20-40m":
             np.testing.assert_allclose(value, alone[(metric, cls, "all")], atol=1e-12, err_msg=metric)

@@ -66,7 +66,7 @@ def test_absent_class_skip_rule() -> None:
     assert s.value("nuScenes-AP") == pytest.approx(s.value("nuScenes-AP", "car"))
     assert s.value("NDS") == pytest.approx(s.value("NDS", "car"))
     # A slice with no ground truth of any class has no defined class mean.
-    assert np.isnan(s.value("NDS", "all", "40-50"))
+    assert np.isnan(s.value("NDS", "all", "40-50m"))
 
 
 def test_distance_slices_filter_both_sides() -> None:
@@ -78,13 +78,13 @@ def test_distance_slices_filter_both_sides() -> None:
     det = BoxSet.create(np.zeros(1, np.int64), np.zeros(1, np.int64), det_boxes, score=np.array([0.5]))
     m = match_episode(gt, det, cfg=_CFG)
     labels = [m.slices[i] for i in m.gt.slice_id]
-    assert labels == ["all", "all", "20-40", "40-50"]
-    assert [m.slices[i] for i in m.det.slice_id] == ["all", "0-20"]
+    assert labels == ["all", "all", "20-40m", "40-50m"]
+    assert [m.slices[i] for i in m.det.slice_id] == ["all", "0-20m"]
     # Whole range: matched (0.01 m); bin 0-20: a false positive; bin 20-40: a miss.
     assert m.det.nusc_tp.tolist() == [True, False]
     s = summarize(m, cfg=_CFG)
-    assert s.value("nuScenes-AP", "car", "0-20") == 0.0
-    assert s.value("nuScenes-AP", "car", "20-40") == 0.0
+    assert s.value("nuScenes-AP", "car", "0-20m") == 0.0
+    assert s.value("nuScenes-AP", "car", "20-40m") == 0.0
 
 
 def test_evaluate_episode_rows_and_perfect_plans() -> None:
@@ -96,7 +96,7 @@ def test_evaluate_episode_rows_and_perfect_plans() -> None:
     keys = result.as_dict().keys()
     for metric in METRICS:
         for cls in ("car", "pedestrian", "all"):
-            for dbin in ("all", "0-20", "20-40", "40-50"):
+            for dbin in ("all", "0-20m", "20-40m", "40-50m"):
                 assert (metric, cls, dbin) in keys
     assert len(result.rows) == len(METRICS) * 3 * 4 + 2
     with pytest.raises(ValueError, match="both"):
@@ -109,7 +109,7 @@ def test_unknown_class_codes_are_rejected_and_minus_one_ignored() -> None:
     with pytest.raises(ValueError, match="class code 5"):
         match_episode(gt, bad, cfg=_CFG)
     ignored = BoxSet.create(det.frame_idx, np.array([0, -1]), det.boxes, det.velocity_mps, det.score)
-    assert len(match_episode(gt, ignored, cfg=_CFG).det) == 2  # one detection, in slices "all" and "0-20"
+    assert len(match_episode(gt, ignored, cfg=_CFG).det) == 2  # one detection, in slices "all" and "0-20m"
 
 
 @pytest.mark.parametrize(

@@ -15,13 +15,13 @@ One call for one episode (what the ``episode_metrics`` stage needs)::
 
     result = evaluate_episode(gt, det, cfg=cfg, plan_m=plans, plan_gt_m=plans_gt, plan_valid=valid)
     result.rows            # tuple of MetricRow(metric, class_name, distance_bin, value)
-    result.value("NDS")    # class mean over the whole range; value("AP", "car", "0-20")
+    result.value("NDS")    # class mean over the whole range; value("AP", "car", "0-20m")
 
 Metric names (:data:`METRICS` gives higher-is-better and unit): ``AP``, ``AOS``, ``ID-AP`` (KITTI protocol,
 3D IoU, R40); ``nuScenes-AP``, ``ATE``, ``ASE``, ``AOE``, ``AVE``, ``NDS``, ``NDS-noATE``, ``NDS-noASE``,
 ``NDS-noAOE``, ``NDS-noAVE``, ``NDS-noTP`` and ``ID-nuScenes-AP``, ``ID-ATE`` ... ``ID-NDS`` (nuScenes
 protocol at ``nusc_dist_th_m``); ``ADE``, ``FDE`` (metres). ``class_name`` is a class or ``"all"`` (class mean);
-``distance_bin`` is ``"all"`` (d < max_range_m) or ``"0-20"``, ``"20-40"``, ``"40-50"``.
+``distance_bin`` is ``"all"`` (d < max_range_m) or ``"0-20m"``, ``"20-40m"``, ``"40-50m"``.
 
 Two levels (STYLE.md §2.3), for other groupings (pooled per model, per route, ...)::
 

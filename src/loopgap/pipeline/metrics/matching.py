@@ -46,6 +46,7 @@ from loopgap.pipeline.metrics._greedy import (
     trivial_pairs,
 )
 from loopgap.pipeline.metrics.boxes import BoxSet
+from loopgap.pipeline.metrics.names import ALL, bin_label
 
 __all__ = [
     "DetMatches",
@@ -150,7 +151,7 @@ class Matches:
     Attributes:
         det: Per-detection rows.
         gt: Per-ground-truth rows.
-        slices: Label of each slice id, e.g. ``("all", "0-20", "20-40", "40-50")``.
+        slices: Label of each slice id, e.g. ``("all", "0-20m", "20-40m", "40-50m")``.
         classes: Class name of each class code.
     """
 
@@ -205,9 +206,9 @@ def slice_ranges_m(cfg: MetricsConfig) -> list[tuple[float, float]]:
 
 
 def slice_labels(cfg: MetricsConfig) -> tuple[str, ...]:
-    """Labels of the slices: ``"all"`` then ``"lo-hi"`` per distance bin (metres, as in the config)."""
+    """Labels of the slices: ``"all"`` then :func:`~loopgap.pipeline.metrics.names.bin_label` per distance bin."""
     edges = cfg.distance_bins_m
-    return ("all", *(f"{lo:g}-{hi:g}" for lo, hi in zip(edges[:-1], edges[1:], strict=True)))
+    return (ALL, *(bin_label(lo, hi) for lo, hi in zip(edges[:-1], edges[1:], strict=True)))
 
 
 def concat_matches(parts: Sequence[Matches]) -> Matches:
