@@ -36,7 +36,7 @@ import pyarrow as pa
 
 from loopgap._procs import die_with
 from loopgap.config import IngestConfig
-from loopgap.errors import LoopgapError, StoreError
+from loopgap.errors import LoopgapError
 from loopgap.ingest.episode import HEAVY_TOPICS, convert
 from loopgap.ingest.leaderboard import (
     LeaderboardSummary,
@@ -48,8 +48,9 @@ from loopgap.ingest.leaderboard import (
 from loopgap.ingest.mcapread import LogFile
 from loopgap.logs.walk import Walk
 from loopgap.logs.walk import walk as walk_paths
-from loopgap.store.io import StagedPart, commit, discard, stage, sweep_temporaries
-from loopgap.store.layout import TMP_SUFFIX, catalog_temporaries, manifest_dir, part_path, table_files
+from loopgap.store.heal import heal
+from loopgap.store.heal import remove_parts as _remove_parts  # the old name: tests interrupt a --replace there
+from loopgap.store.io import StagedPart, commit, discard, stage
 from loopgap.store.lock import store_lock
 from loopgap.store.manifest import Manifest, ManifestEntry
 from loopgap.store.schemas import BASE_TABLES, SCHEMA_VERSION
@@ -246,50 +247,6 @@ def _process(path: str, root: str, known: frozenset[str], adapter_topics: dict[s
 
 
 # --- parent side --------------------------------------------------------------------------------------------
-
-
-def _remove_parts(root: Path, entry: ManifestEntry) -> None:
-    for table, model in entry.parts:
-        part_path(root, table, entry.source_id, {"model": model}).unlink(missing_ok=True)
-
-
-def heal(root: str | Path) -> int:
-    """Repair what a killed run left behind; returns how many files were removed.
-
-    Removes temporary files (the catalog's too), parts of base tables that no manifest entry owns, and the
-    superseded episode of an unfinished ``--replace``. Call it with the store lock held.
-
-    Raises:
-        StoreError: A manifest entry cannot be parsed: its parts would look like orphans, so nothing is removed.
-    """
-    root = Path(root)
-    mdir = manifest_dir(root)
-    manifest = Manifest(root)
-    if manifest.damaged:
-        path, why = min(manifest.damaged.items())
-        raise StoreError(root, f"manifest entry {path.name} is damaged ({why}); nothing was changed: restore "
-                         f"it, or move it out of {mdir} to have its file ingested again")
-    n = sweep_temporaries(root, BASE_TABLES)
-    for tmp in catalog_temporaries(root):
-        tmp.unlink(missing_ok=True)
-        n += 1
-    if mdir.is_dir():
-        for tmp in mdir.glob(f".*{TMP_SUFFIX}"):
-            tmp.unlink(missing_ok=True)
-            n += 1
-    for entry in list(manifest.entries.values()):
-        old = manifest.entries.get(entry.replaces or "")
-        if old is not None and old.source_id != entry.source_id:
-            _remove_parts(root, old)
-            manifest.remove(old.source_id)
-            n += 1
-    owned = {e.source_id for e in manifest.entries.values() if e.status != "quarantined"}
-    for table in BASE_TABLES:
-        for part in table_files(root, table):
-            if part.stem not in owned:
-                part.unlink(missing_ok=True)
-                n += 1
-    return n
 
 
 def _entry(work: _Work, status: str, error: str, rows: dict[str, int], parts: list[list[str]],

@@ -5,6 +5,7 @@
     <root>/tables/<table>/model=<m>/<part>.parquet     base tables, one part per ingested file
     <root>/derived/<table>/[model=<m>/]<part>.parquet  derived tables (pipeline stages)
     <root>/manifest/<source_id>.json                   one entry per ingested (or quarantined) file
+    <root>/manifest/derived/<stage>.json               fingerprints of a pipeline stage's parts, by episode
     <root>/catalog.duckdb                              a view per table, for any DuckDB client
 
 Partition values are percent-encoded (``/`` and ``=`` cannot appear in a directory name), but every Parquet
@@ -25,6 +26,10 @@ from urllib.parse import quote
 from loopgap.store.schemas import spec
 
 MANIFEST_DIR = "manifest"
+#: Under the manifest directory: the pipeline's fingerprints (not entries: the entry glob skips it).
+DERIVED_STATE_DIR = "derived"
+#: What recompute kept before its state moved under the manifest (issue 12); removed by the next recompute.
+LEGACY_DERIVED_STATE = ("_state", "_matches")
 CATALOG_FILE = "catalog.duckdb"
 CATALOG_STATE_FILE = ".catalog.json"
 LOCK_FILE = ".lock"
@@ -89,6 +94,18 @@ def table_files(root: str | Path, table: str) -> list[Path]:
 def manifest_dir(root: str | Path) -> Path:
     """The manifest directory."""
     return Path(root) / MANIFEST_DIR
+
+
+def derived_state_path(root: str | Path, stage: str) -> Path:
+    """The file holding one pipeline stage's fingerprints."""
+    if not stage or "/" in stage or stage.startswith("."):
+        raise ValueError(f"bad stage name {stage!r}")
+    return manifest_dir(root) / DERIVED_STATE_DIR / f"{stage}.json"
+
+
+def legacy_derived_paths(root: str | Path) -> list[Path]:
+    """Private files of an older recompute (``derived/_state``, ``derived/_matches``) that are present."""
+    return [p for p in (Path(root) / "derived" / name for name in LEGACY_DERIVED_STATE) if p.exists()]
 
 
 def manifest_files(root: str | Path) -> list[Path]:

@@ -5,7 +5,10 @@ An entry says what was ingested (kind, episode identity), from where (path, size
 the status (``ok``, ``incomplete`` or ``quarantined``) with the error, when, and which parts it wrote. Each
 entry is its own file, ``<root>/manifest/<source_id>.json``, written atomically *after* the parts it
 describes, so the manifest is the commit record: parts without an entry are orphans of a killed run, which
-:func:`loopgap.ingest.heal` removes.
+:func:`loopgap.store.heal.heal` removes.
+
+The pipeline's state lives here too (:class:`DerivedState`): per stage, the fingerprint of every episode's
+part, ``<root>/manifest/derived/<stage>.json``, written after the parts it describes.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from typing import Any, Literal
 import orjson
 
 from loopgap.store.io import atomic_write_bytes
-from loopgap.store.layout import manifest_dir, manifest_files
+from loopgap.store.layout import derived_state_path, manifest_dir, manifest_files
 
 Status = Literal["ok", "incomplete", "quarantined"]
 Kind = Literal["mcap", "leaderboard"]
@@ -102,7 +105,7 @@ class Manifest:
         self.root = Path(root)
         self.dir = manifest_dir(root)
         self.entries: dict[str, ManifestEntry] = {}
-        #: Entry files that cannot be parsed, with why. Readers skip them; :func:`loopgap.ingest.heal` refuses
+        #: Entry files that cannot be parsed, with why. Readers skip them; :func:`loopgap.store.heal.heal` refuses
         #: to run while there are any, since it would take that entry's parts for orphans and delete them.
         self.damaged: dict[Path, str] = {}
         for p in manifest_files(root):
@@ -142,3 +145,30 @@ class Manifest:
         old = self.entries.pop(source_id, None)
         if old is not None and old.identity is not None and self._identities.get(old.identity) is old:
             del self._identities[old.identity]
+
+
+class DerivedState:
+    """Fingerprints of the pipeline's per-episode parts, one file per stage (``{episode_id: fingerprint}``).
+
+    A fingerprint is recorded after the part it describes is written, so a part without one (a run killed
+    in between) is recomputed; a damaged or missing file reads as empty, which recomputes that stage.
+
+    Args:
+        root: Store root.
+    """
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    def read(self, stage: str) -> dict[str, str]:
+        """The fingerprints recorded for a stage."""
+        try:
+            data = orjson.loads(derived_state_path(self.root, stage).read_bytes())
+        except (OSError, orjson.JSONDecodeError):
+            return {}
+        return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
+
+    def write(self, stage: str, fingerprints: dict[str, str]) -> None:
+        """Replace a stage's fingerprints atomically."""
+        atomic_write_bytes(derived_state_path(self.root, stage),
+                           orjson.dumps(dict(sorted(fingerprints.items())), option=orjson.OPT_INDENT_2))
