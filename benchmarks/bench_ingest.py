@@ -88,8 +88,8 @@ def breakdown_ms(files: list[Path], root: Path) -> dict[str, float]:
     """Milliseconds per log of each step of ``_process``, each the best of 3 passes over the files."""
     from loopgap.ingest.columns import decode_topic
     from loopgap.ingest.episode import DECODED_TOPICS, HEAVY_TOPICS, _sorted_payloads, convert
-    from loopgap.ingest.mcapread import LogFile
     from loopgap.ingest.run import _episode_provenance
+    from loopgap.logs.reader import LogFile
     from loopgap.store.io import discard, stage
 
     topics = {s.topic for s in DECODED_TOPICS}
@@ -153,8 +153,8 @@ def floor_ms(files: list[Path], root: Path) -> dict[str, float]:
     import simdjson
 
     from loopgap.ingest.episode import DECODED_TOPICS, HEAVY_TOPICS, convert
-    from loopgap.ingest.mcapread import LogFile, _decompress
     from loopgap.ingest.run import _episode_provenance
+    from loopgap.logs.reader import LogFile, _decompress
     from loopgap.store.io import encode_parquet
     from loopgap.store.schemas import conform
 

@@ -17,10 +17,6 @@ class LoopgapError(Exception):
     exit_code: int = 1
 
 
-class Terminal:
-    """Mixin: retrying cannot help (a corrupt log stays corrupt); batch runners skip, not retry."""
-
-
 # --- config -------------------------------------------------------------------------------------------------
 
 
@@ -50,7 +46,7 @@ class LogFormatError(LoopgapError, ValueError):
         super().__init__(f"{topic}{frame} field '{field}': {problem}")
 
 
-class LogReadError(LoopgapError, Terminal):
+class LogReadError(LoopgapError):
     """A log file cannot be read at all (not MCAP, truncated beyond salvage, corrupt)."""
 
     def __init__(self, path: str | Path, problem: str) -> None:
@@ -93,7 +89,7 @@ class IngestError(LoopgapError):
         super().__init__(f"{self.path}: {problem}")
 
 
-class CorruptLogError(IngestError, Terminal):
+class CorruptLogError(IngestError):
     """An input file is damaged or does not follow its format (retrying cannot help)."""
 
 

@@ -18,8 +18,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from loopgap.errors import LogFormatError
 from loopgap.ingest import columns
-from loopgap.ingest.columns import MessageError, decode_topic
+from loopgap.ingest.columns import decode_topic
 from loopgap.logs import contract as c
 
 
@@ -37,7 +38,7 @@ def _payloads(msgs: list[dict[str, Any]]) -> list[bytes]:
 def _decode(spec: c.TopicSpec, payloads: list[bytes]) -> Any:
     try:
         return decode_topic(spec, payloads)
-    except MessageError as exc:
+    except LogFormatError as exc:
         return str(exc)
 
 
@@ -259,7 +260,7 @@ def test_unusual_input_falls_back(monkeypatch: pytest.MonkeyPatch, name: str) ->
     calls = []
     real = columns._by_field
     monkeypatch.setattr(columns, "_by_field", lambda *a: calls.append(1) or real(*a))
-    with pytest.raises(MessageError):
+    with pytest.raises(LogFormatError):
         decode_topic(c.DETECTIONS, _payloads(_variant(name)))
     assert calls == [1]
 
@@ -313,7 +314,7 @@ def test_whole_episode_converts_identically_on_both_paths(tmp_path: Any, make_ep
     # Every table of a written episode (null detection velocities, empty frames, LiDAR) is the same whether
     # its list topics go through simdjson or through orjson; and simdjson takes every list topic.
     from loopgap.ingest.episode import HEAVY_TOPICS, convert
-    from loopgap.ingest.mcapread import LogFile
+    from loopgap.logs.reader import LogFile
 
     path = tmp_path / "ep.mcap"
     make_episode(path, frames=40, lidar=True, seed=11)

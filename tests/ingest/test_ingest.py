@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from loopgap.ingest import heal, ingest_paths
-from loopgap.ingest.mcapread import lidar_points_from_size
+from loopgap.logs.writer import lidar_points_from_size
 from loopgap.store import open_store
 from loopgap.store.io import commit, stage
 from loopgap.store.layout import table_files
@@ -231,7 +231,7 @@ def test_no_lidar_only_chunk_is_decompressed_whole(tmp_path: Path, make_episode:
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     # Regression: the sample cloud that checks the size rule used to cost a whole ~4 MiB chunk's
     # decompression and CRC (1.34x on the simulator's LiDAR logs); only the chunk's head is read now.
-    from loopgap.ingest import mcapread
+    from loopgap.logs import reader as mcapread
 
     (tmp_path / "runs").mkdir()
     w = make_episode(tmp_path / "runs" / "ep.mcap", frames=60, lidar=True, points=3000, seed=4)

@@ -1,4 +1,4 @@
-"""The hand-written reader (``ingest/mcapread``) against mcap's own library, on files from other writers.
+"""The one hand-written reader (``logs/reader``) against mcap's own library, on files from other writers.
 
 Every file here is valid MCAP written by mcap's Python ``Writer`` (every combination of its options), by
 ``mcap_ros2``'s writer or by the Foxglove SDK (Rust); each is read message for message against mcap's
@@ -24,11 +24,11 @@ from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, IndexType, Writer
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from loopgap.errors import CorruptLogError
+from loopgap.errors import LogReadError
 from loopgap.ingest import ingest_paths
-from loopgap.ingest.mcapread import LogFile, read_raw
 from loopgap.logs import read_log, validate_file
 from loopgap.logs.contract import METADATA_NAME
+from loopgap.logs.reader import LogFile, read_raw
 from loopgap.store import open_store
 
 TOPICS = {"/a", "/b", "/no_schema"}
@@ -309,9 +309,9 @@ def test_data_section_crc_mismatch_is_an_error() -> None:
         return buf[:at] + b"6" + buf[at + 1:]
 
     # Without chunk CRCs only the data section's CRC sees a changed payload byte; with them, the chunk's.
-    with pytest.raises(CorruptLogError, match="data section CRC mismatch"):
+    with pytest.raises(LogReadError, match="data section CRC mismatch"):
         read_raw(damaged(enable_crcs=False), "f", TOPICS, HEAVY)
-    with pytest.raises(CorruptLogError, match="CRC mismatch"):
+    with pytest.raises(LogReadError, match="CRC mismatch"):
         read_raw(damaged(), "f", TOPICS, HEAVY)
 
 
@@ -355,14 +355,14 @@ def _bomb(declared: int, actual: int) -> bytes:
 
 _BOMB_SCRIPT = textwrap.dedent("""
     import resource, sys
-    from loopgap.errors import CorruptLogError
-    from loopgap.ingest.mcapread import LogFile
+    from loopgap.errors import LogReadError
+    from loopgap.logs.reader import LogFile
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     try:
         with LogFile(sys.argv[1], set()) as log:
             log.read({"/a"})
         print("read", end=" ")
-    except CorruptLogError as exc:
+    except LogReadError as exc:
         print("refused", str(exc).replace(" ", "_"), end=" ")
     print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) // 1024)
 """)
@@ -421,5 +421,5 @@ def test_chunk_limit_is_configurable(tmp_path: Path) -> None:
 
     buf = _mcap_file(compression=CompressionType.ZSTD, chunk_size=1 << 20)
     assert not read_raw(buf, "f", TOPICS, HEAVY).truncated
-    with pytest.raises(CorruptLogError, match="max_chunk_ratio"):
+    with pytest.raises(LogReadError, match="max_chunk_ratio"):
         read_raw(buf, "f", TOPICS, HEAVY, limits=IngestConfig(max_chunk_ratio=1))

@@ -111,6 +111,9 @@ CASES: dict[str, tuple[Callable[[Messages], None] | None, dict[str, str], int, s
     "timestamp_not_log_time": (None, {}, 7, "message does not match its schema: /ego/state frame 0 field "
                                "'timestamp_ns': 0 differs from the MCAP log_time 7"),
     "no_frames": (_no_frames, {}, 0, "the episode has no frames (no message on /ego/state)"),
+    # Issue 12: the writer alone held steer to [-1, 1]; the contract's one table of checks now does.
+    "steer_out_of_range": (_set(c.EGO_STATE.topic, 1, "steer", 1.5), {}, 0,
+                           "message does not match its schema: /ego/state frame 1 field 'steer': must be in [-1, 1]"),
 }
 
 

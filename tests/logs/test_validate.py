@@ -18,8 +18,7 @@ from mcap.writer import Writer
 
 from loopgap.cli import cli
 from loopgap.logs import contract as c
-from loopgap.logs.validate import validate_file, validate_files
-from loopgap.logs.validation import check_message, check_messages
+from loopgap.logs.validate import check_message, check_messages, validate_file, validate_files
 
 
 def _box_msg(frame: int, **over: Any) -> dict[str, Any]:

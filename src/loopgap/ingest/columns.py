@@ -21,12 +21,12 @@ against 6 ms for the detections), and DuckDB's ``json_transform`` and polars' ``
 The contract's value checks (finite, positive sizes, yaw range, known classes, equal list lengths,
 increasing frame indices) run vectorised on the flat arrays; the first violation is reported with its topic,
 frame and field. A message that does not even parse into the expected types is located the slow way, with
-:func:`loopgap.logs.validation.check_message` (only on that error path).
+:func:`loopgap.logs.validate.check_message` (only on that error path). Both apply the contract's one table of
+value checks (:data:`loopgap.logs.contract.CHECKS`, :data:`~loopgap.logs.contract.ALLOWED`).
 """
 
 from __future__ import annotations
 
-import math
 from array import array
 from dataclasses import dataclass
 from itertools import chain
@@ -38,11 +38,11 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import simdjson
 
-from loopgap.logs.contract import CLASSES, EVENT_TYPES, STATUSES, FieldSpec, TopicSpec
-from loopgap.logs.validation import check_message
+from loopgap.errors import LogFormatError
+from loopgap.logs.contract import ALLOWED, CHECKS, FieldSpec, TopicSpec, unknown_value
+from loopgap.logs.validate import check_message
 
 _ARROW = {"int": pa.int64(), "float": pa.float64(), "str": pa.string(), "bool": pa.bool_()}
-_ALLOWED = {"class": CLASSES, "event": EVENT_TYPES, "status": STATUSES}
 _NAN = float("nan")
 #: simdjson buffer type and numpy dtype of each numeric field type.
 _BUFFER = {"int": ("i", np.int64), "float": ("d", np.float64)}
@@ -51,15 +51,6 @@ _BUFFER = {"int": ("i", np.int64), "float": ("d", np.float64)}
 #: Messages parsed and converted at a time (best of 8-128 on the bench logs).
 _BATCH = 32
 _Parsed = tuple[dict[str, pa.Array], dict[str, 'np.ndarray | pa.Array'], np.ndarray]
-
-
-class MessageError(Exception):
-    """A message does not match its schema: topic, frame and field are known."""
-
-    def __init__(self, topic: str, frame_idx: int | None, field: str, problem: str) -> None:
-        self.topic, self.frame_idx, self.field, self.problem = topic, frame_idx, field, problem
-        frame = f" frame {frame_idx}" if frame_idx is not None else ""
-        super().__init__(f"{topic}{frame} field '{field}': {problem}")
 
 
 @dataclass(frozen=True)
@@ -109,21 +100,20 @@ def _empty(spec: TopicSpec, skip: frozenset[str]) -> Decoded:
     return Decoded(messages, flat, np.zeros(0, dtype=np.int64))
 
 
-def _locate(spec: TopicSpec, payloads: list[bytes], arrow_problem: str) -> MessageError:
+def _locate(spec: TopicSpec, payloads: list[bytes], arrow_problem: str) -> LogFormatError:
     """Find the first bad message the slow way; only on the error path, so a loop over messages is fine."""
     for data in payloads:
         try:
             msg = orjson.loads(data)
         except orjson.JSONDecodeError as exc:
-            return MessageError(spec.topic, None, "-", f"not valid JSON ({exc})")
+            return LogFormatError(spec.topic, None, "-", f"not valid JSON ({exc})")
         if not isinstance(msg, dict):
-            return MessageError(spec.topic, None, "-", "message is not a JSON object")
+            return LogFormatError(spec.topic, None, "-", "message is not a JSON object")
         problems = check_message(spec, msg)
         if problems:
-            p = problems[0]
-            return MessageError(p.topic, p.frame_idx, p.field, p.problem)
+            return problems[0]
     first = arrow_problem.splitlines()[0] if arrow_problem else "does not parse"
-    return MessageError(spec.topic, None, "-", first)
+    return LogFormatError(spec.topic, None, "-", first)
 
 
 def _column(f: FieldSpec, msgs: list[dict]) -> tuple[pa.Array, np.ndarray]:
@@ -152,7 +142,7 @@ def _exact_numbers(spec: TopicSpec, payloads: list[bytes], msgs: list, fields: l
     which fails on it.
 
     Raises:
-        MessageError: The first bad message, located by the contract's own check.
+        LogFormatError: The first bad message, located by the contract's own check.
     """
     for f in fields:
         lax = _LAX.get(f.dtype)
@@ -355,10 +345,10 @@ def _by_field(spec: TopicSpec, payloads: list[bytes], msgs: list, scal: list[Fie
             elif not np.array_equal(offsets, first_offsets):
                 other = np.diff(offsets)
                 i = int(np.flatnonzero(other != lengths)[0])
-                raise MessageError(spec.topic, msgs[i].get("frame_idx"), f.name,
+                raise LogFormatError(spec.topic, msgs[i].get("frame_idx"), f.name,
                                    f"has {other[i]} values but {cols[0].name} has {lengths[i]}")
             flat_cols[f.name] = values
-    except MessageError:
+    except LogFormatError:
         raise
     except (KeyError, TypeError, AttributeError, ValueError, pa.ArrowInvalid, pa.ArrowTypeError) as exc:
         raise _locate(spec, payloads, f"{type(exc).__name__}: {exc}") from None
@@ -377,7 +367,7 @@ def decode_topic(spec: TopicSpec, payloads: list[bytes], *, skip: frozenset[str]
         The messages' scalars and their boxes, flat.
 
     Raises:
-        MessageError: A message that does not match its schema (topic, frame, field).
+        LogFormatError: A message that does not match its schema (topic, frame, field).
     """
     if not payloads:
         return _empty(spec, skip)
@@ -419,15 +409,15 @@ def _check_header(spec: TopicSpec, table: pa.Table, frames: np.ndarray) -> None:
         col = table.column(name)
         if col.null_count:
             i = int(pc.index(pc.is_null(col), True).as_py())
-            raise MessageError(spec.topic, None, name, f"missing in message {i}")
+            raise LogFormatError(spec.topic, None, name, f"missing in message {i}")
     if frames.size and frames.min() < 0:
         i = int(np.flatnonzero(frames < 0)[0])
-        raise MessageError(spec.topic, int(frames[i]), "frame_idx", "must be >= 0")
+        raise LogFormatError(spec.topic, int(frames[i]), "frame_idx", "must be >= 0")
     step = np.diff(frames)
     bad = (step <= 0) if spec.per_frame else (step < 0)
     if bad.any():
         i = int(np.flatnonzero(bad)[0]) + 1
-        raise MessageError(spec.topic, int(frames[i]), "frame_idx",
+        raise LogFormatError(spec.topic, int(frames[i]), "frame_idx",
                            f"must {'increase' if spec.per_frame else 'not decrease'} "
                            f"(previous frame {int(frames[i - 1])})")
 
@@ -435,7 +425,7 @@ def _check_header(spec: TopicSpec, table: pa.Table, frames: np.ndarray) -> None:
 def _check_values(spec: TopicSpec, f: FieldSpec, values: np.ndarray | pa.Array, frame_of) -> None:  # noqa: ANN001
     def fail(mask: np.ndarray, problem: str) -> None:
         if mask.any():
-            raise MessageError(spec.topic, frame_of(int(np.flatnonzero(mask)[0])), f.name, problem)
+            raise LogFormatError(spec.topic, frame_of(int(np.flatnonzero(mask)[0])), f.name, problem)
 
     if isinstance(values, pa.ChunkedArray):
         values = values.combine_chunks()
@@ -446,13 +436,13 @@ def _check_values(spec: TopicSpec, f: FieldSpec, values: np.ndarray | pa.Array, 
         if f.dtype in ("int", "float"):
             values = values.to_numpy(zero_copy_only=False)  # nulls become NaN (floats) and are skipped below
         else:
-            allowed = _ALLOWED.get(f.check)
+            allowed = ALLOWED.get(f.check)
             if allowed is not None and len(values):
                 seen = pc.unique(values).to_pylist()
                 unknown = [v for v in seen if v not in allowed]
                 if unknown:
                     mask = pc.equal(values, pa.scalar(unknown[0])).to_numpy(zero_copy_only=False)
-                    fail(mask, f"unknown value {unknown[0]!r} (known: {', '.join(allowed)})")
+                    fail(mask, unknown_value(f.check, unknown[0]))
             return
     v = np.asarray(values)
     if v.dtype.kind not in "iuf":
@@ -463,13 +453,6 @@ def _check_values(spec: TopicSpec, f: FieldSpec, values: np.ndarray | pa.Array, 
         if f.dtype == "float":
             fail(np.isinf(v), "not a finite number")
         ok = ~np.isnan(v)
-    if f.check == "positive":
-        fail(ok & (v <= 0), "must be > 0")
-    elif f.check == "nonneg":
-        fail(ok & (v < 0), "must be >= 0")
-    elif f.check == "unit":
-        fail(ok & ((v < 0) | (v > 1)), "must be in [0, 1]")
-    elif f.check == "percent":
-        fail(ok & ((v < 0) | (v > 100)), "must be in [0, 100]")
-    elif f.check == "angle":
-        fail(ok & (np.abs(v) > math.pi + 1e-9), "must be in (-pi, pi]")
+    check = CHECKS.get(f.check)
+    if check is not None:
+        fail(ok & check.violates(v), check.problem)

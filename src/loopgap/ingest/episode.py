@@ -16,11 +16,12 @@ import orjson
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from loopgap.errors import CorruptLogError
+from loopgap.errors import CorruptLogError, LogFormatError
 from loopgap.ingest.adapters import ADAPTERS, adapter_for
-from loopgap.ingest.columns import Decoded, MessageError, decode_topic
-from loopgap.ingest.mcapread import LogFile, RawLog, lidar_points_from_size, read_raw
+from loopgap.ingest.columns import Decoded, decode_topic
 from loopgap.logs import contract as c
+from loopgap.logs.reader import LogFile, RawLog, read_raw
+from loopgap.logs.writer import lidar_points_from_size
 
 #: Topics decoded into tables (LiDAR is only measured).
 DECODED_TOPICS = (c.EGO_STATE, c.ROUTE, c.GROUND_TRUTH, c.DETECTIONS, c.TRACKS, c.WAYPOINTS, c.WAYPOINTS_GT,
@@ -123,7 +124,7 @@ def convert(log: LogFile | bytes, path: str, episode_id: str,
     """Convert one MCAP episode log into base-table rows.
 
     Args:
-        log: The opened file (:class:`~loopgap.ingest.mcapread.LogFile`), or its bytes.
+        log: The opened file (:class:`~loopgap.logs.reader.LogFile`), or its bytes.
         path: The file's path (error messages; identity of foreign logs).
         episode_id: The content hash.
         adapter_topics: ``[ingest] adapter_topics``: table name -> topic of a foreign encoding.
@@ -182,7 +183,7 @@ def convert(log: LogFile | bytes, path: str, episode_id: str,
                          "was read instead of the summary")
     try:
         _build(raw, out, episode_id, adapted, path)
-    except MessageError as exc:
+    except LogFormatError as exc:
         raise CorruptLogError(path, f"message does not match its schema: {exc}") from None
     return out
 
@@ -310,7 +311,7 @@ def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, 
 
     outcome = decoded[c.OUTCOME.topic].messages
     if outcome.num_rows > 1:
-        raise MessageError(c.OUTCOME.topic, outcome.column("frame_idx")[1].as_py(), "status",
+        raise LogFormatError(c.OUTCOME.topic, outcome.column("frame_idx")[1].as_py(), "status",
                            "more than one outcome in the episode")
     out.has_outcome = outcome.num_rows == 1
     tables: dict[str, pa.Table] = {
@@ -335,7 +336,7 @@ def _check_log_times(topic: str, decoded: Decoded, log_times: list[int]) -> None
     """``timestamp_ns`` must equal the message's MCAP log time (the contract), message for message.
 
     Raises:
-        MessageError: The first message where they differ.
+        LogFormatError: The first message where they differ.
     """
     if not decoded.num_messages:
         return
@@ -344,7 +345,7 @@ def _check_log_times(topic: str, decoded: Decoded, log_times: list[int]) -> None
     bad = stamps != times
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise MessageError(topic, int(decoded.frames[i]), "timestamp_ns",
+        raise LogFormatError(topic, int(decoded.frames[i]), "timestamp_ns",
                            f"{int(stamps[i])} differs from the MCAP log_time {int(times[i])}")
 
 

@@ -45,7 +45,7 @@ from loopgap.ingest.leaderboard import (
     model_from_location,
     parse_leaderboard,
 )
-from loopgap.ingest.mcapread import LogFile
+from loopgap.logs.reader import LogFile
 from loopgap.logs.walk import Walk
 from loopgap.logs.walk import walk as walk_paths
 from loopgap.store.heal import heal

@@ -6,7 +6,8 @@ One MCAP file holds one episode (one detector x route x repetition). Every messa
 *columnar inside a message*: ``{"x_m": [...], "y_m": [...], ...}``, one list per field, all of equal length, so
 that a reader decodes straight into arrays.
 
-Conventions, stated once and enforced by :func:`loopgap.logs.validation.check_message`:
+Conventions, stated once here, in the table of value checks (:data:`CHECKS`, :data:`ALLOWED`) that the
+writer, ``loopgap validate`` (:func:`loopgap.logs.validate.check_messages`) and ingest all apply:
 
 * Boxes, velocities and waypoints are in the **ego (LiDAR) frame of their frame**: x forward, y left, z up.
   A box is given by its centre (``x_m, y_m, z_m``), its size (``length_m`` along the heading, ``width_m``,
@@ -26,6 +27,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import Final, Literal
+
+import numpy as np
 
 #: Version of the contract as a whole; written into the metadata record and the MCAP header library string.
 CONTRACT_VERSION: Final = 1
@@ -67,7 +70,56 @@ STATUSES: Final = (
 )
 
 DType = Literal["int", "float", "str", "bool"]
-Check = Literal["", "positive", "nonneg", "unit", "angle", "class", "event", "status", "percent"]
+Check = Literal["", "positive", "nonneg", "unit", "signed_unit", "angle", "class", "event", "status", "percent"]
+
+#: How far past pi a yaw may be: (-pi, pi] has to survive the float round trip of a wrapped angle.
+ANGLE_TOLERANCE_RAD: Final = 1e-9
+
+
+@dataclass(frozen=True)
+class ValueCheck:
+    """A constraint on a numeric field's values, ``lo <= value <= hi`` (``lo < value`` when ``lo_open``): the
+    one table of the writer, the validator and ingest. Bounds rather than predicates, so that a consumer can
+    compile a topic's checks once into bound vectors and test a frame's array in one pass (the writer does).
+
+    Attributes:
+        problem: How a violation reads (``must be > 0``).
+        lo: Lower bound.
+        hi: Upper bound (``inf`` for none).
+        lo_open: The lower bound itself is not allowed.
+    """
+
+    problem: str
+    lo: float
+    hi: float = math.inf
+    lo_open: bool = False
+
+    def violates(self, a: np.ndarray) -> np.ndarray:
+        """(N,) -> (N,) bool, True where a value breaks the constraint; NaN (a null) never does."""
+        bad = a <= self.lo if self.lo_open else a < self.lo
+        return bad if self.hi == math.inf else bad | (a > self.hi)
+
+    def holds(self, x: float) -> bool:
+        """Whether a finite scalar meets the constraint."""
+        return (self.lo < x if self.lo_open else self.lo <= x) and x <= self.hi
+
+
+#: The numeric checks, by the :attr:`FieldSpec.check` that names them.
+CHECKS: Final[dict[str, ValueCheck]] = {
+    "positive": ValueCheck("must be > 0", 0.0, lo_open=True),
+    "nonneg": ValueCheck("must be >= 0", 0.0),
+    "unit": ValueCheck("must be in [0, 1]", 0.0, 1.0),
+    "signed_unit": ValueCheck("must be in [-1, 1]", -1.0, 1.0),
+    "percent": ValueCheck("must be in [0, 100]", 0.0, 100.0),
+    "angle": ValueCheck("must be in (-pi, pi]", -(math.pi + ANGLE_TOLERANCE_RAD), math.pi + ANGLE_TOLERANCE_RAD),
+}
+#: The string checks: the values each allows.
+ALLOWED: Final[dict[str, tuple[str, ...]]] = {"class": CLASSES, "event": EVENT_TYPES, "status": STATUSES}
+
+
+def unknown_value(check: str, value: object) -> str:
+    """How a string outside :data:`ALLOWED` ``[check]`` reads."""
+    return f"unknown value {value!r} (known: {', '.join(ALLOWED[check])})"
 
 
 @dataclass(frozen=True)
@@ -82,7 +134,7 @@ class FieldSpec:
         doc: One line of description.
         column: True for a per-box list, False for a per-message scalar.
         nullable: ``null`` (unknown) is allowed; only velocity estimates of detections may be unknown.
-        check: Extra constraint on finite values (see :mod:`loopgap.logs.validation`).
+        check: Extra constraint on finite values: a key of :data:`CHECKS` or :data:`ALLOWED`.
     """
 
     name: str
@@ -168,7 +220,8 @@ EGO_STATE = TopicSpec(
         FieldSpec("y_m", "float", "m", "world", "Ego position, world y."),
         FieldSpec("yaw_rad", "float", "rad", "world", "Ego heading, counter-clockwise from world +x.", check="angle"),
         FieldSpec("speed_mps", "float", "m/s", "", "Ego speed over ground.", check="nonneg"),
-        FieldSpec("steer", "float", "1", "", "Steering command in [-1, 1], positive to the left."),
+        FieldSpec("steer", "float", "1", "", "Steering command in [-1, 1], positive to the left.",
+                  check="signed_unit"),
         FieldSpec("throttle", "float", "1", "", "Throttle command in [0, 1].", check="unit"),
         FieldSpec("brake", "float", "1", "", "Brake command in [0, 1].", check="unit"),
     ),

@@ -1,57 +1,39 @@
 """File-level validation of episode logs against the contract (``loopgap validate``, in the spirit of
 ``mcap doctor``).
 
-Checks, per file: the MCAP magic; the footer and the summary's CRC; the data section, read in file order with
-mcap's own stream reader (chunk and data-section CRCs checked) and schemas and channels taken from its
-records, so that a file is whole when that read reaches the footer, whatever options its writer used, and is
-truncated (checked as far as it can be salvaged) otherwise; the episode Metadata record; the required topics;
-known schema names and versions; every message against its schema
-(:func:`~loopgap.logs.validation.check_message`: fields, lengths, NaNs, impossible boxes, unknown classes);
-strictly increasing frame indices; ``timestamp_ns`` equal to the log time; and exactly one outcome.
+Checks, per file: the MCAP magic; the footer and the summary's CRC; the data section, read in file order by
+the one reader (:func:`loopgap.logs.reader.read_log`: chunk and data-section CRCs checked, schemas and
+channels taken from its records), so that a file is whole when that read reaches its DataEnd record and ends
+in a footer, whatever options its writer used, and is truncated (checked as far as it can be salvaged)
+otherwise; the episode Metadata record; the required topics; known schema names and versions; every message
+against its schema (:func:`check_messages`: fields, lengths, NaNs, impossible boxes, unknown classes, by the
+contract's table of value checks); strictly increasing frame indices; ``timestamp_ns`` equal to the log time;
+and exactly one outcome.
+
+The message-level checks run over all messages of a topic at once: each field's values are concatenated
+across the messages and checked in one vectorised pass, then every violation is traced back to the message
+(frame) it came from.
 """
 
 from __future__ import annotations
 
-import struct
-import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from itertools import chain
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import orjson
 
 from loopgap.config import IngestConfig
-from loopgap.errors import LogReadError
+from loopgap.errors import LogFormatError, LogReadError
 from loopgap.logs import contract as c
-from loopgap.logs.reader import MCAP_MAGIC, load, parse
-from loopgap.logs.validation import check_messages
+from loopgap.logs.reader import read_log
 from loopgap.logs.walk import NO_SUCH_PATH, walk
 
 #: At most this many problems are reported per (topic, field, kind); the rest are counted.
 MAX_REPEATS = 3
-
-# Footer record (opcode, length, summary start, summary offset start, summary CRC), then the closing magic.
-_FOOTER = struct.Struct("<BQQQI")
-FOOTER_SIZE = _FOOTER.size + len(MCAP_MAGIC)
-
-
-def read_footer(buf: bytes | memoryview) -> tuple[int, int] | None:
-    """The footer's summary start and summary CRC, or None when the file does not end in an intact footer."""
-    n = len(buf)
-    if n < len(MCAP_MAGIC) + FOOTER_SIZE or bytes(buf[n - len(MCAP_MAGIC):]) != MCAP_MAGIC:
-        return None
-    opcode, length, start, _offsets, crc = _FOOTER.unpack_from(buf, n - FOOTER_SIZE)
-    if opcode != 0x02 or length != _FOOTER.size - 9 or start > n - FOOTER_SIZE or 0 < start < len(MCAP_MAGIC):
-        return None
-    return start, crc
-
-
-def summary_crc_problem(buf: bytes | memoryview, summary_start: int, crc: int) -> str:
-    """Why the summary fails its CRC (the spec's summary_crc: summary and footer up to that field), or ''."""
-    if not crc:
-        return ""
-    n = len(buf)
-    actual = zlib.crc32(buf[summary_start or n - FOOTER_SIZE:n - len(MCAP_MAGIC) - 4])
-    return "" if actual == crc else f"summary CRC mismatch (expected {crc:#010x}, got {actual:#010x})"
 
 
 @dataclass
@@ -110,8 +92,7 @@ def validate_file(path: str | Path, limits: IngestConfig | None = None) -> FileR
     """
     report = FileReport(path=str(path))
     try:
-        buf = load(path)
-        contents = parse(buf, str(path), limits=limits)
+        contents = read_log(path, limits=limits)
     except LogReadError as exc:
         report.errors.append(exc.problem)
         return report
@@ -121,11 +102,9 @@ def validate_file(path: str | Path, limits: IngestConfig | None = None) -> FileR
         reason = f" ({contents.stop_reason})" if contents.stop_reason else ""
         report.errors.append(f"truncated file: salvaged {len(contents.messages)} messages from complete "
                              f"chunks{reason}")
-    footer = read_footer(buf)
-    if footer is not None and (problem := summary_crc_problem(buf, *footer)):
-        report.errors.append(f"{problem}: the summary does not describe the data section")
-    elif contents.summary_problem:
-        report.errors.append(f"{contents.summary_problem}: the data section is whole, the summary is damaged")
+    if contents.summary_problem:
+        report.errors.append(f"{contents.summary_problem}: the summary does not describe the data section, "
+                             "which was read instead")
     if contents.metadata is None:
         report.errors.append(f"missing metadata record '{c.METADATA_NAME}'")
     else:
@@ -208,6 +187,138 @@ def validate_file(path: str | Path, limits: IngestConfig | None = None) -> FileR
     elif outcomes > 1:
         report.errors.append(f"{c.OUTCOME.topic}: {outcomes} outcomes, expected exactly one")
     return report
+
+
+_NUMERIC = {"int", "float"}
+_SCALAR_TYPES = (int, float, str, bool, type(None))
+
+
+def _violations(f: c.FieldSpec, values: list[Any]) -> list[tuple[str, np.ndarray]]:
+    """Problems of one field's concatenated values, each with the mask of offending values."""
+    n = len(values)
+    # set(map(type, ...)) runs in C; the per-value scans below only run when something is off.
+    types = set(map(type, values))
+    if f.dtype in _NUMERIC:
+        has_null = type(None) in types
+        if has_null:
+            nulls = np.fromiter((v is None for v in values), dtype=bool, count=n)
+            if not f.nullable:
+                return [("null is not allowed", nulls)]
+        if not types <= {int, float, type(None)}:
+            kinds = np.fromiter((type(v) not in (int, float, type(None)) for v in values), dtype=bool, count=n)
+            return [(f"expected {f.dtype} values", kinds)]
+        arr = np.array([np.nan if v is None else v for v in values], dtype=np.float64) if has_null \
+            else np.asarray(values, dtype=np.float64)
+        out: list[tuple[str, np.ndarray]] = []
+        if f.dtype == "int" and float in types:
+            floats = np.fromiter((type(v) is float for v in values), dtype=bool, count=n)
+            return [("expected integers", floats)]
+        inf = np.isinf(arr)
+        if inf.any():
+            out.append(("infinite value", inf))
+        check = c.CHECKS.get(f.check)
+        if check is not None:
+            with np.errstate(invalid="ignore"):
+                bad = np.isfinite(arr) & check.violates(arr)
+            if bad.any():
+                out.append((check.problem, bad))
+        return out
+    if f.dtype == "str":
+        if types != {str}:
+            return [("expected strings", np.fromiter((type(v) is not str for v in values), dtype=bool, count=n))]
+        allowed = c.ALLOWED.get(f.check)
+        if allowed is not None:
+            unknown = ~np.isin(np.asarray(values, dtype=object), np.asarray(allowed, dtype=object))
+            if unknown.any():
+                return [(c.unknown_value(f.check, values[int(np.flatnonzero(unknown)[0])]), unknown)]
+        return []
+    if types != {bool}:
+        return [("expected booleans", np.fromiter((type(v) is not bool for v in values), dtype=bool, count=n))]
+    return []
+
+
+def _frame_of(message: dict[str, Any]) -> int | None:
+    raw = message.get("frame_idx")
+    return raw if isinstance(raw, int) and not isinstance(raw, bool) else None
+
+
+def check_messages(spec: c.TopicSpec, messages: Sequence[dict[str, Any]]) -> list[LogFormatError]:
+    """All contract violations in a topic's decoded messages (vectorised over the whole topic).
+
+    Args:
+        spec: The topic's spec.
+        messages: The messages, each a mapping of field name to scalar or list (columns).
+
+    Returns:
+        The problems, at most one per (message, field, kind), in message order. Monotonicity across
+        messages is checked by the caller.
+    """
+    problems: list[tuple[int, LogFormatError]] = []
+    names = [f.name for f in spec.fields]
+    known = set(names)
+    columns = spec.columns
+    good: list[int] = []
+    for i, msg in enumerate(messages):
+        frame = _frame_of(msg)
+        missing = [name for name in names if name not in msg]
+        if missing:
+            problems.extend((i, LogFormatError(spec.topic, frame, name, "missing")) for name in missing)
+            continue
+        bad = False
+        for name in sorted(set(msg) - known):
+            problems.append((i, LogFormatError(spec.topic, frame, name, "unknown field")))
+        length_field, length = "", -1
+        for f in columns:
+            value = msg[f.name]
+            if not isinstance(value, list):
+                problems.append((i, LogFormatError(spec.topic, frame, f.name, "expected a list")))
+                bad = True
+                continue
+            if length < 0:
+                length_field, length = f.name, len(value)
+            elif len(value) != length:
+                problems.append((i, LogFormatError(spec.topic, frame, f.name,
+                                            f"has {len(value)} values but '{length_field}' has {length}")))
+                bad = True
+        for f in spec.scalars:
+            if not isinstance(msg[f.name], _SCALAR_TYPES):
+                problems.append((i, LogFormatError(spec.topic, frame, f.name, "expected a scalar")))
+                bad = True
+        if not bad:
+            good.append(i)
+
+    frames = [_frame_of(messages[i]) for i in good]
+    for f in spec.fields:
+        if f.column:
+            lists = [messages[i][f.name] for i in good]
+            lengths = np.fromiter((len(v) for v in lists), dtype=np.int64, count=len(lists))
+            values = list(chain.from_iterable(lists))
+            owner = np.repeat(np.arange(len(good)), lengths)
+            starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]) if len(lists) else np.zeros(0, np.int64)
+        else:
+            values = [messages[i][f.name] for i in good]
+            owner = np.arange(len(good))
+            starts = owner
+        if not values:
+            continue
+        for text, mask in _violations(f, values):
+            hit = np.flatnonzero(mask)
+            by_msg, first = np.unique(owner[hit], return_index=True)
+            counts = np.bincount(owner[hit], minlength=len(good))
+            for m, k in zip(by_msg.tolist(), first.tolist(), strict=True):
+                where = ""
+                if f.column:
+                    idx = int(hit[k] - starts[m])
+                    more = int(counts[m]) - 1
+                    where = f" at index {idx}" + (f" (and {more} more)" if more else "")
+                problems.append((good[m], LogFormatError(spec.topic, frames[m], f.name, f"{text}{where}")))
+    problems.sort(key=lambda p: p[0])
+    return [p for _, p in problems]
+
+
+def check_message(spec: c.TopicSpec, message: dict[str, Any]) -> list[LogFormatError]:
+    """All contract violations of one decoded message (see :func:`check_messages`)."""
+    return check_messages(spec, [message])
 
 
 def _schema_problem(spec: c.TopicSpec, name: str, data: bytes) -> str:

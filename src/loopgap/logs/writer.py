@@ -2,7 +2,11 @@
 
 The writer validates every frame before it is encoded (shapes, finite values, positive sizes, known classes,
 strictly increasing frame indices) and raises :class:`~loopgap.errors.LogFormatError` naming the topic, frame
-and field, so a bad frame never reaches the file.
+and field, so a bad frame never reaches the file. The value checks are the contract's table
+(:data:`~loopgap.logs.contract.CHECKS`, :data:`~loopgap.logs.contract.ALLOWED`), the one that ``loopgap
+validate`` and ingest apply; here they are compiled once per topic into bound vectors, so that a frame's box
+array is checked in one pass (:class:`_Bounds`) and only a frame that fails is looked at column by column to
+say which field broke and how.
 
 Chunking is explicit rather than mcap's size-triggered default. The plain writer puts whatever arrived last
 into the current chunk, so every chunk ends up holding a frame of boxes *and* a point cloud, and a reader that
@@ -36,6 +40,8 @@ from loopgap.logs import contract as c
 BOX_FIELDS = ("x_m", "y_m", "z_m", "length_m", "width_m", "height_m", "yaw_rad")
 _VEL_FIELDS = ("vx_mps", "vy_mps")
 _CLASS_INDEX = {name: i for i, name in enumerate(c.CLASSES)}
+_CLASS_NAMES = list(c.CLASSES)
+_FLOAT_MAX = float(np.finfo(np.float64).max)
 # The writer never lets mcap close a chunk on its own; chunk boundaries are ours (see module docstring).
 _NO_AUTO_CHUNK = 1 << 62
 _FOXGLOVE_SCHEMA = {
@@ -66,22 +72,76 @@ def _as_float_array(topic: str, frame: int, field: str, value: Any, shape_tail: 
     return arr
 
 
+class _Bounds:
+    """A block of float columns checked in one pass: every value finite and within its column's check.
+
+    ``lo <= a <= hi`` per column, with an open lower bound moved to the next float up and unchecked columns
+    bounded by the largest finite float, so NaN and infinities fail too: three ufunc calls for a frame's
+    (N, k) array, where the column-by-column checks take a dozen. Built once per topic from the contract.
+    """
+
+    def __init__(self, spec: c.TopicSpec, names: tuple[str, ...]) -> None:
+        lo, hi = [], []
+        for name in names:
+            check = c.CHECKS.get(next(f for f in spec.fields if f.name == name).check)
+            if check is None:
+                lo.append(-_FLOAT_MAX)
+                hi.append(_FLOAT_MAX)
+                continue
+            lo.append(float(np.nextafter(check.lo, np.inf)) if check.lo_open else max(check.lo, -_FLOAT_MAX))
+            hi.append(min(check.hi, _FLOAT_MAX))
+        self.lo = np.array(lo)
+        self.hi = np.array(hi)
+
+    def ok(self, a: np.ndarray) -> bool:
+        """Whether every value of ``a`` ((N, k), or (N,) for one column) passes."""
+        return bool(((a >= self.lo) & (a <= self.hi)).all())
+
+
+_BOXES = _Bounds(c.GROUND_TRUTH, BOX_FIELDS)  # the same box fields on every box topic (contract._box)
+_SCORES = _Bounds(c.DETECTIONS, ("score",))
+_SIZES = c.CHECKS[next(f for f in c.GROUND_TRUTH.fields if f.name == "length_m").check]
+_YAW = c.CHECKS[next(f for f in c.GROUND_TRUTH.fields if f.name == "yaw_rad").check]
+#: Each topic's scalar checks, by field name (None where a field has none).
+_ROUTE_SPEED = c.CHECKS[next(f for f in c.ROUTE.fields if f.name == "target_speed_mps").check]
+_SCALAR_CHECKS = {spec.topic: {f.name: c.CHECKS.get(f.check) for f in spec.scalars} for spec in c.TOPICS}
+
+
 def _check_boxes(topic: str, frame: int, boxes: np.ndarray) -> None:
-    """Finite, positive sizes, yaw in (-pi, pi]; vectorised over all boxes of the frame."""
-    if boxes.size == 0:
+    """Finite, positive sizes, yaw in (-pi, pi]; one pass over all boxes of the frame, then the details."""
+    if boxes.size == 0 or _BOXES.ok(boxes):
         return
     finite = np.isfinite(boxes)
     if not finite.all():
         col = int(np.flatnonzero(~finite.all(axis=0))[0])
         kind = "NaN" if np.isnan(boxes[:, col]).any() else "infinite value"
         raise _fail(topic, frame, BOX_FIELDS[col], f"{kind} {_first(~finite[:, col])}")
-    sizes = boxes[:, 3:6] <= 0
+    sizes = _SIZES.violates(boxes[:, 3:6])
     if sizes.any():
         col = 3 + int(np.flatnonzero(sizes.any(axis=0))[0])
-        raise _fail(topic, frame, BOX_FIELDS[col], f"must be > 0 {_first(sizes[:, col - 3])}")
-    yaw_bad = np.abs(boxes[:, 6]) > np.pi + 1e-9
+        raise _fail(topic, frame, BOX_FIELDS[col], f"{_SIZES.problem} {_first(sizes[:, col - 3])}")
+    yaw_bad = _YAW.violates(boxes[:, 6])
     if yaw_bad.any():
-        raise _fail(topic, frame, "yaw_rad", f"must be in (-pi, pi] {_first(yaw_bad)}")
+        raise _fail(topic, frame, "yaw_rad", f"{_YAW.problem} {_first(yaw_bad)}")
+
+
+def _check_scalar(spec: c.TopicSpec, frame: int, name: str, value: float) -> None:
+    """A finite scalar held to its field's check; the message shows the value."""
+    check = _SCALAR_CHECKS[spec.topic][name]
+    if check is not None and not check.holds(value):
+        raise _fail(spec.topic, frame, name, f"{check.problem}, got {value}")
+
+
+def _finite(spec: c.TopicSpec, frame: int, name: str, value: Any) -> float:
+    """``value`` as a finite float held to its field's check."""
+    try:
+        val = float(value)
+    except (TypeError, ValueError) as exc:
+        raise _fail(spec.topic, frame, name, f"expected a number, got {value!r}") from exc
+    if not math.isfinite(val):
+        raise _fail(spec.topic, frame, name, f"non-finite value {val}")
+    _check_scalar(spec, frame, name, val)
+    return val
 
 
 def _class_names(topic: str, frame: int, classes: Any, n: int) -> list[str]:
@@ -89,15 +149,15 @@ def _class_names(topic: str, frame: int, classes: Any, n: int) -> list[str]:
     if arr.shape != (n,):
         raise _fail(topic, frame, "class", f"expected {n} classes, got shape {arr.shape}")
     if arr.dtype.kind in "iu":
-        bad = (arr < 0) | (arr >= len(c.CLASSES))
-        if bad.any():
+        if n and (arr.min() < 0 or arr.max() >= len(c.CLASSES)):
+            bad = (arr < 0) | (arr >= len(c.CLASSES))
             raise _fail(topic, frame, "class", f"unknown class code {int(arr[bad][0])} {_first(bad)}")
-        return [c.CLASSES[i] for i in arr.tolist()]
+        return [_CLASS_NAMES[i] for i in arr.tolist()]
     names = arr.tolist()
     unknown = np.array([name not in _CLASS_INDEX for name in names], dtype=bool)
     if unknown.any():
-        raise _fail(topic, frame, "class", f"unknown value {names[int(np.flatnonzero(unknown)[0])]!r} "
-                    f"{_first(unknown)} (known: {', '.join(c.CLASSES)})")
+        raise _fail(topic, frame, "class", f"{c.unknown_value('class', names[int(np.flatnonzero(unknown)[0])])} "
+                    f"{_first(unknown)}")
     return [str(x) for x in names]
 
 
@@ -105,6 +165,8 @@ def _int_column(topic: str, frame: int, field: str, value: Any, n: int) -> list[
     arr = np.asarray(value)
     if arr.shape != (n,):
         raise _fail(topic, frame, field, f"expected {n} values, got shape {arr.shape}")
+    if arr.dtype.kind == "u" or (arr.dtype.kind == "i" and (not n or arr.min() >= 0)):
+        return arr.tolist()  # the common case: integers, none negative
     integral = arr.dtype.kind in "iu" or (
         arr.dtype.kind == "f" and bool(np.all(np.isfinite(arr))) and not np.any(arr != np.round(arr)))
     if arr.size and not integral:
@@ -113,6 +175,41 @@ def _int_column(topic: str, frame: int, field: str, value: Any, n: int) -> list[
     if (ints < 0).any():
         raise _fail(topic, frame, field, f"must be >= 0 {_first(ints < 0)}")
     return ints.tolist()
+
+
+def _lidar_body(points: np.ndarray) -> dict[str, Any]:
+    """The body of a ``/lidar/points`` message: (P, 4) float32 x, y, z, intensity as base64."""
+    return {"num_points": int(points.shape[0]), "point_format": c.POINT_FORMAT,
+            "data": base64.b64encode(points.tobytes()).decode("ascii")}
+
+
+# An empty cloud's message less its three one-digit numbers: what every cloud's message holds besides its
+# frame index, log time, point count and base64 (``_emit`` puts the header first; orjson writes no spaces).
+_LIDAR_FIXED = len(orjson.dumps({"frame_idx": 0, "timestamp_ns": 0, **_lidar_body(np.zeros((0, 4), "<f4"))})) - 3
+
+
+def lidar_points_from_size(data_bytes: int, frame_idx: int, timestamp_ns: int) -> int | None:
+    """The point count of a ``loopgap.PointCloud`` message as :meth:`EpisodeWriter.write_lidar` encodes it,
+    from its size alone (ingest measures clouds through the MessageIndex and never decompresses them).
+
+    The message is compact JSON ``{"frame_idx":K,"timestamp_ns":T,"num_points":N,"point_format":
+    "xyzi-f32le","data":"<base64 of 16 N bytes>"}`` and base64 takes ``4 ceil(16 N / 3)`` characters, so for
+    each possible digit count of N the size fixes N; the digit count must then agree.
+
+    Returns:
+        N, or None when no N fits (not the loopgap writer's encoding).
+    """
+    rest = data_bytes - _LIDAR_FIXED - len(str(frame_idx)) - len(str(timestamp_ns))
+    for digits in range(1, 12):
+        b64 = rest - digits
+        if b64 < 0 or b64 % 4:
+            continue
+        # 4 ceil(16N/3) = b64  <=>  16N in (3 (b64/4 - 1), 3 b64/4]
+        hi = 3 * (b64 // 4)
+        n = hi // 16
+        if n * 16 > 3 * (b64 // 4 - 1) and len(str(n)) == digits:
+            return n
+    return None
 
 
 class EpisodeWriter:
@@ -281,11 +378,13 @@ class EpisodeWriter:
         for name, arr in (("x_m", x), ("y_m", y), ("target_speed_mps", v)):
             if not np.isfinite(arr).all():
                 raise _fail(spec.topic, frame_idx, name, f"non-finite value {_first(~np.isfinite(arr))}")
-        if (v < 0).any():
-            raise _fail(spec.topic, frame_idx, "target_speed_mps", f"must be >= 0 {_first(v < 0)}")
+        speed_bad = _ROUTE_SPEED.violates(v)
+        if speed_bad.any():
+            raise _fail(spec.topic, frame_idx, "target_speed_mps", f"{_ROUTE_SPEED.problem} {_first(speed_bad)}")
         length = float(np.hypot(np.diff(x), np.diff(y)).sum()) if length_m is None else float(length_m)
-        if not (np.isfinite(length) and length > 0):
+        if not math.isfinite(length):
             raise _fail(spec.topic, frame_idx, "length_m", f"must be > 0, got {length}")
+        _check_scalar(spec, frame_idx, "length_m", length)
         if isinstance(route_id, bool) or int(route_id) < 0:
             raise _fail(spec.topic, frame_idx, "route_id", f"must be an integer >= 0, got {route_id!r}")
         self._emit(spec, frame_idx, {"route_id": int(route_id), "town": str(town), "length_m": length,
@@ -314,18 +413,11 @@ class EpisodeWriter:
                 val = float(value)
             except (TypeError, ValueError) as exc:
                 raise _fail(spec.topic, frame_idx, name, f"expected a number, got {value!r}") from exc
-            if not np.isfinite(val):
+            if not math.isfinite(val):
                 raise _fail(spec.topic, frame_idx, name, f"non-finite value {val}")
             body[name] = val
-        if abs(body["yaw_rad"]) > np.pi + 1e-9:
-            raise _fail(spec.topic, frame_idx, "yaw_rad", "must be in (-pi, pi]")
-        if body["speed_mps"] < 0:
-            raise _fail(spec.topic, frame_idx, "speed_mps", "must be >= 0")
-        if not -1.0 <= body["steer"] <= 1.0:
-            raise _fail(spec.topic, frame_idx, "steer", "must be in [-1, 1]")
-        for name in ("throttle", "brake"):
-            if not 0.0 <= body[name] <= 1.0:
-                raise _fail(spec.topic, frame_idx, name, "must be in [0, 1]")
+        for name, val in body.items():  # after every value is known finite, in field order
+            _check_scalar(spec, frame_idx, name, val)
         self._emit(spec, frame_idx, body)
 
     def _box_body(
@@ -343,19 +435,20 @@ class EpisodeWriter:
             vel = _as_float_array(spec.topic, frame_idx, "velocities", velocities, (2,))
             if vel.shape[0] != n:
                 raise _fail(spec.topic, frame_idx, "vx_mps", f"has {vel.shape[0]} rows but there are {n} boxes")
-        if np.isinf(vel).any():
-            raise _fail(spec.topic, frame_idx, "vx_mps" if np.isinf(vel[:, 0]).any() else "vy_mps",
-                        "infinite value")
-        nan = np.isnan(vel)
-        if nan.any() and not nullable_vel:
-            col = 0 if nan[:, 0].any() else 1
-            raise _fail(spec.topic, frame_idx, _VEL_FIELDS[col], f"NaN {_first(nan[:, col])}")
+        # Velocities carry no check but finiteness, which one isfinite pass settles faster than bounds.
+        if not (nullable_vel and velocities is None) and not np.isfinite(vel).all():
+            if np.isinf(vel).any():
+                raise _fail(spec.topic, frame_idx, "vx_mps" if np.isinf(vel[:, 0]).any() else "vy_mps",
+                            "infinite value")
+            nan = np.isnan(vel)
+            if nan.any() and not nullable_vel:
+                col = 0 if nan[:, 0].any() else 1
+                raise _fail(spec.topic, frame_idx, _VEL_FIELDS[col], f"NaN {_first(nan[:, col])}")
         body: dict[str, Any] = {"class": names}
-        for i, name in enumerate(BOX_FIELDS):
-            body[name] = b[:, i].tolist()
-        for i, name in enumerate(_VEL_FIELDS):
-            # JSON has no NaN; orjson writes NaN as null, which is how the contract spells "unknown".
-            body[name] = vel[:, i].tolist()
+        # One tolist per array, not per column: the values (and so the bytes) are the same.
+        body.update(zip(BOX_FIELDS, b.T.tolist(), strict=True))
+        # JSON has no NaN; orjson writes NaN as null, which is how the contract spells "unknown".
+        body.update(zip(_VEL_FIELDS, vel.T.tolist(), strict=True))
         return body, n
 
     def write_ground_truth(self, frame_idx: int, *, ids: Any, classes: Any, boxes: Any, velocities: Any) -> None:
@@ -391,8 +484,8 @@ class EpisodeWriter:
         s = _as_float_array(spec.topic, frame_idx, "score", scores, ())
         if s.shape[0] != n:
             raise _fail(spec.topic, frame_idx, "score", f"has {s.shape[0]} values but there are {n} boxes")
-        bad = ~np.isfinite(s) | (s < 0) | (s > 1)
-        if bad.any():
+        if not _SCORES.ok(s):
+            bad = ~np.isfinite(s) | c.CHECKS["unit"].violates(s)
             raise _fail(spec.topic, frame_idx, "score", f"must be finite and in [0, 1] {_first(bad)}")
         body["score"] = s.tolist()
         self._emit(spec, frame_idx, body)
@@ -442,9 +535,12 @@ class EpisodeWriter:
             col = 0 if not np.isfinite(wp[:, 0]).all() else 1
             bad = ~np.isfinite(wp[:, col])
             raise _fail(spec.topic, frame_idx, ("x_m", "y_m")[col], f"non-finite value {_first(bad)}")
-        if not (np.isfinite(dt_s) and dt_s > 0):
+        dt = float(dt_s)
+        if not math.isfinite(dt):
             raise _fail(spec.topic, frame_idx, "dt_s", f"must be > 0, got {dt_s}")
-        self._emit(spec, frame_idx, {"dt_s": float(dt_s), "x_m": wp[:, 0].tolist(), "y_m": wp[:, 1].tolist()})
+        _check_scalar(spec, frame_idx, "dt_s", dt)
+        xs, ys = wp.T.tolist()
+        self._emit(spec, frame_idx, {"dt_s": dt, "x_m": xs, "y_m": ys})
 
     def write_event(
         self,
@@ -460,12 +556,12 @@ class EpisodeWriter:
         """Write an infraction or termination event (position in the world frame)."""
         spec = c.EVENTS
         frame_idx = self._frame(spec, frame_idx)
-        if type not in c.EVENT_TYPES:
-            raise _fail(spec.topic, frame_idx, "type", f"unknown value {type!r} (known: {', '.join(c.EVENT_TYPES)})")
+        if type not in c.ALLOWED["event"]:
+            raise _fail(spec.topic, frame_idx, "type", c.unknown_value("event", type))
         if not (np.isfinite(x_m) and np.isfinite(y_m)):
             raise _fail(spec.topic, frame_idx, "x_m", "non-finite position")
-        if not 0.0 <= penalty <= 1.0:
-            raise _fail(spec.topic, frame_idx, "penalty", f"must be in [0, 1], got {penalty}")
+        if not (np.isfinite(penalty) and c.CHECKS["unit"].holds(penalty)):
+            raise _fail(spec.topic, frame_idx, "penalty", f"{c.CHECKS['unit'].problem}, got {penalty}")
         self._emit(spec, frame_idx, {"type": type, "actor_id": int(actor_id), "x_m": float(x_m), "y_m": float(y_m),
                                      "penalty": float(penalty), "description": str(description)})
 
@@ -493,14 +589,15 @@ class EpisodeWriter:
         frame_idx = self._frame(spec, frame_idx)
         if self._outcome_written:
             raise _fail(spec.topic, frame_idx, "status", "the outcome was already written")
-        if status not in c.STATUSES:
-            raise _fail(spec.topic, frame_idx, "status", f"unknown value {status!r} (known: {', '.join(c.STATUSES)})")
+        if status not in c.ALLOWED["status"]:
+            raise _fail(spec.topic, frame_idx, "status", c.unknown_value("status", status))
         body: dict[str, Any] = {"status": status}
-        for name, value, lo, hi in (("driving_score", driving_score, 0, 100),
-                                    ("route_completion", route_completion, 0, 100),
-                                    ("infraction_penalty", infraction_penalty, 0, 1)):
-            if not (np.isfinite(value) and lo <= value <= hi):
-                raise _fail(spec.topic, frame_idx, name, f"must be in [{lo}, {hi}], got {value}")
+        for name, value in (("driving_score", driving_score), ("route_completion", route_completion),
+                            ("infraction_penalty", infraction_penalty)):
+            check = _SCALAR_CHECKS[spec.topic][name]
+            if not (np.isfinite(value) and check is not None and check.holds(value)):
+                raise _fail(spec.topic, frame_idx, name, f"{check.problem if check else 'must be finite'}, "
+                            f"got {value}")
             body[name] = float(value)
         counts = {"collisions_vehicle": collisions_vehicle, "collisions_pedestrian": collisions_pedestrian,
                   "collisions_static": collisions_static, "red_light": red_light, "stop_sign": stop_sign,
@@ -509,12 +606,12 @@ class EpisodeWriter:
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
                 raise _fail(spec.topic, frame_idx, name, f"must be an integer >= 0, got {value!r}")
             body[name] = int(value)
-        if not (np.isfinite(route_length_m) and route_length_m > 0):
-            raise _fail(spec.topic, frame_idx, "route_length_m", f"must be > 0, got {route_length_m}")
-        if not (np.isfinite(duration_s) and duration_s >= 0):
-            raise _fail(spec.topic, frame_idx, "duration_s", f"must be >= 0, got {duration_s}")
-        body["route_length_m"] = float(route_length_m)
-        body["duration_s"] = float(duration_s)
+        for name, value in (("route_length_m", route_length_m), ("duration_s", duration_s)):
+            check = _SCALAR_CHECKS[spec.topic][name]
+            if not (np.isfinite(value) and check is not None and check.holds(value)):
+                raise _fail(spec.topic, frame_idx, name, f"{check.problem if check else 'must be finite'}, "
+                            f"got {value}")
+            body[name] = float(value)
         self._emit(spec, frame_idx, body)
         self._outcome_written = True
 
@@ -525,8 +622,7 @@ class EpisodeWriter:
         pts = _as_float_array(spec.topic, frame_idx, "data", points, (4,)).astype("<f4")
         if not np.isfinite(pts).all():
             raise _fail(spec.topic, frame_idx, "data", "non-finite point")
-        self._emit(spec, frame_idx, {"num_points": int(pts.shape[0]), "point_format": c.POINT_FORMAT,
-                                     "data": base64.b64encode(pts.tobytes()).decode("ascii")})
+        self._emit(spec, frame_idx, _lidar_body(pts))
 
     def write_foxglove(self, frame_idx: int, scene_update: dict[str, Any]) -> None:
         """Write a JSON ``foxglove.SceneUpdate`` for viewing the episode in Foxglove (not part of the contract)."""
