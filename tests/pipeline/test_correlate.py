@@ -1,4 +1,5 @@
-"""Tests of loopgap.pipeline.correlate: scipy as the oracle, a hand-worked Williams' test, properties."""
+"""Tests of loopgap.pipeline.stats and loopgap.pipeline.correlations: scipy as the oracle, a hand-worked
+Williams' test, properties."""
 
 from __future__ import annotations
 
@@ -13,30 +14,20 @@ from hypothesis.extra.numpy import arrays
 from scipy import stats
 
 from loopgap.config import CorrelateConfig
-from loopgap.pipeline.correlate import (
+from loopgap.pipeline.correlations import ModelTable, RouteTable, correlate_table, run_study, within_route_agreement
+from loopgap.pipeline.metrics.names import metric_family, parse_column
+from loopgap.pipeline.stats import (
     METHODS,
-    ModelTable,
-    RouteTable,
     UndefinedCorrelationWarning,
-    aggregate_models,
-    base_metric,
     bootstrap_statistic,
-    class_of,
     compare_correlations,
-    correlate_table,
     correlation,
-    distance_bin,
     fisher_z_interval,
     loo_prediction_error,
-    lower_is_better,
-    metric_family,
     resample_counts,
-    route_correlations,
     rowwise_kendall,
-    run_study,
     to_rows,
     williams_test,
-    within_route_agreement,
 )
 
 SCIPY = {"pearson": stats.pearsonr, "spearman": stats.spearmanr, "kendall": stats.kendalltau}
@@ -77,20 +68,24 @@ def test_metric_family(name: str, family: str) -> None:
 
 
 def test_name_helpers() -> None:
-    assert base_metric("AP@0-20m") == "AP"
-    assert distance_bin("AP@0-20m") == "0-20m"
-    assert distance_bin("NDS") is None
+    def lower_is_better(name: str) -> bool:
+        return parse_column(name).spec.lower_is_better
+
+    assert parse_column("AP@0-20m").metric == "AP"
+    assert parse_column("AP@0-20m").distance_bin == "0-20m"
+    assert parse_column("NDS").distance_bin == "all"
     assert lower_is_better("ATE")
     assert lower_is_better("ID-ATE@0-20m")
     assert lower_is_better("FDE")
+    assert lower_is_better("collisions")
     assert not lower_is_better("AP")
     assert not lower_is_better("NDS-noATE")
     assert not lower_is_better("ID-NDS")
     # Per-class names as the metrics stage writes them: AP[car], ATE[car]@0-20m.
     assert lower_is_better("ATE[car]@0-20m")
     assert not lower_is_better("AP[pedestrian]")
-    assert class_of("ATE[car]@0-20m") == "car"
-    assert class_of("AP@0-20m") is None
+    assert parse_column("ATE[car]@0-20m").class_name == "car"
+    assert parse_column("AP@0-20m").class_name == "all"
     assert metric_family("ID-nuScenes-AP") == "inverse-distance"
 
 
@@ -405,20 +400,20 @@ def _route_table(n_models: int = 6, n_routes: int = 5, seed: int = 0) -> RouteTa
     )
 
 
-def test_aggregate_models_means_and_collision_totals() -> None:
-    # m0 on r0, r1: AP 0.5 and NaN (undefined on r1) -> mean over finite = 0.5; DS 40, 60 -> 50;
-    # collisions 1 + 2 = 3 (total). m1: AP 0.8, 0.6 -> 0.7; DS 90, 70 -> 80; collisions 0 + 0 = 0.
-    rt = RouteTable(
-        models=("m1", "m0", "m0", "m1"),
-        routes=("r0", "r0", "r1", "r1"),
-        offline={"AP": np.array([0.8, 0.5, np.nan, 0.6])},
-        online={"DS": np.array([90.0, 40.0, 60.0, 70.0]), "collisions": np.array([0.0, 1.0, 2.0, 0.0])},
+def _model_means(routes: RouteTable) -> ModelTable:
+    """The study's per-model protocol on a route table (mean over routes, collisions summed), for these tests
+    only: the pipeline computes it once, in the aggregate stage (tests/pipeline/test_aggregate.py)."""
+    names = sorted(set(routes.models))
+    of = np.array(routes.models)
+
+    def reduce(v: np.ndarray, how: str) -> list[float]:
+        return [float(getattr(np, how)(v[(of == m) & np.isfinite(v)])) for m in names]
+
+    return ModelTable(
+        models=tuple(names),
+        offline={k: reduce(v, "mean") for k, v in routes.offline.items()},
+        online={k: reduce(v, "sum" if k == "collisions" else "mean") for k, v in routes.online.items()},
     )
-    mt = aggregate_models(rt)
-    assert mt.models == ("m0", "m1")
-    np.testing.assert_allclose(mt.offline["AP"], [0.5, 0.7])
-    np.testing.assert_allclose(mt.online["DS"], [50.0, 80.0])
-    np.testing.assert_allclose(mt.online["collisions"], [3.0, 0.0])
 
 
 def test_table_validation() -> None:
@@ -433,7 +428,7 @@ def test_table_validation() -> None:
 def test_route_correlations_are_pooled_with_cluster_bootstrap() -> None:
     rt = _route_table()
     cfg = CorrelateConfig(n_resamples=300, methods=("pearson", "kendall"))
-    res = route_correlations(rt, cfg)
+    res = correlate_table(rt, cfg)
     assert {r.level for r in res} == {"route"}
     by = {(r.metric, r.outcome, r.method): r for r in res}
     ap_ds = by[("AP", "DS", "pearson")]
@@ -477,7 +472,7 @@ def test_within_route_agreement() -> None:
 
 def test_run_study_and_rows() -> None:
     rt = _route_table(n_models=8)
-    table = aggregate_models(rt)
+    table = _model_means(rt)
     cfg = CorrelateConfig(n_resamples=200, comparisons=(("AP", "ATE"),))
     study = run_study(table, cfg, routes=rt)
     assert len(study.correlations) == 2 * 2 * 3
@@ -503,7 +498,7 @@ def test_run_study_and_rows() -> None:
 def test_rows_become_arrow_tables() -> None:
     # The store integration writes these rows with pyarrow.Table.from_pylist: one type per column.
     rt = _route_table(n_models=6)
-    study = run_study(aggregate_models(rt), CorrelateConfig(n_resamples=50), routes=rt)
+    study = run_study(_model_means(rt), CorrelateConfig(n_resamples=50), routes=rt)
     tables = {
         "correlations": pa.Table.from_pylist(to_rows(study.correlations + study.route_correlations)),
         "comparisons": pa.Table.from_pylist(to_rows(study.comparisons)),
@@ -537,7 +532,7 @@ def test_fisher_z_interval_worked_number() -> None:
 def test_subnormal_spread_with_a_large_undrawn_value_does_not_overflow() -> None:
     """Regression (hypothesis): x = [0, 1, 2e-313, 2e-313] with the resample drawing only the tiny values
     divided the undrawn 1 by a subnormal spread and overflowed."""
-    from loopgap.pipeline.correlate import _row_unit_range
+    from loopgap.pipeline.stats.bootstrap import _row_unit_range
 
     d = np.array([[0.0, 1.0, 2.22507386e-313, 2.22507386e-313]])
     w = np.array([[0.0, 0.0, 1.0, 1.0]])

@@ -23,7 +23,7 @@ from loopgap.pipeline.runner import RecomputeReport, build_study, load_matches, 
 from loopgap.store import open_store
 
 CFG = AppConfig(correlate=CorrelateConfig(n_resamples=200))  # as the conftest's pipeline_cfg
-UNDEFINED = "ignore::loopgap.pipeline.correlate.UndefinedCorrelationWarning"
+UNDEFINED = "ignore::loopgap.pipeline.stats.UndefinedCorrelationWarning"
 
 
 def test_recompute_fills_episode_metrics_for_every_episode(recomputed: tuple[Path, RecomputeReport]) -> None:

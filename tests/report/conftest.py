@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from loopgap.config import CorrelateConfig
-from loopgap.pipeline.correlate import ExcludedEpisode, ModelTable, StudyResult, run_study
+from loopgap.pipeline.correlations import CorrelationStudy, ExcludedEpisode, ModelTable, run_study
 
 
 def synthetic_table(n_models: int = 16, seed: int = 0) -> ModelTable:
@@ -57,8 +57,8 @@ def synthetic_table(n_models: int = 16, seed: int = 0) -> ModelTable:
 
 
 EXCLUDED = (
-    ExcludedEpisode("a1b2c3", "det03", "route_07", "incomplete"),
-    ExcludedEpisode("d4e5f6", "det11", "route_21", "no outcome"),
+    ExcludedEpisode(episode_id="a1b2c3", model="det03", route="route_07", reason="incomplete"),
+    ExcludedEpisode(episode_id="d4e5f6", model="det11", route="route_21", reason="no outcome"),
 )
 
 
@@ -79,5 +79,5 @@ def table() -> ModelTable:
 
 
 @pytest.fixture(scope="session")
-def study(table: ModelTable) -> StudyResult:
+def study(table: ModelTable) -> CorrelationStudy:
     return run_study(table, CorrelateConfig(n_resamples=500))

@@ -10,7 +10,7 @@ import pytest
 from matplotlib.text import Text
 
 from loopgap.config import CorrelateConfig, ReportConfig
-from loopgap.pipeline.correlate import ModelTable, StudyResult, run_study
+from loopgap.pipeline.correlations import CorrelationStudy, ModelTable, run_study
 from loopgap.report.figures import (
     FAMILY_STYLE,
     correlation_summary_figure,
@@ -41,7 +41,7 @@ def _overlaps(boxes: list[object]) -> int:
     return n
 
 
-def test_summary_markers_follow_families_and_whiskers_follow_cis(study: StudyResult) -> None:
+def test_summary_markers_follow_families_and_whiskers_follow_cis(study: CorrelationStudy) -> None:
     cfg = ReportConfig()
     fig = correlation_summary_figure(study, cfg)
     ax = fig.axes[0]
@@ -63,13 +63,13 @@ def test_summary_markers_follow_families_and_whiskers_follow_cis(study: StudyRes
     assert (round(ap.abs_ci_low, 9), round(ap.abs_ci_high, 9)) in x_spans
 
 
-def test_summary_labels_do_not_overlap(study: StudyResult) -> None:
+def test_summary_labels_do_not_overlap(study: CorrelationStudy) -> None:
     fig = correlation_summary_figure(study, ReportConfig())
     fig.draw_without_rendering()
     assert _overlaps(_label_boxes(fig)) == 0
 
 
-def test_crowded_labels_do_not_overlap(study: StudyResult) -> None:
+def test_crowded_labels_do_not_overlap(study: CorrelationStudy) -> None:
     # Every metric of the synthetic study (16, half of them within 0.05 of each other).
     every = tuple(m for m in study.metrics() if "@" not in m)
     fig = correlation_summary_figure(study, replace(ReportConfig(), summary_metrics=every))
@@ -99,7 +99,7 @@ def test_place_labels_keeps_labels_inside_axes() -> None:
         assert box.x0 <= bb.x0 and bb.x1 <= box.x1 and box.y0 <= bb.y0 and bb.y1 <= box.y1
 
 
-def test_bar_and_forest_figures_draw_the_study_values(study: StudyResult) -> None:
+def test_bar_and_forest_figures_draw_the_study_values(study: CorrelationStudy) -> None:
     cfg = ReportConfig()
     fig = summary_bar_figure(study, cfg)
     widths = sorted(round(p.get_width(), 12) for p in fig.axes[0].patches)

@@ -17,7 +17,8 @@ from rich.console import Console
 from scipy import stats
 
 from loopgap.config import CorrelateConfig, ReportConfig
-from loopgap.pipeline.correlate import ExcludedEpisode, ModelTable, StudyResult, run_study
+from loopgap.pipeline.correlations import CorrelationStudy, ExcludedEpisode, ModelTable, run_study
+from loopgap.pipeline.metrics.names import UnknownMetricError
 from loopgap.report import ReportFiles, findings, render_report, table1, table1_rich
 from loopgap.report.formatting import display_name, fmt_ci, fmt_num, fmt_p, fmt_r
 from loopgap.report.tables import ablation_table, distance_table, inverse_distance_table, to_markdown
@@ -34,7 +35,7 @@ FIGURES = ("correlation_summary", "summary_bars", "forest", "scatter_grid")
 def rendered(
     tmp_path_factory: pytest.TempPathFactory,
     table: ModelTable,
-    study: StudyResult,
+    study: CorrelationStudy,
     excluded: tuple[ExcludedEpisode, ...],
 ) -> ReportFiles:
     out = tmp_path_factory.mktemp("report")
@@ -105,7 +106,7 @@ def _pearson(table: ModelTable, metric: str, outcome: str) -> float:
     return float(stats.pearsonr(table.offline[metric], table.online[outcome]).statistic)
 
 
-def test_table1_json_carries_the_cis(rendered: ReportFiles, study: StudyResult) -> None:
+def test_table1_json_carries_the_cis(rendered: ReportFiles, study: CorrelationStudy) -> None:
     doc = json.loads((rendered.out_dir / "table1.json").read_text())
     assert doc["name"] == "table1"
     assert len(doc["rows"]) == len(ReportConfig().table1_metrics)
@@ -119,7 +120,7 @@ def test_table1_json_carries_the_cis(rendered: ReportFiles, study: StudyResult) 
             assert row[f"ci_low_{outcome}"] <= row[f"abs_r_{outcome}"] <= row[f"ci_high_{outcome}"]
 
 
-def test_table1_markdown_and_html_show_the_numbers(rendered: ReportFiles, study: StudyResult) -> None:
+def test_table1_markdown_and_html_show_the_numbers(rendered: ReportFiles, study: CorrelationStudy) -> None:
     md = (rendered.out_dir / "table1.md").read_text()
     page = (rendered.out_dir / "table1.html").read_text()
     ranked = sorted(
@@ -142,7 +143,7 @@ def test_table1_markdown_and_html_show_the_numbers(rendered: ReportFiles, study:
     assert len(widths) == 1
 
 
-def test_correlations_csv_has_every_result(rendered: ReportFiles, study: StudyResult) -> None:
+def test_correlations_csv_has_every_result(rendered: ReportFiles, study: CorrelationStudy) -> None:
     rows = _csv_rows(rendered.out_dir / "correlations.csv")
     assert len(rows) == len(study.correlations)
     for row, res in zip(rows, study.correlations, strict=True):
@@ -152,7 +153,7 @@ def test_correlations_csv_has_every_result(rendered: ReportFiles, study: StudyRe
         assert int(row["n"]) == res.n
 
 
-def test_comparisons_csv_matches_study(rendered: ReportFiles, study: StudyResult) -> None:
+def test_comparisons_csv_matches_study(rendered: ReportFiles, study: CorrelationStudy) -> None:
     rows = _csv_rows(rendered.out_dir / "comparisons.csv")
     assert len(rows) == len(study.comparisons)
     first = study.comparisons[0]
@@ -160,7 +161,7 @@ def test_comparisons_csv_matches_study(rendered: ReportFiles, study: StudyResult
     assert float(rows[0]["diff_abs_r"]) == first.diff_abs_r
 
 
-def test_ablation_and_inverse_distance_tables(study: StudyResult) -> None:
+def test_ablation_and_inverse_distance_tables(study: CorrelationStudy) -> None:
     abl = ablation_table(study)
     names = [r["metric"] for r in abl.rows]
     assert names[0] == "NDS"
@@ -177,7 +178,7 @@ def test_ablation_and_inverse_distance_tables(study: StudyResult) -> None:
         assert inv[m]["p_DS"] == cmp.pvalue
 
 
-def test_distance_table_orders_bins_and_shows_study_values(study: StudyResult) -> None:
+def test_distance_table_orders_bins_and_shows_study_values(study: CorrelationStudy) -> None:
     t = distance_table(study)
     assert [r["metric"] for r in t.rows] == ["AP"]
     row = t.rows[0]
@@ -197,7 +198,7 @@ def test_distance_table_orders_bins_and_shows_study_values(study: StudyResult) -
 
 
 def test_html_page_holds_table_images_findings_and_exclusions(
-    rendered: ReportFiles, study: StudyResult, excluded: tuple[ExcludedEpisode, ...]
+    rendered: ReportFiles, study: CorrelationStudy, excluded: tuple[ExcludedEpisode, ...]
 ) -> None:
     page = rendered.html.read_text()
     assert 'id="table1"' in page
@@ -217,7 +218,9 @@ def test_html_page_holds_table_images_findings_and_exclusions(
         assert sentence.replace("'", "&#x27;") in page
 
 
-def test_findings_are_generated_from_the_numbers(study: StudyResult, excluded: tuple[ExcludedEpisode, ...]) -> None:
+def test_findings_are_generated_from_the_numbers(
+    study: CorrelationStudy, excluded: tuple[ExcludedEpisode, ...]
+) -> None:
     text = " ".join(findings(study, excluded=excluded))
     best = [r for r in study.ranking("DS") if "@" not in r.metric][0]
     assert f"{best.metric} is the most predictive of the driving score (DS) with |r| = {fmt_r(best.abs_r)}" in text
@@ -256,14 +259,14 @@ def test_findings_significance_wording_follows_williams(noise_ap: float) -> None
         assert cmp.pvalue < 0.05  # the construction: AP is far worse
 
 
-def test_no_exclusions_sentence(study: StudyResult) -> None:
+def test_no_exclusions_sentence(study: CorrelationStudy) -> None:
     assert findings(study)[-1] == "No episode was excluded from the correlations."
 
 
 # --- terminal, edge cases -----------------------------------------------------------------------------------
 
 
-def test_table1_rich_renders_values_and_brackets(study: StudyResult) -> None:
+def test_table1_rich_renders_values_and_brackets(study: CorrelationStudy) -> None:
     console = Console(record=True, width=140, color_system=None)
     console.print(table1_rich(study))
     text = console.export_text()
@@ -295,7 +298,10 @@ def test_nan_metric_and_missing_metrics(tmp_path: Path, make_table: Callable[...
 def test_display_names() -> None:
     assert display_name("NDS") == "nuScenes Detection Score (NDS)"
     assert display_name("AP[car]@0-20m") == "Average Precision (AP) [car] @ 0-20m"
-    assert display_name("my-metric") == "my-metric"
+    assert display_name("ID-ATE") == "ID-ATE"  # registered, no long name
+    # Issue 12: every metric name comes from the registry, so a misspelt one fails instead of showing up.
+    with pytest.raises(UnknownMetricError, match="my-metric"):
+        display_name("my-metric")
 
 
 def test_fmt_helpers() -> None:

@@ -8,7 +8,7 @@ in-memory tables:
 * :func:`aggregate` - every episode's metrics and outcomes -> ``model_metrics`` (the mean over each model's
   routes, the study's protocol, and a pooled variant summarised from the concatenated matches), plus the
   per-(model, route) and per-model tables the correlations run over.
-* :func:`correlations_table` - a :class:`~loopgap.pipeline.correlate.StudyResult` -> ``correlations`` rows.
+* :func:`correlations_table` - a :class:`~loopgap.pipeline.correlations.CorrelationStudy` -> ``correlations`` rows.
 
 Which outcome an episode gets: an outcome row with the same (model, route, repetition). A CARLA
 leaderboard record, when one was imported, wins over the log's own ``/episode/outcome``, since the
@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +29,7 @@ import polars as pl
 import pyarrow as pa
 
 from loopgap.config import CorrelateConfig, MetricsConfig
-from loopgap.pipeline.correlate import ExcludedEpisode, ModelTable, RouteTable, StudyResult, aggregate_models
+from loopgap.pipeline.correlations import CorrelationStudy, ExcludedEpisode, ModelTable, RouteTable
 from loopgap.pipeline.metrics import BoxSet, Matches, concat_matches, encode_classes, evaluate_episode, summarize
 
 #: Bump when a stage's output would change for the same inputs and configuration; it forces a recompute.
@@ -232,7 +232,8 @@ def aggregate(
         elif row["driving_score"] is None:
             reason = "no outcome"
         if reason:
-            excluded.append(ExcludedEpisode(row["episode_id"], row["model"], str(row["route_id"]), reason))
+            excluded.append(ExcludedEpisode(episode_id=row["episode_id"], model=row["model"],
+                                            route=str(row["route_id"]), reason=reason))
         else:
             usable_ids.append(row["episode_id"])
     usable = joined.filter(pl.col("episode_id").is_in(usable_ids))
@@ -257,10 +258,10 @@ def aggregate(
         offline={c: per_route[c].to_numpy().astype(np.float64) for c in metric_cols},
         online={name: per_route[col].to_numpy().astype(np.float64) for name, col in OUTCOME_COLUMNS.items()},
     )
-    models = aggregate_models(routes, sum_outcomes=SUMMED_OUTCOMES)
 
-    # model_metrics: every (metric, class, bin) as the mean over routes of the per-route mean over
-    # repetitions, the outcomes likewise (collisions summed), then the pooled variant.
+    # Per-model values, computed once: every (metric, class, bin) as the mean over routes of the per-route
+    # mean over repetitions, the outcomes likewise (collisions summed). model_metrics stores them (with the
+    # pooled variant) and the correlations' ModelTable is their wide view.
     n_routes = per_route.group_by("model").agg(pl.len().alias("n_routes"))
     n_eps = per_ep.group_by("model").agg(pl.len().alias("n_episodes"))
     counts = n_routes.join(n_eps, on="model")
@@ -268,6 +269,9 @@ def aggregate(
                             order=["episode_id"])
     mean_rows = (group_mean(route_long, ["model", "metric", "class", "distance_bin"], ["value"], order=["route_id"])
                  .with_columns(pl.lit("route_mean").alias("aggregation")))
+    model_outcomes = group_mean(per_route, ["model"], list(OUTCOME_COLUMNS.values()), order=["route_id"],
+                                summed=[OUTCOME_COLUMNS[name] for name in SUMMED_OUTCOMES])
+    models = _model_table(mean_rows, model_outcomes, metric_cols)
     outcome_rows = pl.DataFrame({
         "model": list(models.models) * len(OUTCOME_COLUMNS),
         "metric": [name for name in OUTCOME_COLUMNS for _ in models.models],
@@ -286,33 +290,57 @@ def aggregate(
     return Aggregates(model_metrics=rows.to_arrow(), models=models, routes=routes, excluded=tuple(excluded))
 
 
-def group_mean(df: pl.DataFrame, keys: Sequence[str], values: Sequence[str], order: Sequence[str]) -> pl.DataFrame:
+def group_mean(df: pl.DataFrame, keys: Sequence[str], values: Sequence[str], order: Sequence[str], *,
+               summed: Collection[str] = ()) -> pl.DataFrame:
     """The mean of each ``values`` column per ``keys`` group, nulls skipped (polars' ``mean`` semantics).
 
     A polars ``group_by(...).mean()`` sums each group in whatever order its threads met the rows, so the
     last bit of a mean changed from run to run (2.2e-16 in 69 of 2,916 ``model_metrics`` rows). Here the
     rows are sorted by ``keys`` then ``order`` (which must make the order total) and each group is summed
-    in that order, so the result is byte-identical across runs, thread counts and ``--jobs``.
+    one row after the other in that order (``np.bincount``; ``np.add.reduceat`` sums pairwise from 8 rows
+    on), so the result is byte-identical across runs, thread counts and ``--jobs``.
+
+    Args:
+        df: The rows.
+        keys: The group columns.
+        values: The columns to average.
+        order: Columns that order the rows within a group.
+        summed: Columns of ``values`` to total instead (#collisions); null where a group has no value.
 
     Returns one row per group, sorted by ``keys``, with the ``keys`` and ``values`` columns (Float64).
     """
     if df.height == 0:
         return pl.DataFrame({**{k: df[k] for k in keys}, **{v: pl.Series(v, [], pl.Float64) for v in values}})
     df = df.sort([*keys, *order], maintain_order=True)
-    starts = np.flatnonzero(df.select(pl.struct(list(keys)).is_first_distinct()).to_series().to_numpy())
+    first = df.select(pl.struct(list(keys)).is_first_distinct()).to_series().to_numpy()
+    starts = np.flatnonzero(first)
+    group = np.cumsum(first) - 1
     out = {k: df[k].gather(starts) for k in keys}
     for col in values:
         v = df[col].cast(pl.Float64)
         valid = v.is_not_null().to_numpy()
         x = np.where(valid, v.fill_null(0.0).to_numpy(), 0.0)
-        n = np.add.reduceat(valid.astype(np.int64), starts)
-        total = np.add.reduceat(x, starts)
+        n = np.bincount(group, weights=valid, minlength=starts.size)
+        total = np.bincount(group, weights=x, minlength=starts.size)
         with np.errstate(invalid="ignore", divide="ignore"):
-            mean = total / n
+            mean = total if col in summed else total / n
         series = pl.Series(col, mean, pl.Float64)
         empty = np.flatnonzero(n == 0)
         out[col] = series.scatter(empty, None) if empty.size else series
     return pl.DataFrame(out)
+
+
+def _model_table(mean_rows: pl.DataFrame, outcomes: pl.DataFrame, columns: Sequence[str]) -> ModelTable:
+    """The correlations' per-model table: the ``columns`` of the per-model rows, wide, and the outcomes."""
+    wide = (mean_rows.with_columns(_column_expr().alias("column")).filter(pl.col("column").is_in(list(columns)))
+            .pivot(on="column", index="model", values="value", aggregate_function="first"))
+    wide = outcomes.select("model").join(wide, on="model", how="left", maintain_order="left")
+    nan = np.full(wide.height, np.nan)
+    return ModelTable(
+        models=tuple(wide["model"].to_list()),
+        offline={c: wide[c].to_numpy().astype(np.float64) if c in wide.columns else nan for c in columns},
+        online={name: outcomes[col].to_numpy().astype(np.float64) for name, col in OUTCOME_COLUMNS.items()},
+    )
 
 
 def _pooled_rows(usable: pl.DataFrame, matches: Mapping[str, Matches], cfg: MetricsConfig) -> pl.DataFrame:
@@ -330,7 +358,7 @@ def _pooled_rows(usable: pl.DataFrame, matches: Mapping[str, Matches], cfg: Metr
     return pl.DataFrame(out, schema=schema)
 
 
-def correlations_table(study: StudyResult, cfg: CorrelateConfig, chash: str) -> pa.Table:
+def correlations_table(study: CorrelationStudy, cfg: CorrelateConfig, chash: str) -> pa.Table:
     """``correlations`` rows from a study (model level and route level)."""
     rows = [*study.correlations, *study.route_correlations]
 

@@ -1,6 +1,6 @@
 """The study's report: Table 1, the NDS ablation and inverse-distance tables, figures, one HTML page.
 
-Everything is rendered from :class:`loopgap.pipeline.correlate.StudyResult` and the per-model table it was
+Everything is rendered from :class:`loopgap.pipeline.correlations.CorrelationStudy` and the per-model table it was
 computed from; no number is typed in. Entry points: :func:`render_report` (write everything into a
 directory) and :func:`table1_rich` (Table 1 for the terminal). docs/report.md explains how to read it.
 """

@@ -28,13 +28,9 @@ from matplotlib.text import Annotation, Text
 from matplotlib.transforms import Bbox
 
 from loopgap.config import ReportConfig
-from loopgap.pipeline.correlate import (
-    CorrelationResult,
-    ModelTable,
-    StudyResult,
-    lower_is_better,
-    metric_family,
-)
+from loopgap.pipeline.correlations import CorrelationStudy, ModelTable
+from loopgap.pipeline.metrics.names import has_distance_bin, metric_family, parse_column
+from loopgap.pipeline.stats import CorrelationResult
 from loopgap.report.formatting import display_name, fmt_ci, fmt_r, outcome_label
 
 
@@ -64,11 +60,11 @@ def _new_figure(width_in: float, height_in: float) -> Figure:
     return fig
 
 
-def summary_metrics(study: StudyResult, cfg: ReportConfig) -> list[str]:
+def summary_metrics(study: CorrelationStudy, cfg: ReportConfig) -> list[str]:
     """The configured summary metrics the study has; if none, every metric without a distance bin."""
     o1 = cfg.table1_outcomes[0]
     chosen = [m for m in cfg.summary_metrics if study.get(m, o1) is not None]
-    return chosen or [m for m in study.metrics() if "@" not in m]
+    return chosen or [m for m in study.metrics() if not has_distance_bin(m)]
 
 
 def _abs_err(res: CorrelationResult | None) -> tuple[float, float, float]:
@@ -158,7 +154,7 @@ def place_labels(
     return artists
 
 
-def correlation_summary_figure(study: StudyResult, cfg: ReportConfig | None = None) -> Figure:
+def correlation_summary_figure(study: CorrelationStudy, cfg: ReportConfig | None = None) -> Figure:
     """|r| with the first Table 1 outcome (DS) against |r| with the second (#collisions), per metric.
 
     Args:
@@ -214,7 +210,7 @@ def correlation_summary_figure(study: StudyResult, cfg: ReportConfig | None = No
     return fig
 
 
-def summary_bar_figure(study: StudyResult, cfg: ReportConfig | None = None) -> Figure:
+def summary_bar_figure(study: CorrelationStudy, cfg: ReportConfig | None = None) -> Figure:
     """Horizontal bars of |r| with DS and with #collisions per summary metric, sorted by |r| with DS."""
     cfg = cfg or ReportConfig()
     o1, o2 = cfg.table1_outcomes
@@ -254,7 +250,7 @@ def summary_bar_figure(study: StudyResult, cfg: ReportConfig | None = None) -> F
     return fig
 
 
-def forest_figure(study: StudyResult, metrics: Sequence[str], outcomes: Sequence[str]) -> Figure:
+def forest_figure(study: CorrelationStudy, metrics: Sequence[str], outcomes: Sequence[str]) -> Figure:
     """|r| with its CI for many metrics, one row per metric, one panel per outcome (sorted by the first).
 
     Readable where a two-axis summary would crowd: every metric, ablations and TP errors included.
@@ -287,7 +283,7 @@ def forest_figure(study: StudyResult, metrics: Sequence[str], outcomes: Sequence
     return fig
 
 
-def _draw_scatter(ax: Axes, table: ModelTable, study: StudyResult, metric: str, outcome: str, small: bool) -> None:
+def _draw_scatter(ax: Axes, table: ModelTable, study: CorrelationStudy, metric: str, outcome: str, small: bool) -> None:
     """One metric-vs-outcome scatter with the all-models fit line and its r in the title."""
     x = np.asarray(table.offline[metric])
     y = np.asarray(table.online[outcome])
@@ -301,7 +297,7 @@ def _draw_scatter(ax: Axes, table: ModelTable, study: StudyResult, metric: str, 
         ax.plot(xx, pred.intercept + pred.slope * xx, color="#444", lw=1.1, zorder=2)
     res = study.get(metric, outcome)
     r_text = f"r = {fmt_r(res.r)}" if res else "r = –"
-    worse = "  (lower is better)" if lower_is_better(metric) else ""
+    worse = "  (lower is better)" if parse_column(metric).spec.lower_is_better else ""
     fs = 8.5 if small else 10
     ax.set_xlabel((metric if small else display_name(metric)) + worse, fontsize=fs)
     ax.set_ylabel(outcome_label(outcome), fontsize=fs)
@@ -318,14 +314,16 @@ def _draw_scatter(ax: Axes, table: ModelTable, study: StudyResult, metric: str, 
     ax.grid(True, lw=0.4, color="#e5e5e5", zorder=0)
 
 
-def scatter_figure(table: ModelTable, study: StudyResult, metric: str, outcome: str = "DS") -> Figure:
+def scatter_figure(table: ModelTable, study: CorrelationStudy, metric: str, outcome: str = "DS") -> Figure:
     """Model value of one metric against the outcome, with the least-squares line."""
     fig = _new_figure(5.2, 4.0)
     _draw_scatter(fig.add_subplot(), table, study, metric, outcome, small=False)
     return fig
 
 
-def scatter_grid_figure(table: ModelTable, study: StudyResult, metrics: Sequence[str], outcome: str = "DS") -> Figure:
+def scatter_grid_figure(
+    table: ModelTable, study: CorrelationStudy, metrics: Sequence[str], outcome: str = "DS"
+) -> Figure:
     """A grid of :func:`scatter_figure` panels (up to four per row) sharing the outcome axis label."""
     k = max(len(metrics), 1)
     cols = min(4, k)

@@ -11,22 +11,18 @@ from collections import Counter
 from collections.abc import Sequence
 
 from loopgap.config import ReportConfig
-from loopgap.pipeline.correlate import (
-    CorrelationResult,
-    ExcludedEpisode,
-    StudyResult,
-    fisher_z_interval,
-    metric_family,
-)
+from loopgap.pipeline.correlations import CorrelationStudy, ExcludedEpisode
+from loopgap.pipeline.metrics.names import has_distance_bin, unweighted
+from loopgap.pipeline.stats import CorrelationResult, fisher_z_interval
 from loopgap.report.formatting import fmt_ci, fmt_p, fmt_r, outcome_label, outcome_name
 
 
-def _ranked(study: StudyResult, outcome: str) -> list[CorrelationResult]:
+def _ranked(study: CorrelationStudy, outcome: str) -> list[CorrelationResult]:
     """Defined correlations with the outcome, strongest first, distance-bin variants left out."""
-    return [r for r in study.ranking(outcome) if "@" not in r.metric]
+    return [r for r in study.ranking(outcome) if not has_distance_bin(r.metric)]
 
 
-def _level(study: StudyResult) -> float:
+def _level(study: CorrelationStudy) -> float:
     return study.correlations[0].confidence_level if study.correlations else 0.95
 
 
@@ -34,7 +30,7 @@ def _pct(level: float) -> str:
     return f"{level * 100:g} %"
 
 
-def _best_sentence(study: StudyResult, outcome: str, n: int, lead: bool) -> list[str]:
+def _best_sentence(study: CorrelationStudy, outcome: str, n: int, lead: bool) -> list[str]:
     ranked = _ranked(study, outcome)
     if not ranked:
         return []
@@ -74,14 +70,14 @@ def _best_sentence(study: StudyResult, outcome: str, n: int, lead: bool) -> list
     return out
 
 
-def _inverse_distance_sentences(study: StudyResult, outcomes: Sequence[str], headline: Sequence[str]) -> list[str]:
+def _inverse_distance_sentences(study: CorrelationStudy, outcomes: Sequence[str], headline: Sequence[str]) -> list[str]:
     metrics = study.metrics()
-    pairs = [m for m in metrics if metric_family(m) == "inverse-distance" and "@" not in m and m[3:] in metrics]
+    pairs = [m for m in metrics if not has_distance_bin(m) and unweighted(m) in metrics]
     # The headline pairs (ID-AP, ID-NDS: those in the summary figure) when there are any, not every TP error.
     pairs = [m for m in pairs if m in headline] or pairs
     parts = []
     for m in pairs:
-        plain = m[3:]
+        plain = unweighted(m)
         changes = []
         for o in outcomes:
             a, b = study.get(plain, o), study.get(m, o)
@@ -96,7 +92,7 @@ def _inverse_distance_sentences(study: StudyResult, outcomes: Sequence[str], hea
     return ["Inverse-distance weighting: " + "; ".join(parts) + "."]
 
 
-def _planner_sentence(study: StudyResult, outcome: str) -> list[str]:
+def _planner_sentence(study: CorrelationStudy, outcome: str) -> list[str]:
     ranked = _ranked(study, outcome)
     planner = [r for r in ranked if r.family == "planner"]
     detection = [r for r in ranked if r.family != "planner"]
@@ -110,7 +106,7 @@ def _planner_sentence(study: StudyResult, outcome: str) -> list[str]:
     ]
 
 
-def _ablation_sentence(study: StudyResult, outcome: str) -> list[str]:
+def _ablation_sentence(study: CorrelationStudy, outcome: str) -> list[str]:
     no_tp, ap = study.get("NDS-noTP", outcome), study.get("AP", outcome)
     if no_tp is None or ap is None or not (math.isfinite(no_tp.abs_r) and math.isfinite(ap.abs_r)):
         return []
@@ -125,7 +121,7 @@ def _ablation_sentence(study: StudyResult, outcome: str) -> list[str]:
     return [sentence + "); the two differ only in how a detection is matched (centre distance vs IoU)."]
 
 
-def _precision_sentence(study: StudyResult, outcome: str, n: int) -> list[str]:
+def _precision_sentence(study: CorrelationStudy, outcome: str, n: int) -> list[str]:
     ranked = _ranked(study, outcome)
     if not ranked or n < 4 or not abs(ranked[0].r) < 1.0:
         return []
@@ -150,7 +146,7 @@ def exclusion_sentence(excluded: Sequence[ExcludedEpisode]) -> str:
 
 
 def findings(
-    study: StudyResult, cfg: ReportConfig | None = None, excluded: Sequence[ExcludedEpisode] = ()
+    study: CorrelationStudy, cfg: ReportConfig | None = None, excluded: Sequence[ExcludedEpisode] = ()
 ) -> list[str]:
     """The findings as a list of sentences, generated from the numbers.
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from loopgap.pipeline.correlate import base_metric, class_of, distance_bin
+from loopgap.pipeline.metrics.names import ALL, parse_column
 
 #: Long names of the paper's metrics and outcomes; any other name is shown as it is.
 DISPLAY_NAMES: dict[str, str] = {
@@ -47,14 +47,12 @@ OUTCOME_NAMES: dict[str, str] = {
 
 def display_name(metric: str) -> str:
     """``"nuScenes Detection Score (NDS)"`` for a known metric; class and bin appended: ``"... (AP) [car] @ 0-20m"``."""
-    cls = class_of(metric)
-    core = base_metric(metric).split("[", 1)[0]
-    long = DISPLAY_NAMES.get(core)
-    label = f"{long} ({core})" if long else core
-    if cls:
-        label += f" [{cls}]"
-    bin_ = distance_bin(metric)
-    return f"{label} @ {bin_}" if bin_ else label
+    col = parse_column(metric)
+    long = DISPLAY_NAMES.get(col.metric)
+    label = f"{long} ({col.metric})" if long else col.metric
+    if col.class_name != ALL:
+        label += f" [{col.class_name}]"
+    return f"{label} @ {col.distance_bin}" if col.distance_bin != ALL else label
 
 
 def outcome_label(outcome: str) -> str:

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from loopgap import __version__
-from loopgap.pipeline.correlate import ExcludedEpisode
+from loopgap.pipeline.correlations import ExcludedEpisode
 from loopgap.report.findings import exclusion_sentence
 from loopgap.report.tables import TABLE_CSS, ReportTable, to_html
 

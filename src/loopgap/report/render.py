@@ -29,7 +29,8 @@ from pathlib import Path
 from matplotlib.figure import Figure
 
 from loopgap.config import CorrelateConfig, ReportConfig
-from loopgap.pipeline.correlate import ExcludedEpisode, ModelTable, StudyResult, distance_bin
+from loopgap.pipeline.correlations import CorrelationStudy, ExcludedEpisode, ModelTable
+from loopgap.pipeline.metrics.names import has_distance_bin
 from loopgap.report import figures as figs
 from loopgap.report.findings import findings
 from loopgap.report.html import EmbeddedFigure, render_page
@@ -98,14 +99,14 @@ def _png_bytes(fig: Figure, dpi: int) -> bytes:
     return buf.getvalue()
 
 
-def _key_comparisons(study: StudyResult, cfg: ReportConfig) -> ReportTable:
+def _key_comparisons(study: CorrelationStudy, cfg: ReportConfig) -> ReportTable:
     """The comparisons a reader looks for first: on Table 1's outcomes, against AP and the runner-up."""
     full = comparisons_table(study)
     keep = []
     for row in full.rows:
         if row["outcome"] not in cfg.table1_outcomes:
             continue
-        ranked = [r.metric for r in study.ranking(row["outcome"]) if "@" not in r.metric]
+        ranked = [r.metric for r in study.ranking(row["outcome"]) if not has_distance_bin(r.metric)]
         runner_up = ranked[1] if len(ranked) > 1 else None
         if "AP" in (row["metric_a"], row["metric_b"]) or row["metric_b"] == runner_up:
             keep.append(row)
@@ -127,7 +128,7 @@ def _excluded_csv(excluded: Sequence[ExcludedEpisode]) -> str:
     return buf.getvalue()
 
 
-def _notes(study: StudyResult, ccfg: CorrelateConfig | None) -> list[str]:
+def _notes(study: CorrelationStudy, ccfg: CorrelateConfig | None) -> list[str]:
     level = study.correlations[0].confidence_level if study.correlations else 0.95
     boot = (
         f"{ccfg.n_resamples} bootstrap resamples of the models (seed {ccfg.seed})"
@@ -151,7 +152,7 @@ def _notes(study: StudyResult, ccfg: CorrelateConfig | None) -> list[str]:
 
 def render_report(
     table: ModelTable,
-    study: StudyResult,
+    study: CorrelationStudy,
     out_dir: str | Path,
     cfg: ReportConfig | None = None,
     *,
@@ -162,7 +163,7 @@ def render_report(
 
     Args:
         table: The per-model table the study was computed from.
-        study: :func:`loopgap.pipeline.correlate.run_study`'s result on ``table``.
+        study: :func:`loopgap.pipeline.correlations.run_study`'s result on ``table``.
         out_dir: Output directory (created; existing report files are overwritten).
         cfg: Report configuration.
         excluded: Episodes left out of the correlations (incomplete, no outcome), for the note.
@@ -194,7 +195,7 @@ def render_report(
     (out / "excluded.csv").write_text(_excluded_csv(excluded), encoding="utf-8")
 
     summary = figs.summary_metrics(study, cfg)
-    all_metrics = [m for m in study.metrics() if "@" not in m]
+    all_metrics = [m for m in study.metrics() if not has_distance_bin(m)]
     figure_specs: list[tuple[str, Figure, str, bool]] = [
         (
             "correlation_summary",
@@ -234,7 +235,7 @@ def render_report(
     for metric in table.offline:
         if o1 not in table.online:
             break
-        if distance_bin(metric) is not None:
+        if has_distance_bin(metric):
             continue
         fig = figs.scatter_figure(table, study, metric, o1)
         written_figs[f"scatter/{metric}"] = figs.save_figure(

@@ -30,7 +30,17 @@ from typing import Any
 import orjson
 
 from loopgap.config import ReportConfig
-from loopgap.pipeline.correlate import ModelTable, StudyResult, base_metric, distance_bin, metric_family
+from loopgap.pipeline.correlations import CorrelationStudy, ModelTable
+from loopgap.pipeline.metrics.names import (
+    ALL,
+    UnknownMetricError,
+    column_name,
+    has_distance_bin,
+    metric_family,
+    parse_bin,
+    parse_column,
+    unweighted,
+)
 from loopgap.report.formatting import display_name, fmt_ci, fmt_num, fmt_p, fmt_r, outcome_label
 
 
@@ -102,7 +112,7 @@ class ReportTable:
 # --- builders -----------------------------------------------------------------------------------------------
 
 
-def _corr_cells(study: StudyResult, metric: str, outcome: str, method: str | None = None) -> dict[str, Any]:
+def _corr_cells(study: CorrelationStudy, metric: str, outcome: str, method: str | None = None) -> dict[str, Any]:
     """Row fields ``abs_r_<o>``, ``r_<o>``, ``ci_low_<o>``, ``ci_high_<o>``, ``p_<o>``, ``n_<o>``."""
     res = study.get(metric, outcome, method)
     nan = math.nan
@@ -137,18 +147,18 @@ def _ci_label(cols: tuple[Column, ...], level: float) -> tuple[Column, ...]:
     return tuple(Column(c.label.replace("95 % CI", pct), c.keys, c.fmt, c.highlight, c.align) for c in cols)
 
 
-def _level(study: StudyResult) -> float:
+def _level(study: CorrelationStudy) -> float:
     return study.correlations[0].confidence_level if study.correlations else 0.95
 
 
-def _metric_row(study: StudyResult, metric: str, outcomes: Sequence[str]) -> dict[str, Any]:
+def _metric_row(study: CorrelationStudy, metric: str, outcomes: Sequence[str]) -> dict[str, Any]:
     row: dict[str, Any] = {"metric": metric, "display": display_name(metric), "family": metric_family(metric)}
     for o in outcomes:
         row.update(_corr_cells(study, metric, o))
     return row
 
 
-def table1(study: StudyResult, cfg: ReportConfig | None = None) -> ReportTable:
+def table1(study: CorrelationStudy, cfg: ReportConfig | None = None) -> ReportTable:
     """Table 1 in the study's layout: |r| with DS and with #collisions, CIs beside, sorted by |r| with DS.
 
     Args:
@@ -178,17 +188,17 @@ def table1(study: StudyResult, cfg: ReportConfig | None = None) -> ReportTable:
     )
 
 
-def _n_models(study: StudyResult) -> int:
+def _n_models(study: CorrelationStudy) -> int:
     return max((r.n for r in study.correlations if r.level == "model"), default=0)
 
 
-def ablation_table(study: StudyResult, cfg: ReportConfig | None = None) -> ReportTable:
+def ablation_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> ReportTable:
     """The NDS ablation: NDS, each ``NDS-*`` variant (a TP term switched off), and AP for reference."""
     cfg = cfg or ReportConfig()
     o1, o2 = cfg.table1_outcomes
     metrics = study.metrics()
     names = [m for m in ("NDS",) if m in metrics]
-    names += [m for m in metrics if m.startswith("NDS-") and "@" not in m]
+    names += [m for m in metrics if m.startswith("NDS-") and not has_distance_bin(m)]
     names += [m for m in ("AP",) if m in metrics]
     rows = [_metric_row(study, m, (o1, o2)) for m in names]
     cols = _metric_columns() + _outcome_columns(o1, True) + _outcome_columns(o2, True)
@@ -201,17 +211,15 @@ def ablation_table(study: StudyResult, cfg: ReportConfig | None = None) -> Repor
     )
 
 
-def inverse_distance_table(study: StudyResult, cfg: ReportConfig | None = None) -> ReportTable:
+def inverse_distance_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> ReportTable:
     """Each inverse-distance metric ``ID-X`` beside ``X``, with the change in |r| (ID minus plain)."""
     cfg = cfg or ReportConfig()
     o1, o2 = cfg.table1_outcomes
     metrics = study.metrics()
     rows = []
     for m in metrics:
-        if metric_family(m) != "inverse-distance" or "@" in m:
-            continue
-        plain = m[len("ID-") :]
-        if plain not in metrics:
+        plain = unweighted(m)
+        if plain is None or has_distance_bin(m) or plain not in metrics:
             continue
         row: dict[str, Any] = {"metric": m, "display": display_name(m), "plain": plain}
         for o in (o1, o2):
@@ -250,23 +258,29 @@ def _fmt_delta(v: float) -> str:
 
 def _bin_start(label: str) -> float:
     """Numeric start of a distance-bin label such as ``"20-40m"`` (labels that do not parse sort last)."""
-    head = label.split("-", 1)[0].rstrip("m")
     try:
-        return float(head)
-    except ValueError:
+        edges = parse_bin(label)
+    except UnknownMetricError:
         return math.inf
+    return math.inf if edges is None else edges[0]
 
 
-def distance_table(study: StudyResult, cfg: ReportConfig | None = None) -> ReportTable:
+def _with_bin(column: str, distance_bin: str) -> str:
+    """A whole-range column's breakdown for one distance bin: ``AP[car]`` -> ``AP[car]@0-20m``."""
+    col = parse_column(column)
+    return column_name(col.metric, col.class_name, distance_bin)
+
+
+def distance_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> ReportTable:
     """|r| with the first Table 1 outcome per distance bin: one row per metric that has ``@bin`` variants."""
     cfg = cfg or ReportConfig()
     outcome = cfg.table1_outcomes[0]
     metrics = study.metrics()
     bins: dict[str, list[str]] = {}
     for m in metrics:
-        bin_ = distance_bin(m)
-        if bin_ is not None:
-            bins.setdefault(base_metric(m), []).append(bin_)
+        col = parse_column(m)
+        if col.distance_bin != ALL:
+            bins.setdefault(column_name(col.metric, col.class_name), []).append(col.distance_bin)
     labels = sorted({b for bs in bins.values() for b in bs}, key=lambda b: (_bin_start(b), b))
     rows = []
     for base in bins:
@@ -274,7 +288,7 @@ def distance_table(study: StudyResult, cfg: ReportConfig | None = None) -> Repor
         res = study.get(base, outcome)
         row["abs_r_all"] = res.abs_r if res else math.nan
         for b in labels:
-            res = study.get(f"{base}@{b}", outcome)
+            res = study.get(_with_bin(base, b), outcome)
             row[f"abs_r_{b}"] = res.abs_r if res else math.nan
             row[f"ci_low_{b}"] = res.abs_ci_low if res else math.nan
             row[f"ci_high_{b}"] = res.abs_ci_high if res else math.nan
@@ -298,7 +312,7 @@ def distance_table(study: StudyResult, cfg: ReportConfig | None = None) -> Repor
     )
 
 
-def comparisons_table(study: StudyResult) -> ReportTable:
+def comparisons_table(study: CorrelationStudy) -> ReportTable:
     """Every computed comparison: |r_A| − |r_B|, its bootstrap CI, Williams' t and p."""
     rows = [c.to_row() for c in study.comparisons]
     cols = (
@@ -325,7 +339,7 @@ def comparisons_table(study: StudyResult) -> ReportTable:
     )
 
 
-def prediction_table(study: StudyResult, outcome: str = "DS") -> ReportTable:
+def prediction_table(study: CorrelationStudy, outcome: str = "DS") -> ReportTable:
     """Leave-one-model-out error of a linear fit of the outcome on each metric, best first."""
     rows = [p.to_row() for p in study.predictions if p.outcome == outcome]
     rows.sort(key=lambda r: r["rmse"] if math.isfinite(r["rmse"]) else math.inf)
@@ -349,7 +363,7 @@ def prediction_table(study: StudyResult, outcome: str = "DS") -> ReportTable:
     )
 
 
-def all_correlations_table(study: StudyResult, level: str = "model") -> ReportTable:
+def all_correlations_table(study: CorrelationStudy, level: str = "model") -> ReportTable:
     """Every correlation of the study (metric, outcome, method) at one level."""
     src = study.correlations if level == "model" else study.route_correlations
     rows = [r.to_row() for r in src]
@@ -373,7 +387,7 @@ def all_correlations_table(study: StudyResult, level: str = "model") -> ReportTa
     )
 
 
-def route_agreement_table(study: StudyResult) -> ReportTable:
+def route_agreement_table(study: CorrelationStudy) -> ReportTable:
     """Within-route rank agreement (mean Kendall tau-b across models, per route)."""
     rows = [r.to_row() for r in study.route_agreement]
     cols = (

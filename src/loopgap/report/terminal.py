@@ -9,7 +9,7 @@ from rich.table import Table
 from rich.text import Text
 
 from loopgap.config import ReportConfig
-from loopgap.pipeline.correlate import ModelTable, StudyResult
+from loopgap.pipeline.correlations import CorrelationStudy, ModelTable
 from loopgap.report.formatting import fmt_num, outcome_label
 from loopgap.report.tables import ReportTable, table1
 
@@ -27,7 +27,7 @@ def rich_table(t: ReportTable) -> Table:
     return out
 
 
-def table1_rich(study: StudyResult, cfg: ReportConfig | None = None) -> Table:
+def table1_rich(study: CorrelationStudy, cfg: ReportConfig | None = None) -> Table:
     """Table 1 (the study's layout) as a rich Table, ready for ``Console().print``.
 
     Args:

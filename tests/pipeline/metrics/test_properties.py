@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from loopgap.config import MetricsConfig
-from loopgap.pipeline.metrics import METRICS, BoxSet, concat_matches, match_episode, summarize
+from loopgap.pipeline.metrics import BoxSet, concat_matches, get_metric, match_episode, summarize
 
 pytestmark = pytest.mark.hypothesis
 
@@ -78,7 +78,7 @@ def test_bounds(scene: Scene, args: dict[str, float]) -> None:
     v = _values(*scene(**args))
     for (metric, cls, dbin), value in v.items():
         assert np.isfinite(value), (metric, cls, dbin)
-        if METRICS[metric][0]:
+        if get_metric(metric).higher_is_better:
             assert 0.0 <= value <= 1.0 + 1e-12, (metric, cls, dbin, value)
         else:
             assert value >= 0.0, (metric, cls, dbin, value)

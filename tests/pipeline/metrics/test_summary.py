@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from loopgap.config import MetricsConfig
-from loopgap.pipeline.metrics import METRICS, BoxSet, evaluate_episode, match_episode, summarize
+from loopgap.pipeline.metrics import DETECTION_METRICS, BoxSet, evaluate_episode, match_episode, summarize
 from loopgap.pipeline.metrics.summary import nds_score
 
 _CFG = MetricsConfig()
@@ -94,11 +94,11 @@ def test_evaluate_episode_rows_and_perfect_plans() -> None:
     assert result.value("ADE") == 0.0
     assert result.value("FDE") == 0.0
     keys = result.as_dict().keys()
-    for metric in METRICS:
+    for metric in DETECTION_METRICS:
         for cls in ("car", "pedestrian", "all"):
             for dbin in ("all", "0-20m", "20-40m", "40-50m"):
                 assert (metric, cls, dbin) in keys
-    assert len(result.rows) == len(METRICS) * 3 * 4 + 2
+    assert len(result.rows) == len(DETECTION_METRICS) * 3 * 4 + 2
     with pytest.raises(ValueError, match="both"):
         evaluate_episode(gt, det, cfg=_CFG, plan_m=plan)
 

@@ -17,10 +17,12 @@ One call for one episode (what the ``episode_metrics`` stage needs)::
     result.rows            # tuple of MetricRow(metric, class_name, distance_bin, value)
     result.value("NDS")    # class mean over the whole range; value("AP", "car", "0-20m")
 
-Metric names (:data:`METRICS` gives higher-is-better and unit): ``AP``, ``AOS``, ``ID-AP`` (KITTI protocol,
-3D IoU, R40); ``nuScenes-AP``, ``ATE``, ``ASE``, ``AOE``, ``AVE``, ``NDS``, ``NDS-noATE``, ``NDS-noASE``,
-``NDS-noAOE``, ``NDS-noAVE``, ``NDS-noTP`` and ``ID-nuScenes-AP``, ``ID-ATE`` ... ``ID-NDS`` (nuScenes
-protocol at ``nusc_dist_th_m``); ``ADE``, ``FDE`` (metres). ``class_name`` is a class or ``"all"`` (class mean);
+Metric names, registered in :mod:`~loopgap.pipeline.metrics.names` with direction, unit and family (a
+correlation column is ``column_name(metric, class, bin)``, e.g. ``ATE[car]@0-20m``): ``AP``, ``AOS``,
+``ID-AP`` (KITTI protocol, 3D IoU, R40); ``nuScenes-AP``, ``ATE``, ``ASE``, ``AOE``, ``AVE``, ``NDS``,
+``NDS-noATE``, ``NDS-noASE``, ``NDS-noAOE``, ``NDS-noAVE``, ``NDS-noTP`` and ``ID-nuScenes-AP``, ``ID-ATE``
+... ``ID-NDS`` (nuScenes protocol at ``nusc_dist_th_m``); ``ADE``, ``FDE`` (metres). ``class_name`` is a
+class or ``"all"`` (class mean);
 ``distance_bin`` is ``"all"`` (d < max_range_m) or ``"0-20m"``, ``"20-40m"``, ``"40-50m"``.
 
 Two levels (STYLE.md §2.3), for other groupings (pooled per model, per route, ...)::
@@ -50,11 +52,12 @@ from loopgap.pipeline.metrics.matching import (
     match_episode,
     slice_labels,
 )
+from loopgap.pipeline.metrics.names import MetricSpec, column_name, get_metric, parse_column
 from loopgap.pipeline.metrics.planning import MaskedResult, displacement_errors, episode_mean
-from loopgap.pipeline.metrics.summary import METRICS, DetectionSummary, MetricRow, summarize
+from loopgap.pipeline.metrics.summary import DETECTION_METRICS, DetectionSummary, MetricRow, summarize
 
 __all__ = [
-    "METRICS",
+    "DETECTION_METRICS",
     "BoxSet",
     "DetMatches",
     "DetectionSummary",
@@ -63,13 +66,17 @@ __all__ = [
     "MaskedResult",
     "Matches",
     "MetricRow",
+    "MetricSpec",
+    "column_name",
     "concat_matches",
     "displacement_errors",
     "encode_classes",
     "episode_mean",
     "evaluate_episode",
+    "get_metric",
     "id_weight",
     "match_episode",
+    "parse_column",
     "slice_labels",
     "summarize",
 ]

@@ -37,12 +37,14 @@ __all__ = [
     "bin_label",
     "column_name",
     "get_metric",
+    "has_distance_bin",
     "is_registered",
     "metric_family",
     "parse_bin",
     "parse_column",
     "register_metric",
     "registered",
+    "unweighted",
 ]
 
 Family = Literal["detection", "inverse-distance", "planner", "outcome"]
@@ -224,6 +226,23 @@ def metric_family(name: str) -> Family:
     return parse_column(name).spec.family
 
 
+def has_distance_bin(name: str) -> bool:
+    """Whether a column is one distance bin's breakdown (``AP@0-20m``) rather than the whole range."""
+    return parse_column(name).distance_bin != ALL
+
+
+#: Inverse-distance metric -> the same metric unweighted (filled as the study's metrics are registered).
+_UNWEIGHTED: dict[str, str] = {}
+
+
+def unweighted(name: str) -> str | None:
+    """The column of the same metric without inverse-distance weighting (``"ID-AP[car]"`` -> ``"AP[car]"``),
+    or None for a column whose metric is not inverse-distance weighted."""
+    col = parse_column(name)
+    plain = _UNWEIGHTED.get(col.metric)
+    return None if plain is None else column_name(plain, col.class_name, col.distance_bin)
+
+
 # --- the registry -------------------------------------------------------------------------------------------
 
 _KITTI = (
@@ -243,6 +262,8 @@ def _register_study_metrics() -> None:
 
     def add(name: str, higher: bool, unit: str, family: Family, doc: str) -> None:
         register_metric(MetricSpec(name=name, higher_is_better=higher, unit=unit, family=family, doc=doc))
+        if family == "inverse-distance":
+            _UNWEIGHTED[name] = name.removeprefix("ID-")
 
     for name, doc in _KITTI:
         add(name, True, "1", "detection", doc)

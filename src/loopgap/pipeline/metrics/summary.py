@@ -27,33 +27,16 @@ import numpy as np
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics.kitti import kitti_ap
 from loopgap.pipeline.metrics.matching import Matches
+from loopgap.pipeline.metrics.names import get_metric, registered
 from loopgap.pipeline.metrics.nuscenes import TP_ERRORS, nusc_ap_and_errors
 
-__all__ = ["METRICS", "DetectionSummary", "MetricRow", "nds_score", "summarize"]
+__all__ = ["DETECTION_METRICS", "DetectionSummary", "MetricRow", "nds_score", "summarize"]
 
-#: Every detection metric: name -> (higher is better, unit).
-METRICS: dict[str, tuple[bool, str]] = {
-    "AP": (True, "1"),
-    "AOS": (True, "1"),
-    "ID-AP": (True, "1"),
-    "nuScenes-AP": (True, "1"),
-    "ATE": (False, "m"),
-    "ASE": (False, "1"),
-    "AOE": (False, "rad"),
-    "AVE": (False, "m/s"),
-    "NDS": (True, "1"),
-    "NDS-noATE": (True, "1"),
-    "NDS-noASE": (True, "1"),
-    "NDS-noAOE": (True, "1"),
-    "NDS-noAVE": (True, "1"),
-    "NDS-noTP": (True, "1"),
-    "ID-nuScenes-AP": (True, "1"),
-    "ID-ATE": (False, "m"),
-    "ID-ASE": (False, "1"),
-    "ID-AOE": (False, "rad"),
-    "ID-AVE": (False, "m/s"),
-    "ID-NDS": (True, "1"),
-}
+#: Every detection metric :func:`summarize` emits, in row order (the registry's detection and
+#: inverse-distance families, :mod:`loopgap.pipeline.metrics.names`).
+DETECTION_METRICS: tuple[str, ...] = tuple(
+    s.name for s in registered() if s.family in ("detection", "inverse-distance")
+)
 
 
 @dataclass(frozen=True)
@@ -61,16 +44,22 @@ class MetricRow:
     """One value of the long-format metrics table.
 
     Attributes:
-        metric: Metric name (a key of :data:`METRICS`, or ``ADE`` / ``FDE``).
+        metric: A registered metric name (:mod:`loopgap.pipeline.metrics.names`).
         class_name: Class name, or ``"all"`` for the class mean.
-        distance_bin: ``"all"`` (whole range) or ``"lo-hi"`` in metres.
+        distance_bin: ``"all"`` (whole range) or a bin label such as ``"0-20m"``.
         value: The value (NaN where undefined, e.g. a skipped absent class).
+
+    Raises:
+        UnknownMetricError: The metric is not registered.
     """
 
     metric: str
     class_name: str
     distance_bin: str
     value: float
+
+    def __post_init__(self) -> None:
+        get_metric(self.metric)
 
 
 @dataclass(frozen=True)
@@ -204,11 +193,11 @@ def summarize(matches: Matches, *, cfg: MetricsConfig) -> DetectionSummary:
             )
             per_class.append(values)
             absent = cfg.absent_class == "skip" and values["_has_gt"] == 0
-            for name in METRICS:
+            for name in DETECTION_METRICS:
                 if name in values:
                     rows.append(MetricRow(name, cname, label, float("nan") if absent else values[name]))
         means = _class_mean(per_class, cfg)
-        for name in METRICS:
+        for name in DETECTION_METRICS:
             if name in per_class[0]:
                 rows.append(MetricRow(name, "all", label, means.get(name, float("nan"))))
     return DetectionSummary(rows=tuple(rows))
