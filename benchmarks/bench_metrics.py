@@ -28,8 +28,10 @@ import numpy as np
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics import BoxSet, evaluate_episode
 from loopgap.pipeline.metrics._greedy import frame_class_keys
+from loopgap.pipeline.metrics._kitti_matching import _kitti_match
+from loopgap.pipeline.metrics._nusc_matching import _nusc_errors, _nusc_match
 from loopgap.pipeline.metrics.kitti import kitti_ap
-from loopgap.pipeline.metrics.matching import _canonical, _kitti_match, _nusc_errors, _nusc_match, id_weight
+from loopgap.pipeline.metrics.matching import _canonical, id_weight
 from loopgap.pipeline.metrics.nuscenes import nusc_ap_and_errors
 from loopgap.pipeline.metrics.summary import nds_score
 

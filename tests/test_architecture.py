@@ -1,8 +1,9 @@
 """ARCHITECTURE.md's layer order, enforced on the import graph (walked with ``ast``).
 
-Layers, low to high: geometry, logs -> agent, pipeline.metrics -> ingest, store -> pipeline -> queries, report,
-sim -> cli. A module may import its own layer or lower ones, never higher. The pure-computation packages
-(geometry, pipeline.metrics) import no IO library.
+Layers, low to high: geometry, logs -> agent, pipeline.metrics, pipeline.stats -> ingest, store -> pipeline ->
+queries, report, sim -> cli. A module may import its own layer or lower ones, never higher. The pure-computation
+packages (geometry, pipeline.metrics with the metric-name registry, pipeline.stats with the correlation and
+bootstrap kernels) import no IO library. No module under pipeline/ holds more than 500 lines (issue 12).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "loopgap"
 
 LAYER = {
     "_typing": 0, "_procs": 0, "errors": 0, "config": 0, "geometry": 0, "logs": 0,
-    "agent": 1, "pipeline.metrics": 1,
+    "agent": 1, "pipeline.metrics": 1, "pipeline.stats": 1,
     "ingest": 2, "store": 2,
     "pipeline": 3,
     "queries": 4, "report": 4, "sim": 4,
@@ -24,7 +25,9 @@ LAYER = {
 }
 IO_LIBRARIES = {"pyarrow", "polars", "duckdb", "mcap", "orjson", "json", "pathlib", "os", "shutil", "io",
                 "matplotlib", "dask", "distributed", "fsspec", "sqlite3"}
-PURE = ("geometry", "pipeline.metrics")
+PURE = ("geometry", "pipeline.metrics", "pipeline.stats")
+#: The most lines a module under pipeline/ may hold: past it a module has more than one job (issue 12).
+MAX_PIPELINE_LINES = 500
 
 
 def _unit(module: str) -> str:
@@ -91,3 +94,14 @@ def test_pure_packages_import_no_io(module: str, path: Path) -> None:
     for name in _imports(path, module):
         root = name.split(".")[0]
         assert root not in IO_LIBRARIES, f"{module} is pure computation but imports {name}"
+
+
+def test_the_statistics_kernels_are_pure() -> None:
+    pure = {m for m, _ in MODULES if _unit(m) in PURE}
+    assert {"pipeline.stats.bootstrap", "pipeline.stats.correlation", "pipeline.metrics.names"} <= pure
+
+
+@pytest.mark.parametrize("path", sorted((SRC / "pipeline").rglob("*.py")), ids=lambda p: str(p.relative_to(SRC)))
+def test_pipeline_modules_stay_small(path: Path) -> None:
+    lines = len(path.read_text(encoding="utf-8").splitlines())
+    assert lines <= MAX_PIPELINE_LINES, f"{path.relative_to(SRC)} has {lines} lines; split it along its sections"
