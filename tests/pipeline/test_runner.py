@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
+import pyarrow.parquet as pq
 import pytest
 import scipy.stats
 from click.testing import CliRunner
@@ -19,7 +20,7 @@ from loopgap.ingest import ingest_paths
 from loopgap.logs import read_log
 from loopgap.pipeline import stages
 from loopgap.pipeline.metrics import BoxSet, encode_classes, evaluate_episode
-from loopgap.pipeline.runner import RecomputeReport, build_study, load_matches, matches_path, recompute
+from loopgap.pipeline.runner import RecomputeReport, build_study, recompute
 from loopgap.store import open_store
 
 CFG = AppConfig(correlate=CorrelateConfig(n_resamples=200))  # as the conftest's pipeline_cfg
@@ -158,21 +159,23 @@ def test_incomplete_and_outcome_less_episodes_are_excluded(study_store: Path, tm
     assert study.aggregates.models.n_models == 5
 
 
-def test_crash_before_the_state_file_is_healed(study_store: Path) -> None:
+def test_crash_before_the_fingerprints_are_recorded_is_healed(study_store: Path) -> None:
     recompute(study_store, CFG)
-    state = study_store / "derived" / "_state" / "episode_metrics.json"
+    state = study_store / "manifest" / "derived" / "episode_metrics.json"
     doc = json.loads(state.read_text())
     victim = sorted(doc)[0]
     del doc[victim]
     state.write_text(json.dumps(doc))  # as if killed after writing the part, before recording it
     healed = recompute(study_store, CFG)
     assert healed.computed == 1 and healed.plan.tasks[0].episode_id == victim
+    assert healed.plan.tasks[0].stages == ("episode_metrics",), "its matches are current: only the metrics rerun"
 
 
-def test_matches_cache_round_trips(recomputed: tuple[Path, RecomputeReport]) -> None:
+def test_matches_table_round_trips(recomputed: tuple[Path, RecomputeReport]) -> None:
     study_store = recomputed[0]
     eid, model = open_store(study_store).table("episodes").select("episode_id", "model").collect().row(0)
-    m = load_matches(matches_path(study_store, model, eid))
+    rows = pq.read_table(study_store / "derived" / "matches" / f"model={model}" / f"{eid}.parquet")
+    m = stages.stored_matches(rows, CFG.metrics)
     assert len(m.det) > 0 and m.slices[0] == "all" and m.classes == tuple(CFG.metrics.classes)
 
 

@@ -1,72 +1,52 @@
-"""``loopgap recompute``: plan (pure) and execute (IO) the metric, aggregation and correlation stages.
+"""``loopgap recompute``: execute the plan of :mod:`loopgap.pipeline.plan` over a store (the IO side).
 
-The plan compares, per ingested episode, a fingerprint (episode id + metric configuration hash + stage code
-version) with the one recorded when its metrics were last written, so an unchanged store recomputes no
-episode and a changed configuration recomputes every one. Each episode's outputs are written under a
-temporary name and renamed into place; the fingerprint file is written last, so a run killed half-way
-leaves stale episodes that the next run recomputes. The aggregation and correlation stages are cheap and
-always rerun over the whole store. The run holds the store's lock.
+The stages are data (:data:`~loopgap.pipeline.plan.STAGES`); :func:`~loopgap.pipeline.plan.plan` says, purely,
+which per-episode stages must run for which episodes, by comparing fingerprints with those recorded in the
+manifest (:class:`~loopgap.store.manifest.DerivedState`). Here each task reads its episode's input parts,
+runs its stages in order (in worker processes with ``--jobs``), and writes each output part under a
+temporary name renamed into place; the fingerprints are recorded after the parts, so a run killed half-way
+leaves stale episodes that the next run recomputes. The store-wide stages (aggregate, correlate) then run
+over the whole store. The run holds the store's lock.
 
-Outputs: ``derived/episode_metrics/model=<m>/<episode_id>.parquet``, the episode's matches beside them in
-``derived/_matches/`` (``.npz``, read back by :func:`load_matches`), ``derived/model_metrics`` and
-``derived/correlations``.
+Outputs: ``derived/matches/model=<m>/<episode_id>.parquet``, ``derived/episode_metrics/model=<m>/...``,
+``derived/model_metrics`` and ``derived/correlations``; fingerprints in ``manifest/derived/<stage>.json``.
+Nothing else: a store written by an older recompute (``derived/_state``, ``derived/_matches``) is
+recomputed in full and those files are removed.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import io
-import json
 import os
+import shutil
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Any
 
-import numpy as np
-import orjson
 import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from loopgap._procs import die_with
-from loopgap.config import AppConfig, MetricsConfig
+from loopgap.config import AppConfig
 from loopgap.errors import StoreError
 from loopgap.pipeline import stages
-from loopgap.pipeline.correlate import StudyResult, run_study
-from loopgap.pipeline.metrics import Matches
-from loopgap.pipeline.metrics.matching import DetMatches, GtMatches
+from loopgap.pipeline.correlations import CorrelationStudy
+from loopgap.pipeline.plan import MIN_MODELS, Plan, StageResult, Task, episode_stages, plan, stage
 from loopgap.store import open_store, refresh_catalog, write_table
-from loopgap.store.io import atomic_write_bytes
-from loopgap.store.layout import part_path, table_dir
+from loopgap.store.heal import heal_derived
+from loopgap.store.layout import legacy_derived_paths, part_path, table_files
 from loopgap.store.lock import store_lock
-
-STATE_FILE = "_state/episode_metrics.json"
-MATCHES_DIR = "_matches"
+from loopgap.store.manifest import DerivedState
+from loopgap.store.schemas import spec
 
 ProgressFn = Callable[[int, int], None]
 
-
-@dataclass(frozen=True)
-class Task:
-    """One episode whose metrics must be (re)computed."""
-
-    episode_id: str
-    model: str
-    route_id: int
-    fingerprint: str
-
-
-@dataclass(frozen=True)
-class Plan:
-    """What a recompute will do."""
-
-    tasks: tuple[Task, ...]
-    up_to_date: int
-    removed: tuple[str, ...]
-    config_hash: str
+__all__ = ["MIN_MODELS", "Plan", "RecomputeReport", "StoreStatus", "Study", "Task", "build_aggregates",
+           "build_study", "recompute", "store_status"]
 
 
 @dataclass(frozen=True)
@@ -74,7 +54,7 @@ class Study:
     """The study computed from a store: the aggregates and the correlations."""
 
     aggregates: stages.Aggregates
-    result: StudyResult
+    result: CorrelationStudy
 
 
 @dataclass
@@ -94,109 +74,42 @@ class RecomputeReport:
     study: Study | None = None
 
 
-def fingerprint(episode_id: str, config_hash: str) -> str:
-    """The fingerprint of an episode's metrics."""
-    return f"{episode_id}:{config_hash}"
-
-
-def plan(episodes: pl.DataFrame, state: Mapping[str, str], present: set[str], cfg: MetricsConfig,
-         *, force: bool = False) -> Plan:
-    """Which episodes need their metrics (re)computed (pure).
-
-    Args:
-        episodes: The ``episodes`` table (episode_id, model, route_id).
-        state: Fingerprints recorded by the last run, by episode id.
-        present: Episode ids whose ``episode_metrics`` part exists.
-        cfg: The metric configuration.
-        force: Recompute every episode.
-
-    Returns:
-        The plan.
-    """
-    chash = stages.config_hash(cfg)
-    tasks = []
-    ids = set()
-    for row in episodes.select("episode_id", "model", "route_id").sort("model", "route_id", "episode_id").iter_rows():
-        eid, model, route = row
-        ids.add(eid)
-        fp = fingerprint(eid, chash)
-        if force or state.get(eid) != fp or eid not in present:
-            tasks.append(Task(eid, model, int(route), fp))
-    removed = tuple(sorted(set(state) - ids))
-    return Plan(tuple(tasks), len(ids) - len(tasks), removed, chash)
-
-
-# --- matches cache ----------------------------------------------------------------------------------------
-
-
-def matches_path(root: str | Path, model: str, episode_id: str) -> Path:
-    """Where an episode's matches are cached."""
-    part = part_path(root, "episode_metrics", episode_id, {"model": model})
-    return Path(root) / "derived" / MATCHES_DIR / part.parent.name / f"{episode_id}.npz"
-
-
-def save_matches(path: Path, m: Matches) -> None:
-    """Write matches atomically as a compressed ``.npz``."""
-    arrays = {f"det__{f.name}": getattr(m.det, f.name) for f in dataclasses.fields(DetMatches)}
-    arrays.update({f"gt__{f.name}": getattr(m.gt, f.name) for f in dataclasses.fields(GtMatches)})
-    arrays["meta"] = np.frombuffer(json.dumps({"slices": m.slices, "classes": m.classes}).encode(), dtype=np.uint8)
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def load_matches(path: str | Path) -> Matches:
-    """Read matches written by :func:`save_matches` (per-detection and per-ground-truth arrays)."""
-    with np.load(path) as z:
-        meta = json.loads(bytes(z["meta"]).decode())
-        det = DetMatches(**{f.name: z[f"det__{f.name}"] for f in dataclasses.fields(DetMatches)})
-        gt = GtMatches(**{f.name: z[f"gt__{f.name}"] for f in dataclasses.fields(GtMatches)})
-    return Matches(det=det, gt=gt, slices=tuple(meta["slices"]), classes=tuple(meta["classes"]))
-
-
-# --- execution --------------------------------------------------------------------------------------------
+# --- per-episode stages -----------------------------------------------------------------------------------
 
 
 def _read_part(root: str, table: str, model: str, episode_id: str) -> pa.Table:
     path = part_path(root, table, episode_id, {"model": model})
     if not path.is_file():
-        from loopgap.store.schemas import spec
-
         return spec(table).schema.empty_table()
     return pq.read_table(path)
 
 
-def _run_task(root: str, task: Task, cfg: MetricsConfig) -> int:
-    """Compute and write one episode's metrics and matches; returns the number of rows."""
-    result = stages.episode_metrics(
-        episode_id=task.episode_id, model=task.model, route_id=task.route_id,
-        ground_truth=_read_part(root, "ground_truth", task.model, task.episode_id),
-        detections=_read_part(root, "detections", task.model, task.episode_id),
-        waypoints=_read_part(root, "waypoints", task.model, task.episode_id),
-        cfg=cfg,
-    )
-    save_matches(matches_path(root, task.model, task.episode_id), result.matches)
-    write_table(root, "episode_metrics", result.rows, name=task.episode_id, partition={"model": task.model})
-    return result.rows.num_rows
+def _run_task(root: str, task: Task, cfg: AppConfig) -> int:
+    """Run one episode's stages in order, writing each output part; returns the rows written.
+
+    A stage reads the outputs of the stages before it in this task from memory, anything else from the store.
+    """
+    made: dict[str, pa.Table] = {}
+    rows = 0
+    for name in task.stages:
+        st = stage(name)
+        inputs = {t: made[t] if t in made else _read_part(root, t, task.model, task.episode_id) for t in st.inputs}
+        out = st.fn(episode_id=task.episode_id, model=task.model, route_id=task.route_id,
+                    cfg=getattr(cfg, st.config_slice), **inputs)
+        write_table(root, st.output, out, name=task.episode_id, partition={"model": task.model})
+        made[st.output] = out
+        rows += out.num_rows
+    return rows
 
 
-def _read_state(root: Path) -> dict[str, str]:
-    path = root / "derived" / STATE_FILE
-    try:
-        data = orjson.loads(path.read_bytes())
-    except (OSError, orjson.JSONDecodeError):
-        return {}
-    return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
+def _recorded(root: Path) -> dict[str, dict[str, str]]:
+    state = DerivedState(root)
+    return {s.name: state.read(s.name) for s in episode_stages()}
 
 
-def _write_state(root: Path, state: Mapping[str, str]) -> None:
-    atomic_write_bytes(root / "derived" / STATE_FILE,
-                       orjson.dumps(dict(sorted(state.items())), option=orjson.OPT_INDENT_2))
-
-
-def _present(root: Path) -> dict[str, Path]:
-    d = table_dir(root, "episode_metrics")
-    return {p.stem: p for p in d.glob("*/*.parquet")} if d.is_dir() else {}
+def _present(root: Path) -> dict[str, dict[str, Path]]:
+    """Per per-episode output table, its parts by episode id."""
+    return {s.output: {p.stem: p for p in table_files(root, s.output)} for s in episode_stages()}
 
 
 def _episodes(root: Path) -> pl.DataFrame:
@@ -204,31 +117,72 @@ def _episodes(root: Path) -> pl.DataFrame:
     return store.table("episodes").collect()
 
 
-def build_aggregates(root: str | Path, cfg: AppConfig) -> stages.Aggregates:
-    """Aggregate the stored episode metrics and outcomes per model and per route (no writes).
+def _plan(root: Path, episodes: pl.DataFrame, cfg: AppConfig, *, force: bool = False) -> Plan:
+    present = {t: set(parts) for t, parts in _present(root).items()}
+    # A store an older recompute wrote has its fingerprints elsewhere and no matches table: it reads as
+    # having none, so every episode is recomputed.
+    return plan(episodes, _recorded(root), present, cfg, force=force)
+
+
+# --- store-wide stages ------------------------------------------------------------------------------------
+
+
+def _store_inputs(root: Path, names: tuple[str, ...], cfg: AppConfig, made: Mapping[str, Any]) -> dict[str, Any]:
+    """The inputs of a store-wide stage: a result of this run where there is one, else read from the store.
+
+    ``episode_metrics`` and ``matches`` are those of the current metric configuration; ``matches`` maps the
+    episodes that have metrics to their rows.
 
     Raises:
         StoreError: The store has no episode metrics for the current configuration.
     """
-    root = Path(root)
     store = open_store(root)
     chash = stages.config_hash(cfg.metrics)
-    rows = store.table("episode_metrics").filter(pl.col("config_hash") == chash).collect()
-    if rows.is_empty():
-        raise StoreError(root, "no episode metrics for the current configuration; run `loopgap recompute`")
-    episodes = store.table("episodes").collect()
-    with_rows = set(rows["episode_id"].unique().to_list())
-    matches = {}
-    for eid, model in episodes.select("episode_id", "model").iter_rows():
-        path = matches_path(root, model, eid)
-        if eid in with_rows and path.is_file():
-            matches[eid] = load_matches(path)
-    return stages.aggregate(episodes=episodes, episode_rows=rows, outcomes=store.table("outcomes").collect(),
-                            matches=matches, cfg=cfg.metrics)
+    out: dict[str, Any] = {}
+    for name in names:
+        if name in made:
+            out[name] = made[name]
+        elif name == "episode_metrics":
+            rows = store.table(name).filter(pl.col("config_hash") == chash).collect()
+            if rows.is_empty():
+                raise StoreError(root, "no episode metrics for the current configuration; run `loopgap recompute`")
+            out[name] = rows
+        elif name == "matches":
+            with_rows = set(out["episode_metrics"]["episode_id"].unique().to_list()) \
+                if "episode_metrics" in out else None
+            parts = {}
+            for eid, path in _present(root)["matches"].items():
+                if with_rows is not None and eid not in with_rows:
+                    continue
+                part = pq.read_table(path)
+                if part.num_rows == 0 or part.column("config_hash")[0].as_py() == chash:
+                    parts[eid] = part
+            out[name] = parts
+        elif spec(name).kind == "base":
+            out[name] = store.table(name).collect()
+        else:
+            raise StoreError(root, f"{name} is read from the stage that writes it in the same run")
+    return out
 
 
-#: Fewer models than this give no correlation (Pearson's r of 2 points is always +-1).
-MIN_MODELS = 3
+def _run_store_stage(root: Path, name: str, cfg: AppConfig, made: dict[str, Any]) -> StageResult | None:
+    st = stage(name)
+    result: StageResult | None = st.fn(cfg=getattr(cfg, st.config_slice), **_store_inputs(root, st.inputs, cfg, made))
+    if result is not None:
+        made[st.output] = result.value
+    return result
+
+
+def build_aggregates(root: str | Path, cfg: AppConfig) -> stages.Aggregates:
+    """Aggregate the stored episode metrics, matches and outcomes per model and per route (no writes).
+
+    Raises:
+        StoreError: The store has no episode metrics for the current configuration.
+    """
+    result = _run_store_stage(Path(root), "aggregate", cfg, {})
+    assert result is not None
+    agg: stages.Aggregates = result.value
+    return agg
 
 
 def build_study(root: str | Path, cfg: AppConfig) -> Study:
@@ -237,11 +191,14 @@ def build_study(root: str | Path, cfg: AppConfig) -> Study:
     Raises:
         StoreError: No episode metrics (run ``loopgap recompute``) or fewer than 3 usable models.
     """
-    agg = build_aggregates(root, cfg)
-    if agg.models.n_models < MIN_MODELS:
+    made: dict[str, Any] = {}
+    _run_store_stage(Path(root), "aggregate", cfg, made)
+    agg: stages.Aggregates = made[stage("aggregate").output]
+    corr = _run_store_stage(Path(root), "correlate", cfg, made)
+    if corr is None:
         raise StoreError(root, f"correlations need at least {MIN_MODELS} models with complete episodes and "
                          f"outcomes, found {agg.models.n_models}")
-    return Study(agg, run_study(agg.models, cfg.correlate, agg.routes))
+    return Study(agg, corr.value)
 
 
 @dataclass(frozen=True)
@@ -272,7 +229,7 @@ def store_status(root: str | Path, cfg: AppConfig) -> StoreStatus:
         by_status[e.status] = by_status.get(e.status, 0) + 1
     quarantined = tuple(sorted((e.path, e.error) for e in entries if e.status == "quarantined"))
     episodes = _episodes(root)
-    the_plan = plan(episodes, _read_state(root), set(_present(root)), cfg.metrics) if episodes.height else None
+    the_plan = _plan(root, episodes, cfg) if episodes.height else None
     rows = store.row_counts()
     return StoreStatus(root, rows, by_status, quarantined, the_plan, rows.get("correlations", 0) > 0)
 
@@ -286,12 +243,12 @@ def recompute(
     force: bool = False,
     progress: ProgressFn | None = None,
 ) -> RecomputeReport:
-    """Bring ``episode_metrics``, ``model_metrics`` and ``correlations`` up to date.
+    """Bring every derived table up to date: ``matches``, ``episode_metrics``, ``model_metrics``, ``correlations``.
 
     Args:
         root: Store root.
         cfg: The configuration.
-        jobs: Worker processes for the per-episode stage; 0 means one per core.
+        jobs: Worker processes for the per-episode stages; 0 means one per core.
         dry_run: Only plan.
         force: Recompute every episode.
         progress: Called as ``progress(done, total)`` after each episode.
@@ -310,58 +267,75 @@ def recompute(
         episodes = _episodes(root)
         if episodes.is_empty():
             raise StoreError(root, "the store holds no episodes; run `loopgap ingest` first")
-        state = _read_state(root)
-        present = _present(root)
-        the_plan = plan(episodes, state, set(present), cfg.metrics, force=force)
+        the_plan = _plan(root, episodes, cfg, force=force)
         report = RecomputeReport(plan=the_plan, dry_run=dry_run)
         if dry_run:
             return report
+        heal_derived(root)
+        for old in legacy_derived_paths(root):
+            shutil.rmtree(old, ignore_errors=True)
+        state = DerivedState(root)
+        recorded = _recorded(root)
+        present = _present(root)
         for eid in the_plan.removed:
-            if eid in present:
-                present[eid].unlink(missing_ok=True)
-            state.pop(eid, None)
+            for parts in present.values():
+                if eid in parts:
+                    parts[eid].unlink(missing_ok=True)
+            for fps in recorded.values():
+                fps.pop(eid, None)
         done = 0
-        workers = jobs if jobs > 0 else (os.cpu_count() or 1)
         tasks = list(the_plan.tasks)
-        if workers <= 1 or len(tasks) <= 1:
-            for t in tasks:
-                _run_task(str(root), t, cfg.metrics)
-                state[t.episode_id] = t.fingerprint
+        try:
+            for t in _execute(str(root), tasks, cfg, jobs):
+                for name, fp in t.fingerprints.items():
+                    recorded[name][t.episode_id] = fp
                 done += 1
                 if progress:
                     progress(done, len(tasks))
-        else:
-            # Not fork: the parent may hold polars, DuckDB or torch thread pools, which do not survive a fork
-            # (the children deadlock). A forkserver that preloads this module starts workers quickly.
-            ctx = get_context("forkserver")
-            ctx.set_forkserver_preload(["loopgap.pipeline.runner"])
-            with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx,
-                                     initializer=die_with, initargs=(os.getpid(),)) as pool:
-                futures = {pool.submit(_run_task, str(root), t, cfg.metrics): t for t in tasks}
-                for fut, t in futures.items():
-                    fut.result()
-                    state[t.episode_id] = t.fingerprint
-                    done += 1
-                    if progress:
-                        progress(done, len(tasks))
-        _write_state(root, state)
+        finally:
+            # Also after a failure: what was written and recorded need not be computed again.
+            for name, fps in recorded.items():
+                state.write(name, fps)
         report.computed = done
 
-        agg = build_aggregates(root, cfg)
-        write_table(root, "model_metrics", agg.model_metrics, name="model_metrics")
+        made: dict[str, Any] = {}
+        for name in the_plan.store_stages:
+            st = stage(name)
+            result = _run_store_stage(root, name, cfg, made)
+            if result is None:
+                continue
+            write_table(root, st.output, result.table, name=st.output)
+            report.rows[st.output] = result.table.num_rows
+        agg: stages.Aggregates = made[stage("aggregate").output]
         report.models = agg.models.n_models
         report.excluded = len(agg.excluded)
-        report.rows = {"model_metrics": agg.model_metrics.num_rows}
-        if agg.models.n_models >= MIN_MODELS:
-            result = run_study(agg.models, cfg.correlate, agg.routes)
-            report.study = Study(agg, result)
-            corr = stages.correlations_table(result, cfg.correlate, the_plan.config_hash)
-            write_table(root, "correlations", corr, name="correlations")
-            report.correlations = corr.num_rows
-            report.rows["correlations"] = corr.num_rows
+        corr = made.get(stage("correlate").output)
+        if corr is not None:
+            report.study = Study(agg, corr)
+            report.correlations = report.rows["correlations"]
         else:
             report.note = (f"correlations skipped: {agg.models.n_models} usable model(s), at least {MIN_MODELS} "
                            "are needed")
         refresh_catalog(root)
     report.seconds = time.perf_counter() - t0
     return report
+
+
+def _execute(root: str, tasks: list[Task], cfg: AppConfig, jobs: int) -> Iterator[Task]:
+    """Run the tasks, here or in worker processes; yields each task once its parts are written, in order."""
+    workers = jobs if jobs > 0 else (os.cpu_count() or 1)
+    if workers <= 1 or len(tasks) <= 1:
+        for t in tasks:
+            _run_task(root, t, cfg)
+            yield t
+        return
+    # Not fork: the parent may hold polars, DuckDB or torch thread pools, which do not survive a fork
+    # (the children deadlock). A forkserver that preloads this module starts workers quickly.
+    ctx = get_context("forkserver")
+    ctx.set_forkserver_preload(["loopgap.pipeline.runner"])
+    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx,
+                             initializer=die_with, initargs=(os.getpid(),)) as pool:
+        futures = {pool.submit(_run_task, root, t, cfg): t for t in tasks}
+        for fut, t in futures.items():
+            fut.result()
+            yield t

@@ -30,7 +30,20 @@ import pyarrow as pa
 
 from loopgap.config import CorrelateConfig, MetricsConfig
 from loopgap.pipeline.correlations import CorrelationStudy, ExcludedEpisode, ModelTable, RouteTable
-from loopgap.pipeline.metrics import BoxSet, Matches, concat_matches, encode_classes, evaluate_episode, summarize
+from loopgap.pipeline.match_table import matches_from_table, matches_table, source_rows
+from loopgap.pipeline.metrics import (
+    BoxSet,
+    Matches,
+    MetricRow,
+    concat_matches,
+    displacement_errors,
+    encode_classes,
+    episode_mean,
+    evaluate_episode,
+    match_episode,
+    slice_labels,
+    summarize,
+)
 
 #: Bump when a stage's output would change for the same inputs and configuration; it forces a recompute.
 CODE_VERSION = "2"  # 2: distance-bin labels carry their unit ("0-20m", was "0-20")
@@ -144,19 +157,61 @@ def episode_metrics(
         result = evaluate_episode(gt, det, cfg=cfg)
     else:
         result = evaluate_episode(gt, det, cfg=cfg, plan_m=p[0], plan_gt_m=p[1], plan_valid=p[2])
-    n = len(result.rows)
-    chash = config_hash(cfg)
-    table = pa.table({
+    table = _metric_rows(result.rows, episode_id=episode_id, model=model, route_id=route_id, cfg=cfg)
+    return EpisodeResult(rows=table, matches=result.matches)
+
+
+def _metric_rows(rows: Sequence[MetricRow], *, episode_id: str, model: str, route_id: int,
+                 cfg: MetricsConfig) -> pa.Table:
+    """Kernel rows as ``episode_metrics`` rows (NaN stored as null)."""
+    n = len(rows)
+    return pa.table({
         "episode_id": [episode_id] * n,
         "model": [model] * n,
         "route_id": pa.array([route_id] * n, pa.int32()),
-        "metric": [r.metric for r in result.rows],
-        "class": [r.class_name for r in result.rows],
-        "distance_bin": [r.distance_bin for r in result.rows],
-        "value": pa.array([r.value if np.isfinite(r.value) else None for r in result.rows], pa.float64()),
-        "config_hash": [chash] * n,
+        "metric": [r.metric for r in rows],
+        "class": [r.class_name for r in rows],
+        "distance_bin": [r.distance_bin for r in rows],
+        "value": pa.array([r.value if np.isfinite(r.value) else None for r in rows], pa.float64()),
+        "config_hash": [config_hash(cfg)] * n,
     })
-    return EpisodeResult(rows=table, matches=result.matches)
+
+
+def match_stage(*, episode_id: str, model: str, route_id: int, ground_truth: pa.Table, detections: pa.Table,
+                cfg: MetricsConfig) -> pa.Table:
+    """The ``match`` stage: one episode's ground truth and detections -> its ``matches`` rows.
+
+    The rows hold the kernel's evidence (:func:`~loopgap.pipeline.metrics.match_episode`) and where each box
+    is in the episode's tables (:mod:`loopgap.pipeline.match_table`).
+    """
+    gt = box_set(ground_truth, cfg, scored=False)
+    det = box_set(detections, cfg, scored=True)
+    m = match_episode(gt, det, cfg=cfg)
+    gt_rows = source_rows(gt, m.gt, cfg)
+    ids = ground_truth.column("id").to_numpy().astype(np.int64) if ground_truth.num_rows else np.zeros(0, np.int64)
+    return matches_table(m, episode_id=episode_id, model=model, route_id=route_id, config_hash=config_hash(cfg),
+                         det_rows=source_rows(det, m.det, cfg), gt_rows=gt_rows, gt_ids=ids[gt_rows], cfg=cfg)
+
+
+def stored_matches(rows: pa.Table, cfg: MetricsConfig) -> Matches:
+    """One episode's ``matches`` rows back as the kernel's :class:`Matches` (for ``summarize``)."""
+    return matches_from_table(rows, slices=slice_labels(cfg), classes=tuple(cfg.classes))
+
+
+def metrics_stage(*, episode_id: str, model: str, route_id: int, matches: pa.Table, waypoints: pa.Table,
+                  cfg: MetricsConfig) -> pa.Table:
+    """The ``episode_metrics`` stage: one episode's matches and plans -> its ``episode_metrics`` rows.
+
+    The same rows as :func:`episode_metrics` (what ``evaluate_episode`` gives: the detection summary, then
+    ADE and FDE when the episode logged both plans), summarised from the stored matches.
+    """
+    rows = list(summarize(stored_matches(matches, cfg), cfg=cfg).rows)
+    p = plans(waypoints)
+    if p is not None:
+        ade, fde = displacement_errors(p[0], p[1], p[2])
+        rows.append(MetricRow("ADE", "all", "all", float(episode_mean(ade).value)))
+        rows.append(MetricRow("FDE", "all", "all", float(episode_mean(fde).value)))
+    return _metric_rows(rows, episode_id=episode_id, model=model, route_id=route_id, cfg=cfg)
 
 
 def _column_expr() -> pl.Expr:
