@@ -381,10 +381,8 @@ class EpisodeWriter:
         speed_bad = _ROUTE_SPEED.violates(v)
         if speed_bad.any():
             raise _fail(spec.topic, frame_idx, "target_speed_mps", f"{_ROUTE_SPEED.problem} {_first(speed_bad)}")
-        length = float(np.hypot(np.diff(x), np.diff(y)).sum()) if length_m is None else float(length_m)
-        if not math.isfinite(length):
-            raise _fail(spec.topic, frame_idx, "length_m", f"must be > 0, got {length}")
-        _check_scalar(spec, frame_idx, "length_m", length)
+        length = _finite(spec, frame_idx, "length_m",
+                         np.hypot(np.diff(x), np.diff(y)).sum() if length_m is None else length_m)
         if isinstance(route_id, bool) or int(route_id) < 0:
             raise _fail(spec.topic, frame_idx, "route_id", f"must be an integer >= 0, got {route_id!r}")
         self._emit(spec, frame_idx, {"route_id": int(route_id), "town": str(town), "length_m": length,
@@ -535,10 +533,7 @@ class EpisodeWriter:
             col = 0 if not np.isfinite(wp[:, 0]).all() else 1
             bad = ~np.isfinite(wp[:, col])
             raise _fail(spec.topic, frame_idx, ("x_m", "y_m")[col], f"non-finite value {_first(bad)}")
-        dt = float(dt_s)
-        if not math.isfinite(dt):
-            raise _fail(spec.topic, frame_idx, "dt_s", f"must be > 0, got {dt_s}")
-        _check_scalar(spec, frame_idx, "dt_s", dt)
+        dt = _finite(spec, frame_idx, "dt_s", dt_s)
         xs, ys = wp.T.tolist()
         self._emit(spec, frame_idx, {"dt_s": dt, "x_m": xs, "y_m": ys})
 
@@ -560,10 +555,9 @@ class EpisodeWriter:
             raise _fail(spec.topic, frame_idx, "type", c.unknown_value("event", type))
         if not (np.isfinite(x_m) and np.isfinite(y_m)):
             raise _fail(spec.topic, frame_idx, "x_m", "non-finite position")
-        if not (np.isfinite(penalty) and c.CHECKS["unit"].holds(penalty)):
-            raise _fail(spec.topic, frame_idx, "penalty", f"{c.CHECKS['unit'].problem}, got {penalty}")
         self._emit(spec, frame_idx, {"type": type, "actor_id": int(actor_id), "x_m": float(x_m), "y_m": float(y_m),
-                                     "penalty": float(penalty), "description": str(description)})
+                                     "penalty": _finite(spec, frame_idx, "penalty", penalty),
+                                     "description": str(description)})
 
     def write_outcome(
         self,
@@ -594,11 +588,7 @@ class EpisodeWriter:
         body: dict[str, Any] = {"status": status}
         for name, value in (("driving_score", driving_score), ("route_completion", route_completion),
                             ("infraction_penalty", infraction_penalty)):
-            check = _SCALAR_CHECKS[spec.topic][name]
-            if not (np.isfinite(value) and check is not None and check.holds(value)):
-                raise _fail(spec.topic, frame_idx, name, f"{check.problem if check else 'must be finite'}, "
-                            f"got {value}")
-            body[name] = float(value)
+            body[name] = _finite(spec, frame_idx, name, value)
         counts = {"collisions_vehicle": collisions_vehicle, "collisions_pedestrian": collisions_pedestrian,
                   "collisions_static": collisions_static, "red_light": red_light, "stop_sign": stop_sign,
                   "route_deviation": route_deviation, "blocked": blocked, "timeout": timeout}
@@ -606,12 +596,8 @@ class EpisodeWriter:
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
                 raise _fail(spec.topic, frame_idx, name, f"must be an integer >= 0, got {value!r}")
             body[name] = int(value)
-        for name, value in (("route_length_m", route_length_m), ("duration_s", duration_s)):
-            check = _SCALAR_CHECKS[spec.topic][name]
-            if not (np.isfinite(value) and check is not None and check.holds(value)):
-                raise _fail(spec.topic, frame_idx, name, f"{check.problem if check else 'must be finite'}, "
-                            f"got {value}")
-            body[name] = float(value)
+        body["route_length_m"] = _finite(spec, frame_idx, "route_length_m", route_length_m)
+        body["duration_s"] = _finite(spec, frame_idx, "duration_s", duration_s)
         self._emit(spec, frame_idx, body)
         self._outcome_written = True
 
