@@ -44,6 +44,7 @@ from loopgap.pipeline.metrics import (
     slice_labels,
     summarize,
 )
+from loopgap.pipeline.metrics.names import column_name
 
 #: Bump when a stage's output would change for the same inputs and configuration; it forces a recompute.
 CODE_VERSION = "2"  # 2: distance-bin labels carry their unit ("0-20m", was "0-20")
@@ -214,13 +215,16 @@ def metrics_stage(*, episode_id: str, model: str, route_id: int, matches: pa.Tab
     return _metric_rows(rows, episode_id=episode_id, model=model, route_id=route_id, cfg=cfg)
 
 
-def _column_expr() -> pl.Expr:
-    """The name a (metric, class, bin) row takes in the correlations, as a polars expression over ``metric``,
-    ``class`` and ``distance_bin``: ``AP`` (class mean, whole range), ``AP@0-20m``, ``AP[car]``."""
-    cls = pl.when(pl.col("class") != "all").then(pl.lit("[") + pl.col("class") + pl.lit("]")).otherwise(pl.lit(""))
-    dist = (pl.when(pl.col("distance_bin") != "all").then(pl.lit("@") + pl.col("distance_bin"))
-            .otherwise(pl.lit("")))
-    return pl.col("metric") + cls + dist
+def _column_names(df: pl.DataFrame) -> pl.Series:
+    """The correlation column of every (metric, class, distance_bin) row of ``df``, as
+    :func:`~loopgap.pipeline.metrics.names.column_name` spells it (``AP``, ``AP@0-20m``, ``AP[car]``).
+
+    Raises:
+        UnknownMetricError: A row's metric or bin is not registered.
+    """
+    keys = df.select(pl.concat_str(["metric", "class", "distance_bin"], separator="\x1f").alias("column"))["column"]
+    spelled = {k: column_name(*k.split("\x1f")) for k in keys.unique().to_list()}
+    return keys.replace_strict(spelled, return_dtype=pl.String)
 
 
 @dataclass(frozen=True)
@@ -297,8 +301,8 @@ def aggregate(
     # Route-level table: per (model, route), the mean over repetitions of every metric column and outcome.
     # Correlation columns: the class mean over the whole range and per distance bin, plus configured slices.
     slices = [f"{c}|{b}" for c, b in correlated]
-    long = episode_rows.filter(pl.col("episode_id").is_in(usable_ids)).with_columns(
-        _column_expr().alias("column"), (pl.col("class") + "|" + pl.col("distance_bin")).alias("_slice"))
+    long = episode_rows.filter(pl.col("episode_id").is_in(usable_ids))
+    long = long.with_columns(_column_names(long), (pl.col("class") + "|" + pl.col("distance_bin")).alias("_slice"))
     keep = long.filter((pl.col("class") == "all") | pl.col("_slice").is_in(slices))
     per_ep = keep.pivot(on="column", index="episode_id", values="value", aggregate_function="first")
     per_ep = per_ep.join(usable.select("episode_id", "model", "route_id", *OUTCOME_COLUMNS.values()),
@@ -387,7 +391,7 @@ def group_mean(df: pl.DataFrame, keys: Sequence[str], values: Sequence[str], ord
 
 def _model_table(mean_rows: pl.DataFrame, outcomes: pl.DataFrame, columns: Sequence[str]) -> ModelTable:
     """The correlations' per-model table: the ``columns`` of the per-model rows, wide, and the outcomes."""
-    wide = (mean_rows.with_columns(_column_expr().alias("column")).filter(pl.col("column").is_in(list(columns)))
+    wide = (mean_rows.with_columns(_column_names(mean_rows)).filter(pl.col("column").is_in(list(columns)))
             .pivot(on="column", index="model", values="value", aggregate_function="first"))
     wide = outcomes.select("model").join(wide, on="model", how="left", maintain_order="left")
     nan = np.full(wide.height, np.nan)
