@@ -218,9 +218,17 @@ def test_status_reports_staleness(study_store: Path) -> None:
     before = runner.invoke(cli, ["status", "--store", str(study_store)])
     assert before.exit_code == 0, before.output
     assert "15 ok" in before.output and "stale: 15 episode(s) to compute" in before.output
+    assert "by stage: match 15, episode_metrics 15" in before.output
     recompute(study_store, CFG)
     after = runner.invoke(cli, ["status", "--store", str(study_store)])
     assert "up to date: 15 episode(s)" in after.output
+    assert "matches" in after.output, "the matches table is listed with its rows"
+    lost = next((study_store / "derived" / "episode_metrics").glob("*/*.parquet"))
+    lost.unlink()
+    partly = runner.invoke(cli, ["status", "--store", str(study_store)], terminal_width=200)
+    assert "stale: 1 episode(s)" in partly.output and "by stage: episode_metrics 1" in partly.output
+    dry = runner.invoke(cli, ["recompute", "--dry-run", "--store", str(study_store)], terminal_width=200)
+    assert f"({lost.stem[:12]}): episode_metrics" in dry.output
 
 
 def test_group_mean_is_the_mean_and_independent_of_row_order() -> None:

@@ -19,11 +19,12 @@ from loopgap.cli._common import loaded_config
 def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, force: bool) -> None:
     """Recompute the offline metrics of every ingested episode, then aggregate and correlate.
 
-    Per episode: KITTI AP and AOS (3D IoU, R40), ID-AP, nuScenes AP and TP errors at 1 m, NDS and its
-    ablations, ID-NDS, ADE/FDE, per class and distance bin (table episode_metrics). Then the per-model
-    means over routes (model_metrics) and the correlations with DS, #collisions, RC and IS
-    (correlations). Episodes whose metrics are up to date for the current configuration are skipped;
-    running it twice is safe.
+    Per episode: the matches of detections to ground truth under both protocols (table matches), then
+    KITTI AP and AOS (3D IoU, R40), ID-AP, nuScenes AP and TP errors at 1 m, NDS and its ablations,
+    ID-NDS, ADE/FDE, per class and distance bin (table episode_metrics). Then the per-model means over
+    routes (model_metrics) and the correlations with DS, #collisions, RC and IS (correlations). Stages
+    whose fingerprint (inputs, code version, configuration) is unchanged are skipped; running it twice is
+    safe.
 
     \b
     Example:
@@ -47,7 +48,7 @@ def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, for
               f"{len(p.removed)} removed (metric config {p.config_hash})")
     if report.dry_run:
         for t in p.tasks[:20]:
-            out.print(f"  would compute {t.model} route {t.route_id} ({t.episode_id[:12]})")
+            out.print(f"  would compute {t.model} route {t.route_id} ({t.episode_id[:12]}): {', '.join(t.stages)}")
         if len(p.tasks) > 20:
             out.print(f"  ... and {len(p.tasks) - 20} more")
         return

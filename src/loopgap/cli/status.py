@@ -41,5 +41,11 @@ def command(ctx: click.Context, store: str | None) -> None:
     elif st.plan.tasks or not st.has_correlations:
         console.print(f"[yellow]stale[/yellow]: {len(st.plan.tasks)} episode(s) to compute, {st.plan.up_to_date} "
                       f"up to date (metric config {st.plan.config_hash}); run `loopgap recompute`")
+        per_stage: dict[str, int] = {}
+        for t in st.plan.tasks:
+            for name in t.stages:
+                per_stage[name] = per_stage.get(name, 0) + 1
+        if per_stage:
+            console.print("  by stage: " + ", ".join(f"{name} {n}" for name, n in per_stage.items()))
     else:
         console.print(f"up to date: {st.plan.up_to_date} episode(s) (metric config {st.plan.config_hash})")
