@@ -97,8 +97,9 @@ def plans(waypoints: pa.Table) -> tuple[np.ndarray, np.ndarray, np.ndarray] | No
     """
     if waypoints.num_rows == 0:
         return None
-    df = pl.from_arrow(waypoints).select("frame_idx", "given", "waypoint_idx", "x_m", "y_m")
-    assert isinstance(df, pl.DataFrame)
+    table = pl.from_arrow(waypoints)
+    assert isinstance(table, pl.DataFrame)
+    df = table.select("frame_idx", "given", "waypoint_idx", "x_m", "y_m")
     frames = np.unique(df["frame_idx"].to_numpy())
     k = int(df["waypoint_idx"].max()) + 1  # type: ignore[arg-type]
     out = {}
@@ -404,7 +405,7 @@ def _model_table(mean_rows: pl.DataFrame, outcomes: pl.DataFrame, columns: Seque
 
 def _pooled_rows(usable: pl.DataFrame, matches: Mapping[str, Matches], cfg: MetricsConfig) -> pl.DataFrame:
     """Per model, every detection metric summarised over the concatenation of its episodes' matches."""
-    out = []
+    out: list[dict[str, object]] = []
     for model in sorted(usable["model"].unique().to_list()):
         ids = [i for i in usable.filter(pl.col("model") == model)["episode_id"].to_list() if i in matches]
         if not ids:
