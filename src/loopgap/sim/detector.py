@@ -620,10 +620,17 @@ class DetectorState:
         self.frame_latent = np.zeros(b)  # dropout
         self.started = np.zeros(b, dtype=bool)
 
-        def col(attr: str) -> NDArrayFloat:
-            return np.array([getattr(p, attr) for p in self.profiles], dtype=np.float64)[:, None]
+        names = [f.name for f in dataclasses.fields(DetectorProfile) if f.name != "name"]
+        # One (B, F) matrix, so that a frame takes its episodes' rows with one ``take`` rather than one fancy
+        # index per factor (26 of them were ~4 % of the simulation).
+        self.factor_names: tuple[str, ...] = tuple(names)
+        self.factors: NDArrayFloat = np.array([[float(getattr(p, n)) for n in names] for p in self.profiles],
+                                              dtype=np.float64).reshape(b, len(names))
 
-        self.p = {f.name: col(f.name) for f in dataclasses.fields(DetectorProfile) if f.name != "name"}
+    def params(self, idx: NDArrayInt) -> dict[str, NDArrayFloat]:
+        """Each factor's ``(len(idx), 1)`` column for episodes ``idx`` (views into one gathered matrix)."""
+        rows = self.factors.take(idx, axis=0)
+        return {n: rows[:, i:i + 1] for i, n in enumerate(self.factor_names)}
 
     def draw(self, idx: NDArrayInt) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
         """Advance the AR(1) latents of episodes ``idx`` one frame.
@@ -645,7 +652,7 @@ class DetectorState:
             normals[j, :n_own] = rng.standard_normal((n_own, _N_LAT))
             frame[j] = rng.standard_normal()
             uniforms[j] = rng.random((ag + self.n_clutter, _N_UNI))
-        rho = self.p["temporal_corr"][idx]
+        rho = self.factors.take(idx, axis=0)[:, self.factor_names.index("temporal_corr"):][:, :1]
         started = self.started[idx]
         innov = np.sqrt(1 - rho ** 2)
         lat = np.where(started[:, None, None], rho[:, :, None] * self.latent[idx] + innov[:, :, None] * normals,
@@ -746,7 +753,7 @@ def detect(
     Raises:
         ValueError: A valid phantom slot beyond its episode's phantom count.
     """
-    p = {k: v[idx] for k, v in state.p.items()}
+    p = state.params(idx)
     lat_all, frame_lat, uni_all = state.draw(idx)
     b, a = gt_valid.shape
     g = ghost_boxes.shape[1]
