@@ -16,7 +16,7 @@ import scipy.stats
 
 from loopgap.config import AppConfig, CorrelateConfig
 from loopgap.demo import run_demo
-from loopgap.pipeline.correlate import UndefinedCorrelationWarning
+from loopgap.pipeline.stats import UndefinedCorrelationWarning
 from loopgap.store import open_store
 
 MODELS = ["perfect", "poor", "pointpillars@36h", "pvrcnnpp@72h", "second@72h"]

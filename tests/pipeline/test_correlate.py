@@ -223,7 +223,9 @@ def test_batch_warns_once_for_undefined_correlations() -> None:
     # RC constant over the models (every route completed): 2 metrics x 3 methods undefined, one warning.
     ds, a, b = _study_vectors()
     table = ModelTable(
-        models=tuple(f"m{i}" for i in range(16)), offline={"A": a, "B": b}, online={"DS": ds, "RC": np.full(16, 100.0)}
+        models=tuple(f"m{i}" for i in range(16)),
+        offline={"AP": a, "AOS": b},
+        online={"DS": ds, "RC": np.full(16, 100.0)},
     )
     with pytest.warns(UndefinedCorrelationWarning) as record:
         res = correlate_table(table, CorrelateConfig(n_resamples=0))
@@ -515,9 +517,9 @@ def test_rows_become_arrow_tables() -> None:
 
 def test_correlate_table_respects_config() -> None:
     ds, a, b = _study_vectors()
-    table = ModelTable(models=tuple(f"m{i}" for i in range(16)), offline={"A": a, "B": b}, online={"DS": ds})
+    table = ModelTable(models=tuple(f"m{i}" for i in range(16)), offline={"AP": a, "AOS": b}, online={"DS": ds})
     res = correlate_table(table, CorrelateConfig(methods=("kendall",), primary_method="kendall", n_resamples=0))
-    assert [(r.metric, r.outcome, r.method) for r in res] == [("A", "DS", "kendall"), ("B", "DS", "kendall")]
+    assert [(r.metric, r.outcome, r.method) for r in res] == [("AP", "DS", "kendall"), ("AOS", "DS", "kendall")]
 
 
 def test_fisher_z_interval_worked_number() -> None:

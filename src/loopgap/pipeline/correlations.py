@@ -54,6 +54,13 @@ __all__ = [
 # --- inputs -------------------------------------------------------------------------------------------------
 
 
+def _columns(values: Mapping[str, Any], n: int, what: str) -> dict[str, NDArrayFloat]:
+    """Every column as :func:`_as_vector`; a name that is not a registered column raises UnknownMetricError."""
+    for name in values:
+        parse_column(name)
+    return {k: _as_vector(v, n, f"{what}[{k!r}]") for k, v in values.items()}
+
+
 def _as_vector(values: Any, n: int, what: str) -> NDArrayFloat:
     """A read-only float64 copy of ``values``; ValueError unless its shape is (n,)."""
     arr = np.array(values, dtype=np.float64)
@@ -69,8 +76,12 @@ class ModelTable:
 
     Attributes:
         models: Model names, (n,), unique.
-        offline: Offline metric name -> values, each (n,); NaN where undefined for a model.
+        offline: Offline metric column (``names.column_name``) -> values, each (n,); NaN where undefined.
         online: Outcome name (DS, collisions, RC, IS) -> values, each (n,).
+
+    Raises:
+        ValueError: Duplicate models or a column of the wrong shape.
+        UnknownMetricError: A column name that is not registered.
     """
 
     models: tuple[str, ...]
@@ -83,8 +94,8 @@ class ModelTable:
             raise ValueError(f"model names must be unique, got {models}")
         n = len(models)
         object.__setattr__(self, "models", models)
-        object.__setattr__(self, "offline", {k: _as_vector(v, n, f"offline[{k!r}]") for k, v in self.offline.items()})
-        object.__setattr__(self, "online", {k: _as_vector(v, n, f"online[{k!r}]") for k, v in self.online.items()})
+        object.__setattr__(self, "offline", _columns(self.offline, n, "offline"))
+        object.__setattr__(self, "online", _columns(self.online, n, "online"))
 
     @property
     def n_models(self) -> int:
@@ -128,8 +139,8 @@ class RouteTable:
             raise ValueError("each (model, route) pair must appear once; average repetitions first")
         object.__setattr__(self, "models", models)
         object.__setattr__(self, "routes", routes)
-        object.__setattr__(self, "offline", {k: _as_vector(v, n, f"offline[{k!r}]") for k, v in self.offline.items()})
-        object.__setattr__(self, "online", {k: _as_vector(v, n, f"online[{k!r}]") for k, v in self.online.items()})
+        object.__setattr__(self, "offline", _columns(self.offline, n, "offline"))
+        object.__setattr__(self, "online", _columns(self.online, n, "online"))
 
 
 @dataclass(frozen=True, kw_only=True)
