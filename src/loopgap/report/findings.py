@@ -72,12 +72,12 @@ def _best_sentence(study: CorrelationStudy, outcome: str, n: int, lead: bool) ->
 
 def _inverse_distance_sentences(study: CorrelationStudy, outcomes: Sequence[str], headline: Sequence[str]) -> list[str]:
     metrics = study.metrics()
-    pairs = [m for m in metrics if not has_distance_bin(m) and unweighted(m) in metrics]
+    plain_of = {m: p for m in metrics if not has_distance_bin(m) and (p := unweighted(m)) in metrics}
     # The headline pairs (ID-AP, ID-NDS: those in the summary figure) when there are any, not every TP error.
-    pairs = [m for m in pairs if m in headline] or pairs
+    pairs = [m for m in plain_of if m in headline] or list(plain_of)
     parts = []
     for m in pairs:
-        plain = unweighted(m)
+        plain = plain_of[m]
         changes = []
         for o in outcomes:
             a, b = study.get(plain, o), study.get(m, o)
