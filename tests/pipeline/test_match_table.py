@@ -193,3 +193,23 @@ def test_matches_is_queryable_with_loopgap_query(recomputed: tuple[Path, Recompu
         "AND g.frame_idx = m.frame_idx AND g.id = m.gt_id AND g.class = m.class "
         "WHERE m.side = 'detection' AND m.tp").column(0)[0].as_py()
     assert n_tp > 0 and joined == n_tp
+
+
+def test_the_aggregate_reads_only_matches_of_the_current_configuration(recomputed: tuple[Path, RecomputeReport],
+                                                                       tmp_path: Path) -> None:
+    """A part written under another metric configuration (a run killed after its matches, before its
+    metrics) is not pooled: the footer's statistics say which configuration it holds."""
+    from loopgap.pipeline.runner import _written_with
+
+    root = recomputed[0]
+    eid, model, _ = _one_episode(root)
+    path = part_path(root, "matches", eid, {"model": model})
+    chash = stages.config_hash(CFG)
+    assert _written_with(path, chash) and not _written_with(path, "0" * 16)
+    rows = pq.read_table(path)
+    other = rows.set_column(rows.schema.get_field_index("config_hash"), "config_hash",
+                            pa.array(["0" * 16] * rows.num_rows))
+    pq.write_table(other, tmp_path / "other.parquet")
+    assert not _written_with(tmp_path / "other.parquet", chash)
+    pq.write_table(rows.slice(0, 0), tmp_path / "empty.parquet")
+    assert _written_with(tmp_path / "empty.parquet", chash)

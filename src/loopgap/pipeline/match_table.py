@@ -38,6 +38,11 @@ _NUSC_DET = {"gt_weight": "nusc_gt_weight", "scale_err": "scale_err", "orient_er
              "vel_err_mps": "vel_err_mps"}
 
 
+#: The columns :func:`matches_from_table` reads (the others are for readers of the table).
+REBUILD_COLUMNS = ("protocol", "distance_bin", "side", "frame_idx", "row_idx", "class", "partner_row_idx", "tp",
+                   "score", "dist_m", "weight", "iou", "center_dist_m", *_KITTI_DET, *_NUSC_DET)
+
+
 def source_rows(boxes: BoxSet, matched: DetMatches | GtMatches, cfg: MetricsConfig) -> NDArrayInt:
     """The input row of every match row: ``(N,)`` indices into ``boxes`` in the matches' order.
 

@@ -35,6 +35,7 @@ from loopgap.config import AppConfig
 from loopgap.errors import StoreError
 from loopgap.pipeline import stages
 from loopgap.pipeline.correlations import CorrelationStudy
+from loopgap.pipeline.match_table import REBUILD_COLUMNS
 from loopgap.pipeline.plan import MIN_MODELS, Plan, StageResult, Task, episode_stages, plan, stage
 from loopgap.store import open_store, refresh_catalog, write_table
 from loopgap.store.heal import heal_derived
@@ -150,19 +151,47 @@ def _store_inputs(root: Path, names: tuple[str, ...], cfg: AppConfig, made: Mapp
         elif name == "matches":
             with_rows = set(out["episode_metrics"]["episode_id"].unique().to_list()) \
                 if "episode_metrics" in out else None
-            parts = {}
-            for eid, path in _present(root)["matches"].items():
-                if with_rows is not None and eid not in with_rows:
-                    continue
-                part = pq.read_table(path)
-                if part.num_rows == 0 or part.column("config_hash")[0].as_py() == chash:
-                    parts[eid] = part
-            out[name] = parts
+            paths = {eid: path for eid, path in _present(root)["matches"].items()
+                     if (with_rows is None or eid in with_rows) and _written_with(path, chash)}
+            out[name] = _Parts(paths, REBUILD_COLUMNS)
         elif spec(name).kind == "base":
             out[name] = store.table(name).collect()
         else:
             raise StoreError(root, f"{name} is read from the stage that writes it in the same run")
     return out
+
+
+class _Parts(Mapping[str, pa.Table]):
+    """Per-episode parts by episode id, each read when it is looked up, so that a stage that turns every
+    part into something smaller (the aggregate stage rebuilds the matches) never holds all of them."""
+
+    def __init__(self, paths: Mapping[str, Path], columns: tuple[str, ...]) -> None:
+        self._paths = dict(paths)
+        self._columns = list(columns)
+
+    def __getitem__(self, key: str) -> pa.Table:
+        # Give back what decoding the previous part left in the allocator's caches (mimalloc keeps it: +80 MB
+        # of resident memory on 20 episodes of 8,000 rows, for 11 MB of rebuilt matches).
+        pa.default_memory_pool().release_unused()
+        return pq.read_table(self._paths[key], columns=self._columns, use_threads=False)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._paths)
+
+    def __len__(self) -> int:
+        return len(self._paths)
+
+
+def _written_with(path: Path, chash: str) -> bool:
+    """Whether a per-episode part holds rows of the configuration ``chash`` (from its footer's statistics;
+    a part without rows holds rows of any)."""
+    meta = pq.ParquetFile(path).metadata
+    if meta.num_rows == 0:
+        return True
+    col = meta.schema.names.index("config_hash")
+    stats = [meta.row_group(i).column(col).statistics for i in range(meta.num_row_groups)]
+    return all(st is not None and st.has_min_max and st.min == st.max == chash for st in stats
+               if st is None or st.num_values)
 
 
 def _run_store_stage(root: Path, name: str, cfg: AppConfig, made: dict[str, Any]) -> StageResult | None:
