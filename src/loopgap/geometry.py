@@ -1,10 +1,19 @@
-"""Rotated-box geometry: BEV corners, rotated BEV IoU and 3D IoU, pure NumPy float64 and vectorised.
+"""Geometry, the one home of boxes, frames and angles: column orders, angle wrapping, ego <-> world
+transforms, BEV corners, rotated BEV IoU and 3D IoU; pure NumPy float64 and vectorised.
 
 Box conventions (ARCHITECTURE.md): ego (LiDAR) frame, x forward, y left, z up; ``l`` along the heading, ``w``
 across it; ``yaw`` counter-clockwise from +x in radians; ``z`` is the box *centre*.
 
-* BEV box: ``(x, y, l, w, yaw)``, shape ``(N, 5)``.
-* 3D box: ``(x, y, z, l, w, h, yaw)``, shape ``(N, 7)``.
+* BEV box: ``(x, y, l, w, yaw)``, shape ``(N, 5)`` (:data:`BEV_COLUMNS`).
+* 3D box: ``(x, y, z, l, w, h, yaw)``, shape ``(N, 7)`` (:data:`BOX_COLUMNS`); ``boxes[..., BEV_OF_BOX]`` is its
+  BEV box.
+
+Frames: a pose ``(x_m, y_m, yaw_rad)`` places the ego in the world (2D, the z axes coincide). A world point
+``p`` is ``R(yaw) @ q + (x, y)`` for its ego-frame coordinates ``q``; headings differ by the pose's yaw and are
+wrapped to (-pi, pi]; velocities (free vectors) only rotate. Every transform here broadcasts a ``(..., 3)``
+pose against the leading axes of its input, so one call moves ``(B, A, 2)`` points of ``B`` episodes with
+``(B, 1, 3)`` poses, or ``(N, 7)`` boxes each with its own ``(N, 3)`` pose. The arithmetic of each transform is
+the simulator's and tracker's, operation for operation: their logs are byte-identical through these functions.
 
 The BEV intersection of two rectangles is a convex polygon; its area is obtained without building it, by
 Green's theorem: twice the area is the sum, over the boundary pieces, of ``cross(p, q)``; the boundary of
@@ -33,18 +42,49 @@ NaN.
 
 from __future__ import annotations
 
+from typing import Final
+
 import numpy as np
+import numpy.typing as npt
 
 from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 __all__ = [
+    "BEV_COLUMNS",
+    "BEV_OF_BOX",
+    "BEV_YAW",
+    "BOX_COLUMNS",
+    "BOX_SIZE",
+    "BOX_YAW",
     "bev_area_intersection_pairs",
     "bev_corners",
     "bev_iou_matrix",
     "bev_iou_pairs",
+    "ego_to_world_boxes",
+    "ego_to_world_points",
+    "ego_to_world_velocities",
+    "ego_to_world_yaws",
     "iou3d_matrix",
     "iou3d_pairs",
+    "world_to_ego_boxes",
+    "world_to_ego_points",
+    "world_to_ego_velocities",
+    "world_to_ego_yaws",
+    "wrap_angle",
 ]
+
+#: Column order of a 3D box array ``(..., 7)``: centre, length (along the heading), width, height, heading.
+#: The log's box fields (``logs.BOX_FIELDS``: ``x_m`` ... ``yaw_rad``) follow the same order.
+BOX_COLUMNS: Final = ("x", "y", "z", "l", "w", "h", "yaw")
+#: Column order of a BEV box array ``(..., 5)``.
+BEV_COLUMNS: Final = ("x", "y", "l", "w", "yaw")
+#: The columns of a 3D box that make its BEV box: ``boxes[..., BEV_OF_BOX]`` is ``(..., 5)``.
+BEV_OF_BOX: Final = tuple(BOX_COLUMNS.index(c) for c in BEV_COLUMNS)
+#: The heading column of a 3D box and of a BEV box.
+BOX_YAW: Final = BOX_COLUMNS.index("yaw")
+BEV_YAW: Final = BEV_COLUMNS.index("yaw")
+#: The size columns ``l, w, h`` of a 3D box.
+BOX_SIZE: Final = slice(BOX_COLUMNS.index("l"), BOX_COLUMNS.index("h") + 1)
 
 #: Relative tolerance of the inside test (times the pair's largest box dimension, at least 1 m).
 _INSIDE_TOL = 1e-12
@@ -55,6 +95,160 @@ _CORNER_SX = np.array([0.5, -0.5, -0.5, 0.5])
 _CORNER_SY = np.array([0.5, 0.5, -0.5, -0.5])
 
 
+def wrap_angle(a: npt.ArrayLike, *, exact_in_range: bool = False) -> NDArrayFloat:
+    """Angles wrapped to (-pi, pi] (``np.pi``, the float): ``mod(a + pi, 2 pi) - pi``, with -pi sent to pi.
+
+    The result always lies in the closed-open range: the modulo lies in [0, 2 pi] (2 pi when ``a + pi`` is
+    a tiny negative number), so ``w`` lies in [-pi, pi] and the one value -pi is replaced by pi. NaN and
+    infinities give NaN.
+
+    Two variants, because the simulator's logs depend on the last bit: the modulo moves an angle that is
+    already in range by up to an ulp. The default (the tracker's and the simulator's frame transforms)
+    always goes through it; ``exact_in_range=True`` (the simulated detector's boxes) returns angles already
+    in (-pi, pi] bit for bit, and is idempotent.
+
+    Args:
+        a: Angles in radians, any shape.
+        exact_in_range: Leave angles already in (-pi, pi] untouched.
+
+    Returns:
+        float64 angles of ``a``'s shape, in (-pi, pi].
+    """
+    a = np.asarray(a, dtype=np.float64)
+    w = np.mod(a + np.pi, 2 * np.pi) - np.pi
+    w = np.where(w == -np.pi, np.pi, w)
+    if exact_in_range:
+        w = np.where((a > -np.pi) & (a <= np.pi), a, w)
+    return w
+
+
+def _pose(pose: npt.ArrayLike) -> NDArrayFloat:
+    """``pose`` as a float64 ``(..., 3)`` array or raise ``ValueError``."""
+    p = np.asarray(pose, dtype=np.float64)
+    if p.ndim == 0 or p.shape[-1] != 3:
+        raise ValueError(f"pose: expected shape (..., 3) (x_m, y_m, yaw_rad), got {p.shape}")
+    return p
+
+
+def _vectors(v: npt.ArrayLike, name: str) -> NDArrayFloat:
+    """``v`` as a float64 ``(..., 2)`` array or raise ``ValueError``."""
+    a = np.asarray(v, dtype=np.float64)
+    if a.ndim == 0 or a.shape[-1] != 2:
+        raise ValueError(f"{name}: expected shape (..., 2), got {a.shape}")
+    return a
+
+
+def world_to_ego_points(xy: npt.ArrayLike, pose: npt.ArrayLike) -> NDArrayFloat:
+    """World points into the ego frame of ``pose``.
+
+    Args:
+        xy: ``(..., 2)`` world points ``x, y`` in m.
+        pose: ``(..., 3)`` ego poses ``x_m, y_m, yaw_rad`` in the world, whose leading axes broadcast
+            against ``xy.shape[:-1]``.
+
+    Returns:
+        ``(..., 2)`` points in the ego frame (the broadcast leading shape).
+
+    Raises:
+        ValueError: ``xy`` is not ``(..., 2)`` or ``pose`` not ``(..., 3)``.
+    """
+    xy, p = _vectors(xy, "xy"), _pose(pose)
+    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
+    dx, dy = xy[..., 0] - p[..., 0], xy[..., 1] - p[..., 1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
+
+def ego_to_world_points(xy: npt.ArrayLike, pose: npt.ArrayLike) -> NDArrayFloat:
+    """Ego-frame points into the world: the inverse of :func:`world_to_ego_points` (same shapes)."""
+    xy, p = _vectors(xy, "xy"), _pose(pose)
+    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
+    return np.stack([p[..., 0] + c * xy[..., 0] - s * xy[..., 1], p[..., 1] + s * xy[..., 0] + c * xy[..., 1]],
+                    axis=-1)
+
+
+def world_to_ego_yaws(yaw: npt.ArrayLike, pose: npt.ArrayLike) -> NDArrayFloat:
+    """World headings into the ego frame of ``pose``.
+
+    Args:
+        yaw: ``(...)`` world headings in rad.
+        pose: ``(..., 3)`` ego poses whose leading axes broadcast against ``yaw``'s shape.
+
+    Returns:
+        ``(...)`` headings relative to the ego, wrapped to (-pi, pi] by :func:`wrap_angle`.
+
+    Raises:
+        ValueError: ``pose`` is not ``(..., 3)``.
+    """
+    return wrap_angle(np.asarray(yaw, dtype=np.float64) - _pose(pose)[..., 2])
+
+
+def ego_to_world_yaws(yaw: npt.ArrayLike, pose: npt.ArrayLike) -> NDArrayFloat:
+    """Ego-frame headings into the world: the inverse of :func:`world_to_ego_yaws` (same shapes)."""
+    return wrap_angle(np.asarray(yaw, dtype=np.float64) + _pose(pose)[..., 2])
+
+
+def world_to_ego_velocities(v: npt.ArrayLike, pose: npt.ArrayLike) -> NDArrayFloat:
+    """World velocities (or any free vectors) into the ego axes of ``pose``: a rotation only.
+
+    Args:
+        v: ``(..., 2)`` vectors in world axes (``vx, vy`` in m/s); NaN rows stay NaN.
+        pose: ``(..., 3)`` ego poses (only the yaw is used) whose leading axes broadcast against
+            ``v.shape[:-1]``.
+
+    Returns:
+        ``(..., 2)`` the same vectors in ego axes (over ground: the ego's own motion is not subtracted).
+
+    Raises:
+        ValueError: ``v`` is not ``(..., 2)`` or ``pose`` not ``(..., 3)``.
+    """
+    v, p = _vectors(v, "v"), _pose(pose)
+    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
+    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
+
+
+def ego_to_world_velocities(v: npt.ArrayLike, pose: npt.ArrayLike) -> NDArrayFloat:
+    """Ego-axes vectors into world axes: the inverse of :func:`world_to_ego_velocities` (same shapes)."""
+    v, p = _vectors(v, "v"), _pose(pose)
+    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
+    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
+
+
+def _boxes_like(boxes: npt.ArrayLike) -> NDArrayFloat:
+    """A float64 copy of ``(..., 7)`` boxes or ``ValueError``."""
+    b = np.array(boxes, dtype=np.float64, copy=True)
+    if b.ndim == 0 or b.shape[-1] != len(BOX_COLUMNS):
+        raise ValueError(f"boxes: expected shape (..., {len(BOX_COLUMNS)}), got {b.shape}")
+    return b
+
+
+def world_to_ego_boxes(boxes: npt.ArrayLike, pose: npt.ArrayLike) -> NDArrayFloat:
+    """World 3D boxes into the ego frame of ``pose``: centres as points, headings as yaws, the rest kept.
+
+    Args:
+        boxes: ``(..., 7)`` boxes :data:`BOX_COLUMNS` in the world.
+        pose: ``(..., 3)`` ego poses whose leading axes broadcast against ``boxes.shape[:-1]`` (and do not
+            add axes to it).
+
+    Returns:
+        ``(..., 7)`` a new array of the boxes in the ego frame.
+
+    Raises:
+        ValueError: ``boxes`` is not ``(..., 7)`` or ``pose`` not ``(..., 3)``.
+    """
+    out = _boxes_like(boxes)
+    out[..., :2] = world_to_ego_points(out[..., :2], pose)
+    out[..., BOX_YAW] = world_to_ego_yaws(out[..., BOX_YAW], pose)
+    return out
+
+
+def ego_to_world_boxes(boxes: npt.ArrayLike, pose: npt.ArrayLike) -> NDArrayFloat:
+    """Ego-frame 3D boxes into the world: the inverse of :func:`world_to_ego_boxes` (same shapes)."""
+    out = _boxes_like(boxes)
+    out[..., :2] = ego_to_world_points(out[..., :2], pose)
+    out[..., BOX_YAW] = ego_to_world_yaws(out[..., BOX_YAW], pose)
+    return out
+
+
 def _check_boxes(boxes: object, ncols: int, name: str) -> NDArrayFloat:
     """Return ``boxes`` as a float64 ``(N, ncols)`` array or raise ``ValueError``."""
     arr = np.asarray(boxes, dtype=np.float64)
@@ -62,7 +256,7 @@ def _check_boxes(boxes: object, ncols: int, name: str) -> NDArrayFloat:
         raise ValueError(f"{name}: expected shape (N, {ncols}), got {arr.shape}")
     if not np.isfinite(arr).all():
         raise ValueError(f"{name}: boxes must be finite")
-    dims = arr[:, 2:4] if ncols == 5 else arr[:, 3:6]
+    dims = arr[:, 2:4] if ncols == len(BEV_COLUMNS) else arr[:, BOX_SIZE]
     if (dims < 0).any():
         raise ValueError(f"{name}: box dimensions must be >= 0")
     return arr
@@ -280,7 +474,7 @@ def bev_iou_pairs(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayFloat:
 
 def _iou3d_pairs_unchecked(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayFloat:
     """Unchecked :func:`iou3d_pairs`."""
-    inter_bev = _pair_intersection(a[:, [0, 1, 3, 4, 6]], b[:, [0, 1, 3, 4, 6]])
+    inter_bev = _pair_intersection(a[:, BEV_OF_BOX], b[:, BEV_OF_BOX])
     top = np.minimum(a[:, 2] + 0.5 * a[:, 5], b[:, 2] + 0.5 * b[:, 5])
     bottom = np.maximum(a[:, 2] - 0.5 * a[:, 5], b[:, 2] - 0.5 * b[:, 5])
     inter = inter_bev * np.maximum(top - bottom, 0.0)

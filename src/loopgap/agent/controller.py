@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from loopgap._typing import NDArrayFloat, NDArrayInt
+from loopgap.geometry import wrap_angle
 
 __all__ = ["BicycleModel", "ControllerConfig", "PIDBank", "PlantController", "VehicleConfig"]
 
@@ -178,7 +179,7 @@ class BicycleModel:
         yaw_mid = self.yaw + 0.5 * yaw_rate * dt_s
         x = self.x + v_mid * np.cos(yaw_mid) * dt_s
         y = self.y + v_mid * np.sin(yaw_mid) * dt_s
-        yaw = np.mod(self.yaw + yaw_rate * dt_s + np.pi, 2 * np.pi) - np.pi
+        yaw = wrap_angle(self.yaw + yaw_rate * dt_s)
         if active is not None:
             x, y = np.where(active, x, self.x), np.where(active, y, self.y)
             yaw, v = np.where(active, yaw, self.yaw), np.where(active, v, self.speed)

@@ -26,49 +26,12 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
+from loopgap.geometry import ego_to_world_boxes, world_to_ego_boxes, world_to_ego_velocities
 
-__all__ = ["TrackerConfig", "Tracker", "Tracks", "ego_to_world", "world_to_ego", "wrap_angle"]
+__all__ = ["TrackerConfig", "Tracker", "Tracks"]
 
 #: Cost given to forbidden pairs (other class, beyond the gate); larger than any real distance.
 _FORBIDDEN = 1e6
-
-
-def wrap_angle(a: NDArrayFloat) -> NDArrayFloat:
-    """Angles wrapped to (-pi, pi]."""
-    w = np.mod(np.asarray(a, dtype=np.float64) + np.pi, 2.0 * np.pi) - np.pi
-    return np.where(w == -np.pi, np.pi, w)
-
-
-def ego_to_world(boxes: NDArrayFloat, pose: tuple[float, float, float]) -> NDArrayFloat:
-    """Boxes from the ego frame to the world frame.
-
-    Args:
-        boxes: ``(N, 7)`` in the ego frame.
-        pose: Ego pose ``(x_m, y_m, yaw_rad)`` in the world frame.
-
-    Returns:
-        ``(N, 7)`` in the world frame.
-    """
-    x0, y0, yaw0 = pose
-    c, s = np.cos(yaw0), np.sin(yaw0)
-    out = np.array(boxes, dtype=np.float64, copy=True)
-    out[:, 0] = x0 + c * boxes[:, 0] - s * boxes[:, 1]
-    out[:, 1] = y0 + s * boxes[:, 0] + c * boxes[:, 1]
-    out[:, 6] = wrap_angle(boxes[:, 6] + yaw0)
-    return out
-
-
-def world_to_ego(boxes: NDArrayFloat, pose: tuple[float, float, float]) -> NDArrayFloat:
-    """Inverse of :func:`ego_to_world`."""
-    x0, y0, yaw0 = pose
-    c, s = np.cos(yaw0), np.sin(yaw0)
-    dx = boxes[:, 0] - x0
-    dy = boxes[:, 1] - y0
-    out = np.array(boxes, dtype=np.float64, copy=True)
-    out[:, 0] = c * dx + s * dy
-    out[:, 1] = -s * dx + c * dy
-    out[:, 6] = wrap_angle(boxes[:, 6] - yaw0)
-    return out
 
 
 @dataclass(frozen=True)
@@ -200,7 +163,7 @@ class Tracker:
         slot = np.full(self._next_id.size, -1, dtype=np.int64)
         slot[scenes] = np.arange(scenes.size)
         d_slot = slot[scene]
-        det = _to_world(boxes, poses[d_slot])
+        det = ego_to_world_boxes(boxes, poses[d_slot])
         st = self._s
         r_slot = slot[st[:, _SCENE].astype(np.int64)]
         upd = r_slot >= 0
@@ -240,9 +203,7 @@ class Tracker:
         # velocities, and its detectors have no velocity head); a detection that starts a track has none yet.
         det_vel = np.full((n_det, 2), np.nan)
         det_vel[cols] = st[rows, _VEL:_VEL + 2]
-        dc, ds = np.cos(poses[d_slot, 2]), np.sin(poses[d_slot, 2])
-        self.last_detection_velocity_mps = np.stack(
-            [dc * det_vel[:, 0] + ds * det_vel[:, 1], -ds * det_vel[:, 0] + dc * det_vel[:, 1]], axis=1)
+        self.last_detection_velocity_mps = world_to_ego_velocities(det_vel, poses[d_slot])
         st[rows, _LAST:_LAST + 2] = det[cols, :2]
         st[rows, _BOX:_BOX + 7] = det[cols]
         st[upd, _GAP] += 1.0
@@ -280,31 +241,9 @@ class Tracker:
         sel = r_slot >= 0
         st, r_slot = st[sel], r_slot[sel]
         pose = poses[r_slot]
-        boxes = _to_ego(st[:, _BOX:_BOX + 7], pose)
-        c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
-        vx, vy = st[:, _VEL], st[:, _VEL + 1]
-        vel = np.stack([c * vx + s * vy, -s * vx + c * vy], axis=1)
+        boxes = world_to_ego_boxes(st[:, _BOX:_BOX + 7], pose)
+        vel = world_to_ego_velocities(st[:, _VEL:_VEL + 2], pose)
         ids, cls = st[:, _ID].astype(np.int64), st[:, _CLS].astype(np.int64)
         age, hits, conf = st[:, _AGE].astype(np.int64), st[:, _HITS].astype(np.int64), st[:, _CONF] > 0
         return Tracks(ids, cls, boxes, vel, age, hits, conf), r_slot
 
-
-def _to_world(boxes: NDArrayFloat, pose: NDArrayFloat) -> NDArrayFloat:
-    """``(N, 7)`` ego-frame boxes to the world, each with its own ``(N, 3)`` pose."""
-    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
-    out = boxes.copy()
-    out[:, 0] = pose[:, 0] + c * boxes[:, 0] - s * boxes[:, 1]
-    out[:, 1] = pose[:, 1] + s * boxes[:, 0] + c * boxes[:, 1]
-    out[:, 6] = wrap_angle(boxes[:, 6] + pose[:, 2])
-    return out
-
-
-def _to_ego(boxes: NDArrayFloat, pose: NDArrayFloat) -> NDArrayFloat:
-    """Inverse of :func:`_to_world`."""
-    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
-    dx, dy = boxes[:, 0] - pose[:, 0], boxes[:, 1] - pose[:, 1]
-    out = boxes.copy()
-    out[:, 0] = c * dx + s * dy
-    out[:, 1] = -s * dx + c * dy
-    out[:, 6] = wrap_angle(boxes[:, 6] - pose[:, 2])
-    return out

@@ -58,6 +58,7 @@ from scipy.special import ndtr, ndtri
 from scipy.stats import rankdata
 
 from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
+from loopgap.geometry import BOX_YAW, wrap_angle
 
 __all__ = [
     "DEFAULT_MODELS",
@@ -570,7 +571,7 @@ def phantom_sites(profile: DetectorProfile, seed_seq: np.random.SeedSequence, le
     aligned = rng.random(p) < 0.8
     yaw = np.where(aligned, np.where(rng.random(p) < 0.5, 0.0, np.pi) + 0.15 * rng.standard_normal(p),
                    rng.uniform(-np.pi, np.pi, p))
-    yaw = _wrap(yaw)
+    yaw = wrap_angle(yaw, exact_in_range=True)
     vanish = rng.random(p) < 0.6
     r_near = np.where(vanish, rng.uniform(3.0, 15.0, p), 0.0)
     r_far = rng.uniform(20.0, 50.0, p)
@@ -686,20 +687,13 @@ def _occluded_fraction(xy: NDArrayFloat, half_width: NDArrayFloat, valid: NDArra
     d = np.hypot(xy[..., 0], xy[..., 1])
     theta = np.arctan2(xy[..., 1], xy[..., 0])
     alpha = np.arctan2(half_width, np.maximum(d, 0.1))
-    dtheta = np.mod(theta[:, None, :] - theta[:, :, None] + np.pi, 2 * np.pi) - np.pi  # [b, i, j] = j - i
+    dtheta = wrap_angle(theta[:, None, :] - theta[:, :, None])  # [b, i, j] = j - i
     lo = np.maximum(-alpha[:, :, None], dtheta - alpha[:, None, :])
     hi = np.minimum(alpha[:, :, None], dtheta + alpha[:, None, :])
     overlap = np.maximum(hi - lo, 0.0)
     closer = (d[:, :, None] < d[:, None, :]) & valid[:, :, None]
     shadow = np.where(closer, overlap, 0.0).sum(axis=1)
     return np.clip(shadow / np.maximum(2 * alpha, 1e-6), 0.0, 1.0)
-
-
-def _wrap(a: NDArrayFloat) -> NDArrayFloat:
-    """Angles into (-pi, pi]; those already there are left bit-exact."""
-    w = np.mod(a + np.pi, 2 * np.pi) - np.pi
-    w = np.where(w <= -np.pi, np.pi, w)
-    return np.where((a > -np.pi) & (a <= np.pi), a, w)
 
 
 def _sigmoid(x: NDArrayFloat) -> NDArrayFloat:
@@ -860,7 +854,7 @@ def detect(
     out_scores = np.concatenate([scores[seen], dup_scores[dup], g_scores[fires], p_scores[p_fire],
                                  c_scores[clutter]])
     out_ep = np.concatenate([ep(a)[seen], ep(a)[dup], ep(g)[fires], ep(n_ph)[p_fire], ep(nc)[clutter]])
-    out_boxes[:, 6] = _wrap(out_boxes[:, 6])
+    out_boxes[:, BOX_YAW] = wrap_angle(out_boxes[:, BOX_YAW], exact_in_range=True)
     order = np.argsort(out_ep, kind="stable")
     return out_boxes[order], out_cls[order], np.clip(out_scores[order], 0.0, 1.0), out_ep[order]
 

@@ -26,7 +26,13 @@ from loopgap.agent.planner import ROUTE_POINTS, ROUTE_SPACING_M, WAYPOINT_DT_S, 
 from loopgap.agent.postprocess import PostprocessConfig, bev_overlap, postprocess
 from loopgap.agent.tracker import Tracker, TrackerConfig
 from loopgap.config import AgentConfig, SimConfig
-from loopgap.geometry import bev_area_intersection_pairs
+from loopgap.geometry import (
+    bev_area_intersection_pairs,
+    world_to_ego_points,
+    world_to_ego_velocities,
+    world_to_ego_yaws,
+    wrap_angle,
+)
 from loopgap.logs import EpisodeMeta, EpisodeWriter
 from loopgap.logs.contract import CLASSES
 from loopgap.sim import foxglove as fox
@@ -124,23 +130,10 @@ def phantom_seed(seed: int, route_id: int, model: str) -> np.random.SeedSequence
     return np.random.SeedSequence([int(seed), int(route_id), zlib.crc32(model.encode()), 0x9A47])
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    w = np.mod(a + np.pi, 2 * np.pi) - np.pi
-    return np.where(w <= -np.pi, np.pi, w)
-
-
-def _to_ego(xy: np.ndarray, yaw: np.ndarray, pose: tuple[np.ndarray, np.ndarray, np.ndarray]
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """World ``(B, A, 2)`` points and ``(B, A)`` yaws into each episode's ego frame."""
-    ex, ey, eyaw = pose
-    c, s = np.cos(eyaw)[:, None], np.sin(eyaw)[:, None]
-    dx, dy = xy[..., 0] - ex[:, None], xy[..., 1] - ey[:, None]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1), _wrap(yaw - eyaw[:, None])
-
-
-def _rotate_to_ego(v: np.ndarray, eyaw: np.ndarray) -> np.ndarray:
-    c, s = np.cos(eyaw)[:, None], np.sin(eyaw)[:, None]
-    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
+def _ego_poses(pose: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """The ``(B,)`` arrays ``(x, y, yaw)`` of a batch's ego poses as ``(B, 1, 3)``, which the
+    :mod:`loopgap.geometry` transforms broadcast over each episode's ``A`` objects."""
+    return np.stack(pose, axis=-1)[:, None]
 
 
 class _Projector:
@@ -172,7 +165,7 @@ class _Projector:
         x = x + np.cos(h) * extra
         y = y + np.sin(h) * extra
         v = np.interp(inside, route.s, route.target_speed)
-        rel, _ = _to_ego(np.stack([x, y], axis=-1), h, pose)
+        rel = world_to_ego_points(np.stack([x, y], axis=-1), _ego_poses(pose))
         return np.concatenate([rel, v[..., None]], axis=-1)
 
 
@@ -370,8 +363,9 @@ def run_route_batch(
             wvel = np.concatenate([np.broadcast_to(pv[None], (na, n_path, 2)), mvel, fvel], axis=1)
             present = np.concatenate([np.broadcast_to(pp[None], (na, n_path)), m_present, f_present],
                                      axis=1) & ~removed[ia]
-            rel, ryaw = _to_ego(wxy, wyaw, pose)
-            rvel = _rotate_to_ego(wvel, pose[2])
+            ego_pose = _ego_poses(pose)
+            rel, ryaw = world_to_ego_points(wxy, ego_pose), world_to_ego_yaws(wyaw, ego_pose)
+            rvel = world_to_ego_velocities(wvel, ego_pose)
             gt = np.zeros((na, n_act, 7))
             gt[..., :2] = rel
             gt[..., 2] = 0.5 * size[None, :, 2]
@@ -419,7 +413,7 @@ def run_route_batch(
             lights = route.light_state(t)
             tail = s_ego[ia] + tail_back
             s_centre = s_ego[ia] + EGO_CENTRE_X_M
-            along_lane = (np.abs(lat) < 0.5 * LANE_WIDTH_M) & (np.cos(_wrap(pose[2] - np.interp(
+            along_lane = (np.abs(lat) < 0.5 * LANE_WIDTH_M) & (np.cos(wrap_angle(pose[2] - np.interp(
                 s_ego[ia], route.s, route.heading))) > 0.0)
             ran = [("red_light", "Agent ran a red light {id}", hit)
                    for hit in red_test.step(ia, tail_prev[ia], tail, lat, lights == RED)]
@@ -437,8 +431,10 @@ def run_route_batch(
             # --- perception ---
             # Only actors and ghost sites in range of some episode are handed to the detector.
             acols = np.flatnonzero(near.any(axis=0))
-            grel_all, gyaw_all = _to_ego(np.broadcast_to(traffic.ghost_xy[None], (na, n_ghost, 2)),
-                                         np.broadcast_to(traffic.ghost_yaw[None], (na, n_ghost)), pose)
+            # (n_ghost,) world sites against (na, 1, 3) poses broadcast to (na, n_ghost).
+            ego_pose = _ego_poses(pose)
+            grel_all = world_to_ego_points(traffic.ghost_xy, ego_pose)
+            gyaw_all = world_to_ego_yaws(traffic.ghost_yaw, ego_pose)
             gcols = np.flatnonzero((np.hypot(grel_all[..., 0], grel_all[..., 1]) <= sim.gt_radius_m).any(axis=0))
             gh = np.zeros((na, gcols.size, 7))
             gh[..., :2] = grel_all[:, gcols]
@@ -615,7 +611,8 @@ class _PhantomTable:
     def boxes(self, idx: np.ndarray, pose: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray,
                                                                                               np.ndarray]:
         """Boxes ``(len(idx), P, 7)`` of the episodes ``idx`` in their ego frames, and which are visible."""
-        rel, yaw = _to_ego(self.xy[idx], self.yaw[idx], pose)
+        ego_pose = _ego_poses(pose)
+        rel, yaw = world_to_ego_points(self.xy[idx], ego_pose), world_to_ego_yaws(self.yaw[idx], ego_pose)
         out = np.zeros((*rel.shape[:2], 7))
         out[..., :2] = rel
         out[..., 2] = 0.5 * self.size[idx][..., 2]

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
+from loopgap.geometry import BOX_YAW, wrap_angle
 from loopgap.sim.routes import CONTROL_LIGHT, CONTROL_STOP, LANE_WIDTH_M, RED, YELLOW, Route, route_seed
 
 __all__ = ["CAR", "PEDESTRIAN", "Followers", "Traffic", "make_traffic"]
@@ -116,7 +117,7 @@ class Traffic:
         boxes[:, 0], boxes[:, 1] = x, y
         boxes[:, 2] = 0.5 * self.size[: s.size, 2]
         boxes[:, 3:6] = self.size[: s.size]
-        boxes[:, 6] = np.mod(yaw + np.pi, 2 * np.pi) - np.pi
+        boxes[:, BOX_YAW] = wrap_angle(yaw)
         vel = np.stack([v * np.cos(yaw), v * np.sin(yaw)], axis=1)
         return boxes, vel, present
 
@@ -373,7 +374,7 @@ def make_traffic(route: Route, seed: int, frames: int, dt_s: float, density: flo
         gap_accept=np.concatenate([np.zeros(n_cross, bool), ~jaywalk]),
         clear_s=np.concatenate([np.zeros(n_cross), ped_clear]),
         ghost_xy=np.stack([gx, gy], axis=1),
-        ghost_yaw=np.mod(gh + rng.uniform(-0.3, 0.3, n_ghost) + np.pi, 2 * np.pi) - np.pi,
+        ghost_yaw=wrap_angle(gh + rng.uniform(-0.3, 0.3, n_ghost)),
         ghost_size=ghost_size,
         ghost_cls=ghost_cls,
         followers=followers,
