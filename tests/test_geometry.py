@@ -10,12 +10,27 @@ from hypothesis.extra.numpy import arrays
 from shapely.geometry import Polygon
 
 from loopgap.geometry import (
+    BEV_COLUMNS,
+    BEV_OF_BOX,
+    BEV_YAW,
+    BOX_COLUMNS,
+    BOX_SIZE,
+    BOX_YAW,
     bev_area_intersection_pairs,
     bev_corners,
     bev_iou_matrix,
     bev_iou_pairs,
+    ego_to_world_boxes,
+    ego_to_world_points,
+    ego_to_world_velocities,
+    ego_to_world_yaws,
     iou3d_matrix,
     iou3d_pairs,
+    world_to_ego_boxes,
+    world_to_ego_points,
+    world_to_ego_velocities,
+    world_to_ego_yaws,
+    wrap_angle,
 )
 
 
@@ -33,7 +48,7 @@ def _shapely_bev_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _shapely_iou3d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Slow oracle for 3D IoU: shapely BEV intersection times z-overlap."""
-    ca, cb = bev_corners(a[:, [0, 1, 3, 4, 6]]), bev_corners(b[:, [0, 1, 3, 4, 6]])
+    ca, cb = bev_corners(a[:, BEV_OF_BOX]), bev_corners(b[:, BEV_OF_BOX])
     out = []
     for i in range(len(a)):
         inter_bev = Polygon(ca[i]).intersection(Polygon(cb[i])).area
@@ -253,3 +268,148 @@ def test_adversarial_pairs_match_exact_arithmetic() -> None:
     ca, cb = bev_corners(a), bev_corners(b)
     exact = np.array([_exact_iou(ca[i], cb[i]) for i in range(n)])
     np.testing.assert_allclose(iou, exact, atol=1e-9, rtol=0)
+
+
+# --- column orders ---------------------------------------------------------------------------------------
+
+
+def test_column_orders() -> None:
+    assert BOX_COLUMNS == ("x", "y", "z", "l", "w", "h", "yaw")
+    assert BEV_COLUMNS == ("x", "y", "l", "w", "yaw")
+    assert BEV_OF_BOX == (0, 1, 3, 4, 6)
+    assert (BOX_YAW, BEV_YAW) == (6, 4)
+    boxes = np.arange(14.0).reshape(2, 7)
+    np.testing.assert_array_equal(boxes[:, BEV_OF_BOX], boxes[:, [0, 1, 3, 4, 6]])
+    np.testing.assert_array_equal(boxes[:, BOX_SIZE], boxes[:, 3:6])
+
+
+# --- angle wrapping --------------------------------------------------------------------------------------
+
+
+def _old_mod_wrap(a: np.ndarray) -> np.ndarray:
+    """The tracker's and the simulator's formula before geometry owned it (their logs depend on its bits)."""
+    w = np.mod(a + np.pi, 2 * np.pi) - np.pi
+    return np.where(w <= -np.pi, np.pi, w)
+
+
+def _old_detector_wrap(a: np.ndarray) -> np.ndarray:
+    """The simulated detector's formula before geometry owned it: in-range angles left bit-exact."""
+    return np.where((a > -np.pi) & (a <= np.pi), a, _old_mod_wrap(a))
+
+
+def test_wrap_angle_edges() -> None:
+    # -pi is the one value of the modulo's [-pi, pi] outside the range; pi and odd multiples of pi map to pi.
+    got = wrap_angle(np.array([-np.pi, np.pi, 3 * np.pi, -3 * np.pi, 0.0, 2 * np.pi, -2 * np.pi]))
+    np.testing.assert_array_equal(got[:4], np.pi)
+    np.testing.assert_allclose(got[4:], 0.0, atol=1e-15)
+    # A tiny negative a + pi makes the modulo return 2 pi exactly: the result is pi, not beyond it.
+    assert wrap_angle(-np.pi - 1e-17) == np.pi
+    with np.errstate(invalid="ignore"):  # numpy warns on inf % x, as it should
+        assert np.isnan(wrap_angle(np.array([np.nan, np.inf, -np.inf]))).all()
+    assert wrap_angle(0.5).shape == ()
+
+
+def test_wrap_angle_exact_in_range_keeps_bits() -> None:
+    # The modulo moves 0.1 by an ulp ((0.1 + pi) - pi != 0.1 in floats); the exact variant does not.
+    assert wrap_angle(0.1) != 0.1
+    assert wrap_angle(0.1, exact_in_range=True) == 0.1
+    assert wrap_angle(-np.pi, exact_in_range=True) == np.pi
+    assert wrap_angle(np.pi, exact_in_range=True) == np.pi
+
+
+def test_wrap_angle_bit_for_bit_with_the_replaced_formulas() -> None:
+    # The simulator's byte-identical logs rest on this: both variants are the old code, bit for bit.
+    rng = np.random.default_rng(12)
+    a = np.concatenate([rng.uniform(-20.0, 20.0, 20_000), rng.uniform(-np.pi, np.pi, 20_000),
+                        np.pi * rng.integers(-6, 7, 200), [-np.pi, np.pi, np.nextafter(-np.pi, 0.0)]])
+    np.testing.assert_array_equal(wrap_angle(a), _old_mod_wrap(a))
+    np.testing.assert_array_equal(wrap_angle(a, exact_in_range=True), _old_detector_wrap(a))
+
+
+@pytest.mark.hypothesis
+@settings(max_examples=200, deadline=None)
+@given(a=st.floats(-1e6, 1e6, allow_nan=False), exact=st.booleans())
+def test_wrap_angle_range_and_value(a: float, exact: bool) -> None:
+    w = float(wrap_angle(a, exact_in_range=exact))
+    assert -np.pi < w <= np.pi
+    # Same angle: the difference is a multiple of 2 pi (up to the round-off of a + pi at that magnitude).
+    k = (a - w) / (2 * np.pi)
+    assert abs(k - round(k)) <= 1e-9 * max(1.0, abs(a))
+    if exact and -np.pi < a <= np.pi:
+        assert w == a
+
+
+# --- frames ----------------------------------------------------------------------------------------------
+
+
+def test_frames_hand_derived() -> None:
+    # Ego at (1, 2) heading +y (yaw pi/2): its x axis is world +y, its y axis (left) world -x. The world
+    # point (1, 5) lies 3 m ahead: ego (3, 0); (0, 2) lies 1 m to the left: ego (0, 1).
+    pose = np.array([1.0, 2.0, np.pi / 2])
+    np.testing.assert_allclose(world_to_ego_points([[1.0, 5.0], [0.0, 2.0]], pose), [[3.0, 0.0], [0.0, 1.0]],
+                               atol=1e-12)
+    np.testing.assert_allclose(ego_to_world_points([[3.0, 0.0], [0.0, 1.0]], pose), [[1.0, 5.0], [0.0, 2.0]],
+                               atol=1e-12)
+    # A heading of pi (world -x) is pi/2 to the ego's left; a world velocity along +y is straight ahead,
+    # and does not depend on where the ego is (a free vector only rotates).
+    assert world_to_ego_yaws(np.pi, pose) == pytest.approx(np.pi / 2)
+    assert ego_to_world_yaws(np.pi / 2, pose) == pytest.approx(np.pi)
+    np.testing.assert_allclose(world_to_ego_velocities([0.0, 4.0], pose), [4.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(ego_to_world_velocities([4.0, 0.0], pose), [0.0, 4.0], atol=1e-12)
+    box = np.array([1.0, 5.0, 0.8, 4.5, 1.9, 1.6, np.pi])
+    ego_box = world_to_ego_boxes(box[None], pose[None])
+    np.testing.assert_allclose(ego_box, [[3.0, 0.0, 0.8, 4.5, 1.9, 1.6, np.pi / 2]], atol=1e-12)
+    np.testing.assert_allclose(ego_to_world_boxes(ego_box, pose[None]), box[None], atol=1e-12)
+
+
+def test_frames_round_trip_and_wrapped_yaw() -> None:
+    rng = np.random.default_rng(3)
+    boxes = np.c_[rng.uniform(-80, 80, (500, 3)), rng.uniform(0.3, 5, (500, 3)), rng.uniform(-np.pi, np.pi, 500)]
+    poses = np.c_[rng.uniform(-500, 500, (500, 2)), rng.uniform(-3 * np.pi, 3 * np.pi, 500)]
+    world = ego_to_world_boxes(boxes, poses)
+    back = world_to_ego_boxes(world, poses)
+    np.testing.assert_allclose(back[:, :BOX_YAW], boxes[:, :BOX_YAW], atol=1e-9)
+    np.testing.assert_allclose(wrap_angle(back[:, BOX_YAW] - boxes[:, BOX_YAW]), 0.0, atol=1e-12)
+    assert ((world[:, BOX_YAW] > -np.pi) & (world[:, BOX_YAW] <= np.pi)).all()
+    np.testing.assert_array_equal(world[:, 2:6], boxes[:, 2:6])
+    v = rng.normal(size=(500, 2))
+    np.testing.assert_allclose(world_to_ego_velocities(ego_to_world_velocities(v, poses), poses), v, atol=1e-12)
+    # A rotation keeps lengths; distances to the ego are the same in both frames.
+    np.testing.assert_allclose(np.hypot(*world_to_ego_points(world[:, :2], poses).T), np.hypot(*boxes[:, :2].T))
+
+
+def test_frames_batched_shapes_bit_for_bit() -> None:
+    # (B, A, 2) points of B episodes against (B, 1, 3) poses, or (A, 2) shared world points against them,
+    # give what each episode computed alone, and what the simulator's old _to_ego computed, bit for bit.
+    rng = np.random.default_rng(5)
+    b, a = 4, 6
+    xy, yaw, vel = rng.uniform(-50, 50, (b, a, 2)), rng.uniform(-4, 4, (b, a)), rng.normal(size=(b, a, 2))
+    ex, ey, eyaw = rng.uniform(-50, 50, b), rng.uniform(-50, 50, b), rng.uniform(-np.pi, np.pi, b)
+    pose = np.stack([ex, ey, eyaw], axis=-1)[:, None]
+    got_xy, got_yaw = world_to_ego_points(xy, pose), world_to_ego_yaws(yaw, pose)
+    got_vel = world_to_ego_velocities(vel, pose)
+    assert got_xy.shape == (b, a, 2) and got_yaw.shape == (b, a) and got_vel.shape == (b, a, 2)
+    c, s = np.cos(eyaw)[:, None], np.sin(eyaw)[:, None]
+    dx, dy = xy[..., 0] - ex[:, None], xy[..., 1] - ey[:, None]
+    np.testing.assert_array_equal(got_xy, np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1))
+    np.testing.assert_array_equal(got_yaw, _old_mod_wrap(yaw - eyaw[:, None]))
+    np.testing.assert_array_equal(
+        got_vel, np.stack([c * vel[..., 0] + s * vel[..., 1], -s * vel[..., 0] + c * vel[..., 1]], axis=-1))
+    for i in range(b):
+        np.testing.assert_array_equal(got_xy[i], world_to_ego_points(xy[i], pose[i, 0]))
+    shared = world_to_ego_points(xy[0], pose)
+    assert shared.shape == (b, a, 2)
+    np.testing.assert_array_equal(shared, world_to_ego_points(np.broadcast_to(xy[0], (b, a, 2)), pose))
+    np.testing.assert_array_equal(world_to_ego_points(np.zeros((0, 2)), pose[0, 0]), np.zeros((0, 2)))
+    assert world_to_ego_points(np.zeros((0, 2)), pose).shape == (b, 0, 2)
+
+
+def test_frames_bad_shapes_raise() -> None:
+    with pytest.raises(ValueError, match="pose"):
+        world_to_ego_points(np.zeros((3, 2)), np.zeros(2))
+    with pytest.raises(ValueError, match="xy"):
+        world_to_ego_points(np.zeros((3, 3)), np.zeros(3))
+    with pytest.raises(ValueError, match="v"):
+        world_to_ego_velocities(np.zeros(3), np.zeros(3))
+    with pytest.raises(ValueError, match="boxes"):
+        world_to_ego_boxes(np.zeros((2, 5)), np.zeros(3))

@@ -100,7 +100,7 @@ def wrap_angle(a: npt.ArrayLike, *, exact_in_range: bool = False) -> NDArrayFloa
 
     The result always lies in the closed-open range: the modulo lies in [0, 2 pi] (2 pi when ``a + pi`` is
     a tiny negative number), so ``w`` lies in [-pi, pi] and the one value -pi is replaced by pi. NaN and
-    infinities give NaN.
+    infinities give NaN (infinities with NumPy's invalid-value warning).
 
     Two variants, because the simulator's logs depend on the last bit: the modulo moves an angle that is
     already in range by up to an ulp. The default (the tracker's and the simulator's frame transforms)
