@@ -1,9 +1,10 @@
 """ARCHITECTURE.md's layer order, enforced on the import graph (walked with ``ast``).
 
-Layers, low to high: geometry, logs -> agent, pipeline.metrics, pipeline.stats -> ingest, store -> pipeline ->
-queries, report, sim -> cli. A module may import its own layer or lower ones, never higher. The pure-computation
-packages (geometry, pipeline.metrics with the metric-name registry, pipeline.stats with the correlation and
-bootstrap kernels) import no IO library. No module under pipeline/ holds more than 500 lines (issue 12).
+Layers, low to high: geometry, logs, tabular (the one table renderer) -> agent, pipeline.metrics, pipeline.stats ->
+ingest, store -> pipeline -> queries, report, sim -> cli. A module may import its own layer or lower ones, never
+higher. The pure-computation packages (geometry, pipeline.metrics with the metric-name registry, pipeline.stats
+with the correlation and bootstrap kernels) import no IO library. No module under pipeline/ holds more than 500
+lines (issue 12).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import pytest
 SRC = Path(__file__).resolve().parents[1] / "src" / "loopgap"
 
 LAYER = {
-    "_typing": 0, "_procs": 0, "errors": 0, "config": 0, "geometry": 0, "logs": 0,
+    "_typing": 0, "_procs": 0, "errors": 0, "config": 0, "geometry": 0, "logs": 0, "tabular": 0,
     "agent": 1, "pipeline.metrics": 1, "pipeline.stats": 1,
     "ingest": 2, "store": 2,
     "pipeline": 3,

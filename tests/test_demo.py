@@ -29,7 +29,7 @@ def demo(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     # Short routes: every model may complete them all, making RC constant (a legitimate warning).
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UndefinedCorrelationWarning)
-        return run_demo(out, cfg, jobs=1, study={"models": MODELS, "routes": 3, "route_length_m": 120.0})
+        return run_demo(out, cfg, jobs=1, sizes={"models": MODELS, "routes": 3, "route_length_m": 120.0})
 
 
 def test_every_step_ran(demo) -> None:  # noqa: ANN001

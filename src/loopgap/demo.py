@@ -17,23 +17,34 @@ from loopgap.config import AppConfig
 from loopgap.errors import LogValidationError
 from loopgap.ingest import IngestReport, ingest_paths
 from loopgap.logs import FileReport, validate_files
-from loopgap.pipeline.runner import RecomputeReport, Study, build_study, recompute
+from loopgap.pipeline.runner import Analysis, RecomputeReport, build_study, recompute
 from loopgap.report import ReportFiles, render_report
-from loopgap.sim import StudyResult, simulate_demo, simulate_study
+from loopgap.sim import SimulationResult, simulate_demo, simulate_study
 
 StepFn = Callable[[str], None]
 
 
-@dataclass
+@dataclass(kw_only=True)
 class DemoResult:
-    """Everything the demo produced, step by step."""
+    """Everything the demo produced, step by step.
+
+    Attributes:
+        out_dir: The demo's directory (``logs/``, ``store/``, ``report/``).
+        simulation: The simulated episodes.
+        validation: One report per validated log.
+        ingest: What ingest did.
+        recompute: What recompute did.
+        analysis: The aggregates and correlations the report was rendered from.
+        report: The report's files.
+        seconds: Wall-clock time per step.
+    """
 
     out_dir: Path
-    simulation: StudyResult
+    simulation: SimulationResult
     validation: list[FileReport]
     ingest: IngestReport
     recompute: RecomputeReport
-    study: Study
+    analysis: Analysis
     report: ReportFiles
     seconds: dict[str, float] = field(default_factory=dict)
 
@@ -43,7 +54,7 @@ def run_demo(
     cfg: AppConfig,
     *,
     jobs: int = 0,
-    study: Mapping[str, Any] | None = None,
+    sizes: Mapping[str, Any] | None = None,
     step: StepFn | None = None,
     on_episode: Callable[[object], None] | None = None,
 ) -> DemoResult:
@@ -54,7 +65,7 @@ def run_demo(
             then skips, since their content is unchanged).
         cfg: The configuration (traffic and agent settings; the study's size is :data:`DEMO_STUDY`).
         jobs: Worker processes (0: one per core).
-        study: Overrides of the study's size, as :func:`~loopgap.sim.simulate_study` keywords (``models``,
+        sizes: Overrides of the study's size, as :func:`~loopgap.sim.simulate_study` keywords (``models``,
             ``routes``, ``route_length_m``, ...); ``None`` is :data:`~loopgap.sim.DEMO_STUDY` with all 16 models.
         step: Called with the name of each step as it starts.
         on_episode: Called after each simulated episode.
@@ -75,10 +86,10 @@ def run_demo(
         return time.perf_counter()
 
     t = begin("simulate")
-    if study is None:
+    if sizes is None:
         sim = simulate_demo(logs, jobs=jobs, sim=cfg.sim, agent=cfg.agent, progress=on_episode)
     else:
-        sim = simulate_study(logs, jobs=jobs, sim=cfg.sim, agent=cfg.agent, progress=on_episode, **study)
+        sim = simulate_study(logs, jobs=jobs, sim=cfg.sim, agent=cfg.agent, progress=on_episode, **sizes)
     seconds["simulate"] = time.perf_counter() - t
 
     t = begin("validate")
@@ -98,8 +109,9 @@ def run_demo(
     seconds["recompute"] = time.perf_counter() - t
 
     t = begin("report")
-    study = recomputed.study if recomputed.study is not None else build_study(store, run_cfg)
-    files = render_report(study.aggregates.models, study.result, report_dir, cfg.report,
-                          excluded=study.aggregates.excluded, correlate_cfg=cfg.correlate)
+    analysis = recomputed.analysis if recomputed.analysis is not None else build_study(store, run_cfg)
+    files = render_report(analysis.aggregates.models, analysis.result, report_dir, cfg.report,
+                          excluded=analysis.aggregates.excluded, correlate_cfg=cfg.correlate)
     seconds["report"] = time.perf_counter() - t
-    return DemoResult(out, sim, validation, ingested, recomputed, study, files, seconds)
+    return DemoResult(out_dir=out, simulation=sim, validation=validation, ingest=ingested, recompute=recomputed,
+                      analysis=analysis, report=files, seconds=seconds)

@@ -21,7 +21,8 @@ from loopgap.pipeline.correlations import CorrelationStudy, ExcludedEpisode, Mod
 from loopgap.pipeline.metrics.names import UnknownMetricError
 from loopgap.report import ReportFiles, findings, render_report, table1, table1_rich
 from loopgap.report.formatting import display_name, fmt_ci, fmt_num, fmt_p, fmt_r
-from loopgap.report.tables import ablation_table, distance_table, inverse_distance_table, to_markdown
+from loopgap.report.tables import ablation_table, distance_table, inverse_distance_table
+from loopgap.tabular import to_markdown
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TABLES = (

@@ -12,14 +12,14 @@ import pytest
 from loopgap.config import AgentConfig, SimConfig
 from loopgap.logs import read_log, validate_file
 from loopgap.sim import simulate_study
-from loopgap.sim.study import StudyResult
+from loopgap.sim.study import SimulationResult
 
 SEEDS = (0, 1)
 MODELS = "perfect,poor,blind,ghosts"
 
 
 @pytest.fixture(scope="module")
-def studies(tmp_path_factory: pytest.TempPathFactory) -> list[StudyResult]:
+def studies(tmp_path_factory: pytest.TempPathFactory) -> list[SimulationResult]:
     out = tmp_path_factory.mktemp("closed_loop")
     # No jaywalkers: the last test checks that cautious pedestrians are never hit.
     sim = dataclasses.replace(SimConfig(), jaywalkers=0.0)
@@ -29,7 +29,7 @@ def studies(tmp_path_factory: pytest.TempPathFactory) -> list[StudyResult]:
     ]
 
 
-def _per_model(studies: list[StudyResult], attr: str) -> dict[str, float]:
+def _per_model(studies: list[SimulationResult], attr: str) -> dict[str, float]:
     vals: dict[str, list[float]] = {}
     for st in studies:
         for e in st.episodes:
@@ -37,13 +37,13 @@ def _per_model(studies: list[StudyResult], attr: str) -> dict[str, float]:
     return {m: float(np.mean(v)) for m, v in vals.items()}
 
 
-def test_perfect_beats_poor_in_driving_score(studies: list[StudyResult]) -> None:
+def test_perfect_beats_poor_in_driving_score(studies: list[SimulationResult]) -> None:
     ds = _per_model(studies, "driving_score")
     assert ds["perfect"] > ds["poor"]
     assert ds["perfect"] > ds["blind"]
 
 
-def test_blind_detector_collides(studies: list[StudyResult]) -> None:
+def test_blind_detector_collides(studies: list[SimulationResult]) -> None:
     for st in studies:
         blind = sum(e.collisions_vehicle for e in st.episodes if e.model == "blind")
         perfect = sum(e.collisions_vehicle for e in st.episodes if e.model == "perfect")
@@ -51,7 +51,7 @@ def test_blind_detector_collides(studies: list[StudyResult]) -> None:
         assert blind > perfect
 
 
-def test_false_positives_only_lose_route_completion(studies: list[StudyResult]) -> None:
+def test_false_positives_only_lose_route_completion(studies: list[SimulationResult]) -> None:
     rc = _per_model(studies, "route_completion")
     assert rc["perfect"] == 100.0
     assert rc["ghosts"] < 80.0
@@ -59,7 +59,7 @@ def test_false_positives_only_lose_route_completion(studies: list[StudyResult]) 
     assert statuses & {"Failed - Agent got blocked", "Failed - Agent timed out"}
 
 
-def test_all_logs_valid(studies: list[StudyResult]) -> None:
+def test_all_logs_valid(studies: list[SimulationResult]) -> None:
     files = [f for st in studies for f in st.files]
     assert len(files) == len(SEEDS) * 4 * 3
     for f in files:
@@ -67,7 +67,7 @@ def test_all_logs_valid(studies: list[StudyResult]) -> None:
         assert report.ok, (f, report.errors[:3])
 
 
-def test_outcome_matches_logged_events(studies: list[StudyResult]) -> None:
+def test_outcome_matches_logged_events(studies: list[SimulationResult]) -> None:
     # The outcome is the product of the logged events' penalties times RC; nothing else feeds it.
     for e in studies[0].episodes:
         log = read_log(e.path, topics=("/events", "/episode/outcome"))
@@ -81,7 +81,7 @@ def test_outcome_matches_logged_events(studies: list[StudyResult]) -> None:
         assert events[-1]["type"] in ("route_completed", "blocked", "timeout", "route_deviation")
 
 
-def test_file_layout(studies: list[StudyResult]) -> None:
+def test_file_layout(studies: list[SimulationResult]) -> None:
     root = Path(studies[0].out_dir)
     assert sorted(p.relative_to(root).as_posix() for p in root.rglob("*.mcap")) == sorted(
         f"{m}/route{r:02d}_rep0.mcap" for m in MODELS.split(",") for r in range(3)
@@ -102,6 +102,6 @@ def test_seeing_pedestrians_avoids_hitting_them(tmp_path: Path) -> None:
     assert ped_hits(("car", "pedestrian")) == 0
 
 
-def test_cautious_pedestrians_are_not_hit(studies: list[StudyResult]) -> None:
+def test_cautious_pedestrians_are_not_hit(studies: list[SimulationResult]) -> None:
     # By default pedestrians cross only when they can clear the lane before an ego at the speed limit.
     assert sum(e.collisions_pedestrian for st in studies for e in st.episodes if e.model == "perfect") == 0

@@ -7,7 +7,6 @@ import sys
 import click
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
 
 from loopgap.cli._common import loaded_config
 
@@ -33,6 +32,7 @@ def command(ctx: click.Context, out_dir: str, jobs: int) -> None:
     from loopgap.demo import run_demo
     from loopgap.report import model_metrics_rich, table1_rich
     from loopgap.sim import DEMO_STUDY, summary_table
+    from loopgap.tabular import Column, TableSpec, to_rich
     cfg = loaded_config(ctx).config
     # Logs of `make demo` in CI are not terminals; rich would then wrap the wide tables at 80 columns.
     console = Console(highlight=False, width=None if sys.stdout.isatty() else 150)
@@ -50,14 +50,14 @@ def command(ctx: click.Context, out_dir: str, jobs: int) -> None:
         result = run_demo(out_dir, cfg, jobs=jobs, step=step, on_episode=lambda _e: bar.advance(sim_task))
     console.print(summary_table(result.simulation))
     console.print(f"validate: {len(result.validation)} logs, all valid")
-    rows = Table("table", "rows", title=f"store {result.out_dir / 'store'}", title_justify="left")
-    for name, n in result.ingest.rows.items():
-        rows.add_row(name, f"{n:,}")
-    console.print(rows)
+    console.print(to_rich(TableSpec(
+        name="ingested_rows", title=f"store {result.out_dir / 'store'}", caption="",
+        columns=(Column("table", ("table",), align="left"), Column("rows", ("rows",), lambda n: f"{n:,}")),
+        rows=tuple({"table": name, "rows": n} for name, n in result.ingest.rows.items()))))
     console.print(f"ingest: {result.ingest.count('ingested')} ingested, {result.ingest.count('skipped')} unchanged; "
                   f"recompute: {result.recompute.computed} episodes, {result.recompute.correlations} correlations")
-    console.print(model_metrics_rich(result.study.aggregates.models))
-    console.print(table1_rich(result.study.result, cfg.report))
+    console.print(model_metrics_rich(result.analysis.aggregates.models))
+    console.print(table1_rich(result.analysis.result, cfg.report))
     times = ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items())
     console.print(f"timings: {times}")
     console.print(f"report: {result.report.html}")

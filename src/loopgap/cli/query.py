@@ -5,11 +5,31 @@ from __future__ import annotations
 import sys
 
 import click
+import pyarrow as pa
 from rich.console import Console
-from rich.table import Table
 
 from loopgap.cli._common import loaded_config
 from loopgap.queries import FORMATS, render, run_query, write_result
+from loopgap.tabular import Column, TableSpec, plain, to_rich
+
+
+def _is_number(t: pa.DataType) -> bool:
+    return pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_decimal(t)
+
+
+def result_spec(table: pa.Table, max_rows: int) -> TableSpec:
+    """The first ``max_rows`` rows of a query result as a table: numbers right-aligned, NULL as an empty cell.
+
+    Rows are keyed by column position, since SQL allows two result columns of the same name
+    (``select 1 as a, 2 as a``).
+    """
+    head = table.slice(0, max_rows)
+    keys = [f"c{j}" for j in range(head.num_columns)]
+    cols = tuple(Column(name, (key,), plain, align="right" if _is_number(f.type) else "left")
+                 for name, key, f in zip(table.schema.names, keys, table.schema, strict=True))
+    rows = tuple(dict(zip(keys, values, strict=True))
+                 for values in zip(*(c.to_pylist() for c in head.columns), strict=True))
+    return TableSpec(name="query", title="", caption="", columns=cols, rows=rows)
 
 
 @click.command(name="query")
@@ -40,10 +60,7 @@ def command(ctx: click.Context, sql: str, store: str | None, fmt: str, out: str 
     table = run_query(store or config.store.root, sql, config.query, timeout_s)
     if fmt == "table" and out is None:
         console = Console()
-        view = Table(*table.schema.names, show_lines=False)
-        for row in table.slice(0, max_rows).to_pylist():
-            view.add_row(*("" if v is None else str(v) for v in row.values()))
-        console.print(view)
+        console.print(to_rich(result_spec(table, max_rows)))
         more = table.num_rows - min(max_rows, table.num_rows)
         console.print(f"{table.num_rows} rows" + (f" ({more} not shown; use --format csv)" if more else ""))
         return

@@ -32,13 +32,13 @@ def command(ctx: click.Context, store: str | None, out: str | None) -> None:
     from loopgap.report import render_report, table1_rich
     cfg = loaded_config(ctx).config
     root = Path(store or cfg.store.root)
-    study = build_study(root, cfg)
+    analysis = build_study(root, cfg)
     out_dir = Path(out) if out else root / cfg.report.out_dir
-    files = render_report(study.aggregates.models, study.result, out_dir, cfg.report,
-                          excluded=study.aggregates.excluded, correlate_cfg=cfg.correlate)
+    files = render_report(analysis.aggregates.models, analysis.result, out_dir, cfg.report,
+                          excluded=analysis.aggregates.excluded, correlate_cfg=cfg.correlate)
     console = Console(highlight=False)
-    console.print(table1_rich(study.result, cfg.report))
-    if study.aggregates.excluded:
-        console.print(f"{len(study.aggregates.excluded)} episode(s) excluded from the correlations "
+    console.print(table1_rich(analysis.result, cfg.report))
+    if analysis.aggregates.excluded:
+        console.print(f"{len(analysis.aggregates.excluded)} episode(s) excluded from the correlations "
                       "(incomplete or without outcome); see the report.")
     console.print(f"report: {files.html}")

@@ -46,13 +46,19 @@ from loopgap.store.schemas import spec
 
 ProgressFn = Callable[[int, int], None]
 
-__all__ = ["MIN_MODELS", "Plan", "RecomputeReport", "StoreStatus", "Study", "Task", "build_aggregates",
+__all__ = ["MIN_MODELS", "Analysis", "Plan", "RecomputeReport", "StoreStatus", "Task", "build_aggregates",
            "build_study", "recompute", "store_status"]
 
 
-@dataclass(frozen=True)
-class Study:
-    """The study computed from a store: the aggregates and the correlations."""
+@dataclass(frozen=True, kw_only=True)
+class Analysis:
+    """What a store's study comes to: the aggregates (per-model table, model_metrics rows, excluded episodes)
+    and the correlations computed from them.
+
+    Attributes:
+        aggregates: The aggregate stage's output.
+        result: The correlate stage's output (what the report renders).
+    """
 
     aggregates: stages.Aggregates
     result: CorrelationStudy
@@ -71,8 +77,8 @@ class RecomputeReport:
     dry_run: bool = False
     rows: dict[str, int] = field(default_factory=dict)
     note: str = ""
-    #: The study the correlations were computed from (None on a dry run or with too few models).
-    study: Study | None = None
+    #: The aggregates and correlations computed (None on a dry run or with too few models).
+    analysis: Analysis | None = None
 
 
 # --- per-episode stages -----------------------------------------------------------------------------------
@@ -214,7 +220,7 @@ def build_aggregates(root: str | Path, cfg: AppConfig) -> stages.Aggregates:
     return agg
 
 
-def build_study(root: str | Path, cfg: AppConfig) -> Study:
+def build_study(root: str | Path, cfg: AppConfig) -> Analysis:
     """Aggregate the store and run the correlations (no writes).
 
     Raises:
@@ -227,7 +233,7 @@ def build_study(root: str | Path, cfg: AppConfig) -> Study:
     if corr is None:
         raise StoreError(root, f"correlations need at least {MIN_MODELS} models with complete episodes and "
                          f"outcomes, found {agg.models.n_models}")
-    return Study(agg, corr.value)
+    return Analysis(aggregates=agg, result=corr.value)
 
 
 @dataclass(frozen=True)
@@ -340,7 +346,7 @@ def recompute(
         report.excluded = len(agg.excluded)
         corr = made.get(stage("correlate").output)
         if corr is not None:
-            report.study = Study(agg, corr)
+            report.analysis = Analysis(aggregates=agg, result=corr)
             report.correlations = report.rows["correlations"]
         else:
             report.note = (f"correlations skipped: {agg.models.n_models} usable model(s), at least {MIN_MODELS} "

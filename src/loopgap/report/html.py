@@ -10,7 +10,8 @@ from dataclasses import dataclass
 from loopgap import __version__
 from loopgap.pipeline.correlations import ExcludedEpisode
 from loopgap.report.findings import exclusion_sentence
-from loopgap.report.tables import TABLE_CSS, ReportTable, to_html
+from loopgap.report.tables import excluded_table
+from loopgap.tabular import TABLE_CSS, TableSpec, to_html
 
 PAGE_CSS = (
     TABLE_CSS
@@ -57,19 +58,10 @@ def _figures_section(figures: Sequence[EmbeddedFigure]) -> str:
 
 
 def _excluded_html(excluded: Sequence[ExcludedEpisode]) -> str:
-    out = [f"<p>{html.escape(exclusion_sentence(excluded))}</p>"]
+    out = f"<p>{html.escape(exclusion_sentence(excluded))}</p>"
     if excluded:
-        rows = "".join(
-            f'<tr><td class="left">{html.escape(e.episode_id)}</td><td class="left">{html.escape(e.model)}</td>'
-            f'<td class="left">{html.escape(e.route)}</td><td class="left">{html.escape(e.reason)}</td></tr>'
-            for e in excluded
-        )
-        out.append(
-            '<div class="scroll"><table id="excluded_episodes"><thead><tr><th class="left">episode</th>'
-            '<th class="left">model</th><th class="left">route</th><th class="left">reason</th></tr></thead>'
-            f"<tbody>{rows}</tbody></table></div>"
-        )
-    return "".join(out)
+        out += f'<div class="scroll">{to_html(excluded_table(excluded), caption=False)}</div>'
+    return out
 
 
 def render_page(
@@ -77,9 +69,9 @@ def render_page(
     title: str,
     meta: str,
     findings: Sequence[str],
-    main_tables: Sequence[ReportTable],
+    main_tables: Sequence[TableSpec],
     figures: Sequence[EmbeddedFigure],
-    detail_tables: Sequence[ReportTable],
+    detail_tables: Sequence[TableSpec],
     excluded: Sequence[ExcludedEpisode],
     notes: Sequence[str],
 ) -> str:

@@ -19,7 +19,6 @@ Layout of ``out_dir``::
 
 from __future__ import annotations
 
-import csv
 import io
 import re
 from collections.abc import Sequence
@@ -35,21 +34,18 @@ from loopgap.report import figures as figs
 from loopgap.report.findings import findings
 from loopgap.report.html import EmbeddedFigure, render_page
 from loopgap.report.tables import (
-    ReportTable,
     ablation_table,
     all_correlations_table,
     comparisons_table,
     distance_table,
+    excluded_table,
     inverse_distance_table,
     model_table,
     prediction_table,
     route_agreement_table,
     table1,
-    to_csv,
-    to_html_page,
-    to_json,
-    to_markdown,
 )
+from loopgap.tabular import TableSpec, to_csv, to_html_page, to_json, to_markdown
 
 
 @dataclass(frozen=True)
@@ -76,7 +72,7 @@ def _safe_name(metric: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", metric.replace("@", "_at_"))
 
 
-def _write_table(t: ReportTable, out_dir: Path) -> list[Path]:
+def _write_table(t: TableSpec, out_dir: Path) -> list[Path]:
     paths = []
     for suffix, content in (
         (".md", to_markdown(t)),
@@ -99,7 +95,7 @@ def _png_bytes(fig: Figure, dpi: int) -> bytes:
     return buf.getvalue()
 
 
-def _key_comparisons(study: CorrelationStudy, cfg: ReportConfig) -> ReportTable:
+def _key_comparisons(study: CorrelationStudy, cfg: ReportConfig) -> TableSpec:
     """The comparisons a reader looks for first: on Table 1's outcomes, against AP and the runner-up."""
     full = comparisons_table(study)
     keep = []
@@ -110,22 +106,13 @@ def _key_comparisons(study: CorrelationStudy, cfg: ReportConfig) -> ReportTable:
         runner_up = ranked[1] if len(ranked) > 1 else None
         if "AP" in (row["metric_a"], row["metric_b"]) or row["metric_b"] == runner_up:
             keep.append(row)
-    return ReportTable(
+    return TableSpec(
         name="key_comparisons",
         title="Key comparisons: is the difference in |r| real?",
         caption=full.caption + " All pairs are under 'All numbers'.",
         columns=full.columns,
         rows=tuple(keep),
     )
-
-
-def _excluded_csv(excluded: Sequence[ExcludedEpisode]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["episode_id", "model", "route", "reason"])
-    for e in excluded:
-        w.writerow([e.episode_id, e.model, e.route, e.reason])
-    return buf.getvalue()
 
 
 def _notes(study: CorrelationStudy, ccfg: CorrelateConfig | None) -> list[str]:
@@ -192,7 +179,7 @@ def render_report(
     details.append(model_table(table))
 
     written_tables = {t.name: _write_table(t, out) for t in (*main, *details)}
-    (out / "excluded.csv").write_text(_excluded_csv(excluded), encoding="utf-8")
+    (out / "excluded.csv").write_text(to_csv(excluded_table(excluded)), encoding="utf-8")
 
     summary = figs.summary_metrics(study, cfg)
     all_metrics = [m for m in study.metrics() if not has_distance_bin(m)]

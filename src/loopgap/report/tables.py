@@ -1,9 +1,8 @@
-"""The report's tables: built from the study's results, rendered to Markdown, CSV, JSON and HTML.
+"""The report's tables, built from the study's results as :class:`loopgap.tabular.TableSpec` s.
 
-A :class:`ReportTable` holds machine rows (raw numbers, fixed keys: what CSV and JSON get) and a column
-spec saying how each column is displayed (what Markdown, HTML and the terminal get). Columns flagged
-``highlight`` mark their best value (largest |r|) and their worst (smallest): green and red in HTML and
-the terminal, **bold** and _italic_ in Markdown.
+Each spec holds machine rows (raw numbers, fixed keys: what CSV and JSON get) and says how each column is
+displayed (what Markdown, HTML and the terminal get); :mod:`loopgap.tabular` renders it to every format.
+Columns flagged ``highlight`` mark their best value (largest |r|) and their worst (smallest).
 
 Tables:
 
@@ -19,18 +18,13 @@ Tables:
 
 from __future__ import annotations
 
-import csv
-import html
-import io
 import math
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
-import orjson
-
 from loopgap.config import ReportConfig
-from loopgap.pipeline.correlations import CorrelationStudy, ModelTable
+from loopgap.pipeline.correlations import CorrelationStudy, ExcludedEpisode, ModelTable
 from loopgap.pipeline.metrics.names import (
     ALL,
     UnknownMetricError,
@@ -42,74 +36,7 @@ from loopgap.pipeline.metrics.names import (
     unweighted,
 )
 from loopgap.report.formatting import display_name, fmt_ci, fmt_num, fmt_p, fmt_r, outcome_label
-
-
-@dataclass(frozen=True)
-class Column:
-    """How one displayed column is made from a row.
-
-    Attributes:
-        label: Header text.
-        keys: Row keys the cell reads (two for a CI: low, high).
-        fmt: Formats the values of ``keys`` into the cell text.
-        highlight: Mark the largest value of ``keys[0]`` best and the smallest worst.
-        align: ``"left"`` or ``"right"``.
-    """
-
-    label: str
-    keys: tuple[str, ...]
-    fmt: Callable[..., str]
-    highlight: bool = False
-    align: str = "right"
-
-
-@dataclass(frozen=True)
-class ReportTable:
-    """A table of the report.
-
-    Attributes:
-        name: File stem (``table1`` gives ``table1.md``, ``.csv``, ``.json``, ``.html``).
-        title: Heading.
-        caption: One or two sentences under the table.
-        columns: Display columns.
-        rows: Machine rows; every row has the same keys.
-    """
-
-    name: str
-    title: str
-    caption: str
-    columns: tuple[Column, ...]
-    rows: tuple[dict[str, Any], ...]
-    marks: dict[tuple[int, int], str] = field(default_factory=dict, init=False, compare=False)
-
-    def __post_init__(self) -> None:
-        for j, col in enumerate(self.columns):
-            if not col.highlight:
-                continue
-            vals = [(i, r[col.keys[0]]) for i, r in enumerate(self.rows)]
-            vals = [(i, v) for i, v in vals if v is not None and math.isfinite(v)]
-            if len(vals) < 2:
-                continue
-            best = max(v for _, v in vals)
-            worst = min(v for _, v in vals)
-            if best == worst:
-                continue
-            for i, v in vals:
-                if v == best:
-                    self.marks[(i, j)] = "best"
-                elif v == worst:
-                    self.marks[(i, j)] = "worst"
-
-    def cells(self) -> list[list[str]]:
-        """The displayed text of every cell, row by row."""
-        return [[c.fmt(*(row[k] for k in c.keys)) for c in self.columns] for row in self.rows]
-
-    def mark(self, i: int, j: int) -> str | None:
-        """``"best"``, ``"worst"`` or None for cell (row i, column j)."""
-        return self.marks.get((i, j))
-
-
-# --- builders -----------------------------------------------------------------------------------------------
+from loopgap.tabular import Column, TableSpec
 
 
 def _corr_cells(study: CorrelationStudy, metric: str, outcome: str, method: str | None = None) -> dict[str, Any]:
@@ -144,7 +71,7 @@ def _outcome_columns(outcome: str, highlight: bool) -> tuple[Column, ...]:
 def _ci_label(cols: tuple[Column, ...], level: float) -> tuple[Column, ...]:
     """Relabel CI columns for the configured confidence level."""
     pct = f"{level * 100:g} % CI"
-    return tuple(Column(c.label.replace("95 % CI", pct), c.keys, c.fmt, c.highlight, c.align) for c in cols)
+    return tuple(replace(c, label=c.label.replace("95 % CI", pct)) for c in cols)
 
 
 def _level(study: CorrelationStudy) -> float:
@@ -158,7 +85,7 @@ def _metric_row(study: CorrelationStudy, metric: str, outcomes: Sequence[str]) -
     return row
 
 
-def table1(study: CorrelationStudy, cfg: ReportConfig | None = None) -> ReportTable:
+def table1(study: CorrelationStudy, cfg: ReportConfig | None = None) -> TableSpec:
     """Table 1 in the study's layout: |r| with DS and with #collisions, CIs beside, sorted by |r| with DS.
 
     Args:
@@ -175,7 +102,7 @@ def table1(study: CorrelationStudy, cfg: ReportConfig | None = None) -> ReportTa
     rows.sort(key=lambda r: -r[f"abs_r_{o1}"] if math.isfinite(r[f"abs_r_{o1}"]) else math.inf)
     method = study.primary_method.capitalize()
     cols = _metric_columns() + _outcome_columns(o1, True) + _outcome_columns(o2, True)
-    return ReportTable(
+    return TableSpec(
         name="table1",
         title=f"Table 1: {method} correlation between offline metrics and driving outcomes",
         caption=(
@@ -192,7 +119,7 @@ def _n_models(study: CorrelationStudy) -> int:
     return max((r.n for r in study.correlations if r.level == "model"), default=0)
 
 
-def ablation_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> ReportTable:
+def ablation_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> TableSpec:
     """The NDS ablation: NDS, each ``NDS-*`` variant (a TP term switched off), and AP for reference."""
     cfg = cfg or ReportConfig()
     o1, o2 = cfg.table1_outcomes
@@ -202,7 +129,7 @@ def ablation_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> 
     names += [m for m in ("AP",) if m in metrics]
     rows = [_metric_row(study, m, (o1, o2)) for m in names]
     cols = _metric_columns() + _outcome_columns(o1, True) + _outcome_columns(o2, True)
-    return ReportTable(
+    return TableSpec(
         name="ablation",
         title="NDS ablation: each TP-error term switched off",
         caption="NDS with one TP term removed (NDS-noX) or all of them (NDS-noTP); AP for reference.",
@@ -211,7 +138,7 @@ def ablation_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> 
     )
 
 
-def inverse_distance_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> ReportTable:
+def inverse_distance_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> TableSpec:
     """Each inverse-distance metric ``ID-X`` beside ``X``, with the change in |r| (ID minus plain)."""
     cfg = cfg or ReportConfig()
     o1, o2 = cfg.table1_outcomes
@@ -240,7 +167,7 @@ def inverse_distance_table(study: CorrelationStudy, cfg: ReportConfig | None = N
             Column(f"Δ|r| {lab}", (f"delta_{o}",), _fmt_delta),
             Column(f"p {lab}", (f"p_{o}",), fmt_p),
         ]
-    return ReportTable(
+    return TableSpec(
         name="inverse_distance",
         title="Inverse-distance weighting",
         caption=(
@@ -271,7 +198,7 @@ def _with_bin(column: str, distance_bin: str) -> str:
     return column_name(col.metric, col.class_name, distance_bin)
 
 
-def distance_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> ReportTable:
+def distance_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> TableSpec:
     """|r| with the first Table 1 outcome per distance bin: one row per metric that has ``@bin`` variants."""
     cfg = cfg or ReportConfig()
     outcome = cfg.table1_outcomes[0]
@@ -303,7 +230,7 @@ def distance_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> 
             Column(f"|r| {lab}, {b}", (f"abs_r_{b}",), fmt_r),
             Column(f"95 % CI, {b}", (f"ci_low_{b}", f"ci_high_{b}"), fmt_ci),
         ]
-    return ReportTable(
+    return TableSpec(
         name="distance_bins",
         title=f"By distance from the ego: |r| with {lab}",
         caption="Each metric computed only on objects in one distance bin (e.g. AP@0-20m), against the outcome.",
@@ -312,7 +239,7 @@ def distance_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> 
     )
 
 
-def comparisons_table(study: CorrelationStudy) -> ReportTable:
+def comparisons_table(study: CorrelationStudy) -> TableSpec:
     """Every computed comparison: |r_A| − |r_B|, its bootstrap CI, Williams' t and p."""
     rows = [c.to_row() for c in study.comparisons]
     cols = (
@@ -327,7 +254,7 @@ def comparisons_table(study: CorrelationStudy) -> ReportTable:
         Column("Williams t", ("t",), lambda v: fmt_num(v, 3)),
         Column("p", ("pvalue",), fmt_p),
     )
-    return ReportTable(
+    return TableSpec(
         name="comparisons",
         title="Is one metric more predictive than another?",
         caption=(
@@ -339,7 +266,7 @@ def comparisons_table(study: CorrelationStudy) -> ReportTable:
     )
 
 
-def prediction_table(study: CorrelationStudy, outcome: str = "DS") -> ReportTable:
+def prediction_table(study: CorrelationStudy, outcome: str = "DS") -> TableSpec:
     """Leave-one-model-out error of a linear fit of the outcome on each metric, best first."""
     rows = [p.to_row() for p in study.predictions if p.outcome == outcome]
     rows.sort(key=lambda r: r["rmse"] if math.isfinite(r["rmse"]) else math.inf)
@@ -351,7 +278,7 @@ def prediction_table(study: CorrelationStudy, outcome: str = "DS") -> ReportTabl
         Column("Skill", ("rmse_skill",), fmt_r, highlight=True),
         Column("n", ("n",), fmt_num),
     )
-    return ReportTable(
+    return TableSpec(
         name=f"prediction_{outcome}",
         title=f"Predicting {outcome_label(outcome)} for an unseen model",
         caption=(
@@ -363,7 +290,7 @@ def prediction_table(study: CorrelationStudy, outcome: str = "DS") -> ReportTabl
     )
 
 
-def all_correlations_table(study: CorrelationStudy, level: str = "model") -> ReportTable:
+def all_correlations_table(study: CorrelationStudy, level: str = "model") -> TableSpec:
     """Every correlation of the study (metric, outcome, method) at one level."""
     src = study.correlations if level == "model" else study.route_correlations
     rows = [r.to_row() for r in src]
@@ -378,7 +305,7 @@ def all_correlations_table(study: CorrelationStudy, level: str = "model") -> Rep
         Column("n", ("n",), fmt_num),
     )
     what = "models" if level == "model" else "(model, route) pairs; p assumes independent pairs"
-    return ReportTable(
+    return TableSpec(
         name="correlations" if level == "model" else "route_correlations",
         title="All correlations" if level == "model" else "Route-level correlations",
         caption=f"Signed r over {what}; CIs from the bootstrap over models.",
@@ -387,7 +314,7 @@ def all_correlations_table(study: CorrelationStudy, level: str = "model") -> Rep
     )
 
 
-def route_agreement_table(study: CorrelationStudy) -> ReportTable:
+def route_agreement_table(study: CorrelationStudy) -> TableSpec:
     """Within-route rank agreement (mean Kendall tau-b across models, per route)."""
     rows = [r.to_row() for r in study.route_agreement]
     cols = (
@@ -397,7 +324,7 @@ def route_agreement_table(study: CorrelationStudy) -> ReportTable:
         Column("95 % CI", ("ci_low", "ci_high"), fmt_ci),
         Column("routes", ("n_routes",), fmt_num),
     )
-    return ReportTable(
+    return TableSpec(
         name="route_agreement",
         title="Within-route rank agreement",
         caption="Kendall's τ-b between the metric's and the outcome's ranking of the models on each route, "
@@ -407,14 +334,14 @@ def route_agreement_table(study: CorrelationStudy) -> ReportTable:
     )
 
 
-def model_table(table: ModelTable) -> ReportTable:
+def model_table(table: ModelTable) -> TableSpec:
     """The per-model inputs of the correlations."""
     rows = table.to_rows()
     keys = list(rows[0]) if rows else ["model"]
     cols = tuple(
         Column(k, (k,), (str if k == "model" else fmt_num), align="left" if k == "model" else "right") for k in keys
     )
-    return ReportTable(
+    return TableSpec(
         name="models",
         title="Per-model values",
         caption="Offline metrics and outcomes per model (means over routes; #collisions is a total).",
@@ -423,97 +350,10 @@ def model_table(table: ModelTable) -> ReportTable:
     )
 
 
-# --- renderers ----------------------------------------------------------------------------------------------
-
-
-def to_markdown(t: ReportTable) -> str:
-    """GitHub Markdown: title, table (best **bold**, worst _italic_), caption."""
-    cells = t.cells()
-    head = "| " + " | ".join(c.label.replace("|", "\\|") for c in t.columns) + " |"
-    rule = "|" + "|".join(":---" if c.align == "left" else "---:" for c in t.columns) + "|"
-    body = []
-    for i, row in enumerate(cells):
-        out = []
-        for j, text in enumerate(row):
-            mark = t.mark(i, j)
-            out.append(f"**{text}**" if mark == "best" else f"_{text}_" if mark == "worst" else text)
-        body.append("| " + " | ".join(s.replace("|", "\\|") for s in out) + " |")
-    return "\n".join([f"### {t.title}", "", head, rule, *body, "", t.caption, ""])
-
-
-def to_csv(t: ReportTable) -> str:
-    """CSV of the machine rows (raw numbers; NaN as an empty field)."""
-    buf = io.StringIO()
-    keys = list(t.rows[0]) if t.rows else [k for c in t.columns for k in c.keys]
-    writer = csv.DictWriter(buf, fieldnames=keys, lineterminator="\n")
-    writer.writeheader()
-    for row in t.rows:
-        writer.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in row.items()})
-    return buf.getvalue()
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
-
-
-def to_json(t: ReportTable) -> bytes:
-    """JSON: ``{"name", "title", "caption", "columns", "rows"}``; NaN as null, numbers unrounded."""
-    doc = {
-        "name": t.name,
-        "title": t.title,
-        "caption": t.caption,
-        "columns": [{"label": c.label, "keys": list(c.keys)} for c in t.columns],
-        "rows": [{k: _jsonable(v) for k, v in r.items()} for r in t.rows],
-    }
-    return orjson.dumps(doc, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY)
-
-
-def to_html(t: ReportTable, *, caption: bool = True) -> str:
-    """An HTML ``<table>`` fragment; best/worst cells get the classes ``best``/``worst``.
-
-    Args:
-        t: The table.
-        caption: Put the title in a ``<caption>`` (off where a heading already shows it).
-    """
-    cells = t.cells()
-    esc = html.escape
-    head = "".join(f'<th class="{c.align}">{esc(c.label)}</th>' for c in t.columns)
-    body = []
-    for i, row in enumerate(cells):
-        tds = []
-        for j, text in enumerate(row):
-            classes = [t.columns[j].align]
-            mark = t.mark(i, j)
-            if mark:
-                classes.append(mark)
-            tds.append(f'<td class="{" ".join(classes)}">{esc(text)}</td>')
-        body.append("<tr>" + "".join(tds) + "</tr>")
-    return (
-        f'<table id="{esc(t.name)}">'
-        + (f"<caption>{esc(t.title)}</caption>" if caption else "")
-        + f"<thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
-        f'<p class="caption">{esc(t.caption)}</p>'
-    )
-
-
-#: CSS shared by the standalone table files and the report page.
-TABLE_CSS = """
-table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.92em; }
-caption { text-align: left; font-weight: 600; padding-bottom: 0.3em; }
-th, td { padding: 0.25em 0.7em; border-bottom: 1px solid #ddd; }
-th { border-bottom: 2px solid #444; }
-.left { text-align: left; } .right { text-align: right; font-variant-numeric: tabular-nums; }
-td.best { color: #1b7a1b; font-weight: 700; } td.worst { color: #c0262d; font-weight: 700; }
-p.caption { color: #555; font-size: 0.85em; margin-top: 0; max-width: 60em; }
-"""
-
-
-def to_html_page(t: ReportTable) -> str:
-    """A standalone HTML document holding one table."""
-    return (
-        '<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'
-        f"<title>{html.escape(t.title)}</title><style>{TABLE_CSS}</style></head>"
-        f"<body>{to_html(t)}</body></html>\n"
-    )
+def excluded_table(excluded: Sequence[ExcludedEpisode]) -> TableSpec:
+    """The episodes left out of the correlations (incomplete, no outcome), one row each."""
+    rows = tuple({"episode_id": e.episode_id, "model": e.model, "route": e.route, "reason": e.reason}
+                 for e in excluded)
+    cols = tuple(Column(label, (key,), align="left") for label, key in
+                 (("episode", "episode_id"), ("model", "model"), ("route", "route"), ("reason", "reason")))
+    return TableSpec(name="excluded_episodes", title="Excluded episodes", caption="", columns=cols, rows=rows)

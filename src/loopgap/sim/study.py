@@ -31,7 +31,7 @@ from loopgap.sim.episode import EpisodeOutcome, EpisodeSpec, run_route_batch
 from loopgap.sim.routes import make_route
 from loopgap.sim.traffic import make_traffic
 
-__all__ = ["ModelSummary", "StudyResult", "episode_path", "resolve_models", "simulate_study"]
+__all__ = ["ModelSummary", "SimulationResult", "episode_path", "resolve_models", "simulate_study"]
 
 
 @dataclass(frozen=True)
@@ -50,9 +50,9 @@ class ModelSummary:
     completed: int
 
 
-@dataclass(frozen=True)
-class StudyResult:
-    """What :func:`simulate_study` produced.
+@dataclass(frozen=True, kw_only=True)
+class SimulationResult:
+    """What :func:`simulate_study` produced: the logs it wrote and every episode's outcome.
 
     Attributes:
         out_dir: The output directory.
@@ -60,6 +60,7 @@ class StudyResult:
         models: The models, in the order asked for.
         wall_s: Wall-clock time.
         frames: Frames simulated in total.
+        params: The study's size and seed (models, routes, route_length_m, hz, seed, repetitions, jobs).
     """
 
     out_dir: str
@@ -195,7 +196,7 @@ def simulate_study(
     sim: SimConfig | None = None,
     agent: AgentConfig | None = None,
     progress: Callable[[EpisodeOutcome], None] | None = None,
-) -> StudyResult:
+) -> SimulationResult:
     """Simulate every model on every route and write the episode logs.
 
     Arguments left at ``None`` take their value from ``sim`` (default: :class:`SimConfig`, the Longest6-like
@@ -269,6 +270,9 @@ def simulate_study(
                         progress(o)
     order = {m: i for i, m in enumerate(names)}
     outcomes.sort(key=lambda e: (order[e.model], e.route_id, e.repetition))
-    return StudyResult(str(out), tuple(outcomes), names, time.perf_counter() - t0, sum(e.frames for e in outcomes),
-                       params={"models": len(names), "routes": cfg.routes, "route_length_m": cfg.route_length_m,
-                               "hz": cfg.hz, "seed": cfg.seed, "repetitions": cfg.repetitions, "jobs": n_jobs})
+    return SimulationResult(
+        out_dir=str(out), episodes=tuple(outcomes), models=names, wall_s=time.perf_counter() - t0,
+        frames=sum(e.frames for e in outcomes),
+        params={"models": len(names), "routes": cfg.routes, "route_length_m": cfg.route_length_m, "hz": cfg.hz,
+                "seed": cfg.seed, "repetitions": cfg.repetitions, "jobs": n_jobs},
+    )

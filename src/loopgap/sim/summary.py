@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 from typing import Final
@@ -10,9 +11,10 @@ from rich.table import Table
 
 from loopgap.config import AgentConfig, SimConfig
 from loopgap.sim.episode import EpisodeOutcome
-from loopgap.sim.study import StudyResult, simulate_study
+from loopgap.sim.study import SimulationResult, simulate_study
+from loopgap.tabular import Column, TableSpec, to_rich
 
-__all__ = ["DEMO_STUDY", "simulate_demo", "summary_table"]
+__all__ = ["DEMO_STUDY", "simulate_demo", "summary_spec", "summary_table"]
 
 #: The demo study (``loopgap demo``): all 16 models on 12 short routes (2 per town), well under a minute.
 DEMO_STUDY: Final[dict[str, float | int]] = {"routes": 12, "route_length_m": 150.0, "hz": 10.0, "seed": 0}
@@ -25,7 +27,7 @@ def simulate_demo(
     sim: SimConfig | None = None,
     agent: AgentConfig | None = None,
     progress: Callable[[EpisodeOutcome], None] | None = None,
-) -> StudyResult:
+) -> SimulationResult:
     """The demo study: all 16 models x :data:`DEMO_STUDY` (12 routes of 150 m), one worker per core.
 
     Args:
@@ -42,26 +44,36 @@ def simulate_demo(
                           **DEMO_STUDY)  # type: ignore[arg-type]
 
 
-def summary_table(result: StudyResult) -> Table:
-    """A rich table: per model, episodes, mean DS, mean RC, mean IS, collisions (vehicle/pedestrian/static),
-    routes completed."""
+def summary_spec(result: SimulationResult) -> TableSpec:
+    """Per model: episodes, mean DS, mean RC, mean IS, collisions (vehicle/pedestrian/static), routes completed.
+
+    Rows hold the numbers under the :class:`ModelSummary` field names; the cells show DS and RC with one
+    decimal and IS with three, as the leaderboard does.
+    """
     p = result.params
     title = (f"{len(result.episodes)} episodes: {p.get('models')} models x {p.get('routes')} routes x "
              f"{p.get('route_length_m')} m at {p.get('hz')} Hz, seed {p.get('seed')}")
-    table = Table(title=title)
-    # Names are never cut: sampled profiles (prior-s<seed>-<i>) differ only at their end, and a piped terminal
-    # is 80 columns wide. The numeric columns' headers fold instead.
-    width = max((len(m) for m in result.models), default=5)
-    table.add_column("model", no_wrap=True, min_width=width)
-    # Short headers, explained in the caption, so that the table fits 80 columns without cutting them.
-    for name in ("eps.", "mean DS", "mean RC", "mean IS", "#col.", "v/p/s", "done"):
-        table.add_column(name, justify="right", no_wrap=True)
-    for s in result.by_model():
-        table.add_row(s.model, str(s.episodes), f"{s.mean_ds:.1f}", f"{s.mean_rc:.1f}", f"{s.mean_is:.3f}",
-                      str(s.collisions), f"{s.collisions_vehicle}/{s.collisions_pedestrian}/{s.collisions_static}",
-                      f"{s.completed}/{s.episodes}")
-    table.caption = ("eps.: episodes; #col.: collisions, v/p/s: with vehicles / "
-                     "pedestrians / static; done: routes completed. "
-                     f"{result.frames} frames in {result.wall_s:.1f} s "
-                     f"({result.frames / max(result.wall_s, 1e-9):.0f} frames/s)")
-    return table
+    rows = tuple(dataclasses.asdict(s) for s in result.by_model())
+    # Names are never cut (no_wrap): sampled profiles (prior-s<seed>-<i>) differ only at their end, and a
+    # piped terminal is 80 columns wide. Short headers, explained in the caption, keep the table within 80
+    # columns; no cell of this table may fold.
+    cols = (
+        Column("model", ("model",), align="left", no_wrap=True),
+        Column("eps.", ("episodes",), no_wrap=True),
+        Column("mean DS", ("mean_ds",), lambda v: f"{v:.1f}", no_wrap=True),
+        Column("mean RC", ("mean_rc",), lambda v: f"{v:.1f}", no_wrap=True),
+        Column("mean IS", ("mean_is",), lambda v: f"{v:.3f}", no_wrap=True),
+        Column("#col.", ("collisions",), no_wrap=True),
+        Column("v/p/s", ("collisions_vehicle", "collisions_pedestrian", "collisions_static"),
+               lambda v, p, s: f"{v}/{p}/{s}", no_wrap=True),
+        Column("done", ("completed", "episodes"), lambda c, n: f"{c}/{n}", no_wrap=True),
+    )
+    caption = ("eps.: episodes; #col.: collisions, v/p/s: with vehicles / pedestrians / static; done: routes "
+               f"completed. {result.frames} frames in {result.wall_s:.1f} s "
+               f"({result.frames / max(result.wall_s, 1e-9):.0f} frames/s)")
+    return TableSpec(name="simulation_summary", title=title, caption=caption, columns=cols, rows=rows)
+
+
+def summary_table(result: SimulationResult) -> Table:
+    """:func:`summary_spec` as a rich Table, ready for ``Console().print``."""
+    return to_rich(summary_spec(result))

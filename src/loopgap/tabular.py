@@ -1,0 +1,253 @@
+"""One table renderer: a table's spec, rendered to Markdown, CSV, JSON, HTML and a rich Table.
+
+The report's tables, the terminal's (the demo's per-model metrics, the simulator's summary, ``loopgap query``)
+and the standalone table files are all a :class:`TableSpec` and go through the functions here, so a table
+reads the same wherever it is shown and one stylesheet (:data:`TABLE_CSS`) styles every HTML table.
+
+A spec holds machine rows (raw values under fixed keys: what CSV and JSON get) and a column list saying how
+each column is displayed (what Markdown, HTML and the terminal get): label, the row keys a cell reads, the
+function that formats them, alignment. Columns flagged ``highlight`` mark their best value (largest) and their
+worst (smallest): green and red in HTML and the terminal, **bold** and _italic_ in Markdown.
+
+This module sits at the bottom of the layers (beside ``config`` and ``errors``) rather than in ``report/``:
+``sim`` and ``queries`` render tables too, and importing ``loopgap.report`` would pull in matplotlib and the
+correlation study, which they have no use for.
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import io
+import math
+import numbers
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Final, Literal
+
+import orjson
+from rich.table import Table
+from rich.text import Text
+
+__all__ = [
+    "TABLE_CSS", "Align", "Column", "Mark", "TableSpec", "to_csv", "to_html", "to_html_page", "to_json",
+    "to_markdown", "to_rich",
+]
+
+Align = Literal["left", "right"]
+Mark = Literal["best", "worst"]
+
+
+def plain(value: Any) -> str:
+    """A cell as text: ``str(value)``, and an empty cell for None."""
+    return "" if value is None else str(value)
+
+
+@dataclass(frozen=True)
+class Column:
+    """How one displayed column is made from a row.
+
+    Attributes:
+        label: Header text.
+        keys: Row keys the cell reads (two for a CI: low, high).
+        fmt: Formats the values of ``keys`` into the cell text.
+        highlight: Mark the largest value of ``keys[0]`` best and the smallest worst.
+        align: ``"left"`` or ``"right"``.
+        no_wrap: In the terminal, never fold or cut the cells: the column is as wide as its longest cell
+            (names that differ only at their end, such as sampled profiles ``prior-s3-000``). Other
+            renderings never cut a cell.
+    """
+
+    label: str
+    keys: tuple[str, ...]
+    fmt: Callable[..., str] = plain
+    highlight: bool = False
+    align: Align = "right"
+    no_wrap: bool = False
+
+
+def _finite(v: Any) -> bool:
+    """A number that can be ranked (numpy scalars included; booleans and NaN not)."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """A table: what it holds and how it is displayed, independent of the output format.
+
+    Attributes:
+        name: File stem (``table1`` gives ``table1.md``, ``.csv``, ``.json``, ``.html``) and HTML id.
+        title: Heading ("" for none).
+        caption: One or two sentences under the table ("" for none).
+        columns: Display columns.
+        rows: Machine rows; every row has the same keys.
+        marks: ``(row, column) -> "best" | "worst"`` of the highlighted columns (derived from the rows).
+    """
+
+    name: str
+    title: str
+    caption: str
+    columns: tuple[Column, ...]
+    rows: tuple[Mapping[str, Any], ...]
+    marks: dict[tuple[int, int], Mark] = field(default_factory=dict, init=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for j, col in enumerate(self.columns):
+            if not col.highlight:
+                continue
+            vals = [(i, r[col.keys[0]]) for i, r in enumerate(self.rows) if _finite(r[col.keys[0]])]
+            if len(vals) < 2:
+                continue
+            best = max(v for _, v in vals)
+            worst = min(v for _, v in vals)
+            if best == worst:
+                continue
+            for i, v in vals:
+                if v == best:
+                    self.marks[(i, j)] = "best"
+                elif v == worst:
+                    self.marks[(i, j)] = "worst"
+
+    def cells(self) -> list[list[str]]:
+        """The displayed text of every cell, row by row."""
+        return [[c.fmt(*(row[k] for k in c.keys)) for c in self.columns] for row in self.rows]
+
+    def mark(self, i: int, j: int) -> Mark | None:
+        """``"best"``, ``"worst"`` or None for cell (row i, column j)."""
+        return self.marks.get((i, j))
+
+    def keys(self) -> list[str]:
+        """The machine rows' keys (those the columns read when there are no rows)."""
+        if self.rows:
+            return list(self.rows[0])
+        return list(dict.fromkeys(k for c in self.columns for k in c.keys))
+
+
+# --- text formats -------------------------------------------------------------------------------------------
+
+
+def _md_escape(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def to_markdown(t: TableSpec) -> str:
+    """GitHub Markdown: title as a heading, the table (best **bold**, worst _italic_), the caption."""
+    head = "| " + " | ".join(_md_escape(c.label) for c in t.columns) + " |"
+    rule = "|" + "|".join(":---" if c.align == "left" else "---:" for c in t.columns) + "|"
+    body = []
+    for i, row in enumerate(t.cells()):
+        out = []
+        for j, text in enumerate(row):
+            mark = t.mark(i, j)
+            out.append(f"**{text}**" if mark == "best" else f"_{text}_" if mark == "worst" else text)
+        body.append("| " + " | ".join(_md_escape(s) for s in out) + " |")
+    lines = [f"### {t.title}", ""] if t.title else []
+    lines += [head, rule, *body, ""]
+    if t.caption:
+        lines += [t.caption, ""]
+    return "\n".join(lines)
+
+
+def _machine(v: Any) -> Any:
+    """NaN and infinities have no CSV or JSON spelling: they become empty (null)."""
+    return None if isinstance(v, float) and not math.isfinite(v) else v
+
+
+def to_csv(t: TableSpec) -> str:
+    """CSV of the machine rows (raw numbers, unrounded; None and NaN as an empty field)."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=t.keys(), lineterminator="\n")
+    writer.writeheader()
+    for row in t.rows:
+        writer.writerow({k: ("" if (m := _machine(v)) is None else m) for k, v in row.items()})
+    return buf.getvalue()
+
+
+def to_json(t: TableSpec) -> bytes:
+    """JSON: ``{"name", "title", "caption", "columns": [{"label", "keys"}], "rows"}``; NaN as null, unrounded."""
+    doc = {
+        "name": t.name,
+        "title": t.title,
+        "caption": t.caption,
+        "columns": [{"label": c.label, "keys": list(c.keys)} for c in t.columns],
+        "rows": [{k: _machine(v) for k, v in r.items()} for r in t.rows],
+    }
+    return orjson.dumps(doc, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY)
+
+
+# --- HTML ---------------------------------------------------------------------------------------------------
+
+#: The one stylesheet of every HTML table: the standalone table files and the report page (which adds its own
+#: page layout). Numbers use tabular figures so that digits line up down a column.
+TABLE_CSS: Final[str] = """
+table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.92em; }
+caption { text-align: left; font-weight: 600; padding-bottom: 0.3em; }
+th, td { padding: 0.25em 0.7em; border-bottom: 1px solid #ddd; }
+th { border-bottom: 2px solid #444; vertical-align: bottom; }
+tbody tr:hover { background: #f6f6f6; }
+.left { text-align: left; } .right { text-align: right; font-variant-numeric: tabular-nums; }
+td.right { white-space: nowrap; }
+td.best { color: #1b7a1b; font-weight: 700; } td.worst { color: #c0262d; font-weight: 700; }
+p.caption { color: #555; font-size: 0.85em; margin-top: 0; max-width: 60em; }
+"""
+
+
+def to_html(t: TableSpec, *, caption: bool = True) -> str:
+    """An HTML ``<table>`` fragment (id ``t.name``) and its caption paragraph; cells carry their alignment's
+    class (``left``/``right``) and best/worst cells the classes ``best``/``worst``.
+
+    Args:
+        t: The table.
+        caption: Put the title in a ``<caption>`` (off where a heading already shows it).
+    """
+    esc = html.escape
+    head = "".join(f'<th class="{c.align}">{esc(c.label)}</th>' for c in t.columns)
+    body = []
+    for i, row in enumerate(t.cells()):
+        tds = []
+        for j, text in enumerate(row):
+            mark = t.mark(i, j)
+            classes = f"{t.columns[j].align} {mark}" if mark else t.columns[j].align
+            tds.append(f'<td class="{classes}">{esc(text)}</td>')
+        body.append("<tr>" + "".join(tds) + "</tr>")
+    return (
+        f'<table id="{esc(t.name)}">'
+        + (f"<caption>{esc(t.title)}</caption>" if caption and t.title else "")
+        + f"<thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
+        + (f'<p class="caption">{esc(t.caption)}</p>' if t.caption else "")
+    )
+
+
+def to_html_page(t: TableSpec) -> str:
+    """A standalone HTML document holding one table."""
+    return (
+        '<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'
+        f"<title>{html.escape(t.title or t.name)}</title><style>{TABLE_CSS}</style></head>"
+        f"<body>{to_html(t)}</body></html>\n"
+    )
+
+
+# --- terminal -----------------------------------------------------------------------------------------------
+
+#: Terminal styles of the marks, the HTML's colours.
+RICH_STYLES: Final[dict[str, str]] = {"best": "bold green", "worst": "bold red"}
+
+
+def to_rich(t: TableSpec) -> Table:
+    """The table as a rich Table, ready for ``Console().print``: title and caption left-aligned, best cells
+    green and worst red, as in the HTML.
+
+    Cells are :class:`rich.text.Text`, never markup: a CI such as ``[0.612, 0.947]`` or a queried string such
+    as ``[bold]`` would otherwise be read as a markup tag and vanish.
+    """
+    cells = t.cells()
+    out = Table(title=t.title or None, caption=t.caption or None, title_justify="left", caption_justify="left")
+    for j, c in enumerate(t.columns):
+        # A column that may not fold is given its longest cell's width, or rich would cut it with an ellipsis
+        # on a narrow (or piped, 80-column) terminal.
+        width = max((len(row[j]) for row in cells), default=0) if c.no_wrap else None
+        out.add_column(c.label, justify=c.align, no_wrap=c.no_wrap, min_width=width)
+    for i, row in enumerate(cells):
+        out.add_row(*(Text(text, style=RICH_STYLES.get(t.mark(i, j) or "", "")) for j, text in enumerate(row)))
+    return out
+
