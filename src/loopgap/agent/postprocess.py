@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
-from loopgap.geometry import bev_iou_pairs
+from loopgap.geometry import BEV_OF_BOX, bev_iou_pairs
 
 __all__ = ["PostprocessConfig", "bev_overlap", "nms_bev", "postprocess"]
 
@@ -40,7 +40,7 @@ class PostprocessConfig:
 
 def _bev(boxes: NDArrayFloat) -> NDArrayFloat:
     """(N, 7) x, y, z, l, w, h, yaw -> (N, 5) x, y, l, w, yaw."""
-    return boxes[:, [0, 1, 3, 4, 6]]
+    return boxes[:, BEV_OF_BOX]
 
 
 def bev_overlap(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayBool:
