@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Literal
 
 import pyarrow as pa
 
@@ -55,8 +56,8 @@ from loopgap.store.lock import store_lock
 from loopgap.store.manifest import Manifest, ManifestEntry
 from loopgap.store.schemas import BASE_TABLES, SCHEMA_VERSION
 
-#: What happened to one input file.
-Action = str  # "ingested" | "replaced" | "skipped" | "duplicate" | "quarantined" | "vanished" | "ignored"
+#: What happened to one input file (:class:`FileOutcome` says what each means).
+Action = Literal["ingested", "replaced", "skipped", "duplicate", "quarantined", "vanished", "ignored"]
 
 
 @dataclass(frozen=True)
@@ -115,7 +116,7 @@ class IngestReport:
     healed: int = 0
     unreadable: tuple[str, ...] = ()
 
-    def count(self, action: str) -> int:
+    def count(self, action: Action) -> int:
         """Files with that action."""
         return sum(f.action == action for f in self.files)
 
