@@ -31,6 +31,7 @@ from loopgap.config import AppConfig
 from loopgap.ingest import ingest_paths
 from loopgap.pipeline.runner import recompute
 from loopgap.sim import simulate_study
+from loopgap.sim.detector import get_profile
 from loopgap.store import open_store
 
 #: The per-model metrics whose first principal component is measured (issue 10's list).
@@ -78,6 +79,16 @@ def summarise(res: dict[str, object]) -> dict[str, float]:
     missing = [c for c in PCA_METRICS if c not in wide.columns]
     if missing:
         raise SystemExit(f"model_metrics lacks {missing}; it has {wide.columns}")
+    # Why metrics agree: the spread of each ratio across models against the spread of the metric itself.
+    aos_ap = (wide["AOS"] / wide["AP"]).to_numpy()
+    fde_ade = (wide["FDE"] / wide["ADE"]).to_numpy()
+    ap, ade = wide["AP"], wide["ADE"]
+    print(f"  across models: AP {ap.min():.3f}..{ap.max():.3f} with AOS/AP {aos_ap.min():.2f}..{aos_ap.max():.2f}; "
+          f"ADE {ade.min():.2f}..{ade.max():.2f} m with FDE/ADE {fde_ade.min():.2f}..{fde_ade.max():.2f}")
+    lat = np.array([get_profile(m).latency_frames for m in wide["model"]], dtype=float)
+    if np.ptp(lat) > 0:
+        print(f"  Spearman(AP, detector latency) = {stats.spearmanr(wide['AP'], lat).statistic:+.3f} "
+              "(a 100 ms lag moves a car at 10 m/s by 1 m, and its IoU falls below 0.7)")
     x = wide.select(cols).to_numpy().astype(float)
     x = (x - x.mean(axis=0)) / np.where(x.std(axis=0) > 0, x.std(axis=0), 1.0)
     ev = np.linalg.svd(x - x.mean(axis=0), compute_uv=False) ** 2
