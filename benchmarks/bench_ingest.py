@@ -26,7 +26,7 @@ import orjson
 from mcap.reader import make_reader
 
 from loopgap.ingest import ingest_paths
-from loopgap.ingest.run import _process
+from loopgap.ingest.workers import process as _process
 from loopgap.logs import EpisodeMeta, EpisodeWriter
 
 BOX_TOPICS = ["/ground_truth/objects", "/perception/detections", "/perception/tracks"]
@@ -88,7 +88,7 @@ def breakdown_ms(files: list[Path], root: Path) -> dict[str, float]:
     """Milliseconds per log of each step of ``_process``, each the best of 3 passes over the files."""
     from loopgap.ingest.columns import decode_topic
     from loopgap.ingest.episode import DECODED_TOPICS, HEAVY_TOPICS, _sorted_payloads, convert
-    from loopgap.ingest.run import _episode_provenance
+    from loopgap.ingest.workers import episode_provenance as _episode_provenance
     from loopgap.logs.reader import LogFile
     from loopgap.store.io import discard, stage
 
@@ -153,7 +153,7 @@ def floor_ms(files: list[Path], root: Path) -> dict[str, float]:
     import simdjson
 
     from loopgap.ingest.episode import DECODED_TOPICS, HEAVY_TOPICS, convert
-    from loopgap.ingest.run import _episode_provenance
+    from loopgap.ingest.workers import episode_provenance as _episode_provenance
     from loopgap.logs.reader import LogFile, _decompress
     from loopgap.store.io import encode_parquet
     from loopgap.store.schemas import conform

@@ -1,10 +1,19 @@
-"""Worker processes that do not outlive the command that started them.
+"""Worker processes: one way to start a pool, and workers that do not outlive the command that started them.
+
+:func:`process_pool` is the one place a pool is made (ingest, recompute, simulate). Its start method is
+``forkserver``, whatever the caller: ``fork`` copies the parent's threads' locks but not the threads, so a
+child forked from a parent that has used polars, DuckDB, pyarrow or torch (each keeps a thread pool) can
+deadlock on the first lock a dead thread held. A library caller cannot know what the parent has already run,
+so no caller gets fork. The forkserver imports the ``preload`` modules once and forks each worker from that
+clean, single-threaded process, so the workers start with those modules imported; the price is the server's
+own start (one interpreter and the preloaded imports), paid once per command.
 
 A ``kill -9`` of ``loopgap ingest`` or ``loopgap recompute`` left its pool running for good: the workers are
 children of the forkserver, not of the command, and each holds the write end of its own task queue and of the
 forkserver's "alive" pipe, so none of them ever sees the command go. They also kept the command's stderr open,
-so a caller waiting on that pipe hung. Each worker therefore watches the command's pid itself and exits with
-it; the forkserver and the resource tracker then see their pipes close and exit too.
+so a caller waiting on that pipe hung. Each worker therefore watches the command's pid itself
+(:func:`die_with`, run by every pool's initializer) and exits with it; the forkserver and the resource tracker
+then see their pipes close and exit too.
 """
 
 from __future__ import annotations
@@ -13,9 +22,16 @@ import os
 import select
 import threading
 import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from typing import Any
 
 #: How often a worker looks for its command where the kernel cannot tell it (no pidfd), in s.
 _POLL_S = 0.25
+
+#: The start method of every pool (see the module docstring).
+START_METHOD = "forkserver"
 
 
 def die_with(pid: int) -> None:
@@ -42,3 +58,32 @@ def die_with(pid: int) -> None:
         os._exit(1)
 
     threading.Thread(target=watch, name="loopgap-die-with-command", daemon=True).start()
+
+
+def _start_worker(command_pid: int, initializer: Callable[..., object] | None, initargs: tuple[Any, ...]) -> None:
+    die_with(command_pid)
+    if initializer is not None:
+        initializer(*initargs)
+
+
+def process_pool(jobs: int, *, initializer: Callable[..., object] | None = None, initargs: tuple[Any, ...] = (),
+                 preload: Sequence[str] = ()) -> ProcessPoolExecutor:
+    """A pool of ``jobs`` worker processes, started by a forkserver, that exit when this process ends.
+
+    Args:
+        jobs: Worker processes (>= 1).
+        initializer: Run once in each worker after :func:`die_with`, as ``initializer(*initargs)``; a
+            module-level function (it is pickled by reference).
+        initargs: Its arguments (pickled once per worker).
+        preload: Modules the forkserver imports before it forks the first worker, so that workers start with
+            them imported: the modules whose functions the workers run. The forkserver is one per process and
+            takes the preload of the first pool that starts it; a later pool with other modules still works,
+            its workers import what they miss.
+
+    Returns:
+        The pool; use it as a context manager.
+    """
+    ctx = get_context(START_METHOD)
+    ctx.set_forkserver_preload(list(preload))
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_start_worker,
+                               initargs=(os.getpid(), initializer, initargs))

@@ -18,10 +18,12 @@ import orjson
 import pytest
 from click.testing import CliRunner
 
+from loopgap import _procs
 from loopgap.cli import cli
 from loopgap.cli import ingest as ingest_cmd
 from loopgap.ingest import ingest_paths
 from loopgap.ingest import run as ingest_run
+from loopgap.ingest import workers as ingest_workers
 from loopgap.store import open_store
 from loopgap.store.layout import TMP_SUFFIX
 
@@ -50,7 +52,7 @@ def batch(tmp_path: Path, make_episode: Any) -> Path:
 def _remove_when_handed_out(monkeypatch: pytest.MonkeyPatch, victims: set[str], jobs: int) -> None:
     """Delete each victim just before the run hands it to a worker (after the walk and the parent's stat)."""
     if jobs == 1:
-        original = ingest_run._process
+        original = ingest_workers.process
 
         def process(path: str, *args: Any) -> Any:
             for v in list(victims):
@@ -58,7 +60,7 @@ def _remove_when_handed_out(monkeypatch: pytest.MonkeyPatch, victims: set[str], 
                 victims.discard(v)
             return original(path, *args)
 
-        monkeypatch.setattr(ingest_run, "_process", process)
+        monkeypatch.setattr(ingest_workers, "process", process)
         return
 
     class RemovingPool(ProcessPoolExecutor):
@@ -68,7 +70,7 @@ def _remove_when_handed_out(monkeypatch: pytest.MonkeyPatch, victims: set[str], 
                 victims.discard(v)
             return super().submit(fn, *args, **kwargs)
 
-    monkeypatch.setattr(ingest_run, "ProcessPoolExecutor", RemovingPool)
+    monkeypatch.setattr(_procs, "ProcessPoolExecutor", RemovingPool)
 
 
 def _check(report: Any, root: Path, gone: list[Path], ingested: list[str]) -> None:
@@ -147,7 +149,7 @@ def test_a_killed_worker_ends_no_batch_11(tmp_path: Path, batch: Path, monkeypat
                 os.kill(next(iter(self._processes)), signal.SIGKILL)
             return super().submit(fn, *args, **kwargs)
 
-    monkeypatch.setattr(ingest_run, "ProcessPoolExecutor", KillingPool)
+    monkeypatch.setattr(_procs, "ProcessPoolExecutor", KillingPool)
     root = tmp_path / "store"
     res = CliRunner().invoke(cli, ["ingest", str(batch.parent), "--store", str(root), "--jobs", "2"])
     assert res.exception is None or isinstance(res.exception, SystemExit), res.output

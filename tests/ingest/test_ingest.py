@@ -205,7 +205,7 @@ def test_parallel_jobs_give_the_same_store(tmp_path: Path, logs_dir: tuple[Path,
 
 def test_replace_interrupted_after_its_manifest_entry_is_healed(tmp_path: Path, make_episode: Any,
                                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    import loopgap.ingest.run as run
+    import loopgap.ingest.commit as commit
 
     root = tmp_path / "store"
     make_episode(tmp_path / "old.mcap", seed=1)
@@ -215,7 +215,7 @@ def test_replace_interrupted_after_its_manifest_entry_is_healed(tmp_path: Path, 
     def crash(*_: object) -> None:
         raise KeyboardInterrupt  # killed after the new entry was written, before the old parts went
 
-    monkeypatch.setattr(run, "_remove_parts", crash)
+    monkeypatch.setattr(commit, "_remove_parts", crash)
     with pytest.raises(KeyboardInterrupt):
         ingest_paths([tmp_path / "new.mcap"], root, replace=True)
     monkeypatch.undo()
