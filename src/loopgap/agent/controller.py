@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from loopgap._typing import NDArrayFloat, NDArrayInt
+from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.geometry import wrap_angle
 
 __all__ = ["BicycleModel", "ControllerConfig", "PIDBank", "PlantController", "VehicleConfig"]
@@ -166,7 +166,7 @@ class BicycleModel:
         self.speed = np.array(speed_mps, dtype=np.float64)
 
     def step(self, steer: NDArrayFloat, throttle: NDArrayFloat, brake: NDArrayFloat, dt_s: float,
-             active: NDArrayFloat | None = None) -> None:
+             active: NDArrayBool | None = None) -> None:
         """Advance ``dt_s`` seconds (semi-implicit Euler); vehicles where ``active`` is False do not move."""
         cfg = self.cfg
         moving = self.speed > 0
