@@ -20,9 +20,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable, Iterator, Mapping
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +28,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from loopgap._procs import die_with
+from loopgap._procs import process_pool
 from loopgap.config import AppConfig
 from loopgap.errors import StoreError
 from loopgap.pipeline import stages
@@ -364,12 +362,8 @@ def _execute(root: str, tasks: list[Task], cfg: AppConfig, jobs: int) -> Iterato
             _run_task(root, t, cfg)
             yield t
         return
-    # Not fork: the parent may hold polars, DuckDB or torch thread pools, which do not survive a fork
-    # (the children deadlock). A forkserver that preloads this module starts workers quickly.
-    ctx = get_context("forkserver")
-    ctx.set_forkserver_preload(["loopgap.pipeline.runner"])
-    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx,
-                             initializer=die_with, initargs=(os.getpid(),)) as pool:
+    # The parent holds polars and DuckDB thread pools: process_pool never forks it (see loopgap._procs).
+    with process_pool(min(workers, len(tasks)), preload=["loopgap.pipeline.runner"]) as pool:
         futures = {pool.submit(_run_task, root, t, cfg): t for t in tasks}
         for fut, t in futures.items():
             fut.result()

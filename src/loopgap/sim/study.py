@@ -11,7 +11,6 @@ from __future__ import annotations
 import concurrent.futures as cf
 import dataclasses
 import functools
-import multiprocessing as mp
 import os
 import time
 import warnings
@@ -22,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from loopgap._procs import die_with
+from loopgap._procs import process_pool
 from loopgap.agent.planner import Planner, PlannerConfig, RulePlanner, load_torchscript_planner
 from loopgap.config import AgentConfig, SimConfig
 from loopgap.errors import SimError
@@ -175,10 +174,9 @@ def _run_unit(unit: _Unit, on_done: Callable[[EpisodeOutcome], None] | None = No
                            on_episode_done=on_done)
 
 
-def _worker_init(command_pid: int) -> None:
+def _worker_init() -> None:
     # Small tensors: threads only add overhead, and the processes already share the cores.
     torch.set_num_threads(1)
-    die_with(command_pid)
 
 
 def simulate_study(
@@ -256,11 +254,9 @@ def simulate_study(
         finally:
             torch.set_num_threads(threads)
     else:
-        # fork: workers inherit the imported modules (fast start, works from any __main__); the parent has run
-        # no torch op, so no OpenMP pool exists to be broken by the fork.
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        with cf.ProcessPoolExecutor(n_jobs, mp_context=ctx, initializer=_worker_init,
-                                    initargs=(os.getpid(),)) as pool:
+        # Not fork, though fork started faster: a library caller's parent may hold torch, polars or DuckDB
+        # thread pools (see loopgap._procs). The forkserver imports the simulator once, for every worker.
+        with process_pool(n_jobs, initializer=_worker_init, preload=["loopgap.sim.study"]) as pool:
             futures = [pool.submit(_run_unit, u) for u in units]
             for fut in cf.as_completed(futures):
                 res = fut.result()
