@@ -131,3 +131,34 @@ def test_scatter_draws_the_fit(make_table: Callable[..., ModelTable]) -> None:
     assert pred.slope < 0
     with pytest.raises(KeyError):
         scatter_figure(table, study, "no-such-metric")
+
+
+def test_bar_value_labels_are_never_cut_off_nor_crossed(make_table: Callable[..., ModelTable]) -> None:
+    # Regression: the value of each bar was white text at the bar's base, cut off (white on white) on a bar
+    # shorter than the label, such as |r| = 0.02, and crossed by the whisker wherever the CI reached 0.
+    table = make_table()
+    ds = table.online["DS"]
+    noise = np.random.default_rng(5).normal(size=ds.size)
+    # Residual of the noise on DS, plus a trace of DS: |r| with DS of about 0.02.
+    noise = noise - np.polyval(np.polyfit(ds, noise, 1), ds) + 0.02 * (ds - ds.mean()) / ds.std()
+    table = ModelTable(models=table.models, offline={**table.offline, "AOS": noise}, online=table.online)
+    study = run_study(table, CorrelateConfig(n_resamples=100))
+    aos = study.get("AOS", "DS")
+    assert aos is not None and aos.abs_r < 0.05
+    fig = summary_bar_figure(study, ReportConfig())
+    fig.draw_without_rendering()
+    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+    ax = fig.axes[0]
+    frame = ax.get_window_extent(renderer)
+    right_of_one = ax.transData.transform((1.0, 0.0))[0]
+    labels = {t.get_text() for t in ax.texts}
+    assert {f"{r.abs_r:.3f}" for m in summary_metrics(study, ReportConfig()) for o in ("DS", "collisions")
+            if (r := study.get(m, o)) is not None} == labels
+    bars = [p.get_window_extent(renderer) for p in ax.patches]
+    for t in ax.texts:
+        bb = t.get_window_extent(renderer)
+        assert frame.x0 <= bb.x0 and bb.x1 <= frame.x1 and frame.y0 <= bb.y0 and bb.y1 <= frame.y1
+        # Right of |r| = 1, so right of every bar and every whisker, and drawn in a colour, not white.
+        assert bb.x0 > right_of_one
+        assert not any(bb.overlaps(b) for b in bars)
+        assert t.get_color() != "white"

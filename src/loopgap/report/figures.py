@@ -52,6 +52,10 @@ FAMILY_STYLE: dict[str, FamilyStyle] = {
 }
 #: Bar colours of the two outcomes in the bar chart.
 OUTCOME_COLORS = ("#0072B2", "#D55E00")
+#: Bar chart: the value labels' gap right of |r| = 1, and the x limit that leaves room for them ("0.999" in
+#: 7.5 pt bold is about 0.07 of the axis of a 6.4 in wide figure).
+BAR_LABEL_PAD = 0.012
+BAR_XMAX = 1.1
 
 
 def _new_figure(width_in: float, height_in: float) -> Figure:
@@ -234,10 +238,16 @@ def summary_bar_figure(study: CorrelationStudy, cfg: ReportConfig | None = None)
                 continue
             ax.barh(y + off, v, height=h, color=color, alpha=0.85, zorder=2)
             ax.errorbar(v, y + off, xerr=[[lo], [hi]], fmt="none", ecolor="#333", lw=0.9, capsize=2.5, zorder=3)
-            ax.text(0.012, y + off, fmt_r(v), va="center", ha="left", fontsize=7.5, color="white",
+            # The values stand in a column right of |r| = 1, in their bar's colour: white text at the bar's
+            # base was cut off (white on white) on bars shorter than the label and crossed by the whisker on
+            # most others; beside the whisker's end it would read as the CI's bound.
+            ax.text(1.0 + BAR_LABEL_PAD, y + off, fmt_r(v), va="center", ha="left", fontsize=7.5, color=color,
                     fontweight="bold", zorder=4)  # fmt: skip
     ax.set_yticks(ys, [m for m, _, _ in vals])
-    ax.set_xlim(0.0, 1.0)
+    ax.set_xlim(0.0, BAR_XMAX)
+    ax.set_xticks(np.linspace(0.0, 1.0, 6))
+    ax.spines[["top", "right"]].set_visible(False)
+    ax.axvline(1.0, color="#bbb", lw=0.8, zorder=1)
     ax.set_xlabel(f"|r| ({study.primary_method.capitalize()}), whiskers: bootstrap CI")
     ax.grid(True, axis="x", lw=0.4, color="#e5e5e5", zorder=0)
     n = max((r.n for r in study.correlations), default=0)
