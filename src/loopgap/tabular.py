@@ -26,12 +26,14 @@ from dataclasses import dataclass, field
 from typing import Any, Final, Literal
 
 import orjson
+from rich.console import Console, RenderableType
+from rich.measure import Measurement
 from rich.table import Table
 from rich.text import Text
 
 __all__ = [
-    "TABLE_CSS", "Align", "Column", "Mark", "TableSpec", "to_csv", "to_html", "to_html_page", "to_json",
-    "to_markdown", "to_rich",
+    "TABLE_CSS", "Align", "Column", "Mark", "TableSpec", "fit_width", "plain", "to_csv", "to_html", "to_html_page",
+    "to_json", "to_markdown", "to_rich",
 ]
 
 Align = Literal["left", "right"]
@@ -184,12 +186,19 @@ table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.92em; }
 caption { text-align: left; font-weight: 600; padding-bottom: 0.3em; }
 th, td { padding: 0.25em 0.7em; border-bottom: 1px solid #ddd; }
 th { border-bottom: 2px solid #444; vertical-align: bottom; }
-tbody tr:hover { background: #f6f6f6; }
+tbody tr:nth-child(even) { background: #fafafa; } tbody tr:hover { background: #f0f4f8; }
+.nobr { white-space: nowrap; }
 .left { text-align: left; } .right { text-align: right; font-variant-numeric: tabular-nums; }
 td.right { white-space: nowrap; }
 td.best { color: #1b7a1b; font-weight: 700; } td.worst { color: #c0262d; font-weight: 700; }
 p.caption { color: #555; font-size: 0.85em; margin-top: 0; max-width: 60em; }
 """
+
+
+def _html_text(text: str) -> str:
+    """Escaped text whose hyphenated words (``NDS-noAOE``, ``0-20m``) do not break at their hyphen."""
+    words = html.escape(text).split(" ")
+    return " ".join(f'<span class="nobr">{w}</span>' if "-" in w[1:] else w for w in words)
 
 
 def to_html(t: TableSpec, *, caption: bool = True) -> str:
@@ -201,14 +210,16 @@ def to_html(t: TableSpec, *, caption: bool = True) -> str:
         caption: Put the title in a ``<caption>`` (off where a heading already shows it).
     """
     esc = html.escape
-    head = "".join(f'<th class="{c.align}">{esc(c.label)}</th>' for c in t.columns)
+    head = "".join(f'<th class="{c.align}">{_html_text(c.label)}</th>' for c in t.columns)
     body = []
     for i, row in enumerate(t.cells()):
         tds = []
         for j, text in enumerate(row):
             mark = t.mark(i, j)
             classes = f"{t.columns[j].align} {mark}" if mark else t.columns[j].align
-            tds.append(f'<td class="{classes}">{esc(text)}</td>')
+            # Numbers do not wrap at all (td.right); labels wrap between words only.
+            cell = esc(text) if t.columns[j].align == "right" else _html_text(text)
+            tds.append(f'<td class="{classes}">{cell}</td>')
         body.append("<tr>" + "".join(tds) + "</tr>")
     return (
         f'<table id="{esc(t.name)}">'
@@ -251,3 +262,20 @@ def to_rich(t: TableSpec) -> Table:
         out.add_row(*(Text(text, style=RICH_STYLES.get(t.mark(i, j) or "", "")) for j, text in enumerate(row)))
     return out
 
+
+
+#: The widest line :func:`fit_width` lets a piped table have.
+MAX_PIPED_WIDTH: Final[int] = 10_000
+
+
+def fit_width(console: Console, *renderables: RenderableType) -> None:
+    """Widen a console that writes to a pipe or a file to the natural width of what it will print.
+
+    rich lays out for 80 columns when it is not writing to a terminal, so a wide table piped to a file, ``less``
+    or ``grep`` had its cells cut to ``cente…``; a terminal keeps its own width (rich folds to fit it).
+    """
+    if console.is_terminal or not renderables:
+        return
+    options = console.options.update_width(MAX_PIPED_WIDTH)
+    widest = max(Measurement.get(console, options, r).maximum for r in renderables)
+    console.width = max(console.width, min(widest, MAX_PIPED_WIDTH))

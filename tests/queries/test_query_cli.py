@@ -52,3 +52,25 @@ def test_bad_sql_and_writes_are_one_line_errors(store: Path) -> None:
         assert code == 1, sql
         lines = out.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("loopgap: error: query failed:") and text in lines[0]
+
+
+def test_table_format_keeps_duplicate_names_and_markup(store: Path) -> None:
+    # Regression: rows were dicts keyed by column name, so `select 1 as a, 2 as a` showed one value under
+    # the first `a` and shifted the rest left; and cells were rich markup, so a string such as '[bold]x'
+    # lost its brackets.
+    code, out = _q(store, "select 1 as a, 2 as a, '[bold]x[/bold]' as s, null as n")
+    assert code == 0
+    header = next(line for line in out.splitlines() if "┃" in line)
+    row = next(line for line in out.splitlines() if "│" in line)
+    assert [c.strip() for c in header.strip("┃").split("┃")] == ["a", "a", "s", "n"]
+    assert [c.strip() for c in row.strip("│").split("│")] == ["1", "2", "[bold]x[/bold]", ""]
+    assert "1 row" in out and "1 rows" not in out
+
+
+def test_piped_table_is_not_cut(store: Path) -> None:
+    # Regression: piped output was laid out for 80 columns and every cell of a wide result ended in "…".
+    res = CliRunner().invoke(cli, ["query", "from model_metrics", "--store", str(store)])
+    assert res.exit_code == 0, res.output
+    assert "…" not in res.output
+    for name in ("distance_bin", "aggregation", "n_episodes", "config_hash", "route_mean"):
+        assert name in res.output

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import sys
-
 import click
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -32,10 +30,9 @@ def command(ctx: click.Context, out_dir: str, jobs: int) -> None:
     from loopgap.demo import run_demo
     from loopgap.report import model_metrics_rich, table1_rich
     from loopgap.sim import DEMO_STUDY, summary_table
-    from loopgap.tabular import Column, TableSpec, to_rich
+    from loopgap.tabular import Column, TableSpec, fit_width, to_rich
     cfg = loaded_config(ctx).config
-    # Logs of `make demo` in CI are not terminals; rich would then wrap the wide tables at 80 columns.
-    console = Console(highlight=False, width=None if sys.stdout.isatty() else 150)
+    console = Console(highlight=False)
     n_episodes = 16 * int(DEMO_STUDY["routes"])
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, transient=True, disable=not console.is_terminal) as bar:
@@ -48,16 +45,22 @@ def command(ctx: click.Context, out_dir: str, jobs: int) -> None:
                 bar.update(step_task, description=name, visible=True)
 
         result = run_demo(out_dir, cfg, jobs=jobs, step=step, on_episode=lambda _e: bar.advance(sim_task))
-    console.print(summary_table(result.simulation))
-    console.print(f"validate: {len(result.validation)} logs, all valid")
-    console.print(to_rich(TableSpec(
+    summary = summary_table(result.simulation)
+    rows = to_rich(TableSpec(
         name="ingested_rows", title=f"store {result.out_dir / 'store'}", caption="",
         columns=(Column("table", ("table",), align="left"), Column("rows", ("rows",), lambda n: f"{n:,}")),
-        rows=tuple({"table": name, "rows": n} for name, n in result.ingest.rows.items()))))
+        rows=tuple({"table": name, "rows": n} for name, n in result.ingest.rows.items())))
+    models = model_metrics_rich(result.analysis.aggregates.models)
+    table1 = table1_rich(result.analysis.result, cfg.report)
+    # Logs of `make demo` in CI are not terminals; rich would then cut the wide tables at 80 columns.
+    fit_width(console, summary, rows, models, table1)
+    console.print(summary)
+    console.print(f"validate: {len(result.validation)} logs, all valid")
+    console.print(rows)
     console.print(f"ingest: {result.ingest.count('ingested')} ingested, {result.ingest.count('skipped')} unchanged; "
                   f"recompute: {result.recompute.computed} episodes, {result.recompute.correlations} correlations")
-    console.print(model_metrics_rich(result.analysis.aggregates.models))
-    console.print(table1_rich(result.analysis.result, cfg.report))
+    console.print(models)
+    console.print(table1)
     times = ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items())
     console.print(f"timings: {times}")
     console.print(f"report: {result.report.html}")

@@ -10,11 +10,15 @@ from rich.console import Console
 
 from loopgap.cli._common import loaded_config
 from loopgap.queries import FORMATS, render, run_query, write_result
-from loopgap.tabular import Column, TableSpec, plain, to_rich
+from loopgap.tabular import Column, TableSpec, fit_width, plain, to_rich
 
 
 def _is_number(t: pa.DataType) -> bool:
     return pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_decimal(t)
+
+
+def _rows(n: int) -> str:
+    return f"{n:,} row" + ("" if n == 1 else "s")
 
 
 def result_spec(table: pa.Table, max_rows: int) -> TableSpec:
@@ -60,14 +64,16 @@ def command(ctx: click.Context, sql: str, store: str | None, fmt: str, out: str 
     table = run_query(store or config.store.root, sql, config.query, timeout_s)
     if fmt == "table" and out is None:
         console = Console()
-        console.print(to_rich(result_spec(table, max_rows)))
+        view = to_rich(result_spec(table, max_rows))
+        fit_width(console, view)
+        console.print(view)
         more = table.num_rows - min(max_rows, table.num_rows)
-        console.print(f"{table.num_rows} rows" + (f" ({more} not shown; use --format csv)" if more else ""))
+        console.print(_rows(table.num_rows) + (f" ({more} not shown; use --format csv)" if more else ""))
         return
     data = render(table, "csv" if fmt == "table" else fmt)
     if out is not None:
         write_result(data, out)
-        click.echo(f"{table.num_rows} rows written to {out}", err=True)
+        click.echo(f"{_rows(table.num_rows)} written to {out}", err=True)
     else:
         sys.stdout.buffer.write(data)
         sys.stdout.buffer.flush()

@@ -30,6 +30,7 @@ def command(ctx: click.Context, store: str | None, out: str | None) -> None:
     # Imported here, not at module level: `loopgap --help` should not pay for torch and matplotlib.
     from loopgap.pipeline.runner import build_study
     from loopgap.report import render_report, table1_rich
+    from loopgap.tabular import fit_width
     cfg = loaded_config(ctx).config
     root = Path(store or cfg.store.root)
     analysis = build_study(root, cfg)
@@ -37,7 +38,9 @@ def command(ctx: click.Context, store: str | None, out: str | None) -> None:
     files = render_report(analysis.aggregates.models, analysis.result, out_dir, cfg.report,
                           excluded=analysis.aggregates.excluded, correlate_cfg=cfg.correlate)
     console = Console(highlight=False)
-    console.print(table1_rich(analysis.result, cfg.report))
+    view = table1_rich(analysis.result, cfg.report)
+    fit_width(console, view)
+    console.print(view)
     if analysis.aggregates.excluded:
         console.print(f"{len(analysis.aggregates.excluded)} episode(s) excluded from the correlations "
                       "(incomplete or without outcome); see the report.")

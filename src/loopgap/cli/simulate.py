@@ -44,6 +44,7 @@ def command(ctx: click.Context, out_dir: str, models: str | None, routes: int | 
     """
     # Imported here, not at module level: `loopgap --help` should not pay for torch.
     from loopgap.sim import resolve_models, simulate_study, summary_table
+    from loopgap.tabular import fit_width
 
     cfg = loaded_config(ctx).config
     names = resolve_models(models if models is not None else cfg.sim.models,
@@ -57,5 +58,7 @@ def command(ctx: click.Context, out_dir: str, models: str | None, routes: int | 
         result = simulate_study(out_dir, models=names, routes=routes, route_length_m=route_length_m, hz=hz,
                                 seed=seed, repetitions=repetitions, jobs=jobs, lidar=lidar, foxglove=foxglove,
                                 sim=cfg.sim, agent=cfg.agent, progress=lambda _o: bar.advance(task))
-    console.print(summary_table(result))
+    view = summary_table(result)
+    fit_width(console, view)
+    console.print(view)
     console.print(f"{len(result.files)} logs written under {result.out_dir}")
