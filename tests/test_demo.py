@@ -19,6 +19,9 @@ from loopgap.demo import run_demo
 from loopgap.pipeline.stats import UndefinedCorrelationWarning
 from loopgap.store import open_store
 
+#: One of the suite's end-to-end files: in ``make test``, left out by ``-m "not slow"`` for a quick loop.
+pytestmark = pytest.mark.slow
+
 MODELS = ["perfect", "poor", "pointpillars@36h", "pvrcnnpp@72h", "second@72h"]
 
 

@@ -14,6 +14,9 @@ from loopgap.logs import read_log, validate_file
 from loopgap.sim import simulate_study
 from loopgap.sim.study import SimulationResult
 
+#: Whole studies, end to end through the simulator: in ``make test``, left out by ``-m "not slow"``.
+pytestmark = pytest.mark.slow
+
 SEEDS = (0, 1)
 MODELS = "perfect,poor,blind,ghosts"
 
