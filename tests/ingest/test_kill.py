@@ -1,4 +1,9 @@
-"""``kill -9`` during ingest leaves a consistent store, and a rerun finishes the job."""
+"""``kill -9`` during ingest leaves a consistent store, and a rerun finishes the job.
+
+The command kills itself at a chosen step of one episode's commit, so each state a crash can leave is met
+on every run, whatever the machine's load: the episode staged (temporary parts only), half renamed (some
+parts in place, ``episodes`` not yet), and wholly renamed without its manifest entry.
+"""
 
 from __future__ import annotations
 
@@ -6,55 +11,91 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import pyarrow.parquet as pq
+import pytest
 
 from loopgap.ingest import ingest_paths
 from loopgap.store import open_store
-from loopgap.store.layout import table_files
+from loopgap.store.layout import TMP_SUFFIX, table_files
 from loopgap.store.manifest import Manifest
 from loopgap.store.schemas import BASE_TABLES
 
-_SCRIPT = "import sys; from loopgap.ingest import ingest_paths; ingest_paths([sys.argv[1]], sys.argv[2], jobs=1)"
+#: Logs in the batch, and the one whose commit is killed (1-based, in path order).
+N_LOGS, KILLED = 6, 4
+
+# Ingest, killing this process (SIGKILL: no handler, no cleanup) at ``point`` of the KILLED-th commit.
+_SCRIPT = """
+import os, signal, sys
+import loopgap.ingest.commit as commit_mod
+from loopgap.ingest import ingest_paths
+
+logs, root, point, killed = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+real, calls = commit_mod.commit, []
+
+def commit(parts):
+    parts = list(parts)
+    calls.append(1)
+    if len(calls) == killed:
+        if point == "half-renamed":
+            real(parts[:1])
+        elif point == "renamed":
+            real(parts)
+        os.kill(os.getpid(), signal.SIGKILL)
+    return real(parts)
+
+commit_mod.commit = commit
+ingest_paths([logs], root, jobs=1)
+"""
 
 
-def _consistent(root: Path) -> None:
-    """Every visible part is a whole Parquet file owned by a manifest entry (after healing, nothing else)."""
-    owned = {e.source_id for e in Manifest(root).entries.values()}
+def _parts(root: Path) -> dict[str, list[Path]]:
+    """Every visible part by table; each must be a whole Parquet file."""
+    out = {}
     for table in BASE_TABLES:
-        for part in table_files(root, table):
+        out[table] = table_files(root, table)
+        for part in out[table]:
             pq.ParquetFile(part).metadata  # noqa: B018 - raises on a partial file
-            assert part.stem in owned or table != "episodes", part
+    return out
 
 
-def test_sigkill_mid_ingest_then_rerun_finishes(tmp_path: Path, make_episode: Any) -> None:
-    logs = tmp_path / "logs"
+@pytest.fixture(scope="module")
+def batch(tmp_path_factory: pytest.TempPathFactory, make_episode: Any) -> tuple[Path, dict[str, int]]:
+    """The logs, and the row counts of a store that ingested them without a kill."""
+    logs = tmp_path_factory.mktemp("kill") / "logs"
     logs.mkdir()
-    for i in range(16):
+    for i in range(N_LOGS):
         make_episode(logs / f"ep{i:02d}.mcap", route_id=i, frames=60, seed=i, max_boxes=20)
-    root = tmp_path / "store"
-    proc = subprocess.Popen([sys.executable, "-c", _SCRIPT, str(logs), str(root)], env={**os.environ})
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        mdir = root / "manifest"
-        if mdir.is_dir() and len(list(mdir.glob("*.json"))) >= 3:
-            break
-        time.sleep(0.005)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    done = len(list((root / "manifest").glob("*.json")))
-    assert 3 <= done < 16, "the kill should land mid-run"
-    _consistent(root)
-    # Episodes visible through the catalog are exactly the committed ones (episodes is renamed last).
-    rerun = ingest_paths([logs], root)
-    assert rerun.count("skipped") >= 3
-    assert rerun.count("skipped") + rerun.count("ingested") == 16
-    _consistent(root)
-    clean = tmp_path / "clean"
+    clean = logs.parent / "clean"
     ingest_paths([logs], clean)
-    a, b = open_store(root).row_counts(), open_store(clean).row_counts()
-    assert a == b
-    assert a["episodes"] == 16
+    return logs, open_store(clean).row_counts()
+
+
+@pytest.mark.parametrize("point", ["staged", "half-renamed", "renamed"])
+def test_sigkill_mid_ingest_then_rerun_finishes(tmp_path: Path, batch: tuple[Path, dict[str, int]],
+                                                point: str) -> None:
+    logs, clean_rows = batch
+    root = tmp_path / "store"
+    proc = subprocess.run([sys.executable, "-c", _SCRIPT, str(logs), str(root), point, str(KILLED)],
+                          env={**os.environ}, capture_output=True, text=True, timeout=300, check=False)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    owned = {e.source_id for e in Manifest(root).entries.values()}
+    assert len(owned) == KILLED - 1, "the episodes before the killed one are committed, it and later ones not"
+    parts = _parts(root)
+    orphans = {p.stem for ps in parts.values() for p in ps} - owned
+    # Only the killed episode's parts can lack an entry, and its episodes row is visible only once all its
+    # other parts are (episodes is renamed last).
+    assert len(orphans) == (point != "staged")
+    assert {p.stem for p in parts["episodes"]} - owned == (orphans if point == "renamed" else set())
+    assert bool(list(root.rglob(f"*{TMP_SUFFIX}"))) == (point != "renamed")
+
+    rerun = ingest_paths([logs], root)
+    assert rerun.count("skipped") == KILLED - 1
+    assert rerun.count("ingested") == N_LOGS - KILLED + 1
+    assert not list(root.rglob(f"*{TMP_SUFFIX}")), "heal removed the killed run's temporaries"
+    owned = {e.source_id for e in Manifest(root).entries.values()}
+    assert {p.stem for ps in _parts(root).values() for p in ps} <= owned, "every part is owned after healing"
+    assert open_store(root).row_counts() == clean_rows
+    assert clean_rows["episodes"] == N_LOGS

@@ -20,10 +20,11 @@ def test_route_geometry() -> None:
     steps = np.hypot(*np.diff(r.xy, axis=0).T)
     np.testing.assert_allclose(steps, 1.0, atol=1e-6)
     assert r.junction_s.size >= 3
-    # Turns are slower than straights.
+    # Turns are slower than straights. This route (7, seed 0) turns at a junction, so the check is never vacuous.
     turning = np.abs(np.diff(r.heading, append=r.heading[-1])) > 1e-6
-    if turning.any():
-        assert r.target_speed[turning].max() < r.town.speed_mps
+    assert (r.junction_turn != 0).any() and turning.any()
+    assert r.target_speed[turning].max() < r.town.speed_mps
+    assert r.target_speed[~turning].max() == r.town.speed_mps
 
 
 def test_routes_and_traffic_are_seeded_per_route() -> None:
