@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,9 +24,10 @@ import torch
 from loopgap.agent.controller import BicycleModel, ControllerConfig, PlantController, VehicleConfig
 from loopgap.agent.planner import ROUTE_POINTS, ROUTE_SPACING_M, WAYPOINT_DT_S, Planner
 from loopgap.agent.postprocess import PostprocessConfig, bev_overlap, postprocess
-from loopgap.agent.tracker import Tracker, TrackerConfig
+from loopgap.agent.tracker import Tracker, TrackerConfig, Tracks
 from loopgap.config import AgentConfig, SimConfig
 from loopgap.geometry import (
+    BEV_OF_BOX,
     bev_area_intersection_pairs,
     world_to_ego_points,
     world_to_ego_velocities,
@@ -83,6 +84,9 @@ FOLLOWER_GIVE_UP_M = 80.0
 JUNCTION_EXIT_M = 10.0
 #: Route points logged on ``/route`` (every n-th of the 1 m samples).
 ROUTE_LOG_STEP = 2
+#: The ego's BEV box in its own frame (``geometry.BEV_COLUMNS``), and its rear bumper behind the rear axle.
+_EGO_BEV = np.array([[EGO_CENTRE_X_M, 0.0, EGO_LENGTH_M, EGO_WIDTH_M, 0.0]])
+_EGO_REAR_BACK_M = 0.5 * EGO_LENGTH_M - EGO_CENTRE_X_M
 
 
 @dataclass(frozen=True)
@@ -197,6 +201,145 @@ def _planner_rows(boxes: np.ndarray, vel: np.ndarray, cls: np.ndarray) -> np.nda
     return np.concatenate([boxes[:, [0, 1, 6, 3, 4]], vel, cls[:, None].astype(np.float64)], axis=1)
 
 
+#: Ego poses within this distance of an actor's centre get the exact box-overlap test.
+COLLISION_CHECK_RADIUS_M = 8.0
+#: BEV overlap area (m^2) from which two boxes are in contact (touching corners are not a collision).
+CONTACT_AREA_M2 = 1e-3
+#: A pedestrian crosses only if the ego reaches the crossing this much later than the pedestrian clears it.
+PED_CLEAR_MARGIN_S = 1.5
+#: A crossing this far behind the ego's front is no longer in its way.
+PED_BEHIND_M = -3.0
+#: A pinned ego (a car in front) is held in place unless it steers away harder than this.
+PINNED_STEER = 0.2
+#: ``RunningRedLightTest`` checks the lane within this share of a lane width of the stop line's centre.
+RED_LIGHT_LANE_SHARE = 0.4
+#: The tail point whose crossing of a stop line ``RunningRedLightTest`` checks: 0.8 half-lengths behind the
+#: box centre, measured from the rear axle (the ego frame's origin).
+TAIL_BACK_M = EGO_CENTRE_X_M - 0.8 * 0.5 * EGO_LENGTH_M
+#: A junction counts from this far before its entry (for the wrong-lane check).
+JUNCTION_ENTRY_M = 2.0
+#: A stop line counts as passed once the ego's front is this far beyond it.
+LINE_PASSED_M = -1.0
+#: ``RouteCompletionTest``: the share of the route that must be passed.
+COMPLETION_SHARE = 0.99
+
+
+@dataclass(frozen=True)
+class _Setup:
+    """What stays fixed while a batch runs: the route's world and rules, and the agent's settings."""
+
+    route: Route
+    traffic: Traffic
+    specs: Sequence[EpisodeSpec]
+    sim: SimConfig
+    agent: AgentConfig
+    planner: Planner
+    lidar: bool
+    foxglove: bool
+    dt: float
+    timeout_s: float
+    blocked_s: float
+    max_frames: int
+    post_cfg: PostprocessConfig
+    visible: np.ndarray  # (C,) which classes the planner sees
+    oracle: np.ndarray  # (B,) episodes whose planner is handed the ground truth
+    n_tr: int  # traffic actors (path followers, then movers); followers come after them
+    n_act: int
+    cls_all: np.ndarray  # (n_act,)
+    map_static: np.ndarray  # (n_act,) parked cars: static meshes in CARLA
+    size: np.ndarray  # (n_act, 3)
+    mover_yaw: np.ndarray  # (movers,)
+    limit_at_conflict: np.ndarray  # (movers,) the speed limit where each mover crosses the route
+    line: np.ndarray  # (J,) stop lines (arc length)
+    line_x: np.ndarray
+    line_y: np.ndarray
+    is_light: np.ndarray  # (J,)
+    is_stop: np.ndarray  # (J,)
+    j_lo: np.ndarray  # (J,) where each junction counts as such, for the wrong-lane check
+    j_hi: np.ndarray
+    projector: _Projector
+    phantoms: _PhantomTable
+
+    @property
+    def b(self) -> int:
+        """Episodes in the batch."""
+        return len(self.specs)
+
+    @property
+    def movers(self) -> int:
+        """Actors that cross the route once (pedestrians and crossing vehicles)."""
+        return self.n_tr - self.traffic.n_path
+
+
+@dataclass
+class _State:
+    """What the frames change: the agents, the criteria, the writers and the per-episode progress (``(B, ...)``)."""
+
+    det_state: DetectorState
+    tracker: Tracker
+    controller: PlantController
+    ego: BicycleModel
+    followers: _FollowerState
+    scores: list[EpisodeScore]
+    writers: list[EpisodeWriter]
+    lidar_rngs: list[np.random.Generator]
+    red_test: RedLightTest
+    stop_test: StopTest
+    out_test: OutsideRouteLanesTest
+    route_test: InRouteTest
+    stop_done: np.ndarray  # (B, J) the ego stood at this stop sign
+    light_stop: np.ndarray  # (B, J) the planner decided to stop for this yellow light
+    light_seen: np.ndarray  # (B, J) this yellow phase was seen (the decision is taken)
+    tail_prev: np.ndarray  # (B,)
+    t_start: np.ndarray  # (B, movers) when each mover set off in each episode (inf: not yet)
+    removed: np.ndarray  # (B, n_act) actors out of the scene (a pedestrian knocked over)
+    s_ego: np.ndarray
+    best_s: np.ndarray
+    still_s: np.ndarray
+    running: np.ndarray
+    outcomes: list[EpisodeOutcome | None]
+
+
+@dataclass
+class _Frame:
+    """One frame of the running episodes ``ia``; arrays are over them (``na`` rows)."""
+
+    k: int
+    t: float
+    ia: np.ndarray
+    pose: tuple[np.ndarray, np.ndarray, np.ndarray]
+    lat: np.ndarray
+    progress: np.ndarray
+    speed: np.ndarray
+    gt: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (na, n_act, 7) boxes in each ego frame
+    rvel: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (na, n_act, 2)
+    rel: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (na, n_act, 2)
+    near: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (na, n_act) present within gt_radius_m
+    new_events: list[list[Event]] = field(default_factory=list)
+    pinned: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    deviated: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    lights: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def na(self) -> int:
+        """Running episodes."""
+        return int(self.ia.size)
+
+
+@dataclass(frozen=True)
+class _Perception:
+    """The frame's detections after NMS (``d_*``, concatenated, ``bounds`` per episode) and confirmed tracks."""
+
+    d_boxes: np.ndarray
+    d_cls: np.ndarray
+    d_scores: np.ndarray
+    d_vel: np.ndarray
+    bounds: np.ndarray
+    shown: Tracks
+    s_slot: np.ndarray
+    t_bounds: np.ndarray
+
+
 def run_route_batch(
     route: Route,
     traffic: Traffic,
@@ -212,6 +355,9 @@ def run_route_batch(
     on_episode_done: Callable[[EpisodeOutcome], None] | None = None,
 ) -> list[EpisodeOutcome]:
     """Run every episode of ``specs`` on ``route`` in lockstep, writing one MCAP file each.
+
+    Each frame runs the phases in order: observe (where each ego is on the route), world (ground truth),
+    criteria (before anything moves), perceive, map hazards, plan, control, log, terminate, move.
 
     Args:
         route: The route.
@@ -229,345 +375,399 @@ def run_route_batch(
     Returns:
         The outcomes, in ``specs`` order.
     """
-    b = len(specs)
-    dt = 1.0 / sim.hz
+    setup = _make_setup(route, traffic, specs, seed=seed, sim=sim, agent=agent, planner=planner, lidar=lidar,
+                        foxglove=foxglove)
+    st = _make_state(setup, seed, planner_name)
+    try:
+        for k in range(setup.max_frames):
+            ia = np.flatnonzero(st.running)
+            if ia.size == 0:
+                break
+            fr = _observe(setup, st, k, ia)
+            _world(setup, st, fr)
+            _criteria(setup, st, fr)
+            perc = _perceive(setup, st, fr)
+            stand = _stand_distance(setup, st, fr)
+            wp_perc, wp_gt = _plan(setup, st, fr, perc, stand)
+            controls = st.controller.step(wp_perc, fr.speed, idx=ia)
+            _log(setup, st, fr, perc, wp_perc, wp_gt, controls)
+            _terminate(setup, st, fr, on_episode_done)
+            _move(setup, st, fr, controls)
+    finally:
+        for w in st.writers:
+            w.close()
+    return [o for o in st.outcomes if o is not None]
+
+
+def _make_setup(route: Route, traffic: Traffic, specs: Sequence[EpisodeSpec], *, seed: int, sim: SimConfig,
+                agent: AgentConfig, planner: Planner, lidar: bool, foxglove: bool) -> _Setup:
     length = route.length_m
     timeout_s = sim.timeout_s_per_m * length + sim.timeout_offset_s
-    blocked_s = max(MIN_BLOCKED_S, sim.blocked_time_s * length / sim.blocked_reference_m)
-    max_frames = int(np.ceil(timeout_s * sim.hz)) + 1
-    post_cfg = PostprocessConfig(agent.score_threshold, agent.nms_iou)
-    trk_cfg = TrackerConfig((agent.tracker_gate_car_m, agent.tracker_gate_pedestrian_m), agent.tracker_max_misses,
-                            agent.min_track_hits)
     visible = np.zeros(len(CLASSES), dtype=bool)
     for name in agent.planner_classes:
         visible[CLASSES.index(name)] = True
     profiles = [get_profile(sp.model) for sp in specs]
-    oracle = np.array([p.oracle_planner for p in profiles], dtype=bool)
+    fol = traffic.followers
+    n_tr, n_fol = traffic.num_actors, fol.count
+    movers = n_tr - traffic.n_path
+    line = route.stop_line_s
+    line_x, line_y, _ = route.at(line)  # where infractions are reported (the light's or sign's stop line)
+    arc = np.where(route.junction_turn != 0, 0.5 * np.pi * route.town.turn_radius_m, 0.0)
+    return _Setup(
+        route=route, traffic=traffic, specs=specs, sim=sim, agent=agent, planner=planner, lidar=lidar,
+        foxglove=foxglove, dt=1.0 / sim.hz, timeout_s=timeout_s,
+        blocked_s=max(MIN_BLOCKED_S, sim.blocked_time_s * length / sim.blocked_reference_m),
+        max_frames=int(np.ceil(timeout_s * sim.hz)) + 1,
+        post_cfg=PostprocessConfig(agent.score_threshold, agent.nms_iou), visible=visible,
+        oracle=np.array([p.oracle_planner for p in profiles], dtype=bool),
+        n_tr=n_tr, n_act=n_tr + n_fol,
+        cls_all=np.concatenate([traffic.cls, np.zeros(n_fol, np.int64)]),
+        # Parked cars stand for the parked vehicles baked into CARLA's towns: static meshes, not actors
+        # (carla-simulator/carla#2343). The collision sensor reports such a mesh as a fake actor with id 0 and
+        # type "static.<tag>" ("static.vehicle"; ActorRegistry.cpp, FindOrFake/MakeView), which CollisionTest
+        # counts as a static collision and never remembers as its last id.
+        map_static=np.concatenate([traffic.kind == KIND_PARKED, np.zeros(n_fol, bool)]),
+        size=np.concatenate([traffic.size, fol.size]),
+        mover_yaw=np.arctan2(traffic.u[:, 1], traffic.u[:, 0]) if movers else np.zeros(0),
+        # Pedestrians judge the gap as if the car came at least at the speed limit: they do not bet on a slow
+        # or waiting car staying slow (which the default planner, blind to pedestrians like PlanT, would punish).
+        limit_at_conflict=(np.interp(traffic.conflict_s, route.s, route.target_speed) if movers else np.zeros(0)),
+        line=line, line_x=line_x, line_y=line_y, is_light=route.junction_control == CONTROL_LIGHT,
+        is_stop=route.junction_control == CONTROL_STOP, j_lo=route.junction_s - JUNCTION_ENTRY_M,
+        j_hi=route.junction_s + arc + JUNCTION_EXIT_M, projector=_Projector(route),
+        # Persistent false positives: world-anchored, one set per (route, detector).
+        phantoms=_PhantomTable.build(route, [phantom_sites(p, phantom_seed(seed, route.route_id, sp.model), length)
+                                             for p, sp in zip(profiles, specs, strict=True)]),
+    )
+
+
+def _make_state(setup: _Setup, seed: int, planner_name: str) -> _State:
+    route, sim, agent, b = setup.route, setup.sim, setup.agent, setup.b
+    specs = setup.specs
     rngs = [np.random.default_rng(episode_seed(seed, route.route_id, sp.model, sp.repetition)) for sp in specs]
     lidar_rngs = [np.random.default_rng(episode_seed(seed, route.route_id, sp.model, sp.repetition, 1))
                   for sp in specs]
-    fol = traffic.followers
-    n_tr, n_fol = traffic.num_actors, fol.count
-    n_act, n_ghost = n_tr + n_fol, traffic.ghost_xy.shape[0]
-    cls_all = np.concatenate([traffic.cls, np.zeros(n_fol, np.int64)])
-    # Parked cars stand for the parked vehicles baked into CARLA's towns: static meshes, not actors
-    # (carla-simulator/carla#2343). The collision sensor reports such a mesh as a fake actor with id 0 and
-    # type "static.<tag>" ("static.vehicle"; ActorRegistry.cpp, FindOrFake/MakeView), which CollisionTest
-    # counts as a static collision and never remembers as its last id.
-    map_static = np.concatenate([traffic.kind == KIND_PARKED, np.zeros(n_fol, bool)])
-    size = np.concatenate([traffic.size, fol.size])
-
-    # Persistent false positives: world-anchored, one set per (route, detector).
-    phantoms = _PhantomTable.build(route, [phantom_sites(p, phantom_seed(seed, route.route_id, sp.model), length)
-                                           for p, sp in zip(profiles, specs, strict=True)])
-    n_ph = phantoms.counts
-
-    det_state = DetectorState(profiles, rngs, n_act, n_ghost, n_ph)
-    tracker = Tracker(trk_cfg, dt, n_scenes=b)
-    controller = PlantController(ControllerConfig(), b)
-    ego = BicycleModel(VehicleConfig(), np.full(b, route.xy[0, 0]), np.full(b, route.xy[0, 1]),
-                       np.full(b, route.heading[0]), np.zeros(b))
-    projector = _Projector(route)
-    scores = [EpisodeScore(stop_sign_penalty=sim.stop_sign_penalty) for _ in specs]
+    trk_cfg = TrackerConfig((agent.tracker_gate_car_m, agent.tracker_gate_pedestrian_m), agent.tracker_max_misses,
+                            agent.min_track_hits)
     writers = []
+    keep = np.unique(np.append(np.arange(0, route.s.size, ROUTE_LOG_STEP), route.s.size - 1))
     for sp in specs:
         sp.path.parent.mkdir(parents=True, exist_ok=True)
         w = EpisodeWriter(sp.path, EpisodeMeta(model=sp.model, route_id=route.route_id, town=route.town.name,
                                                repetition=sp.repetition, hz=sim.hz,
                                                detector=get_profile(sp.model).architecture,
                                                planner=planner_name, seed=seed))
-        step = ROUTE_LOG_STEP
-        keep = np.unique(np.append(np.arange(0, route.s.size, step), route.s.size - 1))
         w.write_route(0, route_id=route.route_id, town=route.town.name, x_m=route.xy[keep, 0],
-                      y_m=route.xy[keep, 1], target_speed_mps=route.target_speed[keep], length_m=length)
+                      y_m=route.xy[keep, 1], target_speed_mps=route.target_speed[keep], length_m=route.length_m)
         writers.append(w)
-
-    # Leaderboard criteria (loopgap.sim.scoring).
-    line = route.stop_line_s
-    line_x, line_y, _ = route.at(line)  # where infractions are reported (the light's or sign's stop line)
-    is_light = route.junction_control == CONTROL_LIGHT
-    is_stop = route.junction_control == CONTROL_STOP
-    red_test = RedLightTest(line, is_light, b, 0.4 * LANE_WIDTH_M)
-    stop_test = StopTest(line, is_stop, STOP_ZONE_M, b)
     lanes = np.array([[0.0, LANE_WIDTH_M], [LANE_WIDTH_M, LANE_WIDTH_M], [PARKING_OFFSET_M, PARKING_WIDTH_M]])
-    out_test = OutsideRouteLanesTest(b, lanes, 0.5 * LANE_WIDTH_M)
-    route_test = InRouteTest(b, length)
-    arc = np.where(route.junction_turn != 0, 0.5 * np.pi * route.town.turn_radius_m, 0.0)
-    j_lo, j_hi = route.junction_s - 2.0, route.junction_s + arc + JUNCTION_EXIT_M
-    stop_done = np.zeros((b, line.size), dtype=bool)
-    light_stop = np.zeros((b, line.size), dtype=bool)  # the planner decided to stop for this yellow light
-    light_seen = np.zeros((b, line.size), dtype=bool)  # this yellow phase was seen (the decision is taken)
-    # The tail point whose crossing of a stop line RunningRedLightTest checks (0.8 half-lengths behind the centre).
-    tail_back = EGO_CENTRE_X_M - 0.8 * 0.5 * EGO_LENGTH_M
-    tail_prev = np.full(b, -np.inf)
+    j = setup.line.size
+    return _State(
+        det_state=DetectorState([get_profile(sp.model) for sp in specs], rngs, setup.n_act,
+                                setup.traffic.ghost_xy.shape[0], setup.phantoms.counts),
+        tracker=Tracker(trk_cfg, setup.dt, n_scenes=b), controller=PlantController(ControllerConfig(), b),
+        ego=BicycleModel(VehicleConfig(), np.full(b, route.xy[0, 0]), np.full(b, route.xy[0, 1]),
+                         np.full(b, route.heading[0]), np.zeros(b)),
+        followers=_FollowerState(setup.traffic.followers, b, setup.dt),
+        scores=[EpisodeScore(stop_sign_penalty=sim.stop_sign_penalty) for _ in specs], writers=writers,
+        lidar_rngs=lidar_rngs,
+        red_test=RedLightTest(setup.line, setup.is_light, b, RED_LIGHT_LANE_SHARE * LANE_WIDTH_M),
+        stop_test=StopTest(setup.line, setup.is_stop, STOP_ZONE_M, b),
+        out_test=OutsideRouteLanesTest(b, lanes, 0.5 * LANE_WIDTH_M), route_test=InRouteTest(b, route.length_m),
+        stop_done=np.zeros((b, j), dtype=bool), light_stop=np.zeros((b, j), dtype=bool),
+        light_seen=np.zeros((b, j), dtype=bool), tail_prev=np.full(b, -np.inf),
+        t_start=np.full((b, setup.movers), np.inf), removed=np.zeros((b, setup.n_act), dtype=bool),
+        s_ego=np.zeros(b), best_s=np.zeros(b), still_s=np.zeros(b), running=np.ones(b, dtype=bool),
+        outcomes=[None] * b,
+    )
 
-    n_path = traffic.n_path
-    m = n_tr - n_path
-    t_start = np.full((b, m), np.inf)
-    removed = np.zeros((b, n_act), dtype=bool)
-    s_ego = np.zeros(b)
-    best_s = np.zeros(b)
-    still_s = np.zeros(b)
-    running = np.ones(b, dtype=bool)
-    outcomes: list[EpisodeOutcome | None] = [None] * b
-    mover_yaw = np.arctan2(traffic.u[:, 1], traffic.u[:, 0]) if m else np.zeros(0)
-    # Pedestrians judge the gap as if the car came at least at the speed limit: they do not bet on a slow
-    # or waiting car staying slow (which the default planner, blind to pedestrians like PlanT, would punish).
-    limit_at_conflict = np.interp(traffic.conflict_s, route.s, route.target_speed) if m else np.zeros(0)
-    ego_box = np.array([[EGO_CENTRE_X_M, 0.0, EGO_LENGTH_M, EGO_WIDTH_M, 0.0]])
-    ego_rear_back = 0.5 * EGO_LENGTH_M - EGO_CENTRE_X_M  # rear bumper behind the rear axle
 
-    followers = _FollowerState(fol, b, dt)
+def _observe(setup: _Setup, st: _State, k: int, ia: np.ndarray) -> _Frame:
+    """Where each running ego is on the route, and how far it got."""
+    ego = st.ego
+    pose = (ego.x[ia], ego.y[ia], ego.yaw[ia])
+    st.s_ego[ia], lat = setup.projector.project(ego.x[ia], ego.y[ia], st.s_ego[ia])
+    progress = np.maximum(st.s_ego[ia] - st.best_s[ia], 0.0)
+    st.best_s[ia] = np.maximum(st.best_s[ia], st.s_ego[ia])
+    speed = ego.speed[ia]
+    st.followers.record(ia, k, st.s_ego[ia], speed)
+    return _Frame(k=k, t=k * setup.dt, ia=ia, pose=pose, lat=lat, progress=progress, speed=speed)
 
-    try:
-        for k in range(max_frames):
-            ia = np.flatnonzero(running)
-            if ia.size == 0:
-                break
-            na = ia.size
-            t = k * dt
-            pose = (ego.x[ia], ego.y[ia], ego.yaw[ia])
-            s_ego[ia], lat = projector.project(ego.x[ia], ego.y[ia], s_ego[ia])
-            progress = np.maximum(s_ego[ia] - best_s[ia], 0.0)
-            best_s[ia] = np.maximum(best_s[ia], s_ego[ia])
-            speed = ego.speed[ia]
-            followers.record(ia, k, s_ego[ia], speed)
 
-            # --- world at this frame ---
-            pb, pv, pp = traffic.path_state(route, k)
-            if m:
-                s_front = s_ego[ia] + EGO_CENTRE_X_M + 0.5 * EGO_LENGTH_M
-                waiting = ~np.isfinite(t_start[ia])
-                dist = traffic.conflict_s[None, :] - s_front[:, None]
-                tta = dist / np.maximum(speed[:, None], limit_at_conflict[None, :])
-                gap_ok = (((dist > PED_MIN_GAP_M) & (dist <= PED_LOOK_M) & (tta > traffic.clear_s[None, :] + 1.5))
-                          | (dist < -3.0))
-                go = np.where(traffic.gap_accept[None, :], gap_ok, s_front[:, None] >= traffic.trigger_s[None, :])
-                ts = t_start[ia]
-                ts[waiting & go] = t
-                t_start[ia] = ts
-                travelled = np.clip(traffic.speed[None, :] * (t - ts), 0.0, traffic.path_len[None, :])
-                travelled = np.where(np.isfinite(ts), travelled, 0.0)
-                moving = np.isfinite(ts) & (travelled < traffic.path_len[None, :])
-                mxy = traffic.p0[None] + traffic.u[None] * travelled[..., None]
-                mvel = np.where(moving[..., None], traffic.u[None] * traffic.speed[None, :, None], 0.0)
-                m_present = travelled < traffic.path_len[None, :]
+def _movers(setup: _Setup, st: _State, fr: _Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World positions ``(na, M, 2)``, velocities and presence of the actors that cross the route once: each sets
+    off when its gap rule (or its trigger, for a careless one) says so, in each episode separately."""
+    traffic, ia, na, m = setup.traffic, fr.ia, fr.na, setup.movers
+    if not m:
+        return np.zeros((na, 0, 2)), np.zeros((na, 0, 2)), np.zeros((na, 0), dtype=bool)
+    s_front = st.s_ego[ia] + EGO_CENTRE_X_M + 0.5 * EGO_LENGTH_M
+    waiting = ~np.isfinite(st.t_start[ia])
+    dist = traffic.conflict_s[None, :] - s_front[:, None]
+    tta = dist / np.maximum(fr.speed[:, None], setup.limit_at_conflict[None, :])
+    gap_ok = (((dist > PED_MIN_GAP_M) & (dist <= PED_LOOK_M) & (tta > traffic.clear_s[None, :] + PED_CLEAR_MARGIN_S))
+              | (dist < PED_BEHIND_M))
+    go = np.where(traffic.gap_accept[None, :], gap_ok, s_front[:, None] >= traffic.trigger_s[None, :])
+    ts = st.t_start[ia]
+    ts[waiting & go] = fr.t
+    st.t_start[ia] = ts
+    travelled = np.clip(traffic.speed[None, :] * (fr.t - ts), 0.0, traffic.path_len[None, :])
+    travelled = np.where(np.isfinite(ts), travelled, 0.0)
+    moving = np.isfinite(ts) & (travelled < traffic.path_len[None, :])
+    mxy = traffic.p0[None] + traffic.u[None] * travelled[..., None]
+    mvel = np.where(moving[..., None], traffic.u[None] * traffic.speed[None, :, None], 0.0)
+    return mxy, mvel, travelled < traffic.path_len[None, :]
+
+
+def _world(setup: _Setup, st: _State, fr: _Frame) -> None:
+    """The ground truth of the frame in each ego frame: boxes, velocities, and which are within range."""
+    route, traffic, ia, na = setup.route, setup.traffic, fr.ia, fr.na
+    n_path, m = traffic.n_path, setup.movers
+    pb, pv, pp = traffic.path_state(route, fr.k)
+    mxy, mvel, m_present = _movers(setup, st, fr)
+    fxy, fyaw, fvel, f_present = st.followers.world(route, ia)
+    wxy = np.concatenate([np.broadcast_to(pb[None, :, :2], (na, n_path, 2)), mxy, fxy], axis=1)
+    wyaw = np.concatenate([np.broadcast_to(pb[None, :, 6], (na, n_path)),
+                           np.broadcast_to(setup.mover_yaw[None, :], (na, m)), fyaw], axis=1)
+    wvel = np.concatenate([np.broadcast_to(pv[None], (na, n_path, 2)), mvel, fvel], axis=1)
+    present = np.concatenate([np.broadcast_to(pp[None], (na, n_path)), m_present, f_present],
+                             axis=1) & ~st.removed[ia]
+    ego_pose = _ego_poses(fr.pose)
+    rel, ryaw = world_to_ego_points(wxy, ego_pose), world_to_ego_yaws(wyaw, ego_pose)
+    fr.rvel = world_to_ego_velocities(wvel, ego_pose)
+    gt = np.zeros((na, setup.n_act, 7))
+    gt[..., :2] = rel
+    gt[..., 2] = 0.5 * setup.size[None, :, 2]
+    gt[..., 3:6] = setup.size[None]
+    gt[..., 6] = ryaw
+    fr.gt, fr.rel = gt, rel
+    fr.near = present & (np.hypot(rel[..., 0], rel[..., 1]) <= setup.sim.gt_radius_m)
+
+
+def _collisions(setup: _Setup, st: _State, fr: _Frame) -> None:
+    """``CollisionTest`` on the ground-truth boxes: contact with actors and parked cars, and the kerb."""
+    ia, pose, k, t = fr.ia, fr.pose, fr.k, fr.t
+    for j in range(fr.na):
+        cz = st.scores[ia[j]].collisions
+        if not cz.idle:
+            cz.update(t, float(pose[0][j]), float(pose[1][j]))
+    fr.pinned = np.zeros(fr.na, dtype=bool)
+    close = fr.near & (np.hypot(fr.rel[..., 0] - EGO_CENTRE_X_M, fr.rel[..., 1]) < COLLISION_CHECK_RADIUS_M)
+    if close.any():
+        bi, ai = np.nonzero(close)
+        other = fr.gt[bi, ai][:, BEV_OF_BOX]
+        mine = np.repeat(_EGO_BEV, bi.size, axis=0)
+        hit = bev_overlap(mine, other)
+        if hit.any():
+            hit[hit] = bev_area_intersection_pairs(mine[hit], other[hit]) > CONTACT_AREA_M2
+        for j, a_id in zip(bi[hit].tolist(), ai[hit].tolist(), strict=True):
+            e = ia[j]
+            is_ped = setup.cls_all[a_id] == PEDESTRIAN
+            if setup.map_static[a_id]:
+                kind, other_id = "collision_static", -1
             else:
-                mxy = np.zeros((na, 0, 2))
-                mvel = np.zeros((na, 0, 2))
-                m_present = np.zeros((na, 0), dtype=bool)
-            fxy, fyaw, fvel, f_present = followers.world(route, ia)
-            wxy = np.concatenate([np.broadcast_to(pb[None, :, :2], (na, n_path, 2)), mxy, fxy], axis=1)
-            wyaw = np.concatenate([np.broadcast_to(pb[None, :, 6], (na, n_path)),
-                                   np.broadcast_to(mover_yaw[None, :], (na, m)), fyaw], axis=1)
-            wvel = np.concatenate([np.broadcast_to(pv[None], (na, n_path, 2)), mvel, fvel], axis=1)
-            present = np.concatenate([np.broadcast_to(pp[None], (na, n_path)), m_present, f_present],
-                                     axis=1) & ~removed[ia]
-            ego_pose = _ego_poses(pose)
-            rel, ryaw = world_to_ego_points(wxy, ego_pose), world_to_ego_yaws(wyaw, ego_pose)
-            rvel = world_to_ego_velocities(wvel, ego_pose)
-            gt = np.zeros((na, n_act, 7))
-            gt[..., :2] = rel
-            gt[..., 2] = 0.5 * size[None, :, 2]
-            gt[..., 3:6] = size[None]
-            gt[..., 6] = ryaw
-            near = present & (np.hypot(rel[..., 0], rel[..., 1]) <= sim.gt_radius_m)
+                kind, other_id = ("collision_pedestrian" if is_ped else "collision_vehicle"), a_id
+            ev = st.scores[e].collision(k, t, kind, other_id, float(pose[0][j]), float(pose[1][j]))
+            if ev is not None:
+                fr.new_events[j].append(ev)
+            if is_ped:
+                st.removed[e, a_id] = True  # knocked over: out of the scene
+            elif a_id >= setup.n_tr:
+                st.followers.hit[e] = True  # rear-ended: the follower cannot drive through the ego
+            elif fr.rel[j, a_id, 0] > EGO_CENTRE_X_M:
+                fr.pinned[j] = True  # the ego cannot drive through a car
+    for j in np.flatnonzero(np.abs(fr.lat) > KERB_OFFSET_M).tolist():
+        ev = st.scores[ia[j]].collision(k, t, "collision_static", -1, float(pose[0][j]), float(pose[1][j]))
+        if ev is not None:
+            fr.new_events[j].append(ev)
 
-            # --- criteria, before anything moves ---
-            new_events: list[list[Event]] = [[] for _ in range(na)]
-            for j in range(na):
-                cz = scores[ia[j]].collisions
-                if not cz.idle:
-                    cz.update(t, float(pose[0][j]), float(pose[1][j]))
-            pinned = np.zeros(na, dtype=bool)
-            close = near & (np.hypot(rel[..., 0] - EGO_CENTRE_X_M, rel[..., 1]) < 8.0)
-            if close.any():
-                bi, ai = np.nonzero(close)
-                other = gt[bi, ai][:, [0, 1, 3, 4, 6]]
-                mine = np.repeat(ego_box, bi.size, axis=0)
-                hit = bev_overlap(mine, other)
-                if hit.any():
-                    hit[hit] = bev_area_intersection_pairs(mine[hit], other[hit]) > 1e-3
-                for j, a_id in zip(bi[hit].tolist(), ai[hit].tolist(), strict=True):
-                    e = ia[j]
-                    is_ped = cls_all[a_id] == PEDESTRIAN
-                    if map_static[a_id]:
-                        kind, other_id = "collision_static", -1
-                    else:
-                        kind, other_id = ("collision_pedestrian" if is_ped else "collision_vehicle"), a_id
-                    ev = scores[e].collision(k, t, kind, other_id, float(pose[0][j]), float(pose[1][j]))
-                    if ev is not None:
-                        new_events[j].append(ev)
-                    if is_ped:
-                        removed[e, a_id] = True  # knocked over: out of the scene
-                    elif a_id >= n_tr:
-                        followers.hit[e] = True  # rear-ended: the follower cannot drive through the ego
-                    elif rel[j, a_id, 0] > EGO_CENTRE_X_M:
-                        pinned[j] = True  # the ego cannot drive through a car
-            kerb = np.abs(lat) > KERB_OFFSET_M
-            for j in np.flatnonzero(kerb).tolist():
-                e = ia[j]
-                ev = scores[e].collision(k, t, "collision_static", -1, float(pose[0][j]), float(pose[1][j]))
-                if ev is not None:
-                    new_events[j].append(ev)
-            lights = route.light_state(t)
-            tail = s_ego[ia] + tail_back
-            s_centre = s_ego[ia] + EGO_CENTRE_X_M
-            along_lane = (np.abs(lat) < 0.5 * LANE_WIDTH_M) & (np.cos(wrap_angle(pose[2] - np.interp(
-                s_ego[ia], route.s, route.heading))) > 0.0)
-            ran = [("red_light", "Agent ran a red light {id}", hit)
-                   for hit in red_test.step(ia, tail_prev[ia], tail, lat, lights == RED)]
-            ran += [("stop_sign", "Agent ran a stop with id={id}", hit)
-                    for hit in stop_test.step(ia, s_centre, speed, along_lane)]
-            tail_prev[ia] = tail
-            for kind, what, (j, jn) in ran:
-                lx, ly = float(line_x[jn]), float(line_y[jn])
-                new_events[j].append(scores[ia[j]].infraction(
-                    k, kind, lx, ly, what.format(id=jn) + f" at (x={lx:.3f}, y={ly:.3f}, z=0.0)", actor_id=int(jn)))
-            in_junction = ((s_centre[:, None] >= j_lo[None, :]) & (s_centre[:, None] <= j_hi[None, :])).any(axis=1)
-            out_test.step(ia, progress, lat, in_junction)
-            deviated = route_test.step(ia, progress, np.abs(lat))
 
-            # --- perception ---
-            # Only actors and ghost sites in range of some episode are handed to the detector.
-            acols = np.flatnonzero(near.any(axis=0))
-            # (n_ghost,) world sites against (na, 1, 3) poses broadcast to (na, n_ghost).
-            ego_pose = _ego_poses(pose)
-            grel_all = world_to_ego_points(traffic.ghost_xy, ego_pose)
-            gyaw_all = world_to_ego_yaws(traffic.ghost_yaw, ego_pose)
-            gcols = np.flatnonzero((np.hypot(grel_all[..., 0], grel_all[..., 1]) <= sim.gt_radius_m).any(axis=0))
-            gh = np.zeros((na, gcols.size, 7))
-            gh[..., :2] = grel_all[:, gcols]
-            gh[..., 2] = 0.5 * traffic.ghost_size[None, gcols, 2]
-            gh[..., 3:6] = traffic.ghost_size[None, gcols]
-            gh[..., 6] = gyaw_all[:, gcols]
-            pboxes, p_valid = phantoms.boxes(ia, pose)
-            raw_boxes, raw_cls, raw_scores, raw_ep = detect(
-                det_state, ia, gt[:, acols], rvel[:, acols], cls_all[acols], near[:, acols], gh,
-                traffic.ghost_cls[gcols], acols, gcols, pboxes, phantoms.cls[ia], phantoms.logit[ia], p_valid, dt)
-            keep = postprocess(raw_boxes, raw_scores, raw_cls, post_cfg, groups=raw_ep)
-            d_boxes, d_cls, d_scores, d_ep = raw_boxes[keep], raw_cls[keep], raw_scores[keep], raw_ep[keep]
-            bounds = np.searchsorted(d_ep, np.arange(na + 1))
-            flat, t_slot = tracker.update_batch_flat(d_boxes, d_cls, ia[d_ep], ia, np.stack(pose, axis=1))
-            d_vel = tracker.last_detection_velocity_mps
-            conf = flat.confirmed
-            shown, s_slot = flat.select(conf), t_slot[conf]
-            t_bounds = np.searchsorted(s_slot, np.arange(na + 1))
+def _criteria(setup: _Setup, st: _State, fr: _Frame) -> None:
+    """Every leaderboard criterion on the frame, before anything moves (:mod:`loopgap.sim.scoring`)."""
+    route, ia, lat = setup.route, fr.ia, fr.lat
+    fr.new_events = [[] for _ in range(fr.na)]
+    _collisions(setup, st, fr)
+    fr.lights = route.light_state(fr.t)
+    s_ego = st.s_ego[ia]
+    tail = s_ego + TAIL_BACK_M
+    s_centre = s_ego + EGO_CENTRE_X_M
+    along_lane = (np.abs(lat) < 0.5 * LANE_WIDTH_M) & (np.cos(wrap_angle(fr.pose[2] - np.interp(
+        s_ego, route.s, route.heading))) > 0.0)
+    ran = [("red_light", "Agent ran a red light {id}", hit)
+           for hit in st.red_test.step(ia, st.tail_prev[ia], tail, lat, fr.lights == RED)]
+    ran += [("stop_sign", "Agent ran a stop with id={id}", hit)
+            for hit in st.stop_test.step(ia, s_centre, fr.speed, along_lane)]
+    st.tail_prev[ia] = tail
+    for kind, what, (j, jn) in ran:
+        lx, ly = float(setup.line_x[jn]), float(setup.line_y[jn])
+        fr.new_events[j].append(st.scores[ia[j]].infraction(
+            fr.k, kind, lx, ly, what.format(id=jn) + f" at (x={lx:.3f}, y={ly:.3f}, z=0.0)", actor_id=int(jn)))
+    in_junction = ((s_centre[:, None] >= setup.j_lo[None, :]) & (s_centre[:, None] <= setup.j_hi[None, :])).any(axis=1)
+    st.out_test.step(ia, fr.progress, lat, in_junction)
+    fr.deviated = st.route_test.step(ia, fr.progress, np.abs(lat))
 
-            # --- privileged map state: where the ego must stand (red light, stop sign), as PlanT's light hazard ---
-            front = s_ego[ia] + EGO_CENTRE_X_M + 0.5 * EGO_LENGTH_M
-            to_line = line[None, :] - front[:, None]
-            is_done = stop_done[ia]
-            is_done |= is_stop[None, :] & (speed[:, None] < STOP_SPEED_MPS) & (to_line < STOP_DONE_M) & (to_line > -1.0)
-            stop_done[ia] = is_done
-            # A yellow light is stopped for if that is possible at the comfortable deceleration when it is first
-            # seen; the decision then holds until the light is green again (else braking itself would flip it).
-            can_stop = speed[:, None] ** 2 <= 2.0 * LIGHT_STOP_DECEL_MPS2 * np.maximum(to_line, 0.0)
-            latch = light_stop[ia]
-            fresh = (lights[None, :] == YELLOW) & ~light_seen[ia]
-            latch = np.where(lights[None, :] == GREEN, False, latch | (fresh & can_stop))
-            light_stop[ia] = latch
-            light_seen[ia] = np.where(lights[None, :] == GREEN, False, light_seen[ia] | (lights[None, :] == YELLOW)
-                                      & (to_line > -1.0) & (to_line < float(ROUTE_POINTS)))
-            hazard = (to_line > -1.0) & (
-                (is_light[None, :] & ((lights[None, :] == RED) | latch))
-                | (is_stop[None, :] & ~is_done & agent.obey_stop_signs))
-            stand = np.where(hazard, to_line - STOP_BEFORE_LINE_M, np.inf).min(axis=1, initial=np.inf)
 
-            # --- planning (perception drives; ground truth is logged only) ---
-            ahead_np = projector.ahead(s_ego[ia], pose)
-            ahead_np[..., 2] = np.where(np.arange(ROUTE_POINTS)[None, :] * ROUTE_SPACING_M >= stand[:, None], 0.0,
-                                        ahead_np[..., 2])
-            route_ahead = torch.from_numpy(ahead_np.astype(np.float32))
-            vis = visible[shown.classes]
-            objs_np, mask_np = _pack_planner_inputs(
-                _planner_rows(shown.boxes[vis], shown.velocities[vis], shown.classes[vis]), s_slot[vis],
-                gt, rvel, cls_all, near & visible[cls_all][None, :])
-            objs, mask = torch.from_numpy(objs_np), torch.from_numpy(mask_np)
-            with torch.no_grad():
-                wps_t = planner(torch.cat([route_ahead, route_ahead]), objs, mask,
-                                torch.from_numpy(np.concatenate([speed, speed]).astype(np.float32)))
-            wps = wps_t.double().numpy()
-            wp_perc, wp_gt = wps[:na], wps[na:]
-            if oracle[ia].any():
-                # Ground truth as perception: the plan that drives is the ground-truth plan itself.
-                wp_perc = np.where(oracle[ia][:, None, None], wp_gt, wp_perc)
+def _perceive(setup: _Setup, st: _State, fr: _Frame) -> _Perception:
+    """Detector profile -> score threshold + NMS -> tracker, for every running episode."""
+    traffic, ia, na, pose = setup.traffic, fr.ia, fr.na, fr.pose
+    # Only actors and ghost sites in range of some episode are handed to the detector.
+    acols = np.flatnonzero(fr.near.any(axis=0))
+    # (n_ghost,) world sites against (na, 1, 3) poses broadcast to (na, n_ghost).
+    ego_pose = _ego_poses(pose)
+    grel_all = world_to_ego_points(traffic.ghost_xy, ego_pose)
+    gyaw_all = world_to_ego_yaws(traffic.ghost_yaw, ego_pose)
+    gcols = np.flatnonzero((np.hypot(grel_all[..., 0], grel_all[..., 1]) <= setup.sim.gt_radius_m).any(axis=0))
+    gh = np.zeros((na, gcols.size, 7))
+    gh[..., :2] = grel_all[:, gcols]
+    gh[..., 2] = 0.5 * traffic.ghost_size[None, gcols, 2]
+    gh[..., 3:6] = traffic.ghost_size[None, gcols]
+    gh[..., 6] = gyaw_all[:, gcols]
+    phantoms = setup.phantoms
+    pboxes, p_valid = phantoms.boxes(ia, pose)
+    raw_boxes, raw_cls, raw_scores, raw_ep = detect(
+        st.det_state, ia, fr.gt[:, acols], fr.rvel[:, acols], setup.cls_all[acols], fr.near[:, acols], gh,
+        traffic.ghost_cls[gcols], acols, gcols, pboxes, phantoms.cls[ia], phantoms.logit[ia], p_valid, setup.dt)
+    keep = postprocess(raw_boxes, raw_scores, raw_cls, setup.post_cfg, groups=raw_ep)
+    d_boxes, d_cls, d_scores, d_ep = raw_boxes[keep], raw_cls[keep], raw_scores[keep], raw_ep[keep]
+    flat, t_slot = st.tracker.update_batch_flat(d_boxes, d_cls, ia[d_ep], ia, np.stack(pose, axis=1))
+    conf = flat.confirmed
+    s_slot = t_slot[conf]
+    return _Perception(d_boxes=d_boxes, d_cls=d_cls, d_scores=d_scores, d_vel=st.tracker.last_detection_velocity_mps,
+                       bounds=np.searchsorted(d_ep, np.arange(na + 1)), shown=flat.select(conf), s_slot=s_slot,
+                       t_bounds=np.searchsorted(s_slot, np.arange(na + 1)))
 
-            # --- control ---
-            steer_all = np.zeros(b)
-            thr_all = np.zeros(b)
-            brk_all = np.zeros(b)
-            steer, throttle, brake = controller.step(wp_perc, speed, idx=ia)
-            steer_all[ia], thr_all[ia], brk_all[ia] = steer, throttle, brake
 
-            # --- log this frame ---
-            for j in range(na):
-                e = ia[j]
-                w = writers[e]
-                w.write_ego(k, x_m=pose[0][j], y_m=pose[1][j], yaw_rad=pose[2][j], speed_mps=speed[j],
-                            steer=steer[j], throttle=throttle[j], brake=brake[j])
-                sel = near[j]
-                w.write_ground_truth(k, ids=np.flatnonzero(sel), classes=cls_all[sel], boxes=gt[j, sel],
-                                     velocities=rvel[j, sel])
-                lo, hi = bounds[j], bounds[j + 1]
-                w.write_detections(k, classes=d_cls[lo:hi], boxes=d_boxes[lo:hi], scores=d_scores[lo:hi],
-                                   velocities=d_vel[lo:hi])
-                tr = shown.select(slice(t_bounds[j], t_bounds[j + 1]))
-                w.write_tracks(k, track_ids=tr.track_ids, classes=tr.classes, boxes=tr.boxes,
-                               velocities=tr.velocities, ages=tr.ages, hits=tr.hits)
-                w.write_waypoints(k, wp_perc[j], dt_s=WAYPOINT_DT_S, given="perception")
-                w.write_waypoints(k, wp_gt[j], dt_s=WAYPOINT_DT_S, given="ground_truth")
-                if lidar:
-                    w.write_lidar(k, synth_cloud(gt[j, sel], lidar_rngs[e]))
-                if foxglove:
-                    w.write_foxglove(k, fox.scene_update(w.timestamp_ns(k), gt[j, sel], d_boxes[lo:hi],
-                                                         EGO_CENTRE_X_M, EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M))
-                for ev in new_events[j]:
-                    w.write_event(k, ev.type, x_m=ev.x_m, y_m=ev.y_m, actor_id=ev.actor_id, penalty=ev.penalty,
-                                  description=ev.description)
+def _stand_distance(setup: _Setup, st: _State, fr: _Frame) -> np.ndarray:
+    """``(na,)`` how far ahead of its front each ego must stand (red light, stop sign; inf: nowhere): the
+    privileged map state, handed to the planner as PlanT's light hazard."""
+    ia, speed, lights = fr.ia, fr.speed, fr.lights
+    front = st.s_ego[ia] + EGO_CENTRE_X_M + 0.5 * EGO_LENGTH_M
+    to_line = setup.line[None, :] - front[:, None]
+    ahead = to_line > LINE_PASSED_M
+    is_done = st.stop_done[ia]
+    is_done |= setup.is_stop[None, :] & (speed[:, None] < STOP_SPEED_MPS) & (to_line < STOP_DONE_M) & ahead
+    st.stop_done[ia] = is_done
+    # A yellow light is stopped for if that is possible at the comfortable deceleration when it is first
+    # seen; the decision then holds until the light is green again (else braking itself would flip it).
+    can_stop = speed[:, None] ** 2 <= 2.0 * LIGHT_STOP_DECEL_MPS2 * np.maximum(to_line, 0.0)
+    latch = st.light_stop[ia]
+    fresh = (lights[None, :] == YELLOW) & ~st.light_seen[ia]
+    latch = np.where(lights[None, :] == GREEN, False, latch | (fresh & can_stop))
+    st.light_stop[ia] = latch
+    st.light_seen[ia] = np.where(lights[None, :] == GREEN, False, st.light_seen[ia] | (lights[None, :] == YELLOW)
+                                 & ahead & (to_line < float(ROUTE_POINTS)))
+    hazard = ahead & (
+        (setup.is_light[None, :] & ((lights[None, :] == RED) | latch))
+        | (setup.is_stop[None, :] & ~is_done & setup.agent.obey_stop_signs))
+    return np.where(hazard, to_line - STOP_BEFORE_LINE_M, np.inf).min(axis=1, initial=np.inf)
 
-            # --- termination (RouteCompletionTest, InRouteTest, ActorSpeedAboveThresholdTest, route timeout) ---
-            still_s[ia] = np.where(speed < BLOCKED_SPEED_MPS, still_s[ia] + dt, 0.0)
-            to_end = np.hypot(pose[0] + EGO_CENTRE_X_M * np.cos(pose[2]) - route.xy[-1, 0],
-                              pose[1] + EGO_CENTRE_X_M * np.sin(pose[2]) - route.xy[-1, 1])
-            completed = (best_s[ia] > 0.99 * length) & (to_end < COMPLETION_DISTANCE_M)
-            ends = completed | deviated | (still_s[ia] > blocked_s) | (t + dt > timeout_s) | (k == max_frames - 1)
-            for j in np.flatnonzero(ends).tolist():
-                e = ia[j]
-                if completed[j]:
-                    status, kind, desc = "Completed", "route_completed", "Destination was successfully reached"
-                elif deviated[j]:
-                    status, kind = "Failed - Agent deviated from the route", "route_deviation"
-                    desc = f"Agent deviated from the route at (x={pose[0][j]:.3f}, y={pose[1][j]:.3f}, z=0.0)"
-                elif still_s[e] > blocked_s:
-                    status, kind = "Failed - Agent got blocked", "blocked"
-                    desc = f"Agent got blocked at (x={pose[0][j]:.3f}, y={pose[1][j]:.3f}, z=0.0)"
-                else:
-                    status, kind, desc = "Failed - Agent timed out", "timeout", "Agent timed out"
-                x0, y0 = float(pose[0][j]), float(pose[1][j])
-                lane_ev = scores[e].outside_lanes(k, float(out_test.wrong_m[e]), float(out_test.total_m[e]), x0, y0)
-                if lane_ev is not None:
-                    writers[e].write_event(k, lane_ev.type, x_m=x0, y_m=y0, penalty=lane_ev.penalty,
-                                           description=lane_ev.description)
-                ev = scores[e].termination(k, kind, x0, y0, desc)
-                outcomes[e] = _finish(writers[e], specs[e], route, scores[e], ev, status, best_s[e], k, t)
-                running[e] = False
-                tracker.drop(e)
-                if on_episode_done is not None:
-                    on_episode_done(outcomes[e])
 
-            # --- move ---
-            pin_all = np.zeros(b, dtype=bool)
-            pin_all[ia] = pinned
-            # A car in front stops the ego where it is (it cannot push through); it may still steer away.
-            active = running & ~(pin_all & (thr_all > 0) & (np.abs(steer_all) < 0.2))
-            ego.step(steer_all, thr_all, brk_all, dt, active=active)
-            ego.speed = np.where(pin_all & running, 0.0, ego.speed)
-            followers.step(route, ia[running[ia]], k, s_ego, ego.speed, ego_rear_back)
-    finally:
-        for w in writers:
-            w.close()
-    return [o for o in outcomes if o is not None]
+def _plan(setup: _Setup, st: _State, fr: _Frame, perc: _Perception, stand: np.ndarray
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """Waypoints ``(na, K, 2)`` from perception (they drive) and from ground truth (logged only), in one call."""
+    ia, na, visible = fr.ia, fr.na, setup.visible
+    ahead_np = setup.projector.ahead(st.s_ego[ia], fr.pose)
+    ahead_np[..., 2] = np.where(np.arange(ROUTE_POINTS)[None, :] * ROUTE_SPACING_M >= stand[:, None], 0.0,
+                                ahead_np[..., 2])
+    route_ahead = torch.from_numpy(ahead_np.astype(np.float32))
+    shown = perc.shown
+    vis = visible[shown.classes]
+    objs_np, mask_np = _pack_planner_inputs(
+        _planner_rows(shown.boxes[vis], shown.velocities[vis], shown.classes[vis]), perc.s_slot[vis],
+        fr.gt, fr.rvel, setup.cls_all, fr.near & visible[setup.cls_all][None, :])
+    objs, mask = torch.from_numpy(objs_np), torch.from_numpy(mask_np)
+    with torch.no_grad():
+        wps_t = setup.planner(torch.cat([route_ahead, route_ahead]), objs, mask,
+                              torch.from_numpy(np.concatenate([fr.speed, fr.speed]).astype(np.float32)))
+    wps = wps_t.double().numpy()
+    wp_perc, wp_gt = wps[:na], wps[na:]
+    oracle = setup.oracle[ia]
+    if oracle.any():
+        # Ground truth as perception: the plan that drives is the ground-truth plan itself.
+        wp_perc = np.where(oracle[:, None, None], wp_gt, wp_perc)
+    return wp_perc, wp_gt
+
+
+def _log(setup: _Setup, st: _State, fr: _Frame, perc: _Perception, wp_perc: np.ndarray, wp_gt: np.ndarray,
+         controls: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+    """Write the frame of every running episode."""
+    k, pose, speed, cls_all = fr.k, fr.pose, fr.speed, setup.cls_all
+    steer, throttle, brake = controls
+    for j in range(fr.na):
+        e = fr.ia[j]
+        w = st.writers[e]
+        w.write_ego(k, x_m=pose[0][j], y_m=pose[1][j], yaw_rad=pose[2][j], speed_mps=speed[j],
+                    steer=steer[j], throttle=throttle[j], brake=brake[j])
+        sel = fr.near[j]
+        w.write_ground_truth(k, ids=np.flatnonzero(sel), classes=cls_all[sel], boxes=fr.gt[j, sel],
+                             velocities=fr.rvel[j, sel])
+        lo, hi = perc.bounds[j], perc.bounds[j + 1]
+        w.write_detections(k, classes=perc.d_cls[lo:hi], boxes=perc.d_boxes[lo:hi], scores=perc.d_scores[lo:hi],
+                           velocities=perc.d_vel[lo:hi])
+        tr = perc.shown.select(slice(perc.t_bounds[j], perc.t_bounds[j + 1]))
+        w.write_tracks(k, track_ids=tr.track_ids, classes=tr.classes, boxes=tr.boxes,
+                       velocities=tr.velocities, ages=tr.ages, hits=tr.hits)
+        w.write_waypoints(k, wp_perc[j], dt_s=WAYPOINT_DT_S, given="perception")
+        w.write_waypoints(k, wp_gt[j], dt_s=WAYPOINT_DT_S, given="ground_truth")
+        if setup.lidar:
+            w.write_lidar(k, synth_cloud(fr.gt[j, sel], st.lidar_rngs[e]))
+        if setup.foxglove:
+            w.write_foxglove(k, fox.scene_update(w.timestamp_ns(k), fr.gt[j, sel], perc.d_boxes[lo:hi],
+                                                 EGO_CENTRE_X_M, EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M))
+        for ev in fr.new_events[j]:
+            w.write_event(k, ev.type, x_m=ev.x_m, y_m=ev.y_m, actor_id=ev.actor_id, penalty=ev.penalty,
+                          description=ev.description)
+
+
+def _terminate(setup: _Setup, st: _State, fr: _Frame, on_episode_done: Callable[[EpisodeOutcome], None] | None
+               ) -> None:
+    """``RouteCompletionTest``, ``InRouteTest``, ``ActorSpeedAboveThresholdTest`` and the route timeout: end
+    and score the episodes they stop."""
+    route, ia, pose, k, t, dt = setup.route, fr.ia, fr.pose, fr.k, fr.t, setup.dt
+    st.still_s[ia] = np.where(fr.speed < BLOCKED_SPEED_MPS, st.still_s[ia] + dt, 0.0)
+    to_end = np.hypot(pose[0] + EGO_CENTRE_X_M * np.cos(pose[2]) - route.xy[-1, 0],
+                      pose[1] + EGO_CENTRE_X_M * np.sin(pose[2]) - route.xy[-1, 1])
+    completed = (st.best_s[ia] > COMPLETION_SHARE * route.length_m) & (to_end < COMPLETION_DISTANCE_M)
+    ends = (completed | fr.deviated | (st.still_s[ia] > setup.blocked_s) | (t + dt > setup.timeout_s)
+            | (k == setup.max_frames - 1))
+    for j in np.flatnonzero(ends).tolist():
+        e = ia[j]
+        if completed[j]:
+            status, kind, desc = "Completed", "route_completed", "Destination was successfully reached"
+        elif fr.deviated[j]:
+            status, kind = "Failed - Agent deviated from the route", "route_deviation"
+            desc = f"Agent deviated from the route at (x={pose[0][j]:.3f}, y={pose[1][j]:.3f}, z=0.0)"
+        elif st.still_s[e] > setup.blocked_s:
+            status, kind = "Failed - Agent got blocked", "blocked"
+            desc = f"Agent got blocked at (x={pose[0][j]:.3f}, y={pose[1][j]:.3f}, z=0.0)"
+        else:
+            status, kind, desc = "Failed - Agent timed out", "timeout", "Agent timed out"
+        x0, y0 = float(pose[0][j]), float(pose[1][j])
+        score, writer = st.scores[e], st.writers[e]
+        lane_ev = score.outside_lanes(k, float(st.out_test.wrong_m[e]), float(st.out_test.total_m[e]), x0, y0)
+        if lane_ev is not None:
+            writer.write_event(k, lane_ev.type, x_m=x0, y_m=y0, penalty=lane_ev.penalty,
+                               description=lane_ev.description)
+        ev = score.termination(k, kind, x0, y0, desc)
+        outcome = _finish(writer, setup.specs[e], route, score, ev, status, st.best_s[e], k, t)
+        st.outcomes[e] = outcome
+        st.running[e] = False
+        st.tracker.drop(e)
+        if on_episode_done is not None:
+            on_episode_done(outcome)
+
+
+def _move(setup: _Setup, st: _State, fr: _Frame, controls: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+    """Apply the controls of the episodes still running; a car in front holds a pinned ego in place."""
+    b, ia, ego, running = setup.b, fr.ia, st.ego, st.running
+    steer_all, thr_all, brk_all = np.zeros(b), np.zeros(b), np.zeros(b)
+    steer_all[ia], thr_all[ia], brk_all[ia] = controls
+    pin_all = np.zeros(b, dtype=bool)
+    pin_all[ia] = fr.pinned
+    # A car in front stops the ego where it is (it cannot push through); it may still steer away.
+    active = running & ~(pin_all & (thr_all > 0) & (np.abs(steer_all) < PINNED_STEER))
+    ego.step(steer_all, thr_all, brk_all, setup.dt, active=active)
+    ego.speed = np.where(pin_all & running, 0.0, ego.speed)
+    st.followers.step(setup.route, ia[running[ia]], fr.k, st.s_ego, ego.speed, _EGO_REAR_BACK_M)
 
 
 class _PhantomTable:
