@@ -6,7 +6,8 @@ child forked from a parent that has used polars, DuckDB, pyarrow or torch (each 
 deadlock on the first lock a dead thread held. A library caller cannot know what the parent has already run,
 so no caller gets fork. The forkserver imports the ``preload`` modules once and forks each worker from that
 clean, single-threaded process, so the workers start with those modules imported; the price is the server's
-own start (one interpreter and the preloaded imports), paid once per command.
+own start (one interpreter and the preloaded imports), paid once per command (measured in docs/ingest.md,
+"Worker processes": about one import of the simulator for ``simulate --jobs``).
 
 A ``kill -9`` of ``loopgap ingest`` or ``loopgap recompute`` left its pool running for good: the workers are
 children of the forkserver, not of the command, and each holds the write end of its own task queue and of the

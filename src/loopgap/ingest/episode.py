@@ -81,8 +81,7 @@ def _foreign_meta(path: str) -> c.EpisodeMeta:
 def _const(value: object, n: int, t: pa.DataType) -> pa.Array:
     """A column holding one value ``n`` times, without a Python list of ``n`` items.
 
-    ``pa.repeat`` fills the buffers in C++: 22 us for 12 000 episode ids, against 105 us for a one-entry
-    dictionary cast to a plain string column.
+    ``pa.repeat`` fills the buffers in C++, cheaper than casting a one-entry dictionary to a plain column.
     """
     return pa.repeat(pa.scalar(value, t), n)
 

@@ -4,15 +4,15 @@ A part is written to a hidden temporary name in its final directory and renamed 
 is atomic on POSIX), so a reader sees either nothing or the whole file, and a process killed mid-write leaves
 only a ``.tmp`` file that :func:`sweep_temporaries` removes. Writer settings (measured best for these tables):
 zstd, byte-stream-split for floats, delta encoding for integers, dictionaries only on categorical columns,
-large row groups. Pyarrow sets up a fresh zstd context for every column chunk (about 40 us each), so
-compression is kept where it pays:
+large row groups. Pyarrow sets up a fresh zstd context for every column chunk, so compression is kept where
+it pays (the timings are in docs/ingest.md, Performance):
 
 * a part of at most one row (an episode's ``episodes`` and ``outcomes`` rows, an empty ``events``) is not
   compressed: zstd cannot shrink one value per column (the files even come out a few bytes smaller);
 * in a base table's part (one episode), ``episode_id``, ``model`` and ``route_id`` hold one value, which the
   dictionary or delta encoding already stores in a few bytes, so they are not compressed either;
-* zstd runs at level -1 (its fastest standard mode): on the benchmark's episode, the eight parts encode in
-  10.2 ms against 12.3 ms at level 1 for the same size; on simulator logs they come out 2.7 % larger.
+* zstd runs at level -1 (its fastest standard mode): faster to encode than level 1, for files of about the
+  same size.
 """
 
 from __future__ import annotations
