@@ -3,9 +3,8 @@
 Topics with numeric per-box lists (the box topics, waypoints, the route) are parsed by simdjson, one message
 at a time, and each numeric list is copied out as raw doubles or int64s (``Array.as_buffer``), so no Python
 float is ever made for a box value; the buffers of a field are joined and viewed as one numpy column. Only
-the string lists (``class``) and the per-message scalars become Python objects. Measured on one core for a
-400-frame episode of the benchmark: 16 ms for the seven list topics, against 30 ms for orjson plus one
-pyarrow struct conversion per 32 messages (orjson alone takes 13 ms: most of it is creating Python floats).
+the string lists (``class``) and the per-message scalars become Python objects: creating a Python float per
+box value is most of what a general JSON parser costs here.
 
 Anything unusual sends the topic down the orjson paths, so results and errors stay exactly theirs: a key
 missing, extra or repeated, a value of another type, a nested list, lists of unequal length, a null
@@ -14,9 +13,7 @@ so no value is lost).
 Those paths: orjson parses 32 messages at a time and each batch becomes an Arrow struct array in one
 pyarrow call; failing that, one pyarrow conversion per field locates the first bad message and field
 (``_by_field``). Topics of scalars only (ego state, events, outcome) take the struct path directly.
-``pyarrow.json`` and ``polars.read_ndjson`` (one thread) were both slower than orjson alone (15 and 12.5 ms
-against 6 ms for the detections), and DuckDB's ``json_transform`` and polars' ``str.json_decode`` took
-10 and 9.5 ms.
+The timings behind these choices, and the readers tried and not kept, are in docs/ingest.md (Performance).
 
 The contract's value checks (finite, positive sizes, yaw range, known classes, equal list lengths,
 increasing frame indices) run vectorised on the flat arrays; the first violation is reported with its topic,
@@ -160,8 +157,8 @@ def _exact_numbers(spec: TopicSpec, payloads: list[bytes], msgs: list, fields: l
 def _by_struct(spec: TopicSpec, payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldSpec]) -> _Parsed | None:
     """Every field of every message in one pyarrow struct conversion per batch of messages.
 
-    Parsing and converting :data:`_BATCH` messages at a time keeps the parsed objects in cache (about 10 %
-    faster than parsing the whole topic first). A struct conversion cannot tell a missing key from a null,
+    Parsing and converting :data:`_BATCH` messages at a time keeps the parsed objects in cache (faster than
+    parsing the whole topic first). A struct conversion cannot tell a missing key from a null,
     nor say which field broke; so anything but a clean result (a conversion error, a null list or scalar,
     unequal list lengths) returns None and the topic is decoded field by field by :func:`_by_field`, which
     gives the exact error.
@@ -222,8 +219,8 @@ def _floats_with_nulls(values: list) -> bytes:
     """A float list's values as doubles, NaN for each null.
 
     ``array("d")`` converts as pyarrow does (bools and ints to floats; a string, list or object raises
-    TypeError), in 0.5 us for a detection message against 3.8 us through ``pa.array``: detections carry
-    nulls in half the simulator's messages.
+    TypeError) at a fraction of ``pa.array``'s cost per message, which counts: detections carry nulls in half
+    the simulator's messages.
     """
     return array("d", [_NAN if v is None else v for v in values]).tobytes()
 
