@@ -39,9 +39,11 @@ fuzz: $(STAMP)
 bench: $(STAMP)
 	@set -e; for f in benchmarks/bench_*.py; do echo "== $$f"; $(BIN)/python $$f; done
 
+# mypy over all of src, and --strict over the pure kernels (metrics, statistics, geometry).
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/mypy src/loopgap/geometry.py src/loopgap/pipeline/metrics src/loopgap/logs
+	$(BIN)/mypy src
+	$(BIN)/mypy --strict src/loopgap/geometry.py src/loopgap/pipeline/metrics src/loopgap/pipeline/stats
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

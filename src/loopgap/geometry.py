@@ -402,7 +402,8 @@ def _intersection_area_chunk(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayFloat:
     # In b's own frame every edge of b has cross(P0, D) = 2 * (l/2) * (w/2); the sum of cross products
     # around a closed boundary does not depend on the origin, so b's pieces may use b's frame.
     area2 += 0.5 * b[:, 2] * b[:, 3] * np.maximum(thi - tlo, 0.0).sum(axis=1)
-    return np.clip(0.5 * area2, 0.0, np.minimum(a[:, 2] * a[:, 3], b[:, 2] * b[:, 3]))
+    area: NDArrayFloat = np.clip(0.5 * area2, 0.0, np.minimum(a[:, 2] * a[:, 3], b[:, 2] * b[:, 3]))
+    return area
 
 
 def _intersection_area(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayFloat:

@@ -1,5 +1,7 @@
-"""Adapters: box topics of logs not written by loopgap, mapped onto the ``detections``, ``ground_truth`` and
-``tracks`` tables by ``[ingest] adapter_topics`` in ``loopgap.toml``::
+"""Adapters: box topics of logs not written by loopgap, mapped onto the base tables.
+
+``[ingest] adapter_topics`` in ``loopgap.toml`` names the topics that fill the ``detections``, ``ground_truth``
+and ``tracks`` tables::
 
     [ingest]
     adapter_topics = { detections = "/perception/scene", ground_truth = "/gt/scene" }

@@ -28,6 +28,7 @@ from array import array
 from dataclasses import dataclass
 from itertools import chain
 from operator import itemgetter
+from typing import Any
 
 import numpy as np
 import orjson
@@ -264,7 +265,9 @@ def _by_simdjson(payloads: list[bytes], scal: list[FieldSpec], cols: list[FieldS
     add_length = lengths_list.append
     first = num[0].name
     n_lists = len(cols)
-    doc = arr = None
+    # simdjson's element type is a union; anything but an object of arrays raises and takes the orjson path.
+    doc: Any = None
+    arr: Any = None
     try:
         for data in payloads:
             if data.count(b"[") != n_lists:

@@ -227,9 +227,7 @@ def _check_log_time_range(raw: RawLog, path: str) -> None:
 
 
 def _sorted_payloads(raw: RawLog, topic: str) -> list[bytes]:
-    """A topic's payloads in log-time order (chunks are read in file order, which need not be time order).
-
-    """
+    """A topic's payloads in log-time order (chunks are read in file order, which need not be time order)."""
     payloads, times = raw.payloads.get(topic, []), raw.log_times.get(topic, [])
     t = np.asarray(times, dtype=np.int64)
     if t.size > 1 and (np.diff(t) < 0).any():

@@ -43,7 +43,9 @@ def scene_update(ts_ns: int, gt: NDArrayFloat, det: NDArrayFloat, ego_centre_x_m
         gt: ``(N, 7)`` ground-truth boxes (ego frame).
         det: ``(D, 7)`` detections after NMS.
         ego_centre_x_m: Ego box centre ahead of the frame origin.
-        ego_length_m, ego_width_m, ego_height_m: Ego box size.
+        ego_length_m: Ego box length.
+        ego_width_m: Ego box width.
+        ego_height_m: Ego box height.
 
     Returns:
         A JSON-ready ``foxglove.SceneUpdate``.

@@ -161,7 +161,8 @@ class EpisodeScore:
             t_s: Simulation time.
             kind: ``collision_vehicle``, ``collision_pedestrian`` or ``collision_static``.
             actor_id: The other actor (-1 for static).
-            x_m, y_m: The ego's location (world frame), which ``CollisionTest`` registers.
+            x_m: The ego's location (world frame), which ``CollisionTest`` registers.
+            y_m: Its y.
         """
         if not self.collisions.counts(t_s, actor_id, x_m, y_m):
             return None

@@ -198,4 +198,5 @@ def trivial_pairs(gt: NDArrayInt, det: NDArrayInt, n_gt: int, n_det: int) -> NDA
     """``(P,)`` whether each candidate pair is a whole component (its two boxes have no other candidate)."""
     deg_gt = np.bincount(gt, minlength=n_gt)
     deg_det = np.bincount(det, minlength=n_det)
-    return (deg_gt[gt] == 1) & (deg_det[det] == 1)
+    unique: NDArrayBool = (deg_gt[gt] == 1) & (deg_det[det] == 1)
+    return unique

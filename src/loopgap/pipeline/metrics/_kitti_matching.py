@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
+from loopgap._typing import NDArrayAny, NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
 from loopgap.geometry import _iou3d_pairs_unchecked
 from loopgap.pipeline.metrics._greedy import components, greedy_rounds, near_pairs, rank_within, trivial_pairs
@@ -123,11 +123,11 @@ def _kitti_components(
     wd: NDArrayFloat,
     n_gt: int,
     n_det: int,
-) -> dict[str, np.ndarray]:
+) -> dict[str, NDArrayAny]:
     """KITTI matching of the non-trivial components (local indices, canonical order preserved)."""
     comp_g, comp_d = components(n_gt, n_det, gi, di)
     gt_rank = rank_within(comp_g, np.arange(n_gt))
-    out: dict[str, np.ndarray] = {
+    out: dict[str, NDArrayAny] = {
         "kitti_tp": np.zeros(n_det, dtype=bool),
         "kitti_gt": np.full(n_det, -1, dtype=np.int64),
         "kitti_iou": np.full(n_det, np.nan),

@@ -17,13 +17,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
+from loopgap._typing import NDArrayAny, NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
 
 __all__ = ["BoxSet", "encode_classes"]
 
 
-def encode_classes(names: Sequence[str] | np.ndarray, cfg: MetricsConfig) -> NDArrayInt:
+def encode_classes(names: Sequence[str] | NDArrayAny, cfg: MetricsConfig) -> NDArrayInt:
     """Map class names to the integer codes the kernels use.
 
     Args:

@@ -34,7 +34,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
+from loopgap._typing import NDArrayAny, NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics._greedy import frame_class_keys
 from loopgap.pipeline.metrics._kitti_matching import _kitti_candidates, _kitti_resolve
@@ -154,19 +154,19 @@ class Matches:
     slices: tuple[str, ...]
     classes: tuple[str, ...]
 
-    def det_columns(self) -> dict[str, np.ndarray]:
+    def det_columns(self) -> dict[str, NDArrayAny]:
         """The detection rows as ``{column: (N,) array}`` (for a table; see :meth:`from_columns`)."""
         return {f.name: getattr(self.det, f.name) for f in fields(DetMatches)}
 
-    def gt_columns(self) -> dict[str, np.ndarray]:
+    def gt_columns(self) -> dict[str, NDArrayAny]:
         """The ground-truth rows as ``{column: (M,) array}``."""
         return {f.name: getattr(self.gt, f.name) for f in fields(GtMatches)}
 
     @classmethod
     def from_columns(
         cls,
-        det_columns: dict[str, np.ndarray],
-        gt_columns: dict[str, np.ndarray],
+        det_columns: dict[str, NDArrayAny],
+        gt_columns: dict[str, NDArrayAny],
         slices: tuple[str, ...],
         classes: tuple[str, ...],
     ) -> Matches:
@@ -250,13 +250,13 @@ _Pairs = tuple[NDArrayInt, NDArrayInt, NDArrayFloat]
 
 def _match_slice(
     gt: BoxSet, det: BoxSet, nusc: _Pairs, kitti: _Pairs, cfg: MetricsConfig
-) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+) -> tuple[dict[str, NDArrayAny], dict[str, NDArrayAny]]:
     """Both protocols on one slice of canonical-order boxes, given its candidate pairs."""
     wg, wd = id_weight(gt.dist_m, cfg), id_weight(det.dist_m, cfg)
     nusc_gt = _nusc_resolve(len(gt), det.score, *nusc)
     errors = _nusc_errors(gt, det, nusc_gt)
     kitti_cols = _kitti_resolve(gt, det, *kitti, wg, wd)
-    det_cols: dict[str, np.ndarray] = {
+    det_cols: dict[str, NDArrayAny] = {
         "frame_idx": det.frame_idx,
         "class_id": det.class_id,
         "score": det.score,
@@ -273,7 +273,7 @@ def _match_slice(
     kitti_gt = np.asarray(kitti_cols["kitti_gt"], dtype=np.int64)
     kitti_matched = np.zeros(len(gt), dtype=bool)
     kitti_matched[kitti_gt[kitti_gt >= 0]] = True
-    gt_cols: dict[str, np.ndarray] = {
+    gt_cols: dict[str, NDArrayAny] = {
         "frame_idx": gt.frame_idx,
         "class_id": gt.class_id,
         "dist_m": gt.dist_m,

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from loopgap._typing import NDArrayBool
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics.kitti import kitti_ap
 from loopgap.pipeline.metrics.matching import Matches
@@ -114,7 +115,7 @@ def _nds_family(prefix: str, ap: float, errors: dict[str, float], cfg: MetricsCo
     return out
 
 
-def _class_values(m: Matches, det_sel: np.ndarray, gt_sel: np.ndarray, cfg: MetricsConfig) -> dict[str, float]:
+def _class_values(m: Matches, det_sel: NDArrayBool, gt_sel: NDArrayBool, cfg: MetricsConfig) -> dict[str, float]:
     """Every metric of one (slice, class) group, plus whether it has ground truth under key ``_has_gt``."""
     d, g = m.det, m.gt
     score = d.score[det_sel]

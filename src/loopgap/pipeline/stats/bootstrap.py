@@ -78,7 +78,8 @@ def _constant_in_resample(v: NDArrayFloat, cl: NDArrayInt, drawn: NDArrayFloat) 
     onehot[np.arange(value_id.size), value_id] = 1.0
     values_drawn = ((drawn[:, const] @ onehot) > 0).sum(axis=1)
     mixed_drawn = drawn[:, ~const].sum(axis=1) > 0
-    return ~mixed_drawn & (values_drawn == 1)
+    usable: NDArrayBool = ~mixed_drawn & (values_drawn == 1)
+    return usable
 
 
 def _weighted_pearson(x: NDArrayFloat, y: NDArrayFloat, w: NDArrayFloat, rescale: bool = True) -> NDArrayFloat:
@@ -97,7 +98,8 @@ def _weighted_pearson(x: NDArrayFloat, y: NDArrayFloat, w: NDArrayFloat, rescale
     syy = (w * dy * dy).sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         r = sxy / np.sqrt(sxx * syy)
-    return np.clip(r, -1.0, 1.0)
+    clipped: NDArrayFloat = np.clip(r, -1.0, 1.0)
+    return clipped
 
 
 def _row_unit_range(d: NDArrayFloat, w: NDArrayFloat) -> NDArrayFloat:
@@ -133,7 +135,7 @@ def _pearson_by_moments(x: NDArrayFloat, y: NDArrayFloat, cl: NDArrayInt, w: NDA
     syy = ey2 - m[:, 2] ** 2
     sxy = m[:, 5] - m[:, 1] * m[:, 2]
     with np.errstate(invalid="ignore", divide="ignore"):
-        r = np.clip(sxy / np.sqrt(sxx * syy), -1.0, 1.0)
+        r: NDArrayFloat = np.clip(sxy / np.sqrt(sxx * syy), -1.0, 1.0)
     redo = ~((sxx > 1e-4 * ex2) & (syy > 1e-4 * ey2))
     if redo.any():
         r[redo] = _weighted_pearson(x, y, w[redo][:, cl])
@@ -187,7 +189,8 @@ def _kendall_by_clusters(
     den = ((w @ k_x) * w).sum(axis=1) * ((w @ k_y) * w).sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         tau = num / np.sqrt(den)
-    return np.clip(tau, -1.0, 1.0)
+    clipped: NDArrayFloat = np.clip(tau, -1.0, 1.0)
+    return clipped
 
 
 def bootstrap_statistic(
