@@ -106,3 +106,26 @@ def test_the_statistics_kernels_are_pure() -> None:
 def test_pipeline_modules_stay_small(path: Path) -> None:
     lines = len(path.read_text(encoding="utf-8").splitlines())
     assert lines <= MAX_PIPELINE_LINES, f"{path.relative_to(SRC)} has {lines} lines; split it along its sections"
+
+
+def _rich_table_imports(path: Path) -> list[str]:
+    """``import rich.table``, ``from rich.table import ...`` and ``from rich import table`` in one file."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            found += [a.name for a in node.names if a.name == "rich.table" or a.name.startswith("rich.table.")]
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            if node.module == "rich.table" or node.module.startswith("rich.table."):
+                found.append(node.module)
+            elif node.module == "rich" and any(a.name == "table" for a in node.names):
+                found.append("rich.table")
+    return found
+
+
+def test_only_tabular_builds_rich_tables() -> None:
+    """Every terminal table is a TableSpec rendered by ``tabular.to_rich`` (issue 12: one table renderer), so
+    markup-safe cells, piped widths and piped trailing whitespace are handled in one place."""
+    offenders = {str(p.relative_to(SRC)): names for m, p in MODULES if m != "tabular"
+                 for names in [_rich_table_imports(p)] if names}
+    assert not offenders, f"build a tabular.TableSpec and render it with to_rich instead: {offenders}"
+    assert _rich_table_imports(SRC / "tabular.py") == ["rich.table"], "the check no longer sees tabular's import"

@@ -144,3 +144,55 @@ def test_fit_width_leaves_a_terminal_and_a_narrow_table_alone() -> None:
     piped = Console(file=io.StringIO(), width=80)
     fit_width(piped, view)
     assert piped.width == 80
+
+
+
+def _long_caption_spec() -> TableSpec:
+    return _spec(title="A title [bold]kept", caption="A caption that is long enough to wrap past the table's width "
+                 "at least once or twice, with [brackets] in it.")
+
+
+def test_piped_table_lines_have_no_trailing_whitespace() -> None:
+    # Regression: rich pads a left-justified title and every caption line to the table's width (and keeps the
+    # space where it wraps one), so piped tables ended their lines in runs of blanks.
+    console = Console(file=io.StringIO(), width=80)
+    view = to_rich(_long_caption_spec())
+    fit_width(console, view)
+    console.print(view)
+    lines = console.file.getvalue().splitlines()  # type: ignore[attr-defined]
+    assert lines and all(line == line.rstrip() for line in lines), [line for line in lines if line != line.rstrip()]
+    assert lines[0] == "A title [bold]kept", "the title is text, not markup"
+    assert "[brackets]" in "\n".join(lines), "so is the caption"
+    assert sum(line.startswith("│") for line in lines) == 3, "every row is still there"
+
+
+def test_piped_stripping_keeps_every_visible_character() -> None:
+    piped = Console(file=io.StringIO(), width=60)
+    piped.print(to_rich(_long_caption_spec()))
+    terminal = Console(file=io.StringIO(), width=60, record=True, force_terminal=True)
+    terminal.print(to_rich(_long_caption_spec()))
+    padded = terminal.export_text().splitlines()
+    assert padded != [line.rstrip() for line in padded], "a terminal gets rich's padded lines"
+    assert piped.file.getvalue().splitlines() == [line.rstrip() for line in padded]  # type: ignore[attr-defined]
+
+
+def test_terminal_table_is_rendered_as_rich_renders_it() -> None:
+    # A terminal gets rich's own output (styled title and caption, padding included): only pipes are stripped.
+    from rich.table import Table
+    from rich.text import Text
+
+    spec = _long_caption_spec()
+    reference = Table(title=Text(spec.title, style="table.title"), caption=Text(spec.caption, style="table.caption"),
+                      title_justify="left", caption_justify="left")
+    for c in spec.columns:
+        reference.add_column(c.label, justify=c.align)
+    for i, row in enumerate(spec.cells()):
+        style = {"best": "bold green", "worst": "bold red"}
+        reference.add_row(*(Text(text, style=style.get(spec.mark(i, j) or "", "")) for j, text in enumerate(row)))
+    out = []
+    for view in (to_rich(spec), reference):
+        console = Console(file=io.StringIO(), width=60, force_terminal=True, color_system="standard")
+        console.print(view)
+        out.append(console.file.getvalue())  # type: ignore[attr-defined]
+    assert out[0] == out[1]
+    assert "\x1b[3mA title [bold]kept" in out[0]

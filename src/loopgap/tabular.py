@@ -26,14 +26,15 @@ from dataclasses import dataclass, field
 from typing import Any, Final, Literal
 
 import orjson
-from rich.console import Console, RenderableType
+from rich.console import Console, ConsoleOptions, RenderableType, RenderResult
 from rich.measure import Measurement
+from rich.segment import Segment
 from rich.table import Table
 from rich.text import Text
 
 __all__ = [
-    "TABLE_CSS", "Align", "Column", "Mark", "TableSpec", "fit_width", "plain", "to_csv", "to_html", "to_html_page",
-    "to_json", "to_markdown", "to_rich",
+    "TABLE_CSS", "Align", "Column", "Mark", "RichTable", "TableSpec", "fit_width", "plain", "to_csv", "to_html",
+    "to_html_page", "to_json", "to_markdown", "to_rich",
 ]
 
 Align = Literal["left", "right"]
@@ -244,15 +245,53 @@ def to_html_page(t: TableSpec) -> str:
 RICH_STYLES: Final[dict[str, str]] = {"best": "bold green", "worst": "bold red"}
 
 
-def to_rich(t: TableSpec) -> Table:
-    """The table as a rich Table, ready for ``Console().print``: title and caption left-aligned, best cells
-    green and worst red, as in the HTML.
+def _rstrip(line: list[Segment]) -> list[Segment]:
+    """A rendered line without its trailing whitespace (whole blank segments dropped, the last one cut)."""
+    out = list(line)
+    while out and not out[-1].control:
+        last = out[-1]
+        text = last.text.rstrip()
+        if text:
+            out[-1] = Segment(text, last.style, last.control)
+            break
+        out.pop()
+    return out
 
-    Cells are :class:`rich.text.Text`, never markup: a CI such as ``[0.612, 0.947]`` or a queried string such
-    as ``[bold]`` would otherwise be read as a markup tag and vanish.
+
+class RichTable(Table):
+    """A rich Table that writes no trailing whitespace to a pipe or a file.
+
+    rich pads a left-justified title or caption line to the table's width and keeps the space where it wraps
+    one, so piped output (files, ``diff``, ``grep``, doctests) carried runs of trailing blanks. A terminal gets
+    the table exactly as rich renders it. Every terminal table comes from :func:`to_rich`, so this is the one
+    place that knows.
+    """
+
+    def __rich_console__(self, console: Console, options: ConsoleOptions) -> RenderResult:
+        rendered = super().__rich_console__(console, options)
+        if console.is_terminal:
+            yield from rendered
+            return
+        segments = (part for r in rendered
+                    for part in ([r] if isinstance(r, Segment) else console.render(r, options)))
+        new_line = Segment.line()
+        for line in Segment.split_lines(segments):
+            yield from _rstrip(line)
+            yield new_line
+
+
+def to_rich(t: TableSpec) -> RichTable:
+    """The table as a rich Table, ready for ``Console().print``: title and caption left-aligned, best cells
+    green and worst red, as in the HTML; piped, its lines carry no trailing whitespace (:class:`RichTable`).
+
+    Cells, title and caption are :class:`rich.text.Text`, never markup: a CI such as ``[0.612, 0.947]``, a
+    queried string such as ``[bold]`` or a store path with brackets would otherwise be read as a markup tag
+    and vanish.
     """
     cells = t.cells()
-    out = Table(title=t.title or None, caption=t.caption or None, title_justify="left", caption_justify="left")
+    out = RichTable(title=Text(t.title, style="table.title") if t.title else None,
+                    caption=Text(t.caption, style="table.caption") if t.caption else None,
+                    title_justify="left", caption_justify="left")
     for j, c in enumerate(t.columns):
         # A column that may not fold is given its longest cell's width, or rich would cut it with an ellipsis
         # on a narrow (or piped, 80-column) terminal.
@@ -261,7 +300,6 @@ def to_rich(t: TableSpec) -> Table:
     for i, row in enumerate(cells):
         out.add_row(*(Text(text, style=RICH_STYLES.get(t.mark(i, j) or "", "")) for j, text in enumerate(row)))
     return out
-
 
 
 #: The widest line :func:`fit_width` lets a piped table have.

@@ -6,10 +6,20 @@ import json
 
 import click
 from rich.console import Console
-from rich.table import Table
 
 from loopgap.cli._common import loaded_config
-from loopgap.config import iter_effective
+from loopgap.config import LoadedConfig, iter_effective
+from loopgap.tabular import Column, TableSpec, fit_width, to_rich
+
+
+def config_spec(loaded: LoadedConfig) -> TableSpec:
+    """Every effective value as a table: rows ``{key, value, source}``, the value shown as its Python repr
+    (``'rule'``, ``('car',)``), so a string reads apart from a number and a tuple from a list."""
+    rows = tuple({"key": key, "value": value, "source": source} for key, value, source in iter_effective(loaded))
+    cols = (Column("key", ("key",), align="left"), Column("value", ("value",), repr, align="left"),
+            Column("source", ("source",), align="left"))
+    return TableSpec(name="config", title=f"loopgap configuration ({loaded.path or 'defaults'})", caption="",
+                     columns=cols, rows=rows)
 
 
 @click.group(name="config")
@@ -34,15 +44,11 @@ def show(ctx: click.Context, as_json: bool) -> None:
       loopgap config show
     """
     loaded = loaded_config(ctx)
-    rows = iter_effective(loaded)
     if as_json:
-        doc = {key: {"value": value, "source": source} for key, value, source in rows}
+        doc = {key: {"value": value, "source": source} for key, value, source in iter_effective(loaded)}
         click.echo(json.dumps(doc, indent=2, default=list))
         return
-    table = Table(title=f"loopgap configuration ({loaded.path or 'defaults'})")
-    table.add_column("key")
-    table.add_column("value")
-    table.add_column("source")
-    for key, value, source in rows:
-        table.add_row(key, repr(value), source)
-    Console().print(table)
+    console = Console()
+    view = to_rich(config_spec(loaded))
+    fit_width(console, view)
+    console.print(view)

@@ -6,11 +6,33 @@ import click
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-from rich.table import Table
 
 from loopgap.cli._common import loaded_config
 from loopgap.errors import IngestError
-from loopgap.ingest import FileOutcome, ingest_paths
+from loopgap.ingest import FileOutcome, IngestReport, ingest_paths
+from loopgap.tabular import Column, TableSpec, fit_width, to_rich
+
+
+def files_spec(report: IngestReport) -> TableSpec:
+    """The run's files by what happened to them: rows ``{files, n}``, titled with the store."""
+    counts = (("ingested", report.count("ingested") + report.count("replaced")),
+              ("  of which replaced", report.count("replaced")),
+              ("skipped (unchanged)", report.count("skipped")),
+              ("duplicate (copy in this run)", report.count("duplicate")),
+              ("vanished (removed while running)", report.count("vanished")),
+              ("incomplete", report.incomplete), ("quarantined", report.quarantined),
+              ("ignored", report.count("ignored")))
+    return TableSpec(name="ingest_files", title=f"store {report.root}", caption="",
+                     columns=(Column("files", ("files",), align="left"), Column("n", ("n",))),
+                     rows=tuple({"files": label, "n": n} for label, n in counts))
+
+
+def rows_written_spec(report: IngestReport) -> TableSpec:
+    """Rows written per table in this run: ``{table, rows}``, counts with thousands separators."""
+    return TableSpec(name="ingest_rows", title="", caption="",
+                     columns=(Column("table", ("table",), align="left"),
+                              Column("rows written", ("rows",), lambda n: f"{n:,}")),
+                     rows=tuple({"table": name, "rows": n} for name, n in report.rows.items()))
 
 
 @click.command(name="ingest")
@@ -43,7 +65,9 @@ def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs:
     console = Console(stderr=True, highlight=False)
     problems: list[FileOutcome] = []
     with Progress(TextColumn("ingest"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[name]}"),
-                  TimeRemainingColumn(), console=console, transient=True) as bar:
+                  TimeRemainingColumn(), console=console, transient=True,
+                  # Piped, a bar is never drawn, yet its stop wrote a blank line to stderr.
+                  disable=not console.is_terminal) as bar:
         task = bar.add_task("ingest", total=None, name="")
 
         def progress(done: int, total: int, outcome: FileOutcome) -> None:
@@ -72,19 +96,9 @@ def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs:
     if not report.files:
         raise IngestError(", ".join(paths), "nothing to ingest (no *.mcap or *.json files)")
     out = Console(highlight=False)
-    summary = Table("files", "n", title=f"store {escape(report.root)}", title_justify="left")
-    for label, n in (("ingested", report.count("ingested") + report.count("replaced")),
-                     ("  of which replaced", report.count("replaced")),
-                     ("skipped (unchanged)", report.count("skipped")),
-                     ("duplicate (copy in this run)", report.count("duplicate")),
-                     ("vanished (removed while running)", report.count("vanished")),
-                     ("incomplete", report.incomplete), ("quarantined", report.quarantined),
-                     ("ignored", report.count("ignored"))):
-        summary.add_row(label, str(n))
-    rows = Table("table", "rows written", title_justify="left")
-    for name, n in report.rows.items():
-        rows.add_row(name, f"{n:,}")
-    out.print(summary)
-    out.print(rows)
+    views = (to_rich(files_spec(report)), to_rich(rows_written_spec(report)))
+    fit_width(out, *views)
+    for view in views:
+        out.print(view)
     out.print(f"{report.bytes_read / 1e6:.1f} MB read in {report.seconds:.2f} s ({report.mb_per_s:.1f} MB/s)")
     ctx.exit(report.exit_code)

@@ -4,9 +4,21 @@ from __future__ import annotations
 
 import click
 from rich.console import Console
-from rich.table import Table
 
 from loopgap.store.schemas import SCHEMA_VERSION, TABLES, describe, spec, tables_markdown
+from loopgap.tabular import Column, TableSpec, fit_width, to_rich
+
+_COLUMNS = tuple(Column(label, (key,), align="left") for label, key in (
+    ("column", "column"), ("type", "type"), ("unit", "unit"), ("frame", "frame"), ("nullable", "nullable"),
+    ("description", "doc")))
+
+
+def schema_spec(name: str) -> TableSpec:
+    """One store table's columns (rows: :func:`loopgap.store.schemas.describe`), titled with its kind, the
+    schema version and what one row is."""
+    s = spec(name)
+    return TableSpec(name=f"schema_{name}", title=f"{name} ({s.kind}, schema v{SCHEMA_VERSION}): {s.doc}",
+                     caption="", columns=_COLUMNS, rows=tuple(describe(name)))
 
 
 @click.command(name="schema")
@@ -26,10 +38,7 @@ def command(table: str | None, markdown: bool) -> None:
         return
     names = [spec(table).name] if table else list(TABLES)
     console = Console()
-    for name in names:
-        s = spec(name)
-        view = Table("column", "type", "unit", "frame", "nullable", "description",
-                     title=f"{name} ({s.kind}, schema v{SCHEMA_VERSION}): {s.doc}", title_justify="left")
-        for row in describe(name):
-            view.add_row(row["column"], row["type"], row["unit"], row["frame"], row["nullable"], row["doc"])
+    views = [to_rich(schema_spec(name)) for name in names]
+    fit_width(console, *views)
+    for view in views:
         console.print(view)

@@ -44,6 +44,7 @@ def command(ctx: click.Context, out_dir: str, models: str | None, routes: int | 
     """
     # Imported here, not at module level: `loopgap --help` should not pay for torch.
     from loopgap.sim import resolve_models, simulate_study, summary_table
+    from loopgap.sim.summary import plural
     from loopgap.tabular import fit_width
 
     cfg = loaded_config(ctx).config
@@ -61,4 +62,4 @@ def command(ctx: click.Context, out_dir: str, models: str | None, routes: int | 
     view = summary_table(result)
     fit_width(console, view)
     console.print(view)
-    console.print(f"{len(result.files)} logs written under {result.out_dir}")
+    console.print(f"{plural(len(result.files), 'log')} written under {result.out_dir}")

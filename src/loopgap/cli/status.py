@@ -2,11 +2,22 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from pathlib import Path
+
 import click
 from rich.console import Console
-from rich.table import Table
+from rich.markup import escape
 
 from loopgap.cli._common import loaded_config
+from loopgap.tabular import Column, TableSpec, fit_width, to_rich
+
+
+def rows_spec(root: str | Path, rows: Mapping[str, int]) -> TableSpec:
+    """Rows per store table: ``{table, rows}``, the counts right-aligned with thousands separators."""
+    cols = (Column("table", ("table",), align="left"), Column("rows", ("rows",), lambda n: f"{n:,}"))
+    return TableSpec(name="store_rows", title=f"store {root}", caption="", columns=cols,
+                     rows=tuple({"table": name, "rows": n} for name, n in rows.items()))
 
 
 @click.command(name="status")
@@ -28,19 +39,20 @@ def command(ctx: click.Context, store: str | None) -> None:
     cfg = loaded_config(ctx).config
     st = store_status(store or cfg.store.root, cfg)
     console = Console(highlight=False)
-    rows = Table("table", "rows", title=f"store {st.root}", title_justify="left")
-    for name, n in st.rows.items():
-        rows.add_row(name, f"{n:,}")
-    console.print(rows)
+    view = to_rich(rows_spec(st.root, st.rows))
+    fit_width(console, view)
+    console.print(view)
     files = ", ".join(f"{n} {status}" for status, n in sorted(st.files_by_status.items())) or "none"
     console.print(f"ingested files: {files}")
     for path, error in st.quarantined[:10]:
-        console.print(f"  [red]quarantined[/red] {path}: {error}", soft_wrap=True)
+        # Escaped: a reason quoting the file ("expected [0, 1]") would otherwise be read as markup and vanish.
+        console.print(f"  [red]quarantined[/red] {escape(path)}: {escape(error)}", soft_wrap=True)
     if st.plan is None:
         console.print("no episodes yet: run `loopgap ingest`")
     elif st.plan.tasks or not st.has_correlations:
         console.print(f"[yellow]stale[/yellow]: {len(st.plan.tasks)} episode(s) to compute, {st.plan.up_to_date} "
-                      f"up to date (metric config {st.plan.config_hash}); run `loopgap recompute`")
+                      f"up to date (metric config {st.plan.config_hash}); run `loopgap recompute`",
+                      soft_wrap=not console.is_terminal)  # piped: one line, for grep
         per_stage: dict[str, int] = {}
         for t in st.plan.tasks:
             for name in t.stages:

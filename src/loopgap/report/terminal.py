@@ -5,16 +5,14 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from rich.table import Table
-
 from loopgap.config import ReportConfig
 from loopgap.pipeline.correlations import CorrelationStudy, ModelTable
 from loopgap.report.formatting import fmt_num, outcome_label
 from loopgap.report.tables import table1
-from loopgap.tabular import Column, TableSpec, to_rich
+from loopgap.tabular import Column, RichTable, TableSpec, to_rich
 
 
-def table1_rich(study: CorrelationStudy, cfg: ReportConfig | None = None) -> Table:
+def table1_rich(study: CorrelationStudy, cfg: ReportConfig | None = None) -> RichTable:
     """Table 1 (the study's layout) as a rich Table, ready for ``Console().print``.
 
     Args:
@@ -70,6 +68,6 @@ def model_metrics_table(table: ModelTable, metrics: Sequence[str] = DEMO_MODEL_M
 
 
 def model_metrics_rich(table: ModelTable, metrics: Sequence[str] = DEMO_MODEL_METRICS,
-                       outcomes: Sequence[str] = DEMO_MODEL_OUTCOMES) -> Table:
+                       outcomes: Sequence[str] = DEMO_MODEL_OUTCOMES) -> RichTable:
     """:func:`model_metrics_table` as a rich Table, ready for ``Console().print``."""
     return to_rich(model_metrics_table(table, metrics, outcomes))

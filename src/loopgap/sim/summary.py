@@ -7,14 +7,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Final
 
-from rich.table import Table
-
 from loopgap.config import AgentConfig, SimConfig
 from loopgap.sim.episode import EpisodeOutcome
 from loopgap.sim.study import SimulationResult, simulate_study
-from loopgap.tabular import Column, TableSpec, to_rich
+from loopgap.tabular import Column, RichTable, TableSpec, to_rich
 
-__all__ = ["DEMO_STUDY", "simulate_demo", "summary_spec", "summary_table"]
+__all__ = ["DEMO_STUDY", "plural", "simulate_demo", "summary_spec", "summary_table"]
 
 #: The demo study (``loopgap demo``): all 16 models on 12 short routes (2 per town), well under a minute.
 DEMO_STUDY: Final[dict[str, float | int]] = {"routes": 12, "route_length_m": 150.0, "hz": 10.0, "seed": 0}
@@ -44,6 +42,11 @@ def simulate_demo(
                           **DEMO_STUDY)  # type: ignore[arg-type]
 
 
+def plural(n: object, noun: str) -> str:
+    """``"1 route"``, ``"2 routes"``: the count and its noun, singular for exactly one."""
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
 def summary_spec(result: SimulationResult) -> TableSpec:
     """Per model: episodes, mean DS, mean RC, mean IS, collisions (vehicle/pedestrian/static), routes completed.
 
@@ -51,8 +54,9 @@ def summary_spec(result: SimulationResult) -> TableSpec:
     decimal and IS with three, as the leaderboard does.
     """
     p = result.params
-    title = (f"{len(result.episodes)} episodes: {p.get('models')} models x {p.get('routes')} routes x "
-             f"{p.get('route_length_m')} m at {p.get('hz')} Hz, seed {p.get('seed')}")
+    title = (f"{plural(len(result.episodes), 'episode')}: {plural(p.get('models'), 'model')} x "
+             f"{plural(p.get('routes'), 'route')} x {p.get('route_length_m')} m at {p.get('hz')} Hz, "
+             f"seed {p.get('seed')}")
     rows = tuple(dataclasses.asdict(s) for s in result.by_model())
     # Names are never cut (no_wrap): sampled profiles (prior-s<seed>-<i>) differ only at their end, and a
     # piped terminal is 80 columns wide. Short headers, explained in the caption, keep the table within 80
@@ -74,6 +78,6 @@ def summary_spec(result: SimulationResult) -> TableSpec:
     return TableSpec(name="simulation_summary", title=title, caption=caption, columns=cols, rows=rows)
 
 
-def summary_table(result: SimulationResult) -> Table:
+def summary_table(result: SimulationResult) -> RichTable:
     """:func:`summary_spec` as a rich Table, ready for ``Console().print``."""
     return to_rich(summary_spec(result))
