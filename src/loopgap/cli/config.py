@@ -5,9 +5,8 @@ from __future__ import annotations
 import json
 
 import click
-from rich.console import Console
 
-from loopgap.cli._common import loaded_config
+from loopgap.cli._common import loaded_config, make_console
 from loopgap.config import LoadedConfig, iter_effective
 from loopgap.tabular import Column, TableSpec, fit_width, to_rich
 
@@ -48,7 +47,7 @@ def show(ctx: click.Context, as_json: bool) -> None:
         doc = {key: {"value": value, "source": source} for key, value, source in iter_effective(loaded)}
         click.echo(json.dumps(doc, indent=2, default=list))
         return
-    console = Console()
+    console = make_console()
     view = to_rich(config_spec(loaded))
     fit_width(console, view)
     console.print(view)

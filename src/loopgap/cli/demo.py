@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import click
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from loopgap.cli._common import loaded_config
+from loopgap.cli._common import loaded_config, make_console
 
 
 @click.command(name="demo")
@@ -32,7 +31,7 @@ def command(ctx: click.Context, out_dir: str, jobs: int) -> None:
     from loopgap.sim import DEMO_STUDY, summary_table
     from loopgap.tabular import Column, TableSpec, fit_width, to_rich
     cfg = loaded_config(ctx).config
-    console = Console(highlight=False)
+    console = make_console()
     n_episodes = 16 * int(DEMO_STUDY["routes"])
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, transient=True, disable=not console.is_terminal) as bar:

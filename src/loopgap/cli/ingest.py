@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import click
-from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from loopgap.cli._common import loaded_config
+from loopgap.cli._common import loaded_config, make_console
 from loopgap.errors import IngestError
 from loopgap.ingest import FileOutcome, IngestReport, ingest_paths
 from loopgap.tabular import Column, TableSpec, fit_width, to_rich
@@ -62,7 +61,7 @@ def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs:
     """
     cfg = loaded_config(ctx).config
     root = store or cfg.store.root
-    console = Console(stderr=True, highlight=False)
+    console = make_console(stderr=True)
     problems: list[FileOutcome] = []
     with Progress(TextColumn("ingest"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[name]}"),
                   TimeRemainingColumn(), console=console, transient=True,
@@ -95,7 +94,7 @@ def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs:
             console.print(escape(f"leaderboard {f.path} (model {f.model}): " + "; ".join(f.notes)))
     if not report.files:
         raise IngestError(", ".join(paths), "nothing to ingest (no *.mcap or *.json files)")
-    out = Console(highlight=False)
+    out = make_console()
     views = (to_rich(files_spec(report)), to_rich(rows_written_spec(report)))
     fit_width(out, *views)
     for view in views:

@@ -6,9 +6,8 @@ import sys
 
 import click
 import pyarrow as pa
-from rich.console import Console
 
-from loopgap.cli._common import loaded_config
+from loopgap.cli._common import loaded_config, make_console
 from loopgap.queries import FORMATS, render, run_query, write_result
 from loopgap.tabular import Column, TableSpec, fit_width, plain, to_rich
 
@@ -63,7 +62,7 @@ def command(ctx: click.Context, sql: str, store: str | None, fmt: str, out: str 
     config = loaded_config(ctx).config
     table = run_query(store or config.store.root, sql, config.query, timeout_s)
     if fmt == "table" and out is None:
-        console = Console()
+        console = make_console()
         view = to_rich(result_spec(table, max_rows))
         fit_width(console, view)
         console.print(view)

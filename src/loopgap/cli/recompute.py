@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import click
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from loopgap.cli._common import loaded_config
+from loopgap.cli._common import loaded_config, make_console
 
 
 @click.command(name="recompute")
@@ -36,13 +35,13 @@ def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, for
     from loopgap.pipeline.runner import recompute
     cfg = loaded_config(ctx).config
     root = store or cfg.store.root
-    console = Console(stderr=True, highlight=False)
+    console = make_console(stderr=True)
     with Progress(TextColumn("recompute"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=console, transient=True, disable=not console.is_terminal) as bar:
         task = bar.add_task("episodes", total=None)
         report = recompute(root, cfg, jobs=jobs, dry_run=dry_run, force=force,
                            progress=lambda done, total: bar.update(task, completed=done, total=total))
-    out = Console(highlight=False)
+    out = make_console()
     p = report.plan
     out.print(f"store {root}: {len(p.tasks)} episode(s) to compute, {p.up_to_date} up to date, "
               f"{len(p.removed)} removed (metric config {p.config_hash})")

@@ -5,9 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
-from rich.console import Console
 
-from loopgap.cli._common import loaded_config
+from loopgap.cli._common import loaded_config, make_console
 
 
 @click.command(name="report")
@@ -37,7 +36,7 @@ def command(ctx: click.Context, store: str | None, out: str | None) -> None:
     out_dir = Path(out) if out else root / cfg.report.out_dir
     files = render_report(analysis.aggregates.models, analysis.result, out_dir, cfg.report,
                           excluded=analysis.aggregates.excluded, correlate_cfg=cfg.correlate)
-    console = Console(highlight=False)
+    console = make_console()
     view = table1_rich(analysis.result, cfg.report)
     fit_width(console, view)
     console.print(view)

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import click
-from rich.console import Console
 
+from loopgap.cli._common import make_console
 from loopgap.store.schemas import SCHEMA_VERSION, TABLES, describe, spec, tables_markdown
 from loopgap.tabular import Column, TableSpec, fit_width, to_rich
 
@@ -37,7 +37,7 @@ def command(table: str | None, markdown: bool) -> None:
         click.echo(tables_markdown(), nl=False)
         return
     names = [spec(table).name] if table else list(TABLES)
-    console = Console()
+    console = make_console()
     views = [to_rich(schema_spec(name)) for name in names]
     fit_width(console, *views)
     for view in views:

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import click
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from loopgap.cli._common import loaded_config
+from loopgap.cli._common import loaded_config, make_console
 
 
 @click.command(name="simulate")
@@ -52,7 +51,7 @@ def command(ctx: click.Context, out_dir: str, models: str | None, routes: int | 
                            seed if seed is not None else cfg.sim.seed)
     total = len(names) * (routes if routes is not None else cfg.sim.routes) * (
         repetitions if repetitions is not None else cfg.sim.repetitions)
-    console = Console(highlight=False)
+    console = make_console()
     with Progress(TextColumn("simulating"), BarColumn(), MofNCompleteColumn(), TextColumn("episodes"),
                   TimeElapsedColumn(), console=console, transient=True) as bar:
         task = bar.add_task("simulate", total=total)

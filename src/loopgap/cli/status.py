@@ -6,10 +6,9 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import click
-from rich.console import Console
 from rich.markup import escape
 
-from loopgap.cli._common import loaded_config
+from loopgap.cli._common import loaded_config, make_console
 from loopgap.tabular import Column, TableSpec, fit_width, to_rich
 
 
@@ -38,7 +37,7 @@ def command(ctx: click.Context, store: str | None) -> None:
 
     cfg = loaded_config(ctx).config
     st = store_status(store or cfg.store.root, cfg)
-    console = Console(highlight=False)
+    console = make_console()
     view = to_rich(rows_spec(st.root, st.rows))
     fit_width(console, view)
     console.print(view)

@@ -5,10 +5,9 @@ from __future__ import annotations
 import json
 
 import click
-from rich.console import Console
 from rich.markup import escape
 
-from loopgap.cli._common import loaded_config
+from loopgap.cli._common import loaded_config, make_console
 from loopgap.logs.validate import validate_paths
 
 
@@ -35,11 +34,11 @@ def command(ctx: click.Context, paths: tuple[str, ...], as_json: bool, quiet: bo
     run = validate_paths(list(paths), loaded_config(ctx).config.ingest)
     reports = run.files
     for line in run.unreadable:
-        Console(stderr=True, highlight=False).print(f"[yellow]unreadable[/yellow] {escape(line)}", soft_wrap=True)
+        make_console(stderr=True).print(f"[yellow]unreadable[/yellow] {escape(line)}", soft_wrap=True)
     if as_json:
         click.echo(json.dumps([r.to_dict() for r in reports], indent=2))
     else:
-        console = Console(highlight=False)
+        console = make_console()
         for r in reports:
             if r.ok and quiet:
                 continue
