@@ -211,8 +211,8 @@ def metrics_stage(*, episode_id: str, model: str, route_id: int, matches: pa.Tab
     p = plans(waypoints)
     if p is not None:
         ade, fde = displacement_errors(p[0], p[1], p[2])
-        rows.append(MetricRow("ADE", "all", "all", float(episode_mean(ade).value)))
-        rows.append(MetricRow("FDE", "all", "all", float(episode_mean(fde).value)))
+        rows.append(MetricRow(metric="ADE", class_name="all", distance_bin="all", value=float(episode_mean(ade).value)))
+        rows.append(MetricRow(metric="FDE", class_name="all", distance_bin="all", value=float(episode_mean(fde).value)))
     return _metric_rows(rows, episode_id=episode_id, model=model, route_id=route_id, cfg=cfg)
 
 

@@ -71,8 +71,8 @@ def test_malformed_input_raises() -> None:
 
 def test_masked_result_validates() -> None:
     with pytest.raises(ValueError, match="shape"):
-        MaskedResult(np.zeros(2), np.zeros(3, dtype=bool))
+        MaskedResult(value=np.zeros(2), valid=np.zeros(3, dtype=bool))
     with pytest.raises(ValueError, match="boolean"):
-        MaskedResult(np.zeros(2), np.zeros(2))
+        MaskedResult(value=np.zeros(2), valid=np.zeros(2))
     with pytest.raises(ValueError, match="NaN"):
-        MaskedResult(np.array([np.nan]), np.array([True]))
+        MaskedResult(value=np.array([np.nan]), valid=np.array([True]))

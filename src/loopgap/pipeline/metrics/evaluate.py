@@ -67,6 +67,6 @@ def evaluate_episode(
         raise ValueError("give both plan_m and plan_gt_m, or neither")
     if plan_m is not None and plan_gt_m is not None:
         ade, fde = displacement_errors(plan_m, plan_gt_m, plan_valid)
-        rows.append(MetricRow("ADE", "all", "all", float(episode_mean(ade).value)))
-        rows.append(MetricRow("FDE", "all", "all", float(episode_mean(fde).value)))
+        rows.append(MetricRow(metric="ADE", class_name="all", distance_bin="all", value=float(episode_mean(ade).value)))
+        rows.append(MetricRow(metric="FDE", class_name="all", distance_bin="all", value=float(episode_mean(fde).value)))
     return EpisodeMetrics(rows=tuple(rows), matches=matches)

@@ -32,7 +32,7 @@ from loopgap.pipeline.metrics.nuscenes import devkit_order
 __all__ = ["KittiResult", "get_thresholds", "kitti_ap"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class KittiResult:
     """R40 AP and AOS of one group.
 
@@ -121,7 +121,7 @@ def kitti_ap(
         scale = float(np.max(gt_weight, initial=0.0))
         num_gt = float(np.sum(gt_weight / scale)) if scale > 0 else 0.0
     if num_gt == 0:
-        return KittiResult(0.0, 0.0, zeros, np.zeros(0), has_gt=False)
+        return KittiResult(ap=0.0, aos=0.0, precision=zeros, thresholds=np.zeros(0), has_gt=False)
     tp_idx = np.flatnonzero(pass1_tp)
     # Tie order only matters for the weighted recall; the devkit-style order keeps it deterministic.
     order = tp_idx[devkit_order(score[tp_idx])]
@@ -129,7 +129,7 @@ def kitti_ap(
     recall = np.cumsum(w) / num_gt
     thresholds = get_thresholds(score[order], recall, num_sample_pts)
     if len(thresholds) == 0:
-        return KittiResult(0.0, 0.0, zeros, thresholds, has_gt=True)
+        return KittiResult(ap=0.0, aos=0.0, precision=zeros, thresholds=thresholds, has_gt=True)
     by_score = np.argsort(score)  # sums over score >= t: the order among equal scores is irrelevant
     s_sorted = score[by_score]
     # Totals over the detections with score >= t: suffix sums of the deltas in ascending score order.
@@ -146,4 +146,5 @@ def kitti_ap(
     precision = np.maximum.accumulate(precision[::-1])[::-1]
     aos = np.maximum.accumulate(aos[::-1])[::-1]
     ap = float(precision[1:].sum() / (num_sample_pts - 1))
-    return KittiResult(ap, float(aos[1:].sum() / (num_sample_pts - 1)), precision, thresholds, has_gt=True)
+    return KittiResult(ap=ap, aos=float(aos[1:].sum() / (num_sample_pts - 1)), precision=precision,
+                       thresholds=thresholds, has_gt=True)

@@ -22,7 +22,7 @@ from loopgap._typing import NDArrayBool, NDArrayFloat
 __all__ = ["MaskedResult", "displacement_errors", "episode_mean"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class MaskedResult:
     """A metric value with a validity mask (waymax ``MetricResult``).
 
@@ -80,7 +80,7 @@ def displacement_errors(
         err = np.linalg.norm(p - q, axis=2)
     ade = np.where(mask, err.mean(axis=1), np.nan)
     fde = np.where(mask, err[:, -1], np.nan)
-    return MaskedResult(ade, mask), MaskedResult(fde, mask.copy())
+    return MaskedResult(value=ade, valid=mask), MaskedResult(value=fde, valid=mask.copy())
 
 
 def episode_mean(per_frame: MaskedResult) -> MaskedResult:
@@ -94,4 +94,4 @@ def episode_mean(per_frame: MaskedResult) -> MaskedResult:
     """
     valid = bool(per_frame.valid.any())
     value = float(per_frame.value[per_frame.valid].mean()) if valid else float("nan")
-    return MaskedResult(np.asarray(value), np.asarray(valid))
+    return MaskedResult(value=np.asarray(value), valid=np.asarray(valid))

@@ -40,7 +40,7 @@ DETECTION_METRICS: tuple[str, ...] = tuple(
 )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class MetricRow:
     """One value of the long-format metrics table.
 
@@ -196,9 +196,11 @@ def summarize(matches: Matches, *, cfg: MetricsConfig) -> DetectionSummary:
             absent = cfg.absent_class == "skip" and values["_has_gt"] == 0
             for name in DETECTION_METRICS:
                 if name in values:
-                    rows.append(MetricRow(name, cname, label, float("nan") if absent else values[name]))
+                    rows.append(MetricRow(metric=name, class_name=cname, distance_bin=label,
+                                          value=float("nan") if absent else values[name]))
         means = _class_mean(per_class, cfg)
         for name in DETECTION_METRICS:
             if name in per_class[0]:
-                rows.append(MetricRow(name, "all", label, means.get(name, float("nan"))))
+                rows.append(MetricRow(metric=name, class_name="all", distance_bin=label,
+                                      value=means.get(name, float("nan"))))
     return DetectionSummary(rows=tuple(rows))
