@@ -36,11 +36,10 @@ from loopgap.pipeline.metrics import (
     Matches,
     MetricRow,
     concat_matches,
-    displacement_errors,
     encode_classes,
-    episode_mean,
     evaluate_episode,
     match_episode,
+    plan_rows,
     slice_labels,
     summarize,
 )
@@ -210,9 +209,7 @@ def metrics_stage(*, episode_id: str, model: str, route_id: int, matches: pa.Tab
     rows = list(summarize(stored_matches(matches, cfg), cfg=cfg).rows)
     p = plans(waypoints)
     if p is not None:
-        ade, fde = displacement_errors(p[0], p[1], p[2])
-        rows.append(MetricRow(metric="ADE", class_name="all", distance_bin="all", value=float(episode_mean(ade).value)))
-        rows.append(MetricRow(metric="FDE", class_name="all", distance_bin="all", value=float(episode_mean(fde).value)))
+        rows.extend(plan_rows(p[0], p[1], p[2]))
     return _metric_rows(rows, episode_id=episode_id, model=model, route_id=route_id, cfg=cfg)
 
 

@@ -42,7 +42,7 @@ Planner metrics alone: :func:`displacement_errors` ``(F, K, 2) x2 -> (ADE, FDE)`
 """
 
 from loopgap.pipeline.metrics.boxes import BoxSet, encode_classes
-from loopgap.pipeline.metrics.evaluate import EpisodeMetrics, evaluate_episode
+from loopgap.pipeline.metrics.evaluate import EpisodeMetrics, evaluate_episode, plan_rows
 from loopgap.pipeline.metrics.matching import (
     DetMatches,
     GtMatches,
@@ -73,6 +73,7 @@ __all__ = [
     "encode_classes",
     "episode_mean",
     "evaluate_episode",
+    "plan_rows",
     "get_metric",
     "id_weight",
     "match_episode",

@@ -11,7 +11,7 @@ from loopgap.pipeline.metrics.matching import Matches, match_episode
 from loopgap.pipeline.metrics.planning import displacement_errors, episode_mean
 from loopgap.pipeline.metrics.summary import MetricRow, summarize
 
-__all__ = ["EpisodeMetrics", "evaluate_episode"]
+__all__ = ["EpisodeMetrics", "evaluate_episode", "plan_rows"]
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,23 @@ def evaluate_episode(
     if (plan_m is None) != (plan_gt_m is None):
         raise ValueError("give both plan_m and plan_gt_m, or neither")
     if plan_m is not None and plan_gt_m is not None:
-        ade, fde = displacement_errors(plan_m, plan_gt_m, plan_valid)
-        rows.append(MetricRow(metric="ADE", class_name="all", distance_bin="all", value=float(episode_mean(ade).value)))
-        rows.append(MetricRow(metric="FDE", class_name="all", distance_bin="all", value=float(episode_mean(fde).value)))
+        rows.extend(plan_rows(plan_m, plan_gt_m, plan_valid))
     return EpisodeMetrics(rows=tuple(rows), matches=matches)
+
+
+def plan_rows(plan_m: NDArrayFloat, plan_gt_m: NDArrayFloat, plan_valid: NDArrayBool | None = None
+              ) -> list[MetricRow]:
+    """The episode's ``ADE`` and ``FDE`` rows: the per-frame errors (:func:`displacement_errors`), averaged over
+    the valid frames (NaN when none is).
+
+    Args:
+        plan_m: ``(F, K, 2)`` waypoints planned from perception.
+        plan_gt_m: ``(F, K, 2)`` waypoints planned from ground truth.
+        plan_valid: ``(F,)`` frames where both plans exist; ``None`` = all.
+
+    Returns:
+        ``[ADE row, FDE row]``.
+    """
+    ade, fde = displacement_errors(plan_m, plan_gt_m, plan_valid)
+    return [MetricRow(metric=name, class_name="all", distance_bin="all", value=float(episode_mean(per_frame).value))
+            for name, per_frame in (("ADE", ade), ("FDE", fde))]
