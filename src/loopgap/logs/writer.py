@@ -132,14 +132,20 @@ def _check_scalar(spec: c.TopicSpec, frame: int, name: str, value: float) -> Non
         raise _fail(spec.topic, frame, name, f"{check.problem}, got {value}")
 
 
-def _finite(spec: c.TopicSpec, frame: int, name: str, value: Any) -> float:
-    """``value`` as a finite float held to its field's check."""
+def _number(spec: c.TopicSpec, frame: int, name: str, value: Any) -> float:
+    """``value`` as a finite float (its field's bounds are not checked yet)."""
     try:
         val = float(value)
     except (TypeError, ValueError) as exc:
         raise _fail(spec.topic, frame, name, f"expected a number, got {value!r}") from exc
     if not math.isfinite(val):
         raise _fail(spec.topic, frame, name, f"non-finite value {val}")
+    return val
+
+
+def _finite(spec: c.TopicSpec, frame: int, name: str, value: Any) -> float:
+    """``value`` as a finite float held to its field's check."""
+    val = _number(spec, frame, name, value)
     _check_scalar(spec, frame, name, val)
     return val
 
@@ -405,15 +411,7 @@ class EpisodeWriter:
         frame_idx = self._frame(spec, frame_idx)
         values = {"x_m": x_m, "y_m": y_m, "yaw_rad": yaw_rad, "speed_mps": speed_mps, "steer": steer,
                   "throttle": throttle, "brake": brake}
-        body = {}
-        for name, value in values.items():
-            try:
-                val = float(value)
-            except (TypeError, ValueError) as exc:
-                raise _fail(spec.topic, frame_idx, name, f"expected a number, got {value!r}") from exc
-            if not math.isfinite(val):
-                raise _fail(spec.topic, frame_idx, name, f"non-finite value {val}")
-            body[name] = val
+        body = {name: _number(spec, frame_idx, name, value) for name, value in values.items()}
         for name, val in body.items():  # after every value is known finite, in field order
             _check_scalar(spec, frame_idx, name, val)
         self._emit(spec, frame_idx, body)
