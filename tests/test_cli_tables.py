@@ -69,9 +69,10 @@ def test_ingest_summary_is_markup_free_and_right_aligned(tmp_path: Path,
     res = CliRunner().invoke(cli, ["ingest", str(logs), "--store", str(store), "--jobs", "1"])
     assert res.exit_code == 0, res.output
     lines = _lines(res.output)
-    # rich folds a title wider than its table (the tmp path is), at the space and then anywhere.
+    # rich may fold a title wider than its table (the tmp path is), at the space and then anywhere; piped, the
+    # console does not fold at all. Either way the path must come through whole, brackets included.
     title = "".join(itertools.takewhile(lambda line: not line.startswith("┏"), lines))
-    assert title == f"store{store}", "a store path is text, not markup"
+    assert title.replace(" ", "") == f"store{store}".replace(" ", ""), "a store path is text, not markup"
     assert re.search(r"│ ingested +│ 1 │", res.output)
     frames = next(line for line in lines if line.startswith("│ frames "))
     assert re.fullmatch(rf"│ frames +│ +{written.frames:,} │", frames), "counts are right-aligned"
