@@ -37,7 +37,6 @@ from loopgap.pipeline.metrics import (
     MetricRow,
     concat_matches,
     encode_classes,
-    evaluate_episode,
     match_episode,
     plan_rows,
     slice_labels,
@@ -119,49 +118,6 @@ def plans(waypoints: pa.Table) -> tuple[np.ndarray, np.ndarray, np.ndarray] | No
     return out["perception"], out["ground_truth"], valid
 
 
-@dataclass(frozen=True)
-class EpisodeResult:
-    """The output of :func:`episode_metrics`."""
-
-    rows: pa.Table
-    matches: Matches
-
-
-def episode_metrics(
-    *,
-    episode_id: str,
-    model: str,
-    route_id: int,
-    ground_truth: pa.Table,
-    detections: pa.Table,
-    waypoints: pa.Table,
-    cfg: MetricsConfig,
-) -> EpisodeResult:
-    """Every offline metric of one episode, as ``episode_metrics`` rows.
-
-    Args:
-        episode_id: The episode's id.
-        model: Its model.
-        route_id: Its route.
-        ground_truth: Its ``ground_truth`` rows.
-        detections: Its ``detections`` rows.
-        waypoints: Its ``waypoints`` rows (may be empty: then no ADE/FDE rows).
-        cfg: The metric configuration.
-
-    Returns:
-        The rows (schema ``episode_metrics``) and the matches.
-    """
-    gt = box_set(ground_truth, cfg, scored=False)
-    det = box_set(detections, cfg, scored=True)
-    p = plans(waypoints)
-    if p is None:
-        result = evaluate_episode(gt, det, cfg=cfg)
-    else:
-        result = evaluate_episode(gt, det, cfg=cfg, plan_m=p[0], plan_gt_m=p[1], plan_valid=p[2])
-    table = _metric_rows(result.rows, episode_id=episode_id, model=model, route_id=route_id, cfg=cfg)
-    return EpisodeResult(rows=table, matches=result.matches)
-
-
 def _metric_rows(rows: Sequence[MetricRow], *, episode_id: str, model: str, route_id: int,
                  cfg: MetricsConfig) -> pa.Table:
     """Kernel rows as ``episode_metrics`` rows (NaN stored as null)."""
@@ -203,8 +159,8 @@ def metrics_stage(*, episode_id: str, model: str, route_id: int, matches: pa.Tab
                   cfg: MetricsConfig) -> pa.Table:
     """The ``episode_metrics`` stage: one episode's matches and plans -> its ``episode_metrics`` rows.
 
-    The same rows as :func:`episode_metrics` (what ``evaluate_episode`` gives: the detection summary, then
-    ADE and FDE when the episode logged both plans), summarised from the stored matches.
+    The same rows as ``evaluate_episode`` gives (the detection summary, then ADE and FDE when the episode logged
+    both plans), summarised from the stored matches.
     """
     rows = list(summarize(stored_matches(matches, cfg), cfg=cfg).rows)
     p = plans(waypoints)
