@@ -308,6 +308,7 @@ class _Frame:
     t: float
     ia: np.ndarray
     pose: tuple[np.ndarray, np.ndarray, np.ndarray]
+    s: np.ndarray  # (na,) arc length of each ego on the route (projected this frame)
     lat: np.ndarray
     progress: np.ndarray
     speed: np.ndarray
@@ -486,12 +487,13 @@ def _observe(setup: _Setup, st: _State, k: int, ia: np.ndarray) -> _Frame:
     """Where each running ego is on the route, and how far it got."""
     ego = st.ego
     pose = (ego.x[ia], ego.y[ia], ego.yaw[ia])
-    st.s_ego[ia], lat = setup.projector.project(ego.x[ia], ego.y[ia], st.s_ego[ia])
-    progress = np.maximum(st.s_ego[ia] - st.best_s[ia], 0.0)
-    st.best_s[ia] = np.maximum(st.best_s[ia], st.s_ego[ia])
+    s, lat = setup.projector.project(ego.x[ia], ego.y[ia], st.s_ego[ia])
+    st.s_ego[ia] = s
+    progress = np.maximum(s - st.best_s[ia], 0.0)
+    st.best_s[ia] = np.maximum(st.best_s[ia], s)
     speed = ego.speed[ia]
-    st.followers.record(ia, k, st.s_ego[ia], speed)
-    return _Frame(k=k, t=k * setup.dt, ia=ia, pose=pose, lat=lat, progress=progress, speed=speed)
+    st.followers.record(ia, k, s, speed)
+    return _Frame(k=k, t=k * setup.dt, ia=ia, pose=pose, s=s, lat=lat, progress=progress, speed=speed)
 
 
 def _movers(setup: _Setup, st: _State, fr: _Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -500,7 +502,7 @@ def _movers(setup: _Setup, st: _State, fr: _Frame) -> tuple[np.ndarray, np.ndarr
     traffic, ia, na, m = setup.traffic, fr.ia, fr.na, setup.movers
     if not m:
         return np.zeros((na, 0, 2)), np.zeros((na, 0, 2)), np.zeros((na, 0), dtype=bool)
-    s_front = st.s_ego[ia] + EGO_CENTRE_X_M + 0.5 * EGO_LENGTH_M
+    s_front = fr.s + EGO_CENTRE_X_M + 0.5 * EGO_LENGTH_M
     waiting = ~np.isfinite(st.t_start[ia])
     dist = traffic.conflict_s[None, :] - s_front[:, None]
     tta = dist / np.maximum(fr.speed[:, None], setup.limit_at_conflict[None, :])
@@ -587,7 +589,7 @@ def _criteria(setup: _Setup, st: _State, fr: _Frame) -> None:
     fr.new_events = [[] for _ in range(fr.na)]
     _collisions(setup, st, fr)
     fr.lights = route.light_state(fr.t)
-    s_ego = st.s_ego[ia]
+    s_ego = fr.s
     tail = s_ego + TAIL_BACK_M
     s_centre = s_ego + EGO_CENTRE_X_M
     along_lane = (np.abs(lat) < 0.5 * LANE_WIDTH_M) & (np.cos(wrap_angle(fr.pose[2] - np.interp(
@@ -640,7 +642,7 @@ def _stand_distance(setup: _Setup, st: _State, fr: _Frame) -> np.ndarray:
     """``(na,)`` how far ahead of its front each ego must stand (red light, stop sign; inf: nowhere): the
     privileged map state, handed to the planner as PlanT's light hazard."""
     ia, speed, lights = fr.ia, fr.speed, fr.lights
-    front = st.s_ego[ia] + EGO_CENTRE_X_M + 0.5 * EGO_LENGTH_M
+    front = fr.s + EGO_CENTRE_X_M + 0.5 * EGO_LENGTH_M
     to_line = setup.line[None, :] - front[:, None]
     ahead = to_line > LINE_PASSED_M
     is_done = st.stop_done[ia]
@@ -665,7 +667,7 @@ def _plan(setup: _Setup, st: _State, fr: _Frame, perc: _Perception, stand: np.nd
           ) -> tuple[np.ndarray, np.ndarray]:
     """Waypoints ``(na, K, 2)`` from perception (they drive) and from ground truth (logged only), in one call."""
     ia, na, visible = fr.ia, fr.na, setup.visible
-    ahead_np = setup.projector.ahead(st.s_ego[ia], fr.pose)
+    ahead_np = setup.projector.ahead(fr.s, fr.pose)
     ahead_np[..., 2] = np.where(np.arange(ROUTE_POINTS)[None, :] * ROUTE_SPACING_M >= stand[:, None], 0.0,
                                 ahead_np[..., 2])
     route_ahead = torch.from_numpy(ahead_np.astype(np.float32))
