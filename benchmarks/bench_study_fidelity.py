@@ -79,16 +79,6 @@ def summarise(res: dict[str, object]) -> dict[str, float]:
     missing = [c for c in PCA_METRICS if c not in wide.columns]
     if missing:
         raise SystemExit(f"model_metrics lacks {missing}; it has {wide.columns}")
-    # Why metrics agree: the spread of each ratio across models against the spread of the metric itself.
-    aos_ap = (wide["AOS"] / wide["AP"]).to_numpy()
-    fde_ade = (wide["FDE"] / wide["ADE"]).to_numpy()
-    ap, ade = wide["AP"], wide["ADE"]
-    print(f"  across models: AP {ap.min():.3f}..{ap.max():.3f} with AOS/AP {aos_ap.min():.2f}..{aos_ap.max():.2f}; "
-          f"ADE {ade.min():.2f}..{ade.max():.2f} m with FDE/ADE {fde_ade.min():.2f}..{fde_ade.max():.2f}")
-    lat = np.array([get_profile(m).latency_frames for m in wide["model"]], dtype=float)
-    if np.ptp(lat) > 0:
-        print(f"  Spearman(AP, detector latency) = {stats.spearmanr(wide['AP'], lat).statistic:+.3f} "
-              "(a 100 ms lag moves a car at 10 m/s by 1 m, and its IoU falls below 0.7)")
     x = wide.select(cols).to_numpy().astype(float)
     x = (x - x.mean(axis=0)) / np.where(x.std(axis=0) > 0, x.std(axis=0), 1.0)
     ev = np.linalg.svd(x - x.mean(axis=0), compute_uv=False) ** 2
@@ -99,6 +89,16 @@ def summarise(res: dict[str, object]) -> dict[str, float]:
     print(f"  episode-level r(DS, #collisions) = {r_ds_col:+.3f} (target |r| <= 0.85)")
     print(f"  across models: Spearman(AP, AOS) = {sp_ap_aos:.3f}, Spearman(ADE, FDE) = {sp_ade_fde:.3f} "
           f"(targets <= 0.97); PC1 of {len(cols)} metrics = {100 * pc1:.1f} % (target <= 65 %)")
+    # Why metrics agree: the spread of each ratio across models against the spread of the metric itself.
+    aos_ap = (wide["AOS"] / wide["AP"]).to_numpy()
+    fde_ade = (wide["FDE"] / wide["ADE"]).to_numpy()
+    ap, ade = wide["AP"], wide["ADE"]
+    print(f"  across models: AP {ap.min():.3f}..{ap.max():.3f} with AOS/AP {aos_ap.min():.2f}..{aos_ap.max():.2f}; "
+          f"ADE {ade.min():.2f}..{ade.max():.2f} m with FDE/ADE {fde_ade.min():.2f}..{fde_ade.max():.2f}")
+    lat = np.array([get_profile(m).latency_frames for m in wide["model"]], dtype=float)
+    if np.ptp(lat) > 0:
+        print(f"  Spearman(AP, detector latency) = {stats.spearmanr(wide['AP'], lat).statistic:+.3f} "
+              "(a 100 ms lag moves a car at 10 m/s by 1 m, and its IoU falls below 0.7)")
     cor = res["correlations"]
     assert isinstance(cor, pl.DataFrame)
     t1 = (cor.filter(pl.col("outcome").is_in(["DS", "collisions"]) & pl.col("metric").is_in(
