@@ -71,6 +71,18 @@ class SchemaMismatchError(LoopgapError):
         super().__init__(f"table '{table}': {problem}")
 
 
+class UnknownTableError(SchemaMismatchError, KeyError):
+    """No table or view of that name; a :class:`KeyError` too, so ``except KeyError`` works as for a mapping."""
+
+    def __init__(self, table: str, known: tuple[str, ...]) -> None:
+        self.known = known
+        super().__init__(table, f"unknown table (known: {', '.join(known)})")
+
+    def __str__(self) -> str:
+        # KeyError's own __str__ quotes its argument; the message is a sentence, shown as is.
+        return str(self.args[0])
+
+
 class StoreError(LoopgapError):
     """The store cannot be opened or written (missing root, locked catalog, bad layout)."""
 

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Final, Literal
 
 import pyarrow as pa
 
-from loopgap.errors import SchemaMismatchError
+from loopgap.errors import SchemaMismatchError, UnknownTableError
 
 if TYPE_CHECKING:
     import polars as pl
@@ -362,12 +362,12 @@ def spec(name: str) -> TableSpec:
     """The spec of a table.
 
     Raises:
-        SchemaMismatchError: No such table.
+        UnknownTableError: No such table (a ``KeyError`` that lists the known ones).
     """
     try:
         return TABLES[name]
     except KeyError:
-        raise SchemaMismatchError(name, f"unknown table (known: {', '.join(TABLES)})") from None
+        raise UnknownTableError(name, tuple(TABLES)) from None
 
 
 def polars_schema(name: str) -> pl.Schema:
