@@ -185,6 +185,8 @@ OUTCOMES = _schema(
         _f("repetition", _I32, "1", "Repetition index of this (model, route)."),
         _f("origin", _STR, "", "log (/episode/outcome) or leaderboard (results JSON).", categorical=True),
         _f("source_id", _STR, "", "SHA-256 of the file the row came from.", categorical=True),
+        _f("recorded_at", pa.timestamp("us", tz="UTC"), "", "Modification time of the file the row came from, "
+           "when it was ingested: the newest of several runs wins (the outcome view).", nullable=True),
         _f("status", _STR, "", "Leaderboard status string.", categorical=True),
         _f("driving_score", _F64, "1", "Driving score DS = RC x IS, in [0, 100]."),
         _f("route_completion", _F64, "1", "Route completion RC, percent in [0, 100]."),
