@@ -53,7 +53,7 @@ def results_json() -> dict[str, Any]:
 
 
 def test_parse_one_row_per_record_with_collisions_summed() -> None:
-    table, summary = parse_leaderboard(results_json(), "r.json", "pp@1", "h")
+    table, summary = parse_leaderboard(results_json(), "r.json", "pp@1", "h", 0)
     rows = table.to_pylist()
     assert [(r["route_id"], r["repetition"]) for r in rows] == [(0, 0), (1, 0), (0, 1)]
     assert [r["collisions"] for r in rows] == [1, 2, 0]

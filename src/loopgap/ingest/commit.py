@@ -125,7 +125,7 @@ class Committer:
                 return FileOutcome(str(path), "ignored", "json", size_bytes=st.st_size,
                                    notes=("not a CARLA leaderboard results file (no _checkpoint.records)",)), 0
             work.model = model or model_from_location(str(path))
-            table, summary = parse_leaderboard(doc, str(path), work.model, work.source_id)
+            table, summary = parse_leaderboard(doc, str(path), work.model, work.source_id, work.mtime_ns)
         except LoopgapError as exc:
             return self.quarantine(work, str(exc)), len(buf)
         table = self._match(table, work.model)

@@ -7,6 +7,11 @@ One row per record (FIELD-NOTES §4): ``scores.score_composed`` (DS), ``score_ro
 model comes from the caller (``--model``) or the file's directory name. Global figures are recomputed from
 the records (the global DS is the mean of per-route DS; per-km rates from Σ infractions / Σ km driven),
 never taken from ``global_record``, whose per-km rates are wrong in the transfuser/PlanT copies.
+
+Every row carries ``recorded_at``, the file's modification time when it was ingested: a checkpoint has no
+time of its own (``checkpoint_tools`` rewrites the whole file after each route), so of two runs of one
+model and route the file written last is the newest run, which the ``outcome`` view keeps
+(:mod:`loopgap.store.views`).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import orjson
 import pyarrow as pa
 
 from loopgap.errors import CorruptLogError
+from loopgap.ingest.outcome import with_recorded_at
 
 _ROUTE = re.compile(r"^RouteScenario_(\d+)(?:_rep(\d+))?$")
 #: outcomes column <- leaderboard infraction list.
@@ -65,8 +71,8 @@ def _num(rec: dict[str, Any], where: str, key: str, path: str, i: int) -> float:
         raise CorruptLogError(path, f"record {i}: missing or non-numeric {where}.{key}") from None
 
 
-def parse_leaderboard(doc: dict[str, Any], path: str, model: str,
-                      source_id: str) -> tuple[pa.Table, LeaderboardSummary]:
+def parse_leaderboard(doc: dict[str, Any], path: str, model: str, source_id: str,
+                      mtime_ns: int) -> tuple[pa.Table, LeaderboardSummary]:
     """Outcome rows and recomputed global figures of a results file.
 
     Args:
@@ -74,6 +80,7 @@ def parse_leaderboard(doc: dict[str, Any], path: str, model: str,
         path: For error messages.
         model: The model the results belong to.
         source_id: SHA-256 of the file.
+        mtime_ns: The file's ``st_mtime_ns`` (the rows' ``recorded_at``).
 
     Returns:
         The ``outcomes`` rows (``episode_id`` still null) and the recomputed summary.
@@ -122,6 +129,7 @@ def parse_leaderboard(doc: dict[str, Any], path: str, model: str,
         "origin": ["leaderboard"] * n, "source_id": [source_id] * n,
         **{k: v for k, v in cols.items() if k not in ("route_id", "repetition")},
     })
+    table = with_recorded_at(table, mtime_ns)
     km = sum(rc / 100.0 * length / 1000.0 for rc, length in zip(cols["route_completion"], cols["route_length_m"],
                                                                    strict=True))
     mean = (lambda xs: sum(xs) / len(xs) if xs else float("nan"))

@@ -1,4 +1,6 @@
-"""What an ingest run reports: one :class:`FileOutcome` per input file, gathered in an :class:`IngestReport`."""
+"""What an ingest run reports: one :class:`FileOutcome` per input file, gathered in an :class:`IngestReport`;
+and the provenance every ``outcomes`` row carries (:func:`with_recorded_at`).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +9,27 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import pyarrow as pa
+
 from loopgap.store.schemas import BASE_TABLES
+
+#: The type of ``outcomes.recorded_at``.
+RECORDED_AT_TYPE = pa.timestamp("us", tz="UTC")
+
+
+def with_recorded_at(rows: pa.Table, mtime_ns: int) -> pa.Table:
+    """``outcomes`` rows with ``recorded_at``: the modification time of the file they came from.
+
+    Neither a log's ``/episode/outcome`` nor a CARLA leaderboard checkpoint carries a time of its own (the
+    checkpoint is rewritten after every route), so the file's mtime is when its outcome was last written:
+    the newest of several runs of one (model, route, repetition) is the one the ``outcome`` view keeps.
+
+    Args:
+        rows: The rows, without ``recorded_at``.
+        mtime_ns: ``st_mtime_ns`` of the file, taken when it was ingested.
+    """
+    stamp = pa.array([mtime_ns // 1000] * rows.num_rows, pa.int64()).cast(RECORDED_AT_TYPE)
+    return rows.append_column("recorded_at", stamp)
 
 #: What happened to one input file.
 Action = Literal["ingested", "replaced", "skipped", "duplicate", "quarantined", "vanished", "ignored"]

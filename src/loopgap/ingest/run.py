@@ -4,7 +4,8 @@ Order of a run, each step safe to interrupt with ``kill -9``:
 
 1. Take ``<root>/.lock`` (one writer at a time) and :func:`~loopgap.store.heal.heal` what a killed run left:
    temporary files, parts without a manifest entry (a run killed between its renames and its manifest
-   write), and the old episode of a ``--replace`` that did not finish.
+   write), and the old episode of a ``--replace`` that did not finish; then upgrade what an older schema
+   version wrote (:mod:`loopgap.ingest.upgrade`).
 2. Walk the paths for ``*.mcap`` and ``*.json`` and sort the files against the manifest
    (:mod:`loopgap.ingest.plan`): a directory that cannot be listed, or an entry that is not a regular file, is
    reported; a file whose path, size and mtime match a manifest entry is skipped without being read. Files of
@@ -29,6 +30,7 @@ from loopgap.config import IngestConfig
 from loopgap.ingest.commit import Committer
 from loopgap.ingest.outcome import FileOutcome, IngestReport, ProgressFn, duplicate
 from loopgap.ingest.plan import bytes_id, copies, log_id, sort_inputs, walk
+from loopgap.ingest.upgrade import upgrade_store
 from loopgap.ingest.workers import run_workers
 from loopgap.store.heal import heal
 from loopgap.store.lock import store_lock
@@ -73,8 +75,9 @@ def ingest_paths(
     with store_lock(root):
         healed = heal(root)
         manifest = Manifest(root)
+        upgraded = upgrade_store(root, manifest)
         committer = Committer(root, manifest, replace)
-        committer.changed = healed > 0
+        committer.changed = healed > 0 or upgraded > 0
 
         def done(outcome: FileOutcome) -> FileOutcome:
             outcomes.append(outcome)

@@ -23,6 +23,7 @@ from loopgap._procs import process_pool
 from loopgap.config import IngestConfig
 from loopgap.errors import LoopgapError
 from loopgap.ingest.episode import HEAVY_TOPICS, convert
+from loopgap.ingest.outcome import with_recorded_at
 from loopgap.logs.reader import LogFile
 from loopgap.store.io import StagedPart, discard, stage
 from loopgap.store.schemas import BASE_TABLES
@@ -96,6 +97,8 @@ def process(path: str, root: str, known: frozenset[str], adapter_topics: dict[st
             data = ep.tables[table]
             if table == "episodes":
                 data = episode_provenance(data, path, st.st_size)
+            elif table == "outcomes":
+                data = with_recorded_at(data, st.st_mtime_ns)
             work.parts.append(stage(root, table, data, name=work.source_id, partition=partition))
     except LoopgapError as exc:
         discard(work.parts)

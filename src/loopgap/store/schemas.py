@@ -25,8 +25,9 @@ from loopgap.errors import SchemaMismatchError, UnknownTableError
 if TYPE_CHECKING:
     import polars as pl
 
-#: Version of the store's table layout. Bump it when a column changes meaning or type.
-SCHEMA_VERSION: Final = 1
+#: Version of the store's table layout. Bump it when a column changes meaning or type. 2: outcomes.recorded_at
+#: (a store of version 1 is upgraded in place by ingest and recompute, :mod:`loopgap.ingest.upgrade`).
+SCHEMA_VERSION: Final = 2
 
 Kind = Literal["base", "derived"]
 
@@ -175,9 +176,11 @@ EVENTS = _schema("One row per infraction or termination event (/events).", [
 ])
 
 OUTCOMES = _schema(
-    "One row per driving outcome: from a log's /episode/outcome or a CARLA leaderboard record. "
-    "Join on (model, route_id, repetition); episode_id is null for a leaderboard record that matched no "
-    "ingested episode when it was imported.", [
+    "One row per driving outcome: from a log's /episode/outcome or a CARLA leaderboard record, so an episode "
+    "can have several (its log's and one per imported leaderboard run). The view `outcome` keeps the one that "
+    "counts per (model, route_id, repetition): a leaderboard record over the log's, then the newest "
+    "recorded_at, then the larger source_id; join on that view, not on this table. episode_id is null for a "
+    "leaderboard record that matched no ingested episode when it was imported.", [
         _f("episode_id", _STR, "", "The episode's id; null for an unmatched leaderboard record.", categorical=True,
            nullable=True),
         _f("model", _STR, "", "Detector profile, '<architecture>@<checkpoint>'.", categorical=True),
@@ -185,8 +188,9 @@ OUTCOMES = _schema(
         _f("repetition", _I32, "1", "Repetition index of this (model, route)."),
         _f("origin", _STR, "", "log (/episode/outcome) or leaderboard (results JSON).", categorical=True),
         _f("source_id", _STR, "", "SHA-256 of the file the row came from.", categorical=True),
-        _f("recorded_at", pa.timestamp("us", tz="UTC"), "", "Modification time of the file the row came from, "
-           "when it was ingested: the newest of several runs wins (the outcome view).", nullable=True),
+        _f("recorded_at", pa.timestamp("us", tz="UTC"), "", "Modification time (UTC) of the file the row came "
+           "from, when it was ingested; neither a log's outcome nor a leaderboard checkpoint has a time of its "
+           "own. Of several runs of one episode the newest counts (the outcome view)."),
         _f("status", _STR, "", "Leaderboard status string.", categorical=True),
         _f("driving_score", _F64, "1", "Driving score DS = RC x IS, in [0, 100]."),
         _f("route_completion", _F64, "1", "Route completion RC, percent in [0, 100]."),
