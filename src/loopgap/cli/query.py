@@ -23,6 +23,10 @@ class QueryUsageError(LoopgapError):
 
     exit_code = 2
 
+    def __init__(self, problem: str) -> None:
+        self.problem = problem
+        super().__init__(f"query: {problem}")
+
 
 def _is_number(t: pa.DataType) -> bool:
     return pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_decimal(t)

@@ -45,8 +45,9 @@ if TYPE_CHECKING:
     from loopgap.store.api import Store
 
 __all__ = [
-    "TYPES", "NamedQuery", "NamedQueryError", "Param", "ParamError", "UnknownQueryError", "bind", "catalog",
-    "get_query", "parse_query", "run_named", "sql_parameters",
+    "DOC_BEGIN", "DOC_END", "TYPES", "NamedQuery", "NamedQueryError", "Param", "ParamError", "UnknownQueryError",
+    "bind", "catalog", "catalog_markdown", "convert", "get_query", "parse_query", "run_named", "splice_markdown",
+    "sql_parameters",
 ]
 
 #: Parameter types a header may declare, and the Python values they accept.
@@ -481,3 +482,50 @@ def run_named(root: Store | str | Path | None, name: str, params: Mapping[str, o
     values = bind(query, params or {})
     store = root if isinstance(root, Store) else open_store(root, cfg)
     return store.sql(query.sql, values, timeout_s=timeout_s)
+
+
+#: The lines around the generated list of queries in docs/queries.md.
+DOC_BEGIN = ("<!-- BEGIN named queries: generated from src/loopgap/queries/sql/*.sql by "
+             "`python -m loopgap.queries docs/queries.md`; do not edit by hand -->")
+DOC_END = "<!-- END named queries -->"
+
+
+def _md(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def catalog_markdown(queries: Mapping[str, NamedQuery] | None = None) -> str:
+    """The named queries as Markdown: per query a heading, its description and a table of its parameters.
+
+    Args:
+        queries: The queries (default: :func:`catalog`).
+    """
+    out = [DOC_BEGIN, ""]
+    for q in (queries if queries is not None else catalog()).values():
+        out += [f"### `{q.name}`", "", _md(q.description), "",
+                f"`loopgap query --name {q.name}`" + "".join(f" `-p {p.name}=...`" for p in q.params if p.required),
+                ""]
+        if q.params:
+            out += ["| parameter | type | default | description |", "|---|---|---|---|"]
+            for p in q.params:
+                default = "required" if p.required else f"`{_show(p.default)}`"
+                if p.choices:
+                    default += " (one of " + ", ".join(f"`{_show(c)}`" for c in p.choices) + ")"
+                out.append(f"| `{p.name}` | {p.type} | {default} | {_md(p.doc)} |")
+            out.append("")
+    out.append(DOC_END)
+    return "\n".join(out) + "\n"
+
+
+def splice_markdown(doc: str, block: str) -> str:
+    """``doc`` with the text from :data:`DOC_BEGIN` to :data:`DOC_END` (inclusive) replaced by ``block``.
+
+    Raises:
+        ValueError: The markers are missing or out of order.
+    """
+    start, end = doc.find(DOC_BEGIN), doc.find(DOC_END)
+    if start < 0 or end < start:
+        raise ValueError(f"the document has no '{DOC_BEGIN}' ... '{DOC_END}' section")
+    tail = doc[end + len(DOC_END):]
+    return doc[:start] + block.rstrip("\n") + ("" if tail.startswith("\n") else "\n") + tail
+

@@ -6,7 +6,7 @@ WITH per_route AS (
            avg(driving_score) AS ds,
            avg(route_completion) AS rc,
            avg(infraction_penalty) AS infraction_score,
-           sum(collisions) AS collisions,
+           CAST(sum(collisions) AS BIGINT) AS collisions,
            sum(route_length_m * route_completion / 100) AS driven_m,
            count(*) AS episodes,
            count(*) FILTER (WHERE source = 'leaderboard') AS from_leaderboard
@@ -15,14 +15,14 @@ WITH per_route AS (
     GROUP BY model, route_id
 )
 SELECT model,
-       sum(episodes) AS episodes,
+       CAST(sum(episodes) AS BIGINT) AS episodes,
        count(*) AS routes,
        avg(ds) AS "DS",
        avg(rc) AS "RC",
        avg(infraction_score) AS "IS",
-       sum(collisions) AS collisions,
+       CAST(sum(collisions) AS BIGINT) AS collisions,
        sum(collisions) / nullif(sum(driven_m) / 1000, 0) AS collisions_per_km,
-       sum(from_leaderboard) AS from_leaderboard
+       CAST(sum(from_leaderboard) AS BIGINT) AS from_leaderboard
 FROM per_route
 GROUP BY model
 ORDER BY model

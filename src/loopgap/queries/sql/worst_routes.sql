@@ -8,7 +8,7 @@ WITH per_route AS (
            avg(driving_score) AS ds,
            avg(route_completion) AS rc,
            avg(infraction_penalty) AS infraction_score,
-           sum(collisions) AS collisions,
+           CAST(sum(collisions) AS BIGINT) AS collisions,
            string_agg(DISTINCT status, '; ' ORDER BY status) AS status,
            string_agg(DISTINCT source, ', ' ORDER BY source) AS source
     FROM outcome
