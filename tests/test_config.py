@@ -9,7 +9,7 @@ import pytest
 from click.testing import CliRunner
 
 from loopgap.cli import cli
-from loopgap.config import AppConfig, config_from_dict, load_config
+from loopgap.config import AppConfig, ConfigFileError, config_from_dict, load_config
 from loopgap.errors import ConfigError
 
 
@@ -147,7 +147,39 @@ def test_binary_config_file_is_one_line_11(tmp_path: Path) -> None:
     path.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR\xff\xfe")
     with pytest.raises(ConfigError) as info:
         load_config(path)
-    assert str(info.value) == f"{path}: config key '-': not valid TOML: not UTF-8 text (byte 0x89 at offset 0)"
+    assert str(info.value) == f"{path}: not valid TOML: not UTF-8 text (byte 0x89 at offset 0)"
     res = CliRunner().invoke(cli, ["--config", str(path), "config", "show"])
     assert res.exit_code == 1
     assert res.output == f"loopgap: error: {info.value}\n"
+
+
+# --- issue 13: file-level errors name the file, not a key ----------------------------------------------------
+
+
+def test_file_errors_name_the_file_not_a_key_13(tmp_path: Path) -> None:
+    # Regression: a missing or unparsable file read "<file>: config key '-': ...", blaming a key named "-".
+    bad = tmp_path / "bad.toml"
+    bad.write_text("a = [\n")
+    for path, problem in ((tmp_path / "missing.toml", "file not found"), (tmp_path, "is a directory, not a file"),
+                          (bad, "not valid TOML: ")):
+        with pytest.raises(ConfigFileError) as info:
+            load_config(path)
+        assert str(info.value).startswith(f"{path}: {problem}") and "config key" not in str(info.value)
+        assert isinstance(info.value, ConfigError), "callers catching ConfigError still catch it"
+
+
+def test_missing_config_option_is_a_usage_error_13(tmp_path: Path) -> None:
+    # Regression: `--config missing.toml` exited 1 with "missing.toml: config key '-': file not found".
+    res = CliRunner().invoke(cli, ["--config", str(tmp_path / "missing.toml"), "status"])
+    assert res.exit_code == 2
+    assert res.output.splitlines() == [
+        f"loopgap: error: Invalid value for '--config': File '{tmp_path / 'missing.toml'}' does not exist "
+        "(see 'loopgap -h')"]
+
+
+def test_unparsable_config_is_one_line_exit_1_13(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("a = [\n")
+    res = CliRunner().invoke(cli, ["--config", str(bad), "config", "show"])
+    assert res.exit_code == 1
+    assert res.output == f"loopgap: error: {bad}: not valid TOML: Invalid value (at end of document)\n"

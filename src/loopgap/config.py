@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from loopgap.errors import ConfigError
+from loopgap.errors import ConfigError, LoopgapError
 
 #: Environment variable that overrides ``store.root``.
 STORE_ENV = "LOOPGAP_STORE"
@@ -435,6 +435,22 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> LoadedConf
     return LoadedConfig(config=config, sources=sources, path=None)
 
 
+class ConfigFileError(ConfigError):
+    """The configuration file as a whole cannot be used (unreadable, not UTF-8, not TOML): no key is at fault,
+    so the message is ``<file>: <problem>`` (it read "config key '-'" before).
+
+    Args:
+        source: The file.
+        problem: What is wrong with it.
+    """
+
+    def __init__(self, source: str | Path, problem: str) -> None:
+        self.key = ""
+        self.problem = problem
+        self.source = str(source)
+        LoopgapError.__init__(self, f"{self.source}: {problem}")
+
+
 def load_config(path: str | Path | None = None) -> LoadedConfig:
     """Load ``loopgap.toml``.
 
@@ -445,7 +461,8 @@ def load_config(path: str | Path | None = None) -> LoadedConfig:
         The effective configuration and the source of every value.
 
     Raises:
-        ConfigError: The file is missing (when named), is not valid TOML, or has a bad key or value.
+        ConfigFileError: The file is missing (when named), unreadable or not valid TOML.
+        ConfigError: A bad key or value.
     """
     if path is None:
         candidate = Path(DEFAULT_CONFIG_FILE)
@@ -456,16 +473,18 @@ def load_config(path: str | Path | None = None) -> LoadedConfig:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError as exc:
-        raise ConfigError("-", "file not found", path) from exc
+        raise ConfigFileError(path, "file not found") from exc
+    except IsADirectoryError as exc:
+        raise ConfigFileError(path, "is a directory, not a file") from exc
     except OSError as exc:
-        raise ConfigError("-", f"cannot read ({exc.strerror})", path) from exc
+        raise ConfigFileError(path, f"cannot read ({exc.strerror})") from exc
     except UnicodeDecodeError as exc:
-        raise ConfigError("-", f"not valid TOML: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
-                          f"{exc.start})", path) from exc
+        raise ConfigFileError(path, f"not valid TOML: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at "
+                              f"offset {exc.start})") from exc
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("-", f"not valid TOML: {exc}", path) from exc
+        raise ConfigFileError(path, f"not valid TOML: {exc}") from exc
     loaded = config_from_dict(data, str(path))
     return dataclasses.replace(loaded, path=path)
 

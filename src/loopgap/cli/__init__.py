@@ -11,6 +11,7 @@ import sys
 import warnings
 
 import click
+from click.exceptions import NoArgsIsHelpError
 
 from loopgap import __version__
 from loopgap.errors import LoopgapError
@@ -21,8 +22,38 @@ EXIT_USAGE = 2
 EXIT_PARTIAL = 3
 
 
+class UsageLine(click.UsageError):
+    """A usage error shown as one line on stderr (``loopgap: error: simulate: Invalid value for '--routes':
+    ...``), the form of every other loopgap error, instead of click's usage block and "Try ... for help" line
+    around it. Exits 2, as click's own usage errors do.
+
+    Args:
+        error: The usage error click (or a command) raised.
+    """
+
+    def __init__(self, error: click.UsageError) -> None:
+        super().__init__(error.format_message(), error.ctx)
+        self.error = error
+
+    def show(self, file: object = None) -> None:
+        """Print the one line on stderr."""
+        path = self.ctx.command_path.split(" ", 1)[1] if self.ctx and " " in self.ctx.command_path else ""
+        where = f"{path}: " if path else ""
+        helped = f"loopgap {path} -h" if path else "loopgap -h"
+        click.echo(f"loopgap: error: {where}{self.message.rstrip('.')} (see '{helped}')", err=True)
+
+
 class _Group(click.Group):
-    """A group that turns :class:`LoopgapError` into one line on stderr and its exit code."""
+    """A group that turns :class:`LoopgapError` into one line on stderr and its exit code, and shows usage
+    errors (bad option values, missing arguments, unknown options) as one line that exits 2."""
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        try:
+            return super().parse_args(ctx, args)
+        except (UsageLine, NoArgsIsHelpError):
+            raise
+        except click.UsageError as exc:
+            raise UsageLine(exc) from exc
 
     def invoke(self, ctx: click.Context) -> object:
         # Warnings (an undefined correlation, say) are facts about the data, not about our code: the user
@@ -31,6 +62,11 @@ class _Group(click.Group):
             warnings.simplefilter("always", UserWarning)
             try:
                 return super().invoke(ctx)
+            except (UsageLine, NoArgsIsHelpError):
+                # `loopgap config` alone prints its help (click's NoArgsIsHelpError), as `loopgap` does.
+                raise
+            except click.UsageError as exc:
+                raise UsageLine(exc) from exc
             except LoopgapError as exc:
                 click.echo(f"loopgap: error: {exc}", err=True)
                 ctx.exit(exc.exit_code)
@@ -48,7 +84,9 @@ class _Group(click.Group):
 @click.option(
     "--config",
     "config_path",
-    type=click.Path(dir_okay=False),
+    # Checked here, so that a missing file is a usage error naming --config (exit 2); a file that exists but
+    # cannot be read or parsed is a ConfigError (exit 1) when a command loads it.
+    type=click.Path(exists=True, dir_okay=False),
     default=None,
     help="Configuration file (default: ./loopgap.toml if present, else the study's defaults).",
 )

@@ -2,10 +2,30 @@
 
 from __future__ import annotations
 
+import math
+from typing import Any
+
 import click
 from rich.console import Console
 
 from loopgap.config import LoadedConfig, load_config
+
+#: ``--jobs`` of every command: worker processes, 0 meaning one per core; a negative count is a usage error.
+JOBS = click.IntRange(min=0)
+
+
+class FiniteFloat(click.FloatRange):
+    """A float option in a range that also refuses ``nan`` and ``inf`` (a FloatRange with only a lower
+    bound lets ``--route-length inf`` through, a route that never ends)."""
+
+    name = "finite float range"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        """The value as a float, failing on NaN, infinities and values out of range."""
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return number
 
 
 def loaded_config(ctx: click.Context) -> LoadedConfig:

@@ -5,13 +5,13 @@ from __future__ import annotations
 import click
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from loopgap.cli._common import loaded_config, make_console
+from loopgap.cli._common import JOBS, loaded_config, make_console
 
 
 @click.command(name="demo")
 @click.option("--out", "out_dir", default="loopgap-demo", show_default=True, type=click.Path(file_okay=False),
               help="Directory for the logs, the store and the report.")
-@click.option("--jobs", "-j", type=int, default=0, show_default=True, help="Worker processes (0 = one per core).")
+@click.option("--jobs", "-j", type=JOBS, default=0, show_default=True, help="Worker processes (0 = one per core).")
 @click.pass_context
 def command(ctx: click.Context, out_dir: str, jobs: int) -> None:
     """Run the whole pipeline on a small simulated study and print Table 1.

@@ -6,7 +6,7 @@ import click
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from loopgap.cli._common import loaded_config, make_console
+from loopgap.cli._common import JOBS, loaded_config, make_console
 from loopgap.errors import IngestError
 from loopgap.ingest import FileOutcome, IngestReport, ingest_paths
 from loopgap.tabular import Column, TableSpec, fit_width, to_rich
@@ -35,9 +35,12 @@ def rows_written_spec(report: IngestReport) -> TableSpec:
 
 
 @click.command(name="ingest")
-@click.argument("paths", nargs=-1, required=True, type=click.Path())
+# A named path that does not exist is a usage error (exit 2) before the store is touched; one that vanishes
+# while the run goes on is the run's to report.
+@click.argument("paths", nargs=-1, required=True, type=click.Path(exists=True))
 @click.option("--store", "store", default=None, help="Store root (default: store.root, $LOOPGAP_STORE).")
-@click.option("--jobs", "-j", type=int, default=None, help="Worker processes (default: ingest.jobs; 0 = one per core).")
+@click.option("--jobs", "-j", type=JOBS, default=None,
+              help="Worker processes (default: ingest.jobs; 0 = one per core).")
 @click.option("--replace", is_flag=True,
               help="Replace a stored episode whose (model, route, repetition) arrives with different content.")
 @click.option("--model", default=None,
