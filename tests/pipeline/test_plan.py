@@ -124,7 +124,8 @@ def test_recompute_keeps_no_private_files(recomputed: tuple[Path, RecomputeRepor
     derived = [f for f in _files(root) if f.startswith("derived/")]
     assert derived and set(derived) <= parts, set(derived) - parts
     state = sorted(p.name for p in (root / "manifest" / "derived").iterdir())
-    assert state == ["episode_metrics.json", "match.json"]
+    # One file per stage: per-episode fingerprints, and for a store-wide stage the inputs it last read.
+    assert state == ["aggregate.json", "correlate.json", "episode_metrics.json", "match.json"]
     eids = set(open_store(root).table("episodes").collect()["episode_id"])
     assert set(json.loads((root / "manifest" / "derived" / "match.json").read_text())) == eids
 

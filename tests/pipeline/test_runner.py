@@ -213,21 +213,25 @@ def test_config_hash_changes_with_the_metric_config() -> None:
     assert stages.config_hash(base) != stages.config_hash(dataclasses.replace(base, nusc_dist_th_m=2.0))
 
 
-def test_status_reports_staleness(study_store: Path) -> None:
+def test_status_reports_staleness(study_store: Path, tmp_path: Path) -> None:
     runner = CliRunner()
-    before = runner.invoke(cli, ["status", "--store", str(study_store)])
+    # The configuration recompute ran with: under another [correlate] section, correlate would be stale.
+    toml = tmp_path / "loopgap.toml"
+    toml.write_text(f"[correlate]\nn_resamples = {CFG.correlate.n_resamples}\n")
+    before = runner.invoke(cli, ["--config", str(toml), "status", "--store", str(study_store)])
     assert before.exit_code == 0, before.output
     assert "15 ok" in before.output and "stale: 15 episode(s) to compute" in before.output
     assert "by stage: match 15, episode_metrics 15" in before.output
     recompute(study_store, CFG)
-    after = runner.invoke(cli, ["status", "--store", str(study_store)])
+    after = runner.invoke(cli, ["--config", str(toml), "status", "--store", str(study_store)])
     assert "up to date: 15 episode(s)" in after.output
     assert "matches" in after.output, "the matches table is listed with its rows"
     lost = next((study_store / "derived" / "episode_metrics").glob("*/*.parquet"))
     lost.unlink()
-    partly = runner.invoke(cli, ["status", "--store", str(study_store)], terminal_width=200)
+    partly = runner.invoke(cli, ["--config", str(toml), "status", "--store", str(study_store)], terminal_width=200)
     assert "stale: 1 episode(s)" in partly.output and "by stage: episode_metrics 1" in partly.output
-    dry = runner.invoke(cli, ["recompute", "--dry-run", "--store", str(study_store)], terminal_width=200)
+    dry = runner.invoke(cli, ["--config", str(toml), "recompute", "--dry-run", "--store", str(study_store)],
+                        terminal_width=200)
     assert f"({lost.stem[:12]}): episode_metrics" in dry.output
 
 

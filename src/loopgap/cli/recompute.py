@@ -32,6 +32,7 @@ def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, for
       loopgap query "select * from correlations where method = 'pearson' order by abs_r desc limit 5"
     """
     # Imported here, not at module level: `loopgap --help` should not pay for torch and matplotlib.
+    from loopgap.pipeline.plan import stale_lines
     from loopgap.pipeline.runner import recompute
     cfg = loaded_config(ctx).config
     root = store or cfg.store.root
@@ -50,9 +51,23 @@ def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, for
             out.print(f"  would compute {t.model} route {t.route_id} ({t.episode_id[:12]}): {', '.join(t.stages)}")
         if len(p.tasks) > 20:
             out.print(f"  ... and {len(p.tasks) - 20} more")
+        # The lines after the episodes' (and the removed ones') are the store-wide stages'.
+        for line in stale_lines(p)[bool(p.tasks) + bool(p.removed):]:
+            out.print(f"  would run {line}", soft_wrap=True)
+        if not p.store_stages:
+            out.print("  store-wide stages up to date")
+        if report.note:
+            out.print(f"[yellow]note[/yellow]: {report.note}", soft_wrap=True)
         return
-    out.print(f"computed {report.computed} episode(s); {report.models} model(s) aggregated, "
-              f"{report.excluded} episode(s) excluded from correlations; {report.correlations} correlations "
-              f"in {report.seconds:.1f} s")
+    if report.upgraded:
+        out.print(f"upgraded {report.upgraded} manifest entr{'y' if report.upgraded == 1 else 'ies'} to the "
+                  "current store schema")
+    if report.skipped and not p.store_stages:
+        out.print(f"computed {report.computed} episode(s); {', '.join(report.skipped)} up to date (nothing they "
+                  f"read changed since the last recompute) in {report.seconds:.1f} s")
+    else:
+        out.print(f"computed {report.computed} episode(s); {report.models} model(s) aggregated, "
+                  f"{report.excluded} episode(s) excluded from correlations; {report.correlations} correlations "
+                  f"in {report.seconds:.1f} s")
     if report.note:
         out.print(f"[yellow]note[/yellow]: {report.note}")

@@ -25,14 +25,17 @@ def rows_spec(root: str | Path, rows: Mapping[str, int]) -> TableSpec:
 def command(ctx: click.Context, store: str | None) -> None:
     """Show what the store holds and which derived results are out of date.
 
-    Rows per table, ingested files by status (ok, incomplete, quarantined, with the reasons), and how
-    many episodes `loopgap recompute` would compute for the current configuration.
+    Rows per table, ingested files by status (ok, incomplete, quarantined, with the reasons), how
+    many episodes `loopgap recompute` would compute for the current configuration, and which
+    store-wide stages (aggregate, correlate) are stale and why (outcomes added since the last
+    recompute, a configuration change, recomputed episodes).
 
     \b
     Example:
       loopgap status --store loopgap-store
       loopgap status && loopgap recompute      # bring everything up to date
     """
+    from loopgap.pipeline.plan import stale_lines
     from loopgap.pipeline.runner import store_status
 
     cfg = loaded_config(ctx).config
@@ -46,17 +49,19 @@ def command(ctx: click.Context, store: str | None) -> None:
     for path, error in st.quarantined[:10]:
         # Escaped: a reason quoting the file ("expected [0, 1]") would otherwise be read as markup and vanish.
         console.print(f"  [red]quarantined[/red] {escape(path)}: {escape(error)}", soft_wrap=True)
+    if st.upgrade:
+        console.print(f"[yellow]upgrade[/yellow]: {escape(st.upgrade)}", soft_wrap=not console.is_terminal)
     if st.plan is None:
         console.print("no episodes yet: run `loopgap ingest`")
-    elif st.plan.tasks or not st.has_correlations:
+        return
+    lines = stale_lines(st.plan)
+    if lines:
+        # Piped: one line each, for grep.
         console.print(f"[yellow]stale[/yellow]: {len(st.plan.tasks)} episode(s) to compute, {st.plan.up_to_date} "
                       f"up to date (metric config {st.plan.config_hash}); run `loopgap recompute`",
-                      soft_wrap=not console.is_terminal)  # piped: one line, for grep
-        per_stage: dict[str, int] = {}
-        for t in st.plan.tasks:
-            for name in t.stages:
-                per_stage[name] = per_stage.get(name, 0) + 1
-        if per_stage:
-            console.print("  by stage: " + ", ".join(f"{name} {n}" for name, n in per_stage.items()))
+                      soft_wrap=not console.is_terminal)
+        for line in lines:
+            console.print(f"  {escape(line)}", soft_wrap=not console.is_terminal)
     else:
-        console.print(f"up to date: {st.plan.up_to_date} episode(s) (metric config {st.plan.config_hash})")
+        console.print(f"up to date: {st.plan.up_to_date} episode(s) and the store-wide stages (metric config "
+                      f"{st.plan.config_hash})")

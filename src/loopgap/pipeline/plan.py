@@ -11,8 +11,15 @@ table's is the episode id (the SHA-256 of the log, so it changes with the log's 
 table's is the fingerprint its own stage recorded. The runner records each fingerprint in the manifest
 (:class:`loopgap.store.manifest.DerivedState`) after the stage's part was written; :func:`plan` reruns the
 stage for every episode whose fingerprint differs from the recorded one, or whose part is missing, and so
-everything downstream of a change. Stages of scope ``store`` read the whole store and rerun on every
-recompute (they take a fraction of a second).
+everything downstream of a change.
+
+Stages of scope ``store`` (aggregate, correlate) run once over the whole store. Their recorded state is the
+map of everything they read (:func:`store_inputs`): the code version, the configuration slice, each base
+table's parts (the manifest's sources, with the schema version they were written with), the fingerprint of
+every episode's part of a per-episode input, the state of a store-wide input. :func:`plan` compares it with
+the map the last run recorded (``manifest/derived/<stage>.json``): a store-wide stage runs when they differ
+or its output is gone, with the reason (``outcomes (2 sources added)``), and a stage that runs brings the
+store-wide stages it reads from along (correlate needs the aggregate stage's in-memory tables).
 """
 
 from __future__ import annotations
@@ -209,6 +216,19 @@ class Task:
     fingerprints: Mapping[str, str]
 
 
+@dataclass(frozen=True, kw_only=True)
+class StaleStage:
+    """A store-wide stage whose output is out of date.
+
+    Attributes:
+        name: The stage.
+        reasons: Why, one phrase each (``outcomes (2 sources added)``, ``[metrics] configuration changed``).
+    """
+
+    name: str
+    reasons: tuple[str, ...]
+
+
 @dataclass(frozen=True)
 class Plan:
     """What a recompute will do.
@@ -218,7 +238,10 @@ class Plan:
         up_to_date: Episodes with nothing to run.
         removed: Episodes no longer in the store that still have derived parts or fingerprints.
         config_hash: ``stages.config_hash`` of the metric configuration (the ``config_hash`` column).
-        store_stages: The store-wide stages, which run after the tasks.
+        store_stages: The store-wide stages this recompute runs, after the tasks: the stale ones and those
+            they read from.
+        stale: The store-wide stages that are out of date, with why.
+        store_inputs: Per store-wide stage, what it reads (:func:`store_inputs`), recorded once it ran.
     """
 
     tasks: tuple[Task, ...]
@@ -226,6 +249,13 @@ class Plan:
     removed: tuple[str, ...]
     config_hash: str
     store_stages: tuple[str, ...] = ()
+    stale: tuple[StaleStage, ...] = ()
+    store_inputs: Mapping[str, Mapping[str, str]] = dataclasses.field(default_factory=dict)
+
+    @property
+    def up_to_date_all(self) -> bool:
+        """Nothing to compute: no episode task and no stale store-wide stage."""
+        return not self.tasks and not self.stale and not self.removed
 
 
 def plan(
@@ -236,16 +266,23 @@ def plan(
     *,
     force: bool = False,
     all_stages: tuple[Stage, ...] | None = None,
+    sources: Mapping[str, Mapping[str, str]] | None = None,
+    store_state: Mapping[str, Mapping[str, str]] | None = None,
 ) -> Plan:
-    """Which stages must run for which episodes (pure).
+    """Which stages must run for which episodes, and which store-wide stages are stale (pure).
 
     Args:
         episodes: The ``episodes`` table (episode_id, model, route_id).
-        recorded: Per stage, the fingerprints recorded by earlier runs, by episode id.
-        present: Per per-episode output table, the episode ids whose part exists.
+        recorded: Per per-episode stage, the fingerprints recorded by earlier runs, by episode id.
+        present: Per output table, the names of its parts that exist (episode ids; a store-wide table's
+            part is named after the table).
         cfg: The configuration.
         force: Rerun every stage for every episode.
         all_stages: The stage list (default :data:`STAGES`).
+        sources: Per base table, its parts' state by source id (the manifest's); None: not known, every
+            store-wide stage runs.
+        store_state: Per store-wide stage, the map its last run recorded (:func:`store_inputs`, plus
+            ``output``: ``written`` or ``none``).
 
     Returns:
         The plan.
@@ -253,6 +290,7 @@ def plan(
     all_stages = STAGES if all_stages is None else all_stages
     per_episode = tuple(s for s in all_stages if s.scope == "episode")
     hashes = {s.name: config_slice_hash(s, cfg) for s in per_episode}
+    every: dict[str, dict[str, str]] = {s.name: {} for s in per_episode}
     tasks = []
     ids = set()
     for eid, model, route in (episodes.select("episode_id", "model", "route_id")
@@ -264,6 +302,7 @@ def plan(
         for s in per_episode:
             fp = fingerprint(s, eid, produced, hashes[s.name])
             produced[s.output] = fp
+            every[s.name][eid] = fp
             upstream_runs = any(stage_of(t, all_stages) in run for t in s.inputs)
             if (force or upstream_runs or recorded.get(s.name, {}).get(eid) != fp
                     or eid not in present.get(s.output, set())):
@@ -271,10 +310,99 @@ def plan(
                 fps[s.name] = fp
         if run:
             tasks.append(Task(eid, model, int(route), tuple(run), fps))
-    known = set().union(*recorded.values(), *present.values()) if (recorded or present) else set()
-    return Plan(tasks=tuple(tasks), up_to_date=len(ids) - len(tasks), removed=tuple(sorted(known - ids)),
-                config_hash=stages.config_hash(cfg.metrics),
-                store_stages=tuple(s.name for s in all_stages if s.scope == "store"))
+    known: set[str] = set().union(*(recorded.get(s.name, {}) for s in per_episode),
+                                  *(present.get(s.output, set()) for s in per_episode))
+    removed = tuple(sorted(known - ids))
+    inputs, stale = _store_plan(all_stages, cfg, every, sources, store_state or {}, present,
+                                force=force or sources is None)
+    order = [s.name for s in all_stages if s.scope == "store"]
+    to_run = set(stale)
+    for st in reversed([st for st in all_stages if st.scope == "store"]):
+        if st.name in to_run:
+            to_run |= {n for t in st.inputs if (n := stage_of(t, all_stages)) in order and n is not None}
+    return Plan(tasks=tuple(tasks), up_to_date=len(ids) - len(tasks), removed=removed,
+                config_hash=stages.config_hash(cfg.metrics), store_stages=tuple(n for n in order if n in to_run),
+                stale=tuple(StaleStage(name=n, reasons=stale[n]) for n in order if n in stale),
+                store_inputs=inputs)
+
+
+def _digest(state: Mapping[str, str]) -> str:
+    doc = json.dumps(dict(sorted(state.items())), sort_keys=True)
+    return hashlib.sha256(doc.encode()).hexdigest()[:32]
+
+
+def store_inputs(s: Stage, cfg: AppConfig, episode_fps: Mapping[str, Mapping[str, str]],
+                 sources: Mapping[str, Mapping[str, str]], upstream: Mapping[str, Mapping[str, str]],
+                 all_stages: tuple[Stage, ...] | None = None) -> dict[str, str]:
+    """What a store-wide stage reads, as ``{key: state}``: equal maps mean an equal output.
+
+    Keys: ``code_version``, ``config`` (:func:`config_slice_hash`), and per input table ``<table>/<part>``
+    (a base table's parts by source id, a per-episode table's by episode id, with its fingerprint), or
+    ``<table>`` for a store-wide input (a digest of its own map).
+
+    Args:
+        s: The stage.
+        cfg: The configuration.
+        episode_fps: Per per-episode stage, the fingerprint of every episode.
+        sources: Per base table, its parts' state by source id.
+        upstream: The maps of the store-wide stages before this one.
+        all_stages: The stage list.
+    """
+    out = {"code_version": s.code_version, "config": config_slice_hash(s, cfg)}
+    for t in s.inputs:
+        writer = stage_of(t, all_stages)
+        if writer is None:
+            out |= {f"{t}/{k}": v for k, v in sources.get(t, {}).items()}
+        elif writer in episode_fps:
+            out |= {f"{t}/{k}": v for k, v in episode_fps[writer].items()}
+        else:
+            out[t] = _digest(upstream[writer])
+    return out
+
+
+def _store_plan(all_stages: tuple[Stage, ...], cfg: AppConfig, episode_fps: Mapping[str, Mapping[str, str]],
+                sources: Mapping[str, Mapping[str, str]] | None, state: Mapping[str, Mapping[str, str]],
+                present: Mapping[str, Set[str]], *, force: bool,
+                ) -> tuple[dict[str, dict[str, str]], dict[str, tuple[str, ...]]]:
+    """Each store-wide stage's input map, and the stale ones with their reasons."""
+    inputs: dict[str, dict[str, str]] = {}
+    stale: dict[str, tuple[str, ...]] = {}
+    for s in (s for s in all_stages if s.scope == "store"):
+        now = inputs[s.name] = store_inputs(s, cfg, episode_fps, sources or {}, inputs, all_stages)
+        old = {k: v for k, v in state.get(s.name, {}).items() if k != "output"}
+        if force:
+            stale[s.name] = ("forced" if sources is not None else "inputs not known",)
+        elif not old:
+            stale[s.name] = ("no inputs recorded by an earlier recompute",)
+        elif state[s.name].get("output") != "none" and s.output not in present.get(s.output, set()):
+            stale[s.name] = (f"{s.output} is missing",)
+        elif old != now:
+            stale[s.name] = _why(old, now, s)
+    return inputs, stale
+
+
+def _why(old: Mapping[str, str], now: Mapping[str, str], s: Stage) -> tuple[str, ...]:
+    """What differs between two input maps of a stage, one phrase per cause."""
+    reasons = []
+    if old.get("code_version") != now.get("code_version"):
+        reasons.append("code version changed")
+    if old.get("config") != now.get("config"):
+        reasons.append(f"[{s.config_slice}] configuration changed")
+    for t in s.inputs:
+        if t in now or t in old:
+            if old.get(t) != now.get(t):
+                reasons.append(f"{t} recomputed")
+            continue
+        prefix = f"{t}/"
+        was = {k: v for k, v in old.items() if k.startswith(prefix)}
+        cur = {k: v for k, v in now.items() if k.startswith(prefix)}
+        unit = "source" if t in BASE_TABLES else "episode"
+        counts = [(len(cur.keys() - was.keys()), "added"), (len(was.keys() - cur.keys()), "removed"),
+                  (sum(was[k] != v for k, v in cur.items() if k in was), "changed")]
+        parts = [f"{n} {unit}{'s' if n != 1 else ''} {what}" for n, what in counts if n]
+        if parts:
+            reasons.append(f"{t} ({', '.join(parts)})")
+    return tuple(reasons) or ("inputs changed",)
 
 
 def stage_of(table: str, all_stages: tuple[Stage, ...] | None = None) -> str | None:
@@ -301,3 +429,42 @@ def architecture_markdown(all_stages: tuple[Stage, ...] | None = None) -> str:
         lines.append(f"| `{name}` | {t.kind} | {writer} | {names(t.partition_by) or '-'} | "
                      f"{names(t.primary_key)} | {doc} |")
     return "\n".join(lines) + "\n"
+
+
+
+def _phrase(reasons: tuple[str, ...]) -> str:
+    changed = [r for r in reasons if r.endswith(")")]
+    rest = [r for r in reasons if not r.endswith(")")]
+    if len(changed) == 1:
+        table, _, details = changed[0].partition(" (")
+        rest.append(f"{table} changed since the last recompute ({details}")
+    elif changed:
+        rest.append("inputs changed since the last recompute: " + ", ".join(changed))
+    return "; ".join(rest)
+
+
+def stale_lines(p: Plan) -> list[str]:
+    """What is stale in a plan, for people: one line per cause, the stages it concerns first.
+
+    A store-wide stage stale only because a stale stage before it is recomputed joins that stage's line
+    (``aggregate, correlate: outcomes changed since the last recompute (2 sources added)``).
+    """
+    lines: list[str] = []
+    if p.tasks:
+        per_stage: dict[str, int] = {}
+        for t in p.tasks:
+            for name in t.stages:
+                per_stage[name] = per_stage.get(name, 0) + 1
+        lines.append(f"{len(p.tasks)} episode(s) to compute (by stage: "
+                     + ", ".join(f"{name} {n}" for name, n in per_stage.items()) + ")")
+    if p.removed:
+        lines.append(f"{len(p.removed)} episode(s) gone from the store still have derived parts")
+    groups: list[tuple[list[str], tuple[str, ...]]] = []
+    for s in p.stale:
+        led = [g for g in groups if {f"{stage(n).output} recomputed" for n in g[0]} >= set(s.reasons)]
+        if led:
+            led[0][0].append(s.name)
+        else:
+            groups.append(([s.name], s.reasons))
+    lines += [f"{', '.join(names)}: {_phrase(reasons)}" for names, reasons in groups]
+    return lines

@@ -6,7 +6,9 @@ manifest (:class:`~loopgap.store.manifest.DerivedState`). Here each task reads i
 runs its stages in order (in worker processes with ``--jobs``), and writes each output part under a
 temporary name renamed into place; the fingerprints are recorded after the parts, so a run killed half-way
 leaves stale episodes that the next run recomputes. The store-wide stages (aggregate, correlate) then run
-over the whole store. The run holds the store's lock.
+over the whole store, those whose inputs changed since the last run (the plan says which and why), and
+record what they read in ``manifest/derived/<stage>.json``. The run holds the store's lock; it first
+upgrades a store written by an older schema version (:mod:`loopgap.ingest.upgrade`).
 
 Outputs: ``derived/matches/model=<m>/<episode_id>.parquet``, ``derived/episode_metrics/model=<m>/...``,
 ``derived/model_metrics`` and ``derived/correlations``; fingerprints in ``manifest/derived/<stage>.json``.
@@ -31,21 +33,22 @@ import pyarrow.parquet as pq
 from loopgap._procs import process_pool
 from loopgap.config import AppConfig
 from loopgap.errors import StoreError
+from loopgap.ingest.upgrade import outdated_message, upgrade_store
 from loopgap.pipeline import stages
 from loopgap.pipeline.correlations import CorrelationStudy
 from loopgap.pipeline.match_table import REBUILD_COLUMNS
-from loopgap.pipeline.plan import MIN_MODELS, Plan, StageResult, Task, episode_stages, plan, stage
+from loopgap.pipeline.plan import MIN_MODELS, STAGES, Plan, StageResult, Task, episode_stages, plan, stage
 from loopgap.store import open_store, refresh_catalog, write_table
 from loopgap.store.heal import heal_derived
 from loopgap.store.layout import legacy_derived_paths, part_path, table_files
 from loopgap.store.lock import store_lock
-from loopgap.store.manifest import DerivedState
+from loopgap.store.manifest import DerivedState, Manifest
 from loopgap.store.schemas import spec
 
 ProgressFn = Callable[[int, int], None]
 
 __all__ = ["MIN_MODELS", "Analysis", "Plan", "RecomputeReport", "StoreStatus", "Task", "build_aggregates",
-           "build_study", "recompute", "store_status"]
+           "build_study", "current_plan", "recompute", "store_status"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -75,6 +78,10 @@ class RecomputeReport:
     dry_run: bool = False
     rows: dict[str, int] = field(default_factory=dict)
     note: str = ""
+    #: Store-wide stages not run because nothing they read changed since the last recompute.
+    skipped: tuple[str, ...] = ()
+    #: Manifest entries upgraded from an older schema version first.
+    upgraded: int = 0
     #: The aggregates and correlations computed (None on a dry run or with too few models).
     analysis: Analysis | None = None
 
@@ -122,11 +129,27 @@ def _episodes(root: Path) -> pl.DataFrame:
     return store.table("episodes").collect()
 
 
+def _sources(manifest: Manifest) -> dict[str, dict[str, str]]:
+    """Per base table, its parts' state by source id: the schema version each was written with (a part
+    changes only with its source's content, which the source id is, or when an upgrade rewrites it)."""
+    out: dict[str, dict[str, str]] = {}
+    for e in manifest.entries.values():
+        if e.status != "quarantined":
+            for table, _ in e.parts:
+                out.setdefault(table, {})[e.source_id] = f"v{e.schema_version}"
+    return out
+
+
 def _plan(root: Path, episodes: pl.DataFrame, cfg: AppConfig, *, force: bool = False) -> Plan:
     present = {t: set(parts) for t, parts in _present(root).items()}
+    state = DerivedState(root)
+    store = [s for s in STAGES if s.scope == "store"]
+    for s in store:
+        present[s.output] = {p.stem for p in table_files(root, s.output)}
     # A store an older recompute wrote has its fingerprints elsewhere and no matches table: it reads as
     # having none, so every episode is recomputed.
-    return plan(episodes, _recorded(root), present, cfg, force=force)
+    return plan(episodes, _recorded(root), present, cfg, force=force, sources=_sources(Manifest(root)),
+                store_state={s.name: state.read(s.name) for s in store})
 
 
 # --- store-wide stages ------------------------------------------------------------------------------------
@@ -159,6 +182,10 @@ def _store_inputs(root: Path, names: tuple[str, ...], cfg: AppConfig, made: Mapp
                      if (with_rows is None or eid in with_rows) and _written_with(path, chash)}
             out[name] = _Parts(paths, REBUILD_COLUMNS)
         elif spec(name).kind == "base":
+            # Rows of an older schema would read with nulls (outcomes.recorded_at), which change the winner.
+            old = outdated_message(store.manifest())
+            if old:
+                raise StoreError(root, old)
             out[name] = store.table(name).collect()
         else:
             raise StoreError(root, f"{name} is read from the stage that writes it in the same run")
@@ -234,6 +261,12 @@ def build_study(root: str | Path, cfg: AppConfig) -> Analysis:
     return Analysis(aggregates=agg, result=corr.value)
 
 
+def current_plan(root: str | Path, cfg: AppConfig) -> Plan | None:
+    """What ``loopgap recompute`` would do now (None for a store without episodes); reads, never writes."""
+    episodes = _episodes(Path(root))
+    return _plan(Path(root), episodes, cfg) if episodes.height else None
+
+
 @dataclass(frozen=True)
 class StoreStatus:
     """What is in a store and what is stale (``loopgap status``)."""
@@ -244,6 +277,8 @@ class StoreStatus:
     quarantined: tuple[tuple[str, str], ...]
     plan: Plan | None
     has_correlations: bool
+    #: Why the store must be upgraded before its outcomes can be read (empty when it is current).
+    upgrade: str = ""
 
 
 def store_status(root: str | Path, cfg: AppConfig) -> StoreStatus:
@@ -264,7 +299,8 @@ def store_status(root: str | Path, cfg: AppConfig) -> StoreStatus:
     episodes = _episodes(root)
     the_plan = _plan(root, episodes, cfg) if episodes.height else None
     rows = store.row_counts()
-    return StoreStatus(root, rows, by_status, quarantined, the_plan, rows.get("correlations", 0) > 0)
+    return StoreStatus(root, rows, by_status, quarantined, the_plan, rows.get("correlations", 0) > 0,
+                       outdated_message(store.manifest()))
 
 
 def recompute(
@@ -300,10 +336,13 @@ def recompute(
         episodes = _episodes(root)
         if episodes.is_empty():
             raise StoreError(root, "the store holds no episodes; run `loopgap ingest` first")
-        the_plan = _plan(root, episodes, cfg, force=force)
-        report = RecomputeReport(plan=the_plan, dry_run=dry_run)
         if dry_run:
+            report = RecomputeReport(plan=_plan(root, episodes, cfg, force=force), dry_run=True)
+            report.note = outdated_message(Manifest(root))
             return report
+        upgraded = upgrade_store(root)
+        the_plan = _plan(root, episodes, cfg, force=force)
+        report = RecomputeReport(plan=the_plan, upgraded=upgraded)
         heal_derived(root)
         for old in legacy_derived_paths(root):
             shutil.rmtree(old, ignore_errors=True)
@@ -335,20 +374,23 @@ def recompute(
         for name in the_plan.store_stages:
             st = stage(name)
             result = _run_store_stage(root, name, cfg, made)
-            if result is None:
-                continue
-            write_table(root, st.output, result.table, name=st.output)
-            report.rows[st.output] = result.table.num_rows
-        agg: stages.Aggregates = made[stage("aggregate").output]
-        report.models = agg.models.n_models
-        report.excluded = len(agg.excluded)
-        corr = made.get(stage("correlate").output)
-        if corr is not None:
-            report.analysis = Analysis(aggregates=agg, result=corr)
-            report.correlations = report.rows["correlations"]
-        else:
-            report.note = (f"correlations skipped: {agg.models.n_models} usable model(s), at least {MIN_MODELS} "
-                           "are needed")
+            if result is not None:
+                write_table(root, st.output, result.table, name=st.output)
+                report.rows[st.output] = result.table.num_rows
+            # After the output: a run killed in between finds the old map, and runs the stage again.
+            state.write(name, {**the_plan.store_inputs[name], "output": "none" if result is None else "written"})
+        report.skipped = tuple(s.name for s in STAGES if s.scope == "store" and s.name not in the_plan.store_stages)
+        agg: stages.Aggregates | None = made.get(stage("aggregate").output)
+        if agg is not None:
+            report.models = agg.models.n_models
+            report.excluded = len(agg.excluded)
+            corr = made.get(stage("correlate").output)
+            if corr is not None:
+                report.analysis = Analysis(aggregates=agg, result=corr)
+                report.correlations = report.rows["correlations"]
+            elif "correlate" in the_plan.store_stages:
+                report.note = (f"correlations skipped: {agg.models.n_models} usable model(s), at least "
+                               f"{MIN_MODELS} are needed")
         refresh_catalog(root)
     report.seconds = time.perf_counter() - t0
     return report

@@ -10,10 +10,12 @@ in-memory tables:
   per-(model, route) and per-model tables the correlations run over.
 * :func:`correlations_table` - a :class:`~loopgap.pipeline.correlations.CorrelationStudy` -> ``correlations`` rows.
 
-Which outcome an episode gets: an outcome row with the same (model, route, repetition). A CARLA
-leaderboard record, when one was imported, wins over the log's own ``/episode/outcome``, since the
-leaderboard is the official scorer. Incomplete episodes (truncated logs) and episodes without an outcome
-take no part in the correlations; their offline metrics are still computed and stored.
+Which outcome an episode gets: the one the ``outcome`` view keeps for its (model, route, repetition), by
+the precedence rule of :mod:`loopgap.store.views` (a leaderboard record over the log's own
+``/episode/outcome``, then the newest ``recorded_at``, then the larger ``source_id``); :func:`choose_outcomes`
+runs that view's SQL, so the SQL users see and the aggregates cannot disagree. Incomplete episodes
+(truncated logs) and episodes without an outcome take no part in the correlations; their offline metrics are
+still computed and stored.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from loopgap.pipeline.metrics import (
     summarize,
 )
 from loopgap.pipeline.metrics.names import column_name
+from loopgap.store.views import OUTCOME_KEY, outcome_sql
 
 #: Bump when a stage's output would change for the same inputs and configuration; it forces a recompute.
 CODE_VERSION = "2"  # 2: distance-bin labels carry their unit ("0-20m", was "0-20")
@@ -199,14 +202,29 @@ class Aggregates:
 
 
 def choose_outcomes(outcomes: pl.DataFrame) -> pl.DataFrame:
-    """One outcome per (model, route, repetition): a leaderboard record wins over the log's own outcome."""
-    if outcomes.is_empty():
-        return outcomes
-    ranked = outcomes.with_columns(
-        pl.when(pl.col("origin") == "leaderboard").then(0).otherwise(1).alias("_rank"))
-    return (ranked.sort(["model", "route_id", "repetition", "_rank", "source_id"])
-            .unique(subset=["model", "route_id", "repetition"], keep="first", maintain_order=True)
-            .drop("_rank"))
+    """One outcome per (model, route, repetition), chosen by the ``outcome`` view's own SQL.
+
+    The view (:func:`loopgap.store.views.outcome_sql`) runs in an in-memory DuckDB over these rows: one
+    definition of the precedence rule, which ``select * from outcome`` shows users.
+
+    Args:
+        outcomes: Rows with the ``outcomes`` columns.
+
+    Returns:
+        The rows that count, with the input's columns and dtypes, plus ``source`` (the winner's origin) and
+        ``candidates`` (rows of its key), sorted by model, route and repetition.
+    """
+    import duckdb
+
+    con = duckdb.connect()
+    try:
+        con.register("_outcomes", outcomes.to_arrow())
+        chosen = con.sql(f"SELECT * FROM ({outcome_sql('_outcomes')}) "
+                         f"ORDER BY {', '.join(OUTCOME_KEY)}").arrow()
+    finally:
+        con.close()
+    return pl.DataFrame(chosen).cast(pl.Schema({**outcomes.schema, "source": pl.String(),
+                                                "candidates": pl.Int64()}))
 
 
 def aggregate(

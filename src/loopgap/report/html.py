@@ -25,8 +25,13 @@ figure { margin: 1.2em 0; } figure img { max-width: 100%; height: auto; border: 
 figcaption { color: #555; font-size: 0.88em; max-width: 60em; }
 details { margin: 0.8em 0; } summary { cursor: pointer; font-weight: 600; }
 .scroll { overflow-x: auto; }
+p.stale { background: #fff4e5; border-left: 4px solid #E69F00; padding: 0.8em 1em; }
 """
 )
+
+
+#: The banner's first words when the store is not recomputed (the report, the terminal and stderr say it).
+STALE_HEADLINE = "Not up to date: the store changed since the last `loopgap recompute`; run it, then this report again."
 
 
 @dataclass(frozen=True)
@@ -74,6 +79,7 @@ def render_page(
     detail_tables: Sequence[TableSpec],
     excluded: Sequence[ExcludedEpisode],
     notes: Sequence[str],
+    stale: Sequence[str] = (),
 ) -> str:
     """Assemble the report page.
 
@@ -86,6 +92,7 @@ def render_page(
         detail_tables: Long tables, each inside a collapsed ``<details>``.
         excluded: Episodes left out of the correlations.
         notes: Paragraphs of the "how to read" section.
+        stale: What the store's recompute plan says is out of date (a banner above the findings).
 
     Returns:
         The HTML document (no external resources).
@@ -96,6 +103,8 @@ def render_page(
         '<meta name="viewport" content="width=device-width, initial-scale=1">',
         f"<title>{esc(title)}</title><style>{PAGE_CSS}</style></head><body><main>",
         f'<h1>{esc(title)}</h1><p class="meta">{esc(meta)} · loopgap {esc(__version__)}</p>',
+        *([f'<p class="stale" role="alert"><strong>{esc(STALE_HEADLINE)}</strong> '
+           f'{esc("; ".join(stale))}.</p>'] if stale else []),
         '<section id="findings"><h2>Findings</h2>',
         f'<p class="findings">{esc(" ".join(findings))}</p></section>',
     ]

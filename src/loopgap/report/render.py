@@ -145,6 +145,7 @@ def render_report(
     *,
     excluded: Sequence[ExcludedEpisode] = (),
     correlate_cfg: CorrelateConfig | None = None,
+    stale: Sequence[str] = (),
 ) -> ReportFiles:
     """Write every table, figure and the HTML page.
 
@@ -155,6 +156,8 @@ def render_report(
         cfg: Report configuration.
         excluded: Episodes left out of the correlations (incomplete, no outcome), for the note.
         correlate_cfg: The configuration the study ran with, quoted in the page's notes.
+        stale: What the store's recompute plan says is out of date, one phrase each
+            (:func:`loopgap.pipeline.plan.stale_lines`); the page opens with a banner when there is any.
 
     Returns:
         The paths written.
@@ -244,6 +247,7 @@ def render_report(
         detail_tables=details,
         excluded=excluded,
         notes=_notes(study, correlate_cfg),
+        stale=stale,
     )
     html_path = out / "report.html"
     html_path.write_text(page, encoding="utf-8")
