@@ -13,6 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from loopgap.store import write_table
+from loopgap.store.io import read_part
 from loopgap.store.schemas import TABLES
 
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
@@ -37,7 +38,9 @@ def test_detections_round_trip(n: int, data: st.DataObject) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         path = write_table(Path(tmp), "detections", table, name="part", partition={"model": cols["model"][0] if n
                                                                                     else "m"})
-        back = pq.read_table(path)
+        # The model is in the directory name only (percent-encoded: any text round-trips), not in the file.
+        assert "model" not in pq.ParquetFile(path).schema_arrow.names
+        back = read_part(path, "detections")
     assert back.schema.equals(TABLES["detections"].schema, check_metadata=True)
     for name in cols:
         got, want = back.column(name).to_pylist(), table.column(name).to_pylist()
@@ -59,8 +62,9 @@ def test_compression_goes_where_it_pays(tmp_path: Path) -> None:
     path = write_table(tmp_path, "detections", pa.table(cols), name="part", partition={"model": "m"})
     rg = pq.ParquetFile(path).metadata.row_group(0)
     codec = {rg.column(i).path_in_schema: rg.column(i).compression for i in range(rg.num_columns)}
-    assert {k for k, v in codec.items() if v == "UNCOMPRESSED"} == {"episode_id", "model", "route_id"}
-    assert {v for k, v in codec.items() if k not in ("episode_id", "model", "route_id")} == {"ZSTD"}
+    # The model is the partition's directory name, not a column of the file.
+    assert {k for k, v in codec.items() if v == "UNCOMPRESSED"} == {"episode_id", "route_id"}
+    assert {v for k, v in codec.items() if k not in ("episode_id", "route_id")} == {"ZSTD"}
     one = write_table(tmp_path, "detections", pa.table({k: v[:1] for k, v in cols.items()}), name="one",
                       partition={"model": "m"})
     rg1 = pq.ParquetFile(one).metadata.row_group(0)

@@ -22,6 +22,7 @@ from loopgap.store import open_store
 from loopgap.store.layout import manifest_dir, table_files
 from loopgap.store.sandbox import memory_limit
 from loopgap.store.schemas import TABLES
+from loopgap.store.views import VIEWS
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +156,7 @@ def test_ordinary_queries_still_work(attack: SimpleNamespace) -> None:
     assert store.sql("select count(*) as n from query_table('detections')").column("n").to_pylist() == [n]
     assert store.sql("select count(*) as n from query('select * from detections')").column("n").to_pylist() == [n]
     with store.connect() as con:
-        assert con.sql("select count(*) as n from (show tables)").column("n")[0].as_py() == len(TABLES) + 1
+        assert con.sql("select count(*) as n from (show tables)").column("n")[0].as_py() == len(TABLES) + 1 + len(VIEWS)
         assert con.sql("with d as (select * from main.detections) select count(*) as n from d").column(
             "n").to_pylist() == [n]
     # Reading the store's own part by path is reading the store.

@@ -40,6 +40,7 @@ from loopgap.pipeline.match_table import REBUILD_COLUMNS
 from loopgap.pipeline.plan import MIN_MODELS, STAGES, Plan, StageResult, Task, episode_stages, plan, stage
 from loopgap.store import open_store, refresh_catalog, write_table
 from loopgap.store.heal import heal_derived
+from loopgap.store.io import read_part
 from loopgap.store.layout import legacy_derived_paths, part_path, table_files
 from loopgap.store.lock import store_lock
 from loopgap.store.manifest import DerivedState, Manifest
@@ -93,7 +94,7 @@ def _read_part(root: str, table: str, model: str, episode_id: str) -> pa.Table:
     path = part_path(root, table, episode_id, {"model": model})
     if not path.is_file():
         return spec(table).schema.empty_table()
-    return pq.read_table(path)
+    return read_part(path, table)
 
 
 def _run_task(root: str, task: Task, cfg: AppConfig) -> int:
@@ -196,15 +197,16 @@ class _Parts(Mapping[str, pa.Table]):
     """Per-episode parts by episode id, each read when it is looked up, so that a stage that turns every
     part into something smaller (the aggregate stage rebuilds the matches) never holds all of them."""
 
-    def __init__(self, paths: Mapping[str, Path], columns: tuple[str, ...]) -> None:
+    def __init__(self, paths: Mapping[str, Path], columns: tuple[str, ...], table: str = "matches") -> None:
         self._paths = dict(paths)
+        self._table = table
         self._columns = list(columns)
 
     def __getitem__(self, key: str) -> pa.Table:
         # Give back what decoding the previous part left in the allocator's caches (mimalloc keeps it: +80 MB
         # of resident memory on 20 episodes of 8,000 rows, for 11 MB of rebuilt matches).
         pa.default_memory_pool().release_unused()
-        return pq.read_table(self._paths[key], columns=self._columns, use_threads=False)
+        return read_part(self._paths[key], self._table, self._columns)
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._paths)

@@ -1,23 +1,46 @@
 """The Python API of a store: ``open_store(path).table("detections")`` and ``.sql("select ...")``.
 
 SQL runs in the sandbox of :mod:`loopgap.store.sandbox` (docs/security.md): one read-only statement over the
-store's tables, with a timeout and a memory cap, and nothing written anywhere.
+store's tables, with a timeout and a memory cap, and nothing written anywhere. A :class:`Store` keeps one
+sandboxed connection for its :meth:`~Store.sql` calls (opening one costs more than most queries), and opens a
+new one when parts were added or removed since (a directory listing's modification times say so).
+
+::
+
+    with loopgap.open_store("loopgap-store") as store:
+        store.sql("select model, driving_score from outcome where route_id = $r", {"r": 3})
 """
 
 from __future__ import annotations
 
+import atexit
 import os
+import threading
+import weakref
 from pathlib import Path
+from types import TracebackType
 
 import polars as pl
 import pyarrow as pa
 
 from loopgap.config import QueryConfig
 from loopgap.errors import StoreError
-from loopgap.store.layout import CATALOG_FILE, manifest_dir, table_files
+from loopgap.store.layout import CATALOG_FILE, manifest_dir, table_dir, table_files
 from loopgap.store.manifest import Manifest
 from loopgap.store.sandbox import SandboxedConnection
 from loopgap.store.schemas import TABLES, polars_schema, spec
+
+
+#: Stores with an open connection. DuckDB aborts the process ("terminate called ... exception not rethrown")
+#: when a connection is still open as the interpreter finalizes, so whatever a notebook or script left open
+#: is closed at exit.
+_OPEN: weakref.WeakSet[Store] = weakref.WeakSet()
+
+
+@atexit.register
+def _close_all() -> None:
+    for store in list(_OPEN):
+        store.close()
 
 
 class Store:
@@ -31,28 +54,77 @@ class Store:
     def __init__(self, root: str | Path, query: QueryConfig | None = None) -> None:
         self.root = Path(root)
         self.query = query or QueryConfig()
+        self._con: SandboxedConnection | None = None
+        self._con_state: tuple[tuple[str, int], ...] = ()
+        self._lock = threading.Lock()
+
+    def __repr__(self) -> str:
+        return f"Store({str(self.root)!r})"
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the connection :meth:`sql` keeps (the next call opens a new one)."""
+        with self._lock:
+            if self._con is not None:
+                self._con.close()
+                self._con = None
+            _OPEN.discard(self)
 
     def table(self, name: str) -> pl.LazyFrame:
         """A table as a polars LazyFrame with the schema's dtypes (empty if nothing was written yet).
 
         Raises:
-            SchemaMismatchError: Unknown table.
+            UnknownTableError: No such table (a ``KeyError``; the message lists the known ones).
         """
-        spec(name)
+        s = spec(name)
         schema = polars_schema(name)
         files = table_files(self.root, name)
         if not files:
             return pl.LazyFrame(schema=schema)
         # The files themselves, not a glob: a root such as ``st[ab]`` would glob another store's parts.
-        return pl.scan_parquet([str(p) for p in files], hive_partitioning=False, schema=schema, glob=False)
+        # Partition columns come from the directory names; a part of an older store that also holds them
+        # in the file reads the same (the file's copy is ignored).
+        hive = {k: schema[k] for k in s.partition_by}
+        stored = {k: v for k, v in schema.items() if k not in hive}
+        return pl.scan_parquet([str(p) for p in files], hive_partitioning=bool(hive), hive_schema=hive or None,
+                               schema=stored, glob=False, extra_columns="ignore",
+                               missing_columns="insert").select(list(schema))
 
     def connect(self) -> SandboxedConnection:
-        """A sandboxed DuckDB connection over the tables present now (see :mod:`loopgap.store.sandbox`).
+        """A new sandboxed DuckDB connection over the tables present now (see :mod:`loopgap.store.sandbox`).
+
+        The caller closes it (it is a context manager); :meth:`sql` keeps its own.
 
         Raises:
             QueryError: DuckDB cannot open the store's files.
         """
         return SandboxedConnection(self.root, self.query)
+
+    def _layout_state(self) -> tuple[tuple[str, int], ...]:
+        """The modification times of every directory that holds parts or manifest entries.
+
+        Adding, replacing (a rename) or removing a part changes its directory's, so an unchanged state means
+        the connection's file lists still hold.
+        """
+        dirs = [manifest_dir(self.root)]
+        for name in TABLES:
+            d = table_dir(self.root, name)
+            dirs.append(d)
+            if spec(name).partition_by and d.is_dir():
+                dirs += [e for e in d.iterdir() if e.is_dir()]
+        out = []
+        for d in dirs:
+            try:
+                out.append((str(d), d.stat().st_mtime_ns))
+            except OSError:
+                out.append((str(d), -1))
+        return tuple(out)
 
     def sql(self, query: str, params: dict[str, object] | None = None, *,
             timeout_s: float | None = None) -> pa.Table:
@@ -69,8 +141,16 @@ class Store:
         Raises:
             QueryError: The query was refused, failed, timed out or ran out of memory (one line).
         """
-        with self.connect() as con:
-            return con.sql(query, params, timeout_s=timeout_s)
+        with self._lock:
+            state = self._layout_state()
+            if self._con is None or state != self._con_state:
+                if self._con is not None:
+                    self._con.close()
+                    self._con = None
+                self._con = self.connect()
+                self._con_state = state
+                _OPEN.add(self)
+            return self._con.sql(query, params, timeout_s=timeout_s)
 
     def sql_polars(self, query: str, params: dict[str, object] | None = None, *,
                    timeout_s: float | None = None) -> pl.DataFrame:

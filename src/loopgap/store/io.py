@@ -17,11 +17,13 @@ it pays (the timings are in docs/ingest.md, Performance):
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import unquote
 
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from loopgap.store.layout import TMP_SUFFIX, part_path, table_dir, temp_path
@@ -77,6 +79,58 @@ def encode_parquet(data: pa.Table, table: str) -> pa.Buffer:
     return sink.getvalue()
 
 
+def _without_partition(data: pa.Table, table: str, partition: Mapping[str, str] | None) -> pa.Table:
+    """The rows without the table's partition columns, which the directory name holds (Hive's layout).
+
+    A column that is both in the file and in the path makes pandas and ``pyarrow.parquet`` refuse the table
+    folder ("Unable to merge: Field model has incompatible types"), so it is stored once, in the path. The
+    rows must agree with the path's value; a part that did not would read back with another value.
+
+    Raises:
+        ValueError: A row's partition value differs from ``partition``'s.
+    """
+    keys = spec(table).partition_by
+    if not keys:
+        return data
+    values = dict(partition or {})
+    for key in keys:
+        col = data.column(key)
+        if data.num_rows and (col.null_count or pc.any(pc.not_equal(col, pa.scalar(values[key]))).as_py()):
+            raise ValueError(f"table {table}: rows of {key} other than the partition's {values[key]!r}")
+    return data.drop_columns(list(keys))
+
+
+def read_part(path: str | Path, table: str, columns: Sequence[str] | None = None) -> pa.Table:
+    """Read one part with its partition columns put back from the path (``model=<m>`` directories).
+
+    A part written before the partition columns moved out of the files still holds them; it reads the same.
+
+    Args:
+        path: The part's file, under its table's directory.
+        table: Table name.
+        columns: Read only these (default: every column of the table's schema, in its order).
+
+    Returns:
+        The rows, with the schema's types.
+    """
+    s = spec(table)
+    wanted = list(columns) if columns is not None else s.schema.names
+    path = Path(path)
+    values = {k: v for k, v in (_segment(d) for d in path.parents[: len(s.partition_by)]) if k in s.partition_by}
+    stored = pq.ParquetFile(path).schema_arrow.names
+    data = pq.read_table(path, columns=[c for c in wanted if c in stored], use_threads=False)
+    for key in s.partition_by:
+        if key in wanted and key not in stored:
+            data = data.append_column(s.schema.field(key),
+                                      pa.array([values[key]] * data.num_rows, s.schema.field(key).type))
+    return data.select(wanted)
+
+
+def _segment(directory: Path) -> tuple[str, str]:
+    key, _, value = directory.name.partition("=")
+    return key, unquote(value)
+
+
 @dataclass(frozen=True)
 class StagedPart:
     """A part written under a temporary name, waiting for :func:`commit`."""
@@ -104,7 +158,7 @@ def stage(root: str | Path, table: str, data: pa.Table, *, name: str,
     Raises:
         SchemaMismatchError: The rows do not match the table's schema.
     """
-    conformed = conform(data, table)
+    conformed = _without_partition(conform(data, table), table, partition)
     final = part_path(root, table, name, partition)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(final)
@@ -161,11 +215,6 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-
-
-def read_table(path: str | Path) -> pa.Table:
-    """Read one part."""
-    return pq.read_table(path)
 
 
 def sweep_temporaries(root: str | Path, tables: Iterable[str] = TABLES) -> int:

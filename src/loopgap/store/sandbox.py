@@ -36,6 +36,7 @@ from loopgap.errors import QueryError
 from loopgap.store.catalog import Source, create_views
 from loopgap.store.layout import glob_escape, manifest_files, table_files
 from loopgap.store.schemas import TABLES
+from loopgap.store.views import VIEWS
 
 #: Statement types a query may have. DuckDB parses DESCRIBE, SHOW, SUMMARIZE, FROM-first, VALUES and
 #: UNPIVOT as SELECT; PIVOT is a MULTI statement (it creates a type first) and is refused with the rest.
@@ -257,7 +258,8 @@ class SandboxedConnection:
         _refs(tree, names, functions)
         # A table function may run SQL given as a string (query, query_table), whose tables the tree does
         # not show: then every table gets its view.
-        wanted = pending if tree.get("error") or functions else pending & names
+        named = names | {t for v in names & VIEWS.keys() for t in VIEWS[v].reads}
+        wanted = pending if tree.get("error") or functions else pending & named
         if wanted:
             create_views(self._con, {name: self._sources[name] for name in wanted}, only=wanted)
             self._bound |= wanted
