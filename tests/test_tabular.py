@@ -2,18 +2,23 @@
 
 from __future__ import annotations
 
+import decimal
 import io
 import json
 import math
 
 import numpy as np
+import pytest
 from rich.console import Console
 
 from loopgap.tabular import (
+    MAX_PIPED_WIDTH,
     TABLE_CSS,
     Column,
     TableSpec,
     fit_width,
+    number,
+    plain,
     to_csv,
     to_html,
     to_html_page,
@@ -196,3 +201,60 @@ def test_terminal_table_is_rendered_as_rich_renders_it() -> None:
         out.append(console.file.getvalue())  # type: ignore[attr-defined]
     assert out[0] == out[1]
     assert "\x1b[3mA title [bold]kept" in out[0]
+
+
+# --- issue 13: rounded numbers in rendered tables, exact ones in CSV and JSON; nothing cut when piped ----------
+
+
+@pytest.mark.parametrize(("value", "text"), [
+    (0.000123, "0.000123"), (0.717912345, "0.7179"), (0.7179, "0.7179"), (96.7, "96.7"), (96.75, "96.75"),
+    (85.30305861557896, "85.3"), (123.456, "123.5"), (1234567.0, "1234567"), (1234567.891, "1234568"),
+    (2.0, "2"), (0.5, "0.5"), (9.99996, "10"), (-0.7179123, "-0.7179"), (0.0, "0"), (-0.0, "0"),
+    (0.0000123, "1.23e-05"), (-0.0000123, "-1.23e-05"), (2.5e15, "2.5e+15"),
+    (math.nan, "NaN"), (math.inf, "inf"), (-math.inf, "-inf"),
+    (np.float32(0.1), "0.1"), (np.float64(0.717912345), "0.7179"), (decimal.Decimal("0.717912345"), "0.7179"),
+    (decimal.Decimal("NaN"), "NaN"),
+])
+def test_number_rounds_to_four_significant_digits_keeping_the_integer_part(value: object, text: str) -> None:
+    assert number(value) == text  # type: ignore[arg-type]
+    assert plain(value) == text
+
+
+@pytest.mark.parametrize(("value", "text"), [
+    (None, ""), (3, "3"), (12345678901234567890, "12345678901234567890"), (np.int64(-5), "-5"), (True, "True"),
+    ("0.717912345", "0.717912345"), ("metric", "metric"),
+])
+def test_plain_keeps_integers_and_text_exact(value: object, text: str) -> None:
+    assert plain(value) == text
+
+
+def test_rendered_tables_round_and_machine_formats_stay_exact() -> None:
+    rows = ({"m": "NDS", "v": 0.717912345, "ds": 96.7, "n": 1234567.0, "x": None},)
+    spec = TableSpec(name="t", title="", caption="", rows=rows,
+                     columns=tuple(Column(k, (k,)) for k in ("m", "v", "ds", "n", "x")))
+    assert spec.cells() == [["NDS", "0.7179", "96.7", "1234567", ""]]
+    assert "| NDS | 0.7179 | 96.7 | 1234567 |  |" in to_markdown(spec)
+    assert '<td class="right">0.7179</td>' in to_html(spec)
+    assert "0.717912345" in to_csv(spec) and "1234567.0" in to_csv(spec)
+    assert json.loads(to_json(spec))["rows"][0]["v"] == 0.717912345
+    console = Console(file=io.StringIO(), width=80)
+    console.print(to_rich(spec))
+    out = console.file.getvalue()  # type: ignore[attr-defined]
+    assert "0.7179 " in out and "0.717912345" not in out
+
+
+def test_piped_cell_wider_than_the_widest_line_is_folded_not_cut() -> None:
+    # A cell longer than fit_width's cap (a JSON blob, a long path) was cut with "…" when piped.
+    long = "m" * (MAX_PIPED_WIDTH + 500)
+    spec = TableSpec(name="t", title="", caption="", columns=(Column("blob", ("metric",), align="left"),),
+                     rows=({"metric": long},))
+    view = to_rich(spec)
+    console = Console(file=io.StringIO(), width=80)
+    fit_width(console, view)
+    console.print(view)
+    out = console.file.getvalue()  # type: ignore[attr-defined]
+    assert "…" not in out
+    assert out.count("m") == len(long), "every character is there, over two lines"
+    terminal = Console(file=io.StringIO(), width=60, force_terminal=True)
+    terminal.print(to_rich(spec))
+    assert "…" in terminal.file.getvalue(), "a terminal keeps rich's own overflow"  # type: ignore[attr-defined]

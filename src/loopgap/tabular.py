@@ -12,11 +12,18 @@ worst (smallest): green and red in HTML and the terminal, **bold** and _italic_ 
 This module sits at the bottom of the layers (beside ``config`` and ``errors``) rather than in ``report/``:
 ``sim`` and ``queries`` render tables too, and importing ``loopgap.report`` would pull in matplotlib and the
 correlation study, which they have no use for.
+
+Numbers in rendered tables (Markdown, HTML, the terminal) are rounded by :func:`number` unless a column brings
+its own formatter: four significant digits, never fewer digits than the integer part has, trailing zeros
+dropped (``0.000123``, ``0.7179``, ``96.7``, ``1234567``), scientific notation only below 1e-4 or from 1e15
+(``1.23e-05``), ``NaN``/``inf`` spelled out, None an empty cell, integers exact. CSV and JSON carry the raw
+values, unrounded.
 """
 
 from __future__ import annotations
 
 import csv
+import decimal
 import html
 import io
 import math
@@ -33,17 +40,56 @@ from rich.table import Table
 from rich.text import Text
 
 __all__ = [
-    "TABLE_CSS", "Align", "Column", "Mark", "RichTable", "TableSpec", "fit_width", "plain", "to_csv", "to_html",
-    "to_html_page", "to_json", "to_markdown", "to_rich",
+    "SIGNIFICANT_DIGITS", "TABLE_CSS", "Align", "Column", "Mark", "RichTable", "TableSpec", "fit_width", "number",
+    "plain", "to_csv", "to_html", "to_html_page", "to_json", "to_markdown", "to_rich",
 ]
 
 Align = Literal["left", "right"]
 Mark = Literal["best", "worst"]
 
 
+#: Significant digits of a rounded number (:func:`number`): 0.7179, 96.7 (96.70), 12.35.
+SIGNIFICANT_DIGITS: Final = 4
+#: Magnitudes from which :func:`number` writes scientific notation (a fixed notation would be all zeros, or
+#: a run of digits nobody reads).
+_SCI_BELOW, _SCI_FROM = 1e-4, 1e15
+
+
+def number(value: numbers.Real | decimal.Decimal) -> str:
+    """A non-integer number as table text: :data:`SIGNIFICANT_DIGITS` significant digits, but the whole
+    integer part always (1234567.0 is ``1234567``, not ``1.235e+06``), trailing zeros and point dropped.
+
+    ``0.000123`` stays ``0.000123``, ``0.717912345`` is ``0.7179``, ``96.7`` is ``96.7``, ``1234567.0`` is
+    ``1234567``, ``2.0`` is ``2``; below 1e-4 and from 1e15 the notation is scientific (``1.23e-05``,
+    ``1.235e+15``); NaN is ``NaN`` and infinities ``inf`` and ``-inf``.
+    """
+    v = float(value)
+    if math.isnan(v):
+        return "NaN"
+    if math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    if v == 0:
+        return "0"
+    magnitude = abs(v)
+    if magnitude < _SCI_BELOW or magnitude >= _SCI_FROM:
+        return f"{v:.{SIGNIFICANT_DIGITS}g}"
+    decimals = max(0, SIGNIFICANT_DIGITS - 1 - math.floor(math.log10(magnitude)))
+    text = f"{v:.{decimals}f}"
+    if "." in text:
+        text = text.rstrip("0").rstrip(".")
+    return "0" if text in ("0", "-0") else text
+
+
 def plain(value: Any) -> str:
-    """A cell as text: ``str(value)``, and an empty cell for None."""
-    return "" if value is None else str(value)
+    """A cell as text: floats and decimals rounded by :func:`number`, an empty cell for None, anything else
+    (integers, booleans, strings, dates) as ``str(value)``."""
+    if value is None:
+        return ""
+    if isinstance(value, bool | numbers.Integral):
+        return str(value)
+    if isinstance(value, numbers.Real | decimal.Decimal):
+        return number(value)
+    return str(value)
 
 
 @dataclass(frozen=True)
@@ -259,7 +305,7 @@ def _rstrip(line: list[Segment]) -> list[Segment]:
 
 
 class RichTable(Table):
-    """A rich Table that writes no trailing whitespace to a pipe or a file.
+    """A rich Table that writes no trailing whitespace to a pipe or a file, and cuts no cell there.
 
     rich pads a left-justified title or caption line to the table's width and keeps the space where it wraps
     one, so piped output (files, ``diff``, ``grep``, doctests) carried runs of trailing blanks. A terminal gets
@@ -268,10 +314,13 @@ class RichTable(Table):
     """
 
     def __rich_console__(self, console: Console, options: ConsoleOptions) -> RenderResult:
-        rendered = super().__rich_console__(console, options)
         if console.is_terminal:
-            yield from rendered
+            yield from super().__rich_console__(console, options)
             return
+        # Piped, a cell too long even for fit_width's widest line is folded onto more lines, never cut to "…".
+        for column in self.columns:
+            column.overflow = "fold"
+        rendered = super().__rich_console__(console, options)
         segments = (part for r in rendered
                     for part in ([r] if isinstance(r, Segment) else console.render(r, options)))
         new_line = Segment.line()

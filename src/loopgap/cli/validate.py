@@ -6,9 +6,27 @@ import json
 
 import click
 from rich.markup import escape
+from rich.text import Text
 
 from loopgap.cli._common import loaded_config, make_console
-from loopgap.logs.validate import validate_paths
+from loopgap.logs.validate import FileReport, validate_paths
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split("\n"))
+
+
+def report_lines(r: FileReport) -> list[Text]:
+    """One file's lines: ``ok``/``FAIL`` with its model, route and counts, then one line per error and per
+    warning, each starting with the file's path (``runs/a.mcap: error: missing outcome``), as a compiler
+    writes them, so that ``grep error:`` or an editor's error list names the file of every line."""
+    who = f" ({r.model} route {r.route_id})" if r.model is not None else ""
+    head = Text.assemble(("ok  " if r.ok else "FAIL", "green" if r.ok else "red"),
+                         f"  {r.path}{who}: {r.frames} frames, {r.messages} messages")
+    lines = [head]
+    lines += [Text.assemble(f"{r.path}: ", ("error", "red"), f": {_one_line(e)}") for e in r.errors]
+    lines += [Text.assemble(f"{r.path}: ", ("warning", "yellow"), f": {_one_line(w)}") for w in r.warnings]
+    return lines
 
 
 @click.command(name="validate")
@@ -42,13 +60,8 @@ def command(ctx: click.Context, paths: tuple[str, ...], as_json: bool, quiet: bo
         for r in reports:
             if r.ok and quiet:
                 continue
-            mark = "[green]ok[/green]" if r.ok else "[red]FAIL[/red]"
-            who = f" {r.model} route {r.route_id}" if r.model is not None else ""
-            console.print(f"{mark}  {r.path}{who}: {r.frames} frames, {r.messages} messages")
-            for e in r.errors:
-                console.print(f"      [red]error[/red]: {e}", markup=True)
-            for w in r.warnings:
-                console.print(f"      [yellow]warning[/yellow]: {w}")
+            for text in report_lines(r):
+                console.print(text)
         bad = sum(not r.ok for r in reports)
         console.print(f"{len(reports) - bad} of {len(reports)} files valid")
     ctx.exit(run.exit_code)
