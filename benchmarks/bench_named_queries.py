@@ -23,6 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from loopgap.config import AppConfig
+from loopgap.errors import LoopgapError
 from loopgap.queries import catalog, run_named, run_query
 
 TARGET_S = 1.0
@@ -80,14 +81,19 @@ def main() -> int:
     print(f"{'query':28s} {'ms':>7s} {'- baseline':>10s} {'rows':>7s}  < {TARGET_S:g} s")
     slow = []
     for name in catalog():
-        t, result = best(lambda name=name: run_named(root, name), args.reps)
+        try:
+            t, result = best(lambda name=name: run_named(root, name), args.reps)
+        except LoopgapError as exc:  # a store that lacks what a query reads: say so and time the others
+            slow.append(name)
+            print(f"{name:28s} error: {exc}")
+            continue
         rows = result.num_rows  # type: ignore[attr-defined]
         ok = t < TARGET_S
         if not ok:
             slow.append(name)
         print(f"{name:28s} {t * 1e3:7.0f} {(t - base_s) * 1e3:10.0f} {rows:7d}  {'yes' if ok else 'NO'}")
     print(f"\n{len(catalog()) - len(slow)} of {len(catalog())} under {TARGET_S:g} s"
-          + (f"; over: {', '.join(slow)}" if slow else ""))
+          + (f"; over or failed: {', '.join(slow)}" if slow else ""))
     return 0
 
 

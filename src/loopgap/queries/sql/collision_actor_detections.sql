@@ -12,27 +12,23 @@ WITH collisions AS (
      AND f.timestamp_ns BETWEEN e.timestamp_ns - CAST(round($window_s * 1e9) AS BIGINT) AND e.timestamp_ns
     WHERE e.type LIKE 'collision%' AND ($model IS NULL OR e.model = $model)
     GROUP BY ALL
-), gt AS (
-    SELECT episode_id, frame_idx, gt_id, tp
-    FROM matches
-    WHERE side = 'ground_truth' AND distance_bin = 'all' AND protocol = $protocol
-      AND episode_id IN (SELECT episode_id FROM collisions)
-), det AS (
-    SELECT episode_id, frame_idx, gt_id, score, iou, center_dist_m
-    FROM matches
-    WHERE side = 'detection' AND distance_bin = 'all' AND protocol = $protocol AND tp
-      AND episode_id IN (SELECT episode_id FROM collisions)
+), actor AS (
+    -- One scan of matches for both sides: the actor's ground-truth rows and the true positives matched to it.
+    SELECT c.episode_id, c.frame_idx AS collision_frame, c.type, m.side, m.frame_idx, m.tp, m.score, m.iou,
+           m.center_dist_m
+    FROM collisions c
+    JOIN matches m
+      ON m.episode_id = c.episode_id AND m.gt_id = c.actor_id AND m.frame_idx BETWEEN c.first_frame AND c.frame_idx
+    WHERE m.distance_bin = 'all' AND m.protocol = $protocol AND (m.side = 'ground_truth' OR m.tp)
 )
 SELECT c.model, c.route_id, c.episode_id, c.frame_idx AS collision_frame, c.type AS collision_type, c.actor_id,
-       count(g.frame_idx) AS frames_evaluated,
-       count(g.frame_idx) FILTER (WHERE g.tp) AS frames_detected,
-       max(g.frame_idx) FILTER (WHERE g.tp) AS last_detected_frame,
-       avg(d.score) AS mean_score,
-       avg(d.iou) AS mean_iou,
-       avg(d.center_dist_m) AS mean_center_dist_m
+       count(*) FILTER (WHERE a.side = 'ground_truth') AS frames_evaluated,
+       count(*) FILTER (WHERE a.side = 'ground_truth' AND a.tp) AS frames_detected,
+       max(a.frame_idx) FILTER (WHERE a.side = 'ground_truth' AND a.tp) AS last_detected_frame,
+       avg(a.score) FILTER (WHERE a.side = 'detection') AS mean_score,
+       avg(a.iou) FILTER (WHERE a.side = 'detection') AS mean_iou,
+       avg(a.center_dist_m) FILTER (WHERE a.side = 'detection') AS mean_center_dist_m
 FROM collisions c
-LEFT JOIN gt g
-  ON g.episode_id = c.episode_id AND g.gt_id = c.actor_id AND g.frame_idx BETWEEN c.first_frame AND c.frame_idx
-LEFT JOIN det d ON d.episode_id = g.episode_id AND d.frame_idx = g.frame_idx AND d.gt_id = g.gt_id
+LEFT JOIN actor a ON a.episode_id = c.episode_id AND a.collision_frame = c.frame_idx AND a.type = c.type
 GROUP BY ALL
 ORDER BY c.model, c.route_id, c.episode_id, c.frame_idx, c.actor_id

@@ -3,14 +3,14 @@
 -- param: short_s DOUBLE = 1  a track whose age stays below this many seconds counts as short-lived
 -- param: model VARCHAR = NULL  only this detector profile (NULL: every model)
 WITH per_track AS (
-    SELECT t.model, t.episode_id, t.track_id,
-           arg_max(t.class, t.frame_idx) AS class,
-           count(*) AS frames,
-           max(t.age) / any_value(e.hz) AS age_s
-    FROM tracks t
+    -- Grouped before the join, and the last frame found by age (it grows by one per frame of a track).
+    SELECT t.model, t.episode_id, t.class, t.frames, t.age / e.hz AS age_s
+    FROM (SELECT any_value(model) AS model, episode_id, track_id, arg_max(class, age) AS class,
+                 count(*) AS frames, max(age) AS age
+          FROM tracks
+          WHERE $model IS NULL OR model = $model
+          GROUP BY episode_id, track_id) t
     JOIN episodes e ON e.episode_id = t.episode_id
-    WHERE $model IS NULL OR t.model = $model
-    GROUP BY t.model, t.episode_id, t.track_id
 )
 SELECT model, CASE WHEN grouping(class) = 1 THEN 'all' ELSE class END AS class,
        count(*) AS tracks,
