@@ -28,7 +28,8 @@ def command(ctx: click.Context, store: str | None) -> None:
     Rows per table, ingested files by status (ok, incomplete, quarantined, with the reasons), how
     many episodes `loopgap recompute` would compute for the current configuration, and which
     store-wide stages (aggregate, correlate) are stale and why (outcomes added since the last
-    recompute, a configuration change, recomputed episodes).
+    recompute, a configuration change, recomputed episodes). If the store was moved or copied, it
+    also rebuilds catalog.duckdb for the new place (its views refuse to read until then).
 
     \b
     Example:
@@ -37,10 +38,15 @@ def command(ctx: click.Context, store: str | None) -> None:
     """
     from loopgap.pipeline.plan import stale_lines
     from loopgap.pipeline.runner import store_status
+    from loopgap.store.catalog import ensure_catalog
 
     cfg = loaded_config(ctx).config
     st = store_status(store or cfg.store.root, cfg)
     console = make_console()
+    # A moved or copied store's catalog still names the old place (its views refuse to read); status is
+    # the command its error message names, so it rebuilds it here.
+    if ensure_catalog(st.root):
+        console.print(f"rebuilt {escape(str(Path(st.root) / 'catalog.duckdb'))} for the store's new place")
     view = to_rich(rows_spec(st.root, st.rows))
     fit_width(console, view)
     console.print(view)

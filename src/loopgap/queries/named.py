@@ -480,8 +480,11 @@ def run_named(root: Store | str | Path | None, name: str, params: Mapping[str, o
 
     query = get_query(name)
     values = bind(query, params or {})
-    store = root if isinstance(root, Store) else open_store(root, cfg)
-    return store.sql(query.sql, values, timeout_s=timeout_s)
+    if isinstance(root, Store):
+        return root.sql(query.sql, values, timeout_s=timeout_s)
+    # Closed here, not at exit: a CLI process that exited with its DuckDB connection open aborted now and then.
+    with open_store(root, cfg) as store:
+        return store.sql(query.sql, values, timeout_s=timeout_s)
 
 
 #: The lines around the generated list of queries in docs/queries.md.

@@ -39,7 +39,9 @@ def run_query(root: str | Path | None, sql: str, cfg: QueryConfig | None = None,
     """
     if not sql.strip():
         raise QueryError("empty query")
-    return open_store(root, cfg).sql(sql, timeout_s=timeout_s)
+    # Closed here, not at exit: a CLI process that exited with its DuckDB connection open aborted now and then.
+    with open_store(root, cfg) as store:
+        return store.sql(sql, timeout_s=timeout_s)
 
 
 def write_result(data: bytes, out: str | Path) -> None:

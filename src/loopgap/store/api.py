@@ -30,7 +30,6 @@ from loopgap.store.manifest import Manifest
 from loopgap.store.sandbox import SandboxedConnection
 from loopgap.store.schemas import TABLES, polars_schema, spec
 
-
 #: Stores with an open connection. DuckDB aborts the process ("terminate called ... exception not rethrown")
 #: when a connection is still open as the interpreter finalizes, so whatever a notebook or script left open
 #: is closed at exit.

@@ -42,6 +42,7 @@ from loopgap.store.io import atomic_write_bytes
 from loopgap.store.layout import (
     CATALOG_FILE,
     CATALOG_STATE_FILE,
+    README_FILE,
     catalog_temporaries,
     glob_escape,
     manifest_dir,
@@ -50,6 +51,7 @@ from loopgap.store.layout import (
     table_glob,
     temp_path,
 )
+from loopgap.store.readme import store_readme
 from loopgap.store.schemas import SCHEMA_VERSION, TABLES, spec
 from loopgap.store.views import VIEWS
 
@@ -183,7 +185,8 @@ def catalog_sources(root: str | Path, present: Mapping[str, bool]) -> dict[str, 
 
 
 def refresh_catalog(root: str | Path) -> Path:
-    """Rebuild ``catalog.duckdb`` from :data:`~loopgap.store.schemas.TABLES` and the parts present.
+    """Rebuild ``catalog.duckdb`` from :data:`~loopgap.store.schemas.TABLES` and the parts present, and the
+    store's ``README.md`` (:mod:`loopgap.store.readme`) if it is missing or out of date.
 
     Call it with the store's lock held (ingest and recompute do): it writes into the store. The temporaries
     of an earlier refresh that was killed (another pid's name, so never overwritten by this one) are swept
@@ -214,6 +217,10 @@ def refresh_catalog(root: str | Path) -> Path:
         if outside:
             shutil.rmtree(build.parent, ignore_errors=True)
     tmp.replace(final)
+    readme = root / README_FILE
+    text = store_readme().encode()
+    if not readme.is_file() or readme.read_bytes() != text:
+        atomic_write_bytes(readme, text)
     atomic_write_bytes(root / CATALOG_STATE_FILE, orjson.dumps(state))
     return final
 

@@ -7,9 +7,12 @@
     <root>/manifest/<source_id>.json                   one entry per ingested (or quarantined) file
     <root>/manifest/derived/<stage>.json               fingerprints of a pipeline stage's parts, by episode
     <root>/catalog.duckdb                              a view per table, for any DuckDB client
+    <root>/README.md                                   what the store holds and how to open it
 
-Partition values are percent-encoded (``/`` and ``=`` cannot appear in a directory name), but every Parquet
-file also holds its partition columns, so readers never parse directory names (``hive_partitioning=false``).
+Partition values are percent-encoded (``/`` and ``=`` cannot appear in a directory name), as Hive, pyarrow,
+polars and DuckDB decode them. A partition column is stored in the directory names only, not in the files
+(Hive's layout: what pandas, pyarrow, polars and DuckDB read by default); :func:`loopgap.store.io.read_part`
+puts it back when one part is read on its own.
 Temporary files start with ``.`` and end in ``.tmp``; no reader's glob matches them.
 
 A root may hold any character, glob characters included (``st[ab]``), so a path handed to DuckDB, which
@@ -32,6 +35,8 @@ DERIVED_STATE_DIR = "derived"
 LEGACY_DERIVED_STATE = ("_state", "_matches")
 CATALOG_FILE = "catalog.duckdb"
 CATALOG_STATE_FILE = ".catalog.json"
+#: What the store holds and how to open it (:mod:`loopgap.store.readme`).
+README_FILE = "README.md"
 LOCK_FILE = ".lock"
 TMP_SUFFIX = ".tmp"
 #: DuckDB's glob characters, each replaced by a one-character class that matches only itself.

@@ -1,0 +1,80 @@
+"""The Store object as a notebook uses it: repr, with-block, one connection across sql() calls, unknown tables."""
+
+from __future__ import annotations
+
+import subprocess
+from collections.abc import Callable
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+from loopgap.errors import SchemaMismatchError, UnknownTableError
+from loopgap.ingest import ingest_paths
+from loopgap.store import Store, open_store
+from loopgap.store.schemas import TABLES
+
+
+def test_repr_names_the_root(tmp_path: Path, store_kit: SimpleNamespace) -> None:
+    root = store_kit.ingested(tmp_path / "store")
+    assert repr(open_store(root)) == f"Store({str(root)!r})"
+
+
+def test_sql_calls_share_one_connection_until_the_store_changes(tmp_path: Path, store_kit: SimpleNamespace,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    root = store_kit.ingested(tmp_path / "store")
+    opened: list[object] = []
+    connect = Store.connect
+
+    def counting(self: Store) -> object:
+        opened.append(self)
+        return connect(self)
+
+    monkeypatch.setattr(Store, "connect", counting)
+    with open_store(root) as store:
+        for _ in range(5):
+            assert store.sql("select count(*) as n from episodes").column("n").to_pylist() == [2]
+        assert len(opened) == 1
+        # A new episode (a new part, and a model directory that did not exist) shows up in the next call.
+        logs = store_kit.make_logs(tmp_path / "more", models=("new@8", "new@9"), seed=50)
+        assert ingest_paths([logs], root, jobs=1).quarantined == 0
+        assert store.sql("select count(*) as n from episodes").column("n").to_pylist() == [4]
+        assert len(opened) == 2
+        assert store.sql("select count(distinct model) as n from outcome").column("n").to_pylist() == [4]
+        assert len(opened) == 2
+    assert store._con is None  # closed by the with-block  # noqa: SLF001
+    assert store.sql("select 1 as one").column("one").to_pylist() == [1]  # and usable again
+    store.close()
+
+
+def test_a_part_removed_between_calls_is_not_read(tmp_path: Path, store_kit: SimpleNamespace) -> None:
+    root = store_kit.ingested(tmp_path / "store")
+    store = open_store(root)
+    assert store.sql("select count(*) as n from detections").column("n").to_pylist()[0] > 0
+    for part in root.glob("tables/detections/*/*.parquet"):
+        part.unlink()
+    # The cached connection's file list named them; it must be rebuilt, not fail or read stale data.
+    assert store.sql("select count(*) as n from detections").column("n").to_pylist() == [0]
+    store.close()
+
+
+def test_unknown_table_is_a_key_error_listing_the_known_ones(tmp_path: Path, store_kit: SimpleNamespace) -> None:
+    store = open_store(store_kit.ingested(tmp_path / "store"))
+    with pytest.raises(KeyError) as info:
+        store.table("detection")
+    assert isinstance(info.value, UnknownTableError) and isinstance(info.value, SchemaMismatchError)
+    message = str(info.value)
+    assert message.startswith("table 'detection': unknown table (known: ")
+    assert all(name in message for name in TABLES)
+
+
+def test_a_store_left_open_does_not_crash_the_interpreter_at_exit(
+        tmp_path: Path, store_kit: SimpleNamespace, as_reader: Callable[..., subprocess.CompletedProcess[str]],
+) -> None:
+    # DuckDB aborted the process ("terminate called after throwing ...", exit -6) when Store's connection was
+    # still open as Python finalized; seen with the CLI on a moved, read-only store, which this reproduces.
+    root = store_kit.ingested(tmp_path / "store").rename(tmp_path / "moved")
+    for _ in range(2):
+        res = as_reader("query", "select count(*) as n from detections", "--store", str(root), "--format", "csv",
+                        store=root, cwd=tmp_path)
+        assert res.returncode == 0 and res.stdout.splitlines()[0] == '"n"', (res.returncode, res.stderr)
