@@ -38,12 +38,13 @@ def _blocks(text: str, lang: str) -> list[str]:
 
 
 def shell_queries(text: str) -> list[list[str]]:
-    """The arguments after ``loopgap`` of every ``$ loopgap query ...`` line of the console blocks."""
+    """The arguments after ``loopgap`` of every ``[$ ]loopgap query ...`` line of the shell blocks."""
     out = []
-    for block in _blocks(text, "console"):
+    for block in _blocks(text, "(?:console|bash|sh|shell)"):
         for line in block.splitlines():
-            if line.startswith("$ loopgap query "):
-                out.append(shlex.split(line[2:], comments=True)[1:])
+            command = line.removeprefix("$ ")
+            if command.startswith("loopgap query "):
+                out.append(shlex.split(command, comments=True)[1:])
     return out
 
 
