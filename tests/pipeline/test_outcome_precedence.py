@@ -9,8 +9,11 @@ import os
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
+from urllib.parse import unquote
 
+import pandas as pd
 import polars as pl
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
@@ -18,15 +21,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from loopgap.cli import cli
-from loopgap.errors import StoreError
+from loopgap.errors import QueryError, StoreError
 from loopgap.ingest import ingest_paths
 from loopgap.pipeline.plan import stale_lines
 from loopgap.pipeline.runner import build_study, current_plan, recompute, store_status
 from loopgap.pipeline.stages import choose_outcomes
 from loopgap.store import open_store
-from loopgap.store.layout import part_path
+from loopgap.store.io import stored_partition_columns
+from loopgap.store.layout import part_path, table_files
 from loopgap.store.manifest import Manifest
-from loopgap.store.schemas import polars_schema
+from loopgap.store.schemas import BASE_TABLES, polars_schema
 
 T0 = 1_700_000_000
 _INFRACTIONS = ("collisions_layout", "collisions_pedestrian", "collisions_vehicle", "outside_route_lanes",
@@ -169,6 +173,14 @@ def test_a_version_1_store_is_upgraded_not_read_with_nulls(study_store: Path, pi
         path = part_path(study_store, "outcomes", e.source_id, {"model": e.model or ""})
         pq.write_table(pq.read_table(path).drop_columns(["recorded_at"]), path)  # the v1 layout
         manifest.put(type(e)(**{**e.__dict__, "schema_version": 1}))
+    # v1 also kept the partition column inside every file, beside the model=<m> directory name.
+    for table in BASE_TABLES:
+        for path in table_files(study_store, table):
+            t = pq.read_table(path)
+            model = unquote(path.parent.name.partition("=")[2])
+            pq.write_table(t.add_column(0, "model", pa.array([model] * t.num_rows, pa.string())), path)
+    with pytest.raises(QueryError, match="schema v1.*upgrade the store in place"):
+        open_store(study_store).sql("select count(*) from outcome")
     status = store_status(study_store, pipeline_cfg)
     assert "15 manifest entries written by store schema v1" in status.upgrade
     with pytest.raises(StoreError, match="upgrade the store in place"):
@@ -184,3 +196,7 @@ def test_a_version_1_store_is_upgraded_not_read_with_nulls(study_store: Path, pi
     want = {x.source_id: datetime.fromtimestamp(x.mtime_ns // 1000 / 1e6, UTC) for x in after.entries.values()}
     assert dict(zip(rows["source_id"], rows["recorded_at"], strict=True)) == want
     assert store_status(study_store, pipeline_cfg).upgrade == ""
+    for table in BASE_TABLES:  # every part in the v2 layout: pandas reads the folder (it refused v1's)
+        assert not any(stored_partition_columns(p, table) for p in table_files(study_store, table)), table
+    assert len(pd.read_parquet(study_store / "tables" / "detections")) == \
+        open_store(study_store).table("detections").collect().height

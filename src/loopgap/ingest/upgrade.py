@@ -6,7 +6,9 @@ part has no such column; read as it is, it would give NULLs, which sort last and
 of several runs wins. Its manifest entry kept the file's ``mtime_ns`` from when it was ingested (the value a
 version-2 ingest records), so each such part is rewritten with it, and only then is its entry marked as the
 current version: a run killed in between leaves the entry old, and the next run rewrites the part again
-with the same value. Nothing else changes; episode ids and fingerprints stay, so no episode is recomputed.
+with the same value. Version 2 also keeps the partition column (``model``) out of the files, in the
+``model=<m>`` directory names only, so every part that still holds it is rewritten without it (rows
+unchanged). Nothing else changes; episode ids and fingerprints stay, so no episode is recomputed.
 
 Commands that only read (``status``, ``report``, the store-wide stages) refuse an older store with a one-line
 message instead (:func:`outdated_message`).
@@ -19,26 +21,12 @@ from pathlib import Path
 
 from loopgap.errors import StoreError
 from loopgap.ingest.outcome import with_recorded_at
-from loopgap.store.io import commit, stage
-from loopgap.store.manifest import Manifest, ManifestEntry
-from loopgap.store.schemas import SCHEMA_VERSION
+from loopgap.store.io import commit, rewrite_without_partitions, stage
+from loopgap.store.layout import part_path, table_files
+from loopgap.store.manifest import Manifest, outdated, outdated_message
+from loopgap.store.schemas import DERIVED_TABLES, SCHEMA_VERSION
 
-
-def outdated(manifest: Manifest) -> list[ManifestEntry]:
-    """The stored (not quarantined) entries written by an older schema version, in source_id order."""
-    return sorted((e for e in manifest.entries.values()
-                   if e.status != "quarantined" and e.schema_version < SCHEMA_VERSION), key=lambda e: e.source_id)
-
-
-def outdated_message(manifest: Manifest) -> str:
-    """One line saying the store must be upgraded first (empty when it is current)."""
-    old = outdated(manifest)
-    if not old:
-        return ""
-    versions = ", ".join(f"v{v}" for v in sorted({e.schema_version for e in old}))
-    return (f"{len(old)} manifest entr{'y' if len(old) == 1 else 'ies'} written by store schema {versions} (this "
-            f"loopgap writes v{SCHEMA_VERSION}: outcomes.recorded_at); run `loopgap recompute` or `loopgap "
-            "ingest` to upgrade the store in place")
+__all__ = ["outdated", "outdated_message", "upgrade_store"]
 
 
 def upgrade_store(root: str | Path, manifest: Manifest | None = None) -> int:
@@ -62,6 +50,11 @@ def upgrade_store(root: str | Path, manifest: Manifest | None = None) -> int:
     old = outdated(manifest)
     if not old:
         return 0
+    # Derived parts have no manifest entries: those of the older layout are rewritten first, while the
+    # entries still say v1, so an interrupted upgrade comes back here.
+    for table in DERIVED_TABLES:
+        for path in table_files(root, table):
+            rewrite_without_partitions(path, table)
     import polars as pl
 
     from loopgap.store.api import Store
@@ -74,5 +67,10 @@ def upgrade_store(root: str | Path, manifest: Manifest | None = None) -> int:
             model = next(m for t, m in entry.parts if t == "outcomes")
             commit([stage(root, "outcomes", with_recorded_at(part, entry.mtime_ns), name=entry.source_id,
                           partition={"model": model})])
+        # Version 2 also keeps partition columns (model) out of the files, in the directory names only.
+        for table, model in entry.parts:
+            path = part_path(root, table, entry.source_id, {"model": model})
+            if path.is_file():
+                rewrite_without_partitions(path, table)
         manifest.put(dataclasses.replace(entry, schema_version=SCHEMA_VERSION))
     return len(old)

@@ -24,9 +24,9 @@ import polars as pl
 import pyarrow as pa
 
 from loopgap.config import QueryConfig
-from loopgap.errors import StoreError
+from loopgap.errors import QueryError, StoreError
 from loopgap.store.layout import CATALOG_FILE, manifest_dir, table_dir, table_files
-from loopgap.store.manifest import Manifest
+from loopgap.store.manifest import Manifest, outdated_message
 from loopgap.store.sandbox import SandboxedConnection
 from loopgap.store.schemas import TABLES, polars_schema, spec
 
@@ -149,7 +149,14 @@ class Store:
                 self._con = self.connect()
                 self._con_state = state
                 _OPEN.add(self)
-            return self._con.sql(query, params, timeout_s=timeout_s)
+            try:
+                return self._con.sql(query, params, timeout_s=timeout_s)
+            except QueryError as exc:
+                # A store of an older schema version fails in DuckDB's words (a column not found); say why.
+                stale = outdated_message(Manifest(self.root))
+                if stale:
+                    raise QueryError(f"{exc.problem}; {stale}") from None
+                raise
 
     def sql_polars(self, query: str, params: dict[str, object] | None = None, *,
                    timeout_s: float | None = None) -> pl.DataFrame:

@@ -121,7 +121,10 @@ def view_sql(table: str, source: Source, guard: str | None = None) -> str:
         else:
             hive = "hive_partitioning = false"
         where = f" WHERE {guard}" if guard else ""
-        return f"SELECT {cols} FROM read_parquet({_paths_literal(source)}, {hive}, union_by_name = true){where}"
+        # Not union_by_name: every part is conformed to the schema before it is written, so the files agree,
+        # and merging schemas by name doubled a scan's cost over 576 parts (0.11 s -> 0.23 s). A store of an
+        # older schema version is upgraded (by ingest or recompute) before it is read.
+        return f"SELECT {cols} FROM read_parquet({_paths_literal(source)}, {hive}){where}"
     typed = ", ".join(f"CAST(NULL AS {duckdb_type(f.type)}) AS {_ident(f.name)}" for f in s.schema)
     return f"SELECT {typed} WHERE false"
 

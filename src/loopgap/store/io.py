@@ -116,7 +116,7 @@ def read_part(path: str | Path, table: str, columns: Sequence[str] | None = None
     s = spec(table)
     wanted = list(columns) if columns is not None else s.schema.names
     path = Path(path)
-    values = {k: v for k, v in (_segment(d) for d in path.parents[: len(s.partition_by)]) if k in s.partition_by}
+    values = _values(path, table)
     stored = pq.ParquetFile(path).schema_arrow.names
     data = pq.read_table(path, columns=[c for c in wanted if c in stored], use_threads=False)
     for key in s.partition_by:
@@ -124,6 +124,42 @@ def read_part(path: str | Path, table: str, columns: Sequence[str] | None = None
             data = data.append_column(s.schema.field(key),
                                       pa.array([values[key]] * data.num_rows, s.schema.field(key).type))
     return data.select(wanted)
+
+
+def stored_partition_columns(path: str | Path, table: str) -> list[str]:
+    """The partition columns a part holds in the file itself (written before they moved to the path)."""
+    stored = set(pq.ParquetFile(path).schema_arrow.names)
+    return [k for k in spec(table).partition_by if k in stored]
+
+
+def rewrite_without_partitions(path: str | Path, table: str) -> bool:
+    """Rewrite one part of an older layout atomically without the partition columns in the file.
+
+    Its rows are unchanged (read back by :func:`read_part`, they are the same). Call it with the lock of
+    whoever writes the table held.
+
+    Returns:
+        Whether the part had to be rewritten.
+    """
+    path = Path(path)
+    if not stored_partition_columns(path, table):
+        return False
+    data = conform(pq.read_table(path, use_threads=False), table)
+    values = {k: data.column(k)[0].as_py() if data.num_rows else _values(path, table)[k]
+              for k in spec(table).partition_by}
+    tmp = temp_path(path)
+    try:
+        write_parquet(_without_partition(data, table, values), tmp, table)
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return True
+
+
+def _values(path: Path, table: str) -> dict[str, str]:
+    keys = spec(table).partition_by
+    return {k: v for k, v in (_segment(d) for d in path.parents[: len(keys)]) if k in keys}
 
 
 def _segment(directory: Path) -> tuple[str, str]:

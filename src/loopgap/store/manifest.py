@@ -22,6 +22,7 @@ import orjson
 
 from loopgap.store.io import atomic_write_bytes
 from loopgap.store.layout import derived_state_path, manifest_dir, manifest_files
+from loopgap.store.schemas import SCHEMA_VERSION
 
 Status = Literal["ok", "incomplete", "quarantined"]
 Kind = Literal["mcap", "leaderboard"]
@@ -172,3 +173,21 @@ class DerivedState:
         """Replace a stage's fingerprints atomically."""
         atomic_write_bytes(derived_state_path(self.root, stage),
                            orjson.dumps(dict(sorted(fingerprints.items())), option=orjson.OPT_INDENT_2))
+
+
+def outdated(manifest: Manifest) -> list[ManifestEntry]:
+    """The stored (not quarantined) entries written by an older schema version, in source_id order."""
+    return sorted((e for e in manifest.entries.values()
+                   if e.status != "quarantined" and e.schema_version < SCHEMA_VERSION), key=lambda e: e.source_id)
+
+
+def outdated_message(manifest: Manifest) -> str:
+    """One line saying the store must be upgraded first (empty when it is current)."""
+    old = outdated(manifest)
+    if not old:
+        return ""
+    versions = ", ".join(f"v{v}" for v in sorted({e.schema_version for e in old}))
+    return (f"{len(old)} manifest entr{'y' if len(old) == 1 else 'ies'} written by store schema {versions} (this "
+            f"loopgap writes v{SCHEMA_VERSION}: outcomes.recorded_at, model in directory names only); run "
+            "`loopgap recompute` or `loopgap "
+            "ingest` to upgrade the store in place")

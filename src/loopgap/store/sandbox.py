@@ -4,9 +4,9 @@ A store is shared, and its SQL users are not trusted with it (docs/security.md).
 file, attach databases, load extensions and change its own limits, so each query gets a fresh in-memory
 DuckDB that is closed off with DuckDB's own settings before the user's SQL reaches it:
 
-* ``enable_external_access = false`` with ``allowed_paths`` = the store's part and manifest files present
-  when the connection opened: nothing else can be read (``read_csv('/etc/passwd')``, ``glob('/**')``),
-  attached, exported, or written outside those files;
+* ``enable_external_access = false`` with ``allowed_directories`` = the store's ``tables/``, ``derived/``
+  and ``manifest/`` folders: nothing else can be read (``read_csv('/etc/passwd')``, ``glob('/**')``),
+  attached, exported, or written outside them;
 * ``lock_configuration = true`` after ``memory_limit``, ``threads`` and ``temp_directory = ''`` (no
   spilling, so nothing is written to disk), extension auto-install and auto-load off, replacement scans of
   Python variables off: ``SET`` and ``PRAGMA`` cannot undo any of it;
@@ -34,7 +34,7 @@ import pyarrow as pa
 from loopgap.config import QueryConfig
 from loopgap.errors import QueryError
 from loopgap.store.catalog import Source, create_views
-from loopgap.store.layout import glob_escape, manifest_files, table_files
+from loopgap.store.layout import glob_escape, manifest_dir, manifest_files, table_files
 from loopgap.store.schemas import TABLES
 from loopgap.store.views import VIEWS
 
@@ -164,13 +164,15 @@ class SandboxedConnection:
         self.cfg = cfg or QueryConfig()
         root_abs = self.root.resolve()
         sources: dict[str, Source] = {}
-        allowed: list[str] = []
         for name, files in [*((t, table_files(root_abs, t)) for t in TABLES), ("manifest", manifest_files(root_abs))]:
-            escaped = [glob_escape(p) for p in files]
-            sources[name] = escaped or None
-            # DuckDB checks the path as written and, for a glob, each file it expands to: an escaped name
-            # (``st[[]ab]``) and the file it names (``st[ab]``) must both be allowed.
-            allowed += escaped + [str(p) for p in files if str(p) not in escaped]
+            sources[name] = [glob_escape(p) for p in files] or None
+        # The store's three folders, not its thousands of files: DuckDB checks every path it opens against
+        # the list, and setting a list of 5,762 paths (a Longest6 store) took 0.12 s per connection. Nothing
+        # outside them can be read; inside, there is nothing but the store's own files. DuckDB checks the
+        # path as written and, for a glob, each file it expands to: an escaped name (``st[[]ab]``) and the
+        # file it names (``st[ab]``) must both be allowed.
+        folders = [root_abs / "tables", root_abs / "derived", manifest_dir(root_abs)]
+        allowed = sorted({f"{form}/" for d in folders for form in (str(d), glob_escape(d))})
         self._sources = sources
         self._bound: set[str] = set()
         self._con = duckdb.connect(":memory:")
@@ -180,7 +182,8 @@ class SandboxedConnection:
             for setting, value in (("memory_limit", memory_limit(self.cfg)), ("threads", threads(self.cfg)),
                                    ("temp_directory", ""), ("autoinstall_known_extensions", False),
                                    ("autoload_known_extensions", False), ("python_enable_replacements", False),
-                                   ("allowed_paths", allowed), ("enable_external_access", False)):
+                                   ("parquet_metadata_cache", True),
+                                   ("allowed_directories", allowed), ("enable_external_access", False)):
                 self._con.execute(f"SET {setting} = $v", {"v": value})
             # Typed empty views now, real ones when a query names them (:meth:`_bind`): DuckDB binds a view,
             # reading every part's footer, when it is created, which for all tables costs more than most queries.
