@@ -15,8 +15,12 @@ Then the same queries on a connection opened once (``Store.connect()`` against a
 connection), which leaves out the fixed cost of starting a DuckDB instance: the sandbox's effect on running a
 query (its settings, the statement check, the timer, the capped result collection).
 
+Last, the issue-13 target: 20 consecutive :meth:`Store.sql` calls on the demo store (192 episodes; built once
+with ``run_demo`` under ``build/bench_query/``, or ``--demo-store PATH``) in under 0.5 s in all, against the
+same 20 calls each on a new connection (what every call cost before the Store kept one).
+
 Ratios below 1 are faster than the baseline. Run: ``.venv/bin/python benchmarks/bench_query.py`` (about a
-minute on two cores; ``--logs N`` for another size).
+minute on two cores, plus about two the first time, to build the demo store; ``--logs N`` for another size).
 """
 
 from __future__ import annotations
@@ -66,10 +70,57 @@ def plain_sources(root: Path) -> dict[str, list[str]]:
     return sources
 
 
+DEMO_CACHE = Path(__file__).resolve().parents[1] / "build" / "bench_query"
+#: Ordinary notebook queries, run in turn 20 times in all.
+NOTEBOOK = (
+    "select model, avg(driving_score) as ds from outcome group by model order by model",
+    "select model, value from model_metrics where metric = 'NDS' and class = 'all' and distance_bin = 'all' "
+    "and aggregation = 'route_mean' order by model",
+    "select count(*) as n from detections where score > 0.5",
+    "select route_id, min(driving_score) as worst from outcome group by route_id order by worst limit 5",
+)
+
+
+def demo_store() -> Path:
+    """The demo study's store, built once with the demo's own code (``loopgap demo`` at its default size)."""
+    from loopgap.config import AppConfig
+    from loopgap.demo import run_demo
+
+    root = DEMO_CACHE / "store"
+    if not (DEMO_CACHE / "complete").exists():
+        print(f"building the demo store under {DEMO_CACHE} (about two minutes, once)", flush=True)
+        run_demo(DEMO_CACHE, AppConfig())
+        (DEMO_CACHE / "complete").touch()
+    return root
+
+
+def repeated_calls(root: Path) -> None:
+    calls = [NOTEBOOK[i % len(NOTEBOOK)] for i in range(20)]
+
+    def kept() -> None:
+        with open_store(root) as store:
+            for q in calls:
+                store.sql(q)
+
+    def fresh() -> None:
+        store = open_store(root)
+        for q in calls:
+            with store.connect() as con:
+                con.sql(q)
+
+    kept()  # warm the OS's file cache for both
+    t_kept, t_fresh = best(kept, reps=5), best(fresh, reps=5)
+    print(f"20 consecutive Store.sql calls on the demo store ({root}): {t_kept:.3f} s in all (target < 0.5 s: "
+          f"{'met' if t_kept < 0.5 else 'NOT met'}); a new connection per call: {t_fresh:.3f} s; "
+          f"ratio {t_kept / t_fresh:.2f}\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--logs", type=int, default=24)
+    ap.add_argument("--demo-store", type=Path, default=None, help="an existing demo store (default: build one)")
     args = ap.parse_args()
+    repeated_calls(args.demo_store or demo_store())
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
         logs = tmp / "logs"
@@ -84,7 +135,9 @@ def main() -> None:
         print(f"store: {args.logs} episodes, {n_det} detections")
 
         def sandbox(q: str) -> object:
-            return store.sql(q)
+            # A fresh Store per call, as `loopgap query` runs: the connection's cost is included.
+            with open_store(root) as fresh:
+                return fresh.sql(q)
 
         def catalog(q: str) -> object:
             con = duckdb.connect(str(root / CATALOG_FILE), read_only=True)
