@@ -6,12 +6,13 @@ import subprocess
 from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import pytest
 
 from loopgap.errors import SchemaMismatchError, UnknownTableError
 from loopgap.ingest import ingest_paths
-from loopgap.store import Store, open_store
+from loopgap.store import api, open_store
 from loopgap.store.schemas import TABLES
 
 
@@ -24,13 +25,13 @@ def test_sql_calls_share_one_connection_until_the_store_changes(tmp_path: Path, 
                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     root = store_kit.ingested(tmp_path / "store")
     opened: list[object] = []
-    connect = Store.connect
 
-    def counting(self: Store) -> object:
-        opened.append(self)
-        return connect(self)
+    class Counting(api.SandboxedConnection):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            opened.append(self)
+            super().__init__(*args, **kwargs)
 
-    monkeypatch.setattr(Store, "connect", counting)
+    monkeypatch.setattr(api, "SandboxedConnection", Counting)
     with open_store(root) as store:
         for _ in range(5):
             assert store.sql("select count(*) as n from episodes").column("n").to_pylist() == [2]
@@ -44,6 +45,9 @@ def test_sql_calls_share_one_connection_until_the_store_changes(tmp_path: Path, 
         assert len(opened) == 2
     assert store._con is None  # closed by the with-block  # noqa: SLF001
     assert store.sql("select 1 as one").column("one").to_pylist() == [1]  # and usable again
+    # The kept connection copies the small tables into memory; what it answers is what the files hold.
+    assert store.sql("select count(*) as n from outcomes").column("n").to_pylist() == \
+        [open_store(root).table("outcomes").collect().height]
     store.close()
 
 
@@ -78,3 +82,16 @@ def test_a_store_left_open_does_not_crash_the_interpreter_at_exit(
         res = as_reader("query", "select count(*) as n from detections", "--store", str(root), "--format", "csv",
                         store=root, cwd=tmp_path)
         assert res.returncode == 0 and res.stdout.splitlines()[0] == '"n"', (res.returncode, res.stderr)
+
+
+def test_the_kept_connections_in_memory_copies_answer_as_the_files_do(tmp_path: Path,
+                                                                      store_kit: SimpleNamespace) -> None:
+    # Store.sql reads small tables into memory once (sandbox CACHE_MAX_BYTES); every column and row must be
+    # what a connection that reads the files gives, types included.
+    root = store_kit.ingested(tmp_path / "store")
+    with open_store(root) as store, store.connect() as files:
+        for table in ("episodes", "outcomes", "events", "outcome", "frames"):
+            q = f"select * from {table} order by all"
+            kept, read = store.sql(q), files.sql(q)
+            assert kept.num_rows > 0 and kept.equals(read), table
+        assert "_cache" in store.sql("select distinct schema_name from duckdb_tables()").column(0).to_pylist()

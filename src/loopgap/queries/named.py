@@ -482,9 +482,9 @@ def run_named(root: Store | str | Path | None, name: str, params: Mapping[str, o
     values = bind(query, params or {})
     if isinstance(root, Store):
         return root.sql(query.sql, values, timeout_s=timeout_s)
-    # Closed here, not at exit: a CLI process that exited with its DuckDB connection open aborted now and then.
-    with open_store(root, cfg) as store:
-        return store.sql(query.sql, values, timeout_s=timeout_s)
+    # One query on its own connection (see run_query).
+    with open_store(root, cfg).connect() as con:
+        return con.sql(query.sql, values, timeout_s=timeout_s)
 
 
 #: The lines around the generated list of queries in docs/queries.md.

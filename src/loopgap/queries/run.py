@@ -39,9 +39,10 @@ def run_query(root: str | Path | None, sql: str, cfg: QueryConfig | None = None,
     """
     if not sql.strip():
         raise QueryError("empty query")
-    # Closed here, not at exit: a CLI process that exited with its DuckDB connection open aborted now and then.
-    with open_store(root, cfg) as store:
-        return store.sql(sql, timeout_s=timeout_s)
+    # One query on its own connection, closed here: a CLI process that exited with its DuckDB connection open
+    # aborted now and then, and Store.sql's kept connection copies small tables for the queries after it.
+    with open_store(root, cfg).connect() as con:
+        return con.sql(sql, timeout_s=timeout_s)
 
 
 def write_result(data: bytes, out: str | Path) -> None:

@@ -24,9 +24,9 @@ import polars as pl
 import pyarrow as pa
 
 from loopgap.config import QueryConfig
-from loopgap.errors import QueryError, StoreError
+from loopgap.errors import StoreError
 from loopgap.store.layout import CATALOG_FILE, manifest_dir, table_dir, table_files
-from loopgap.store.manifest import Manifest, outdated_message
+from loopgap.store.manifest import Manifest
 from loopgap.store.sandbox import SandboxedConnection
 from loopgap.store.schemas import TABLES, polars_schema, spec
 
@@ -146,17 +146,10 @@ class Store:
                 if self._con is not None:
                     self._con.close()
                     self._con = None
-                self._con = self.connect()
+                self._con = SandboxedConnection(self.root, self.query, cache_small=True)
                 self._con_state = state
                 _OPEN.add(self)
-            try:
-                return self._con.sql(query, params, timeout_s=timeout_s)
-            except QueryError as exc:
-                # A store of an older schema version fails in DuckDB's words (a column not found); say why.
-                stale = outdated_message(Manifest(self.root))
-                if stale:
-                    raise QueryError(f"{exc.problem}; {stale}") from None
-                raise
+            return self._con.sql(query, params, timeout_s=timeout_s)
 
     def sql_polars(self, query: str, params: dict[str, object] | None = None, *,
                    timeout_s: float | None = None) -> pl.DataFrame:

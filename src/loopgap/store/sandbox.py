@@ -35,12 +35,16 @@ from loopgap.config import QueryConfig
 from loopgap.errors import QueryError
 from loopgap.store.catalog import Source, create_views
 from loopgap.store.layout import glob_escape, manifest_dir, manifest_files, table_files
+from loopgap.store.manifest import Manifest, outdated_message
 from loopgap.store.schemas import TABLES
 from loopgap.store.views import VIEWS
 
 #: Statement types a query may have. DuckDB parses DESCRIBE, SHOW, SUMMARIZE, FROM-first, VALUES and
 #: UNPIVOT as SELECT; PIVOT is a MULTI statement (it creates a type first) and is refused with the rest.
 ALLOWED_STATEMENTS = frozenset({duckdb.StatementType.SELECT})
+#: A table whose parts hold at most this many bytes is read into memory when a query first names it
+#: (:meth:`SandboxedConnection._cache_if_small`): episodes, outcomes, events and the per-model tables.
+CACHE_MAX_BYTES = 16 << 20
 #: Rows per Arrow batch while a result is collected (its size is checked after each batch).
 _BATCH_ROWS = 1 << 16
 
@@ -154,18 +158,22 @@ class SandboxedConnection:
     Args:
         root: Store root.
         cfg: Limits (timeout, memory, threads).
+        cache_small: Read small tables into memory when first named (for a connection kept across queries).
 
     Raises:
         QueryError: DuckDB refused to open the store's files.
     """
 
-    def __init__(self, root: str | Path, cfg: QueryConfig | None = None) -> None:
+    def __init__(self, root: str | Path, cfg: QueryConfig | None = None, *, cache_small: bool = False) -> None:
         self.root = Path(root)
         self.cfg = cfg or QueryConfig()
+        self._cache_small = cache_small
         root_abs = self.root.resolve()
         sources: dict[str, Source] = {}
+        self._paths: dict[str, list[Path]] = {}
         for name, files in [*((t, table_files(root_abs, t)) for t in TABLES), ("manifest", manifest_files(root_abs))]:
             sources[name] = [glob_escape(p) for p in files] or None
+            self._paths[name] = files
         # The store's three folders, not its thousands of files: DuckDB checks every path it opens against
         # the list, and setting a list of 5,762 paths (a Longest6 store) took 0.12 s per connection. Nothing
         # outside them can be read; inside, there is nothing but the store's own files. DuckDB checks the
@@ -209,6 +217,16 @@ class SandboxedConnection:
         Raises:
             QueryError: Refused, failed, timed out, out of memory, or a result larger than the memory limit.
         """
+        try:
+            return self._sql(query, params, timeout_s)
+        except QueryError as exc:
+            # A store of an older schema version fails in DuckDB's words (a column not found); say why.
+            stale = outdated_message(Manifest(self.root)) if "Binder Error" in exc.problem else ""
+            if stale:
+                raise QueryError(f"{exc.problem}; {stale}") from None
+            raise
+
+    def _sql(self, query: str, params: dict[str, object] | None, timeout_s: float | None) -> pa.Table:
         check_statement(query)
         timeout = timeout_s if timeout_s is not None else self.cfg.timeout_s
         if not 0 < timeout < float("inf"):
@@ -266,6 +284,30 @@ class SandboxedConnection:
         if wanted:
             create_views(self._con, {name: self._sources[name] for name in wanted}, only=wanted)
             self._bound |= wanted
+            if self._cache_small:
+                for name in sorted(wanted & TABLES.keys()):
+                    self._cache_if_small(name)
+
+    def _cache_if_small(self, name: str) -> None:
+        """Read a small table into memory once, so later queries on this connection do not reopen its files.
+
+        A store holds one part per episode, so a 576-row ``outcomes`` is 576 files, and reading them costs
+        about 0.17 ms each, every query (25 of the 38 ms of ``from outcome`` on the demo store). The copy
+        lives in this connection's own in-memory database (schema ``_cache``, out of ``SHOW TABLES``), so
+        it is as current as the view's file list, which is fixed when the connection opens. Only for a
+        connection that runs many queries (:meth:`Store.sql`'s): copying every column costs more than one
+        query that reads a few.
+        """
+        files = self._paths.get(name) or []
+        try:
+            size = sum(p.stat().st_size for p in files)
+        except OSError:
+            return
+        if not files or size > CACHE_MAX_BYTES:
+            return
+        self._con.execute("CREATE SCHEMA IF NOT EXISTS _cache")
+        self._con.execute(f'CREATE OR REPLACE TABLE _cache."{name}" AS SELECT * FROM "{name}"')
+        self._con.execute(f'CREATE OR REPLACE VIEW "{name}" AS SELECT * FROM _cache."{name}"')
 
     def _interrupt(self) -> None:
         # Under the lock, so that a timer firing as its query ends cannot interrupt the next one.
