@@ -41,6 +41,7 @@ LOCK_FILE = ".lock"
 TMP_SUFFIX = ".tmp"
 #: DuckDB's glob characters, each replaced by a one-character class that matches only itself.
 _GLOB_ESCAPES = {"[": "[[]", "*": "[*]", "?": "[?]"}
+_GLOB_TABLE = str.maketrans(_GLOB_ESCAPES)
 
 
 def temp_path(final: Path) -> Path:
@@ -80,7 +81,8 @@ def part_path(root: str | Path, table: str, name: str, partition: Mapping[str, s
 
 def glob_escape(path: str | Path) -> str:
     """``path`` as a DuckDB glob that matches exactly that path (``st[ab]`` -> ``st[[]ab]``)."""
-    return "".join(_GLOB_ESCAPES.get(c, c) for c in str(path))
+    # str.translate, not a join over characters: a Longest6 store's 5,762 paths took 0.27 s per connection.
+    return str(path).translate(_GLOB_TABLE)
 
 
 def table_glob(root: str | Path, table: str) -> str:
@@ -91,9 +93,24 @@ def table_glob(root: str | Path, table: str) -> str:
 
 
 def table_files(root: str | Path, table: str) -> list[Path]:
-    """Every part of a table, sorted."""
-    depth = len(spec(table).partition_by)
-    return sorted(table_dir(root, table).glob("/".join(["*"] * depth + ["*.parquet"])))
+    """Every part of a table, sorted (as paths sort: by their parts).
+
+    With ``os.scandir`` rather than ``Path.glob``, which for a Longest6 store's 5,762 parts cost 40 ms a
+    listing (every query lists them).
+    """
+    dirs = [str(table_dir(root, table))]
+    for _ in spec(table).partition_by:
+        dirs = [e.path for d in dirs for e in _entries(d) if e.is_dir()]
+    files = [e.path for d in dirs for e in _entries(d) if e.name.endswith(".parquet") and e.is_file()]
+    return [Path(p) for p in sorted(files, key=lambda p: p.split("/"))]
+
+
+def _entries(d: str) -> list[os.DirEntry[str]]:
+    try:
+        with os.scandir(d) as it:
+            return list(it)
+    except (FileNotFoundError, NotADirectoryError, PermissionError):  # as Path.glob: skipped
+        return []
 
 
 def manifest_dir(root: str | Path) -> Path:
