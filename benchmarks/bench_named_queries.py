@@ -5,10 +5,12 @@ recomputed with the library. Building it takes about ten minutes on two cores, s
 ``build/bench_named_queries/`` (under the ignored ``/build/``) and reused; ``--store PATH`` times an existing
 store instead.
 
-Each query runs as a user runs it, ``loopgap.queries.run_named(root, name)`` with its default parameters: the
-store opened, the sandbox set up, the statement run and its result collected. The baseline is
-``select count(*) from episodes`` through the same path (``run_query``), measured in the same run, so the
-difference is the query's own work. Each time is the best of ``--reps`` runs (default 3). The issue's target is
+Each query runs as a user runs it, with its default parameters, two ways: one-shot,
+``loopgap.queries.run_named(root, name)`` (the store opened, the sandbox set up, the statement run and its result
+collected: what ``loopgap query --name`` costs), and in a session, ``run_named(store, name)`` on one open
+:class:`~loopgap.store.Store`, whose kept connection has read the Parquet footers and the small tables before.
+The baseline is ``select count(*) from episodes`` through the same path (``run_query``), measured in the same run, so
+the difference is the query's own work. Each time is the best of ``--reps`` runs (default 3). The issue's target is
 under one second per query on 576 episodes.
 
 Run: ``.venv/bin/python benchmarks/bench_named_queries.py [--store PATH] [--reps 3]``.
@@ -78,22 +80,37 @@ def main() -> int:
           f"{row['matches']:,} matches rows")
     base_s, _ = best(lambda: run_query(root, BASELINE_SQL), args.reps)
     print(f"baseline ({BASELINE_SQL}): {base_s * 1e3:.0f} ms, best of {args.reps}\n")
-    print(f"{'query':28s} {'ms':>7s} {'- baseline':>10s} {'rows':>7s}  < {TARGET_S:g} s")
-    slow = []
-    for name in catalog():
-        try:
-            t, result = best(lambda name=name: run_named(root, name), args.reps)
-        except LoopgapError as exc:  # a store that lacks what a query reads: say so and time the others
-            slow.append(name)
-            print(f"{name:28s} error: {exc}")
-            continue
-        rows = result.num_rows  # type: ignore[attr-defined]
-        ok = t < TARGET_S
-        if not ok:
-            slow.append(name)
-        print(f"{name:28s} {t * 1e3:7.0f} {(t - base_s) * 1e3:10.0f} {rows:7d}  {'yes' if ok else 'NO'}")
-    print(f"\n{len(catalog()) - len(slow)} of {len(catalog())} under {TARGET_S:g} s"
-          + (f"; over or failed: {', '.join(slow)}" if slow else ""))
+    print("one-shot: run_named(root, name), a connection of its own per call (loopgap query --name);\n"
+          "session: run_named(store, name) on one open Store, as in a notebook (its connection is kept, so\n"
+          "Parquet footers and the small tables are read once; best of the calls after the first)\n")
+    print(f"{'query':28s} {'one-shot ms':>11s} {'- baseline':>10s} {'session ms':>10s} {'rows':>7s}  "
+          f"< {TARGET_S:g} s (one-shot / session)")
+    slow: list[str] = []
+    slow_session: list[str] = []
+    from loopgap.store import open_store
+
+    with open_store(root) as store:
+        for name in catalog():
+            try:
+                t, result = best(lambda name=name: run_named(root, name), args.reps)
+                run_named(store, name)  # the session's first call reads what it keeps
+                ts, _ = best(lambda name=name: run_named(store, name), args.reps)
+            except LoopgapError as exc:  # a store that lacks what a query reads: say so and time the others
+                slow.append(name)
+                slow_session.append(name)
+                print(f"{name:28s} error: {exc}")
+                continue
+            rows = result.num_rows  # type: ignore[attr-defined]
+            if t >= TARGET_S:
+                slow.append(name)
+            if ts >= TARGET_S:
+                slow_session.append(name)
+            print(f"{name:28s} {t * 1e3:11.0f} {(t - base_s) * 1e3:10.0f} {ts * 1e3:10.0f} {rows:7d}  "
+                  f"{'yes' if t < TARGET_S else 'NO'} / {'yes' if ts < TARGET_S else 'NO'}")
+    n = len(catalog())
+    print(f"\none-shot: {n - len(slow)} of {n} under {TARGET_S:g} s" + (f" (over: {', '.join(slow)})" if slow else ""))
+    print(f"session: {n - len(slow_session)} of {n} under {TARGET_S:g} s"
+          + (f" (over: {', '.join(slow_session)})" if slow_session else ""))
     return 0
 
 

@@ -16,7 +16,11 @@ WITH collisions AS (
     JOIN ground_truth g
       ON g.episode_id = c.episode_id
      AND g.timestamp_ns BETWEEN c.timestamp_ns - CAST(round($window_s * 1e9) AS BIGINT) AND c.timestamp_ns
-    WHERE g.x_m * g.x_m + g.y_m * g.y_m <= $radius_m * $radius_m
+    -- The box test first: DuckDB pushes it into the scan (a circle it cannot), skipping most rows. It is padded by
+    -- 1 um so that it never drops a box the circle keeps (x*x can round down onto r*r for x a hair above r).
+    WHERE g.x_m BETWEEN -($radius_m + 1e-6) AND $radius_m + 1e-6
+      AND g.y_m BETWEEN -($radius_m + 1e-6) AND $radius_m + 1e-6
+      AND g.x_m * g.x_m + g.y_m * g.y_m <= $radius_m * $radius_m
 ), found AS (
     SELECT episode_id, frame_idx, gt_id
     FROM matches
