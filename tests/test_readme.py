@@ -48,23 +48,30 @@ def shell_queries(text: str) -> list[list[str]]:
     return out
 
 
-def python_queries(text: str) -> list[str]:
-    """The SQL of every ``<x>.sql("...")`` / ``.sql_polars("...")`` call of the Python blocks."""
+def python_calls(text: str) -> list[tuple[str, dict[str, Any] | None]]:
+    """The SQL and the named parameters (a literal dict, if given) of every ``<x>.sql("...")`` /
+    ``.sql_polars("...")`` call of the Python blocks."""
     out = []
     for block in _blocks(text, "python"):
         for node in ast.walk(ast.parse(block)):
             if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
                     and node.func.attr in ("sql", "sql_polars") and node.args
                     and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
-                out.append(node.args[0].value)
+                params = ast.literal_eval(node.args[1]) if len(node.args) > 1 else None
+                out.append((node.args[0].value, params))
     return out
+
+
+def python_queries(text: str) -> list[str]:
+    """The SQL of :func:`python_calls`."""
+    return [sql for sql, _ in python_calls(text)]
 
 
 def test_the_readme_has_the_examples_this_file_tests() -> None:
     # Guards the extraction: a README that gained examples in a shape the parsers miss would pass vacuously.
     text = README.read_text()
     assert len(shell_queries(text)) >= 3 and len(python_queries(text)) >= 2
-    assert text.count("loopgap query \"") == len(shell_queries(text))
+    assert len(re.findall(r"loopgap query (?:\"|--)", text)) == len(shell_queries(text))
     assert text.count('store.sql("') == len(python_queries(text))
 
 
@@ -87,17 +94,24 @@ def _row_count(output: str) -> int:
     return int(match.group(1).replace(",", ""))
 
 
-@pytest.mark.parametrize("args", shell_queries(README.read_text()), ids=lambda a: a[1][:60])
+@pytest.mark.parametrize("args", shell_queries(README.read_text()), ids=lambda a: " ".join(a[1:])[:60])
 def test_shell_example_runs_and_returns_rows(demo: Path, args: list[str]) -> None:
+    if args[1:] == ["--list"]:  # the named queries, not rows
+        from loopgap.queries import catalog
+
+        res = CliRunner().invoke(cli, args)
+        assert res.exit_code == 0, res.output
+        assert all(name in res.output for name in catalog()), res.output
+        return
     res = CliRunner().invoke(cli, [*args, "--store", str(demo / "store")])
     assert res.exit_code == 0, res.output
     assert _row_count(res.output) > 0, res.output
 
 
-@pytest.mark.parametrize("sql", python_queries(README.read_text()), ids=lambda s: s[:60])
-def test_python_example_runs_and_returns_rows(demo: Path, sql: str) -> None:
+@pytest.mark.parametrize(("sql", "params"), python_calls(README.read_text()), ids=lambda s: str(s)[:60])
+def test_python_example_runs_and_returns_rows(demo: Path, sql: str, params: dict[str, Any] | None) -> None:
     with open_store(demo / "store") as store:
-        assert store.sql(sql).num_rows > 0
+        assert store.sql(sql, params).num_rows > 0
 
 
 def _report_nds(demo: Path) -> dict[str, float]:

@@ -45,7 +45,8 @@ PROFILE = settings.get_profile("loopgap-fuzz-full" if FULL else "loopgap-fuzz-ci
 
 #: Columns that legitimately differ between two ingests of the same episode from different bytes or runs.
 RUN_SPECIFIC = ("ingested_at",)
-FILE_SPECIFIC = ("episode_id", "source_id", "source_path", "file_size_bytes", "ingested_at")
+#: recorded_at is the file's mtime: a rewritten copy of a log has its own (the outcome view orders runs by it).
+FILE_SPECIFIC = ("episode_id", "source_id", "source_path", "file_size_bytes", "ingested_at", "recorded_at")
 #: Manifest fields that legitimately differ from run to run.
 MANIFEST_RUN_SPECIFIC = ("ingested_at",)
 

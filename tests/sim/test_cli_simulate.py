@@ -20,9 +20,10 @@ def test_simulate_command(tmp_path: Path) -> None:
 
 
 def test_simulate_command_unknown_model(tmp_path: Path) -> None:
+    # A name that is neither a study model nor a profile is a usage error naming --models (exit 2, issue 13).
     res = CliRunner().invoke(command, ["--out", str(tmp_path), "--models", "yolo@1h"])
-    assert res.exit_code != 0
-    assert "unknown model 'yolo@1h'" in str(res.exception)
+    assert res.exit_code == 2
+    assert "--models" in res.output and "yolo@1h" in res.output, res.output
 
 
 def test_summary_keeps_sampled_names_whole_in_a_piped_terminal(tmp_path: Path) -> None:
