@@ -72,11 +72,12 @@ def test_unknown_table_is_a_key_error_listing_the_known_ones(tmp_path: Path, sto
     assert all(name in message for name in TABLES)
 
 
-def test_a_store_left_open_does_not_crash_the_interpreter_at_exit(
+def test_the_cli_query_does_not_abort_at_exit(
         tmp_path: Path, store_kit: SimpleNamespace, as_reader: Callable[..., subprocess.CompletedProcess[str]],
 ) -> None:
-    # DuckDB aborted the process ("terminate called after throwing ...", exit -6) when Store's connection was
-    # still open as Python finalized; seen with the CLI on a moved, read-only store, which this reproduces.
+    # DuckDB aborted the process now and then ("terminate called after throwing ...", exit -6) when the CLI
+    # exited with its connection still open (Store.sql keeps one); the CLI's one-shot query now closes it
+    # first. Seen on a moved, read-only store, which this reproduces.
     root = store_kit.ingested(tmp_path / "store").rename(tmp_path / "moved")
     for _ in range(2):
         res = as_reader("query", "select count(*) as n from detections", "--store", str(root), "--format", "csv",

@@ -476,15 +476,14 @@ def run_named(root: Store | str | Path | None, name: str, params: Mapping[str, o
         StoreError: No store there.
         QueryError: The query failed, timed out or ran out of memory.
     """
-    from loopgap.store.api import Store, open_store
+    from loopgap.queries.run import run_query
+    from loopgap.store.api import Store
 
     query = get_query(name)
     values = bind(query, params or {})
     if isinstance(root, Store):
         return root.sql(query.sql, values, timeout_s=timeout_s)
-    # One query on its own connection (see run_query).
-    with open_store(root, cfg).connect() as con:
-        return con.sql(query.sql, values, timeout_s=timeout_s)
+    return run_query(root, query.sql, cfg, timeout_s, params=values)
 
 
 #: The lines around the generated list of queries in docs/queries.md.

@@ -8,6 +8,7 @@ line in a :class:`~loopgap.errors.QueryError`.
 from __future__ import annotations
 
 import io
+from collections.abc import Mapping
 from pathlib import Path
 
 import orjson
@@ -24,7 +25,7 @@ FORMATS = ("table", "csv", "json", "parquet")
 
 
 def run_query(root: str | Path | None, sql: str, cfg: QueryConfig | None = None,
-              timeout_s: float | None = None) -> pa.Table:
+              timeout_s: float | None = None, params: Mapping[str, object] | None = None) -> pa.Table:
     """Run ``sql`` over the store at ``root`` (default ``$LOOPGAP_STORE`` or ``./loopgap-store``).
 
     Args:
@@ -32,6 +33,7 @@ def run_query(root: str | Path | None, sql: str, cfg: QueryConfig | None = None,
         sql: One read-only statement.
         cfg: Limits (the ``[query]`` section).
         timeout_s: Overrides ``cfg.timeout_s``.
+        params: DuckDB named parameters (``$name`` in ``sql``).
 
     Raises:
         StoreError: No store there.
@@ -42,7 +44,7 @@ def run_query(root: str | Path | None, sql: str, cfg: QueryConfig | None = None,
     # One query on its own connection, closed here: a CLI process that exited with its DuckDB connection open
     # aborted now and then, and Store.sql's kept connection copies small tables for the queries after it.
     with open_store(root, cfg).connect() as con:
-        return con.sql(sql, timeout_s=timeout_s)
+        return con.sql(sql, dict(params) if params else None, timeout_s=timeout_s)
 
 
 def write_result(data: bytes, out: str | Path) -> None:

@@ -13,10 +13,8 @@ new one when parts were added or removed since (a directory listing's modificati
 
 from __future__ import annotations
 
-import atexit
 import os
 import threading
-import weakref
 from pathlib import Path
 from types import TracebackType
 
@@ -29,17 +27,6 @@ from loopgap.store.layout import CATALOG_FILE, manifest_dir, table_dir, table_fi
 from loopgap.store.manifest import Manifest
 from loopgap.store.sandbox import SandboxedConnection
 from loopgap.store.schemas import TABLES, polars_schema, spec
-
-#: Stores with an open connection. DuckDB aborts the process ("terminate called ... exception not rethrown")
-#: when a connection is still open as the interpreter finalizes, so whatever a notebook or script left open
-#: is closed at exit.
-_OPEN: weakref.WeakSet[Store] = weakref.WeakSet()
-
-
-@atexit.register
-def _close_all() -> None:
-    for store in list(_OPEN):
-        store.close()
 
 
 class Store:
@@ -73,7 +60,6 @@ class Store:
             if self._con is not None:
                 self._con.close()
                 self._con = None
-            _OPEN.discard(self)
 
     def table(self, name: str) -> pl.LazyFrame:
         """A table as a polars LazyFrame with the schema's dtypes (empty if nothing was written yet).
@@ -148,7 +134,6 @@ class Store:
                     self._con = None
                 self._con = SandboxedConnection(self.root, self.query, cache_small=True)
                 self._con_state = state
-                _OPEN.add(self)
             return self._con.sql(query, params, timeout_s=timeout_s)
 
     def sql_polars(self, query: str, params: dict[str, object] | None = None, *,

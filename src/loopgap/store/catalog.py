@@ -228,6 +228,18 @@ def refresh_catalog(root: str | Path) -> Path:
     return final
 
 
+#: :func:`_recorded_state` of a store whose state file is missing or unreadable.
+_UNRECORDED = object()
+
+
+def _recorded_state(root: Path) -> object:
+    """What the last refresh recorded (:func:`_state`), or :data:`_UNRECORDED`."""
+    try:
+        return orjson.loads((root / CATALOG_STATE_FILE).read_bytes())
+    except (OSError, orjson.JSONDecodeError):
+        return _UNRECORDED
+
+
 def catalog_is_current(root: str | Path) -> bool:
     """Whether ``catalog.duckdb`` exists and matches the store (same root, schema, tables with parts).
 
@@ -236,11 +248,8 @@ def catalog_is_current(root: str | Path) -> bool:
     it, so they are not affected.
     """
     root = Path(root)
-    try:
-        old = orjson.loads((root / CATALOG_STATE_FILE).read_bytes())
-    except (OSError, orjson.JSONDecodeError):
-        return False
-    return (root / CATALOG_FILE).is_file() and old == _state(root)
+    old = _recorded_state(root)
+    return old is not _UNRECORDED and (root / CATALOG_FILE).is_file() and old == _state(root)
 
 
 def catalog_moved(root: str | Path) -> bool:
@@ -249,9 +258,8 @@ def catalog_moved(root: str | Path) -> bool:
     Cheap (one small file read), unlike :func:`catalog_is_current`, which lists every part.
     """
     root = Path(root)
-    try:
-        old = orjson.loads((root / CATALOG_STATE_FILE).read_bytes())
-    except (OSError, orjson.JSONDecodeError):
+    old = _recorded_state(root)
+    if old is _UNRECORDED:
         return (root / CATALOG_FILE).is_file()
     return not isinstance(old, dict) or old.get("root") != str(root.resolve())
 

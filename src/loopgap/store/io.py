@@ -20,13 +20,12 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from urllib.parse import unquote
 
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from loopgap.store.layout import TMP_SUFFIX, part_path, table_dir, temp_path
+from loopgap.store.layout import TMP_SUFFIX, part_path, partition_values, table_dir, temp_path
 from loopgap.store.schemas import TABLES, conform, spec
 
 #: Rows per Parquet row group: one group per episode file in practice.
@@ -115,10 +114,10 @@ def read_part(path: str | Path, table: str, columns: Sequence[str] | None = None
     """
     s = spec(table)
     wanted = list(columns) if columns is not None else s.schema.names
-    path = Path(path)
-    values = _values(path, table)
-    stored = pq.ParquetFile(path).schema_arrow.names
-    data = pq.read_table(path, columns=[c for c in wanted if c in stored], use_threads=False)
+    part = pq.ParquetFile(path)
+    stored = part.schema_arrow.names
+    data = part.read(columns=[c for c in wanted if c in stored], use_threads=False)
+    values = partition_values(path, table)
     for key in s.partition_by:
         if key in wanted and key not in stored:
             data = data.append_column(s.schema.field(key),
@@ -145,7 +144,7 @@ def rewrite_without_partitions(path: str | Path, table: str) -> bool:
     if not stored_partition_columns(path, table):
         return False
     data = conform(pq.read_table(path, use_threads=False), table)
-    values = {k: data.column(k)[0].as_py() if data.num_rows else _values(path, table)[k]
+    values = {k: data.column(k)[0].as_py() if data.num_rows else partition_values(path, table)[k]
               for k in spec(table).partition_by}
     tmp = temp_path(path)
     try:
@@ -155,16 +154,6 @@ def rewrite_without_partitions(path: str | Path, table: str) -> bool:
         tmp.unlink(missing_ok=True)
         raise
     return True
-
-
-def _values(path: Path, table: str) -> dict[str, str]:
-    keys = spec(table).partition_by
-    return {k: v for k, v in (_segment(d) for d in path.parents[: len(keys)]) if k in keys}
-
-
-def _segment(directory: Path) -> tuple[str, str]:
-    key, _, value = directory.name.partition("=")
-    return key, unquote(value)
 
 
 @dataclass(frozen=True)

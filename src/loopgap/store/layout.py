@@ -24,7 +24,7 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from urllib.parse import quote
+from urllib.parse import quote, unquote
 
 from loopgap.store.schemas import spec
 
@@ -70,6 +70,17 @@ def partition_dir(root: str | Path, table: str, partition: Mapping[str, str] | N
     for key in s.partition_by:
         d = d / f"{key}={quote(str(partition[key]), safe='@+-_.,~ ')}"
     return d
+
+
+def partition_values(path: str | Path, table: str) -> dict[str, str]:
+    """The partition values a part's path holds: the inverse of :func:`partition_dir` (percent-decoded)."""
+    keys = spec(table).partition_by
+    out = {}
+    for d in Path(path).parents[: len(keys)]:
+        key, _, value = d.name.partition("=")
+        if key in keys:
+            out[key] = unquote(value)
+    return out
 
 
 def part_path(root: str | Path, table: str, name: str, partition: Mapping[str, str] | None = None) -> Path:
