@@ -18,7 +18,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from loopgap.ingest import ingest_paths
-from loopgap.store import open_store
+from loopgap.store import open_store, packs
 from loopgap.store.layout import TMP_SUFFIX, table_files
 from loopgap.store.manifest import Manifest
 from loopgap.store.schemas import BASE_TABLES
@@ -51,13 +51,13 @@ ingest_paths([logs], root, jobs=1)
 """
 
 
-def _parts(root: Path) -> dict[str, list[Path]]:
-    """Every visible part by table; each must be a whole Parquet file."""
+def _parts(root: Path) -> dict[str, set[str]]:
+    """The ids of every visible part (loose, or a member of a pack) by table; each file must be whole Parquet."""
     out = {}
     for table in BASE_TABLES:
-        out[table] = table_files(root, table)
-        for part in out[table]:
+        for part in table_files(root, table):
             pq.ParquetFile(part).metadata  # noqa: B018 - raises on a partial file
+        out[table] = set(packs.locations(root, table))
     return out
 
 
@@ -84,11 +84,11 @@ def test_sigkill_mid_ingest_then_rerun_finishes(tmp_path: Path, batch: tuple[Pat
     owned = {e.source_id for e in Manifest(root).entries.values()}
     assert len(owned) == KILLED - 1, "the episodes before the killed one are committed, it and later ones not"
     parts = _parts(root)
-    orphans = {p.stem for ps in parts.values() for p in ps} - owned
+    orphans = set().union(*parts.values()) - owned
     # Only the killed episode's parts can lack an entry, and its episodes row is visible only once all its
     # other parts are (episodes is renamed last).
     assert len(orphans) == (point != "staged")
-    assert {p.stem for p in parts["episodes"]} - owned == (orphans if point == "renamed" else set())
+    assert parts["episodes"] - owned == (orphans if point == "renamed" else set())
     assert bool(list(root.rglob(f"*{TMP_SUFFIX}"))) == (point != "renamed")
 
     rerun = ingest_paths([logs], root)
@@ -96,6 +96,6 @@ def test_sigkill_mid_ingest_then_rerun_finishes(tmp_path: Path, batch: tuple[Pat
     assert rerun.count("ingested") == N_LOGS - KILLED + 1
     assert not list(root.rglob(f"*{TMP_SUFFIX}")), "heal removed the killed run's temporaries"
     owned = {e.source_id for e in Manifest(root).entries.values()}
-    assert {p.stem for ps in _parts(root).values() for p in ps} <= owned, "every part is owned after healing"
+    assert set().union(*_parts(root).values()) <= owned, "every part is owned after healing"
     assert open_store(root).row_counts() == clean_rows
     assert clean_rows["episodes"] == N_LOGS

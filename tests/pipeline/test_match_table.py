@@ -200,16 +200,25 @@ def test_the_aggregate_reads_only_matches_of_the_current_configuration(recompute
     """A part written under another metric configuration (a run killed after its matches, before its
     metrics) is not pooled: the footer's statistics say which configuration it holds."""
     from loopgap.pipeline.runner import _written_with
+    from loopgap.store.packs import Location
 
     root = recomputed[0]
     eid, model, _ = _one_episode(root)
     path = part_path(root, "matches", eid, {"model": model})
     chash = stages.config_hash(CFG)
-    assert _written_with(path, chash) and not _written_with(path, "0" * 16)
+    assert _written_with(Location(path), chash) and not _written_with(Location(path), "0" * 16)
     rows = pq.read_table(path)
     other = rows.set_column(rows.schema.get_field_index("config_hash"), "config_hash",
                             pa.array(["0" * 16] * rows.num_rows))
     pq.write_table(other, tmp_path / "other.parquet")
-    assert not _written_with(tmp_path / "other.parquet", chash)
+    assert not _written_with(Location(tmp_path / "other.parquet"), chash)
     pq.write_table(rows.slice(0, 0), tmp_path / "empty.parquet")
-    assert _written_with(tmp_path / "empty.parquet", chash)
+    assert _written_with(Location(tmp_path / "empty.parquet"), chash)
+    # In a pack, one row group can hold two episodes of different configurations: the statistics of that
+    # group say "mixed", and each episode's own rows decide.
+    n = rows.num_rows
+    pq.write_table(pa.concat_tables([rows, other.cast(rows.schema)]), tmp_path / "pack.parquet", row_group_size=2 * n)
+    assert _written_with(Location(tmp_path / "pack.parquet", (0, n)), chash)
+    assert not _written_with(Location(tmp_path / "pack.parquet", (n, 2 * n)), chash)
+    assert _written_with(Location(tmp_path / "pack.parquet", (n, 2 * n)), "0" * 16)
+    assert _written_with(Location(tmp_path / "pack.parquet", (n, n)), "1" * 16)

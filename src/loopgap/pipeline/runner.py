@@ -28,6 +28,7 @@ from typing import Any
 
 import polars as pl
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from loopgap._procs import process_pool
@@ -38,10 +39,10 @@ from loopgap.pipeline import stages
 from loopgap.pipeline.correlations import CorrelationStudy
 from loopgap.pipeline.match_table import REBUILD_COLUMNS
 from loopgap.pipeline.plan import MIN_MODELS, STAGES, Plan, StageResult, Task, episode_stages, plan, stage
-from loopgap.store import open_store, refresh_catalog, write_table
+from loopgap.store import open_store, packs, refresh_catalog, write_table
 from loopgap.store.heal import heal_derived
-from loopgap.store.io import read_part
-from loopgap.store.layout import legacy_derived_paths, part_path, table_files
+from loopgap.store.io import row_group_span
+from loopgap.store.layout import legacy_derived_paths, table_files
 from loopgap.store.lock import store_lock
 from loopgap.store.manifest import DerivedState, Manifest
 from loopgap.store.schemas import spec
@@ -83,6 +84,8 @@ class RecomputeReport:
     skipped: tuple[str, ...] = ()
     #: Manifest entries upgraded from an older schema version first.
     upgraded: int = 0
+    #: Partitions packed at the end (:func:`loopgap.store.packs.compact`).
+    packed: int = 0
     #: The aggregates and correlations computed (None on a dry run or with too few models).
     analysis: Analysis | None = None
 
@@ -90,23 +93,17 @@ class RecomputeReport:
 # --- per-episode stages -----------------------------------------------------------------------------------
 
 
-def _read_part(root: str, table: str, model: str, episode_id: str) -> pa.Table:
-    path = part_path(root, table, episode_id, {"model": model})
-    if not path.is_file():
-        return spec(table).schema.empty_table()
-    return read_part(path, table)
-
-
-def _run_task(root: str, task: Task, cfg: AppConfig) -> int:
+def _run_task(root: str, task: Task, cfg: AppConfig, stored: Mapping[str, packs.Location | None]) -> int:
     """Run one episode's stages in order, writing each output part; returns the rows written.
 
-    A stage reads the outputs of the stages before it in this task from memory, anything else from the store.
+    A stage reads the outputs of the stages before it in this task from memory, anything else from where
+    ``stored`` says the episode's rows of that table are (None: the episode has none).
     """
     made: dict[str, pa.Table] = {}
     rows = 0
     for name in task.stages:
         st = stage(name)
-        inputs = {t: made[t] if t in made else _read_part(root, t, task.model, task.episode_id) for t in st.inputs}
+        inputs = {t: made[t] if t in made else _read_stored(t, stored.get(t)) for t in st.inputs}
         out = st.fn(episode_id=task.episode_id, model=task.model, route_id=task.route_id,
                     cfg=getattr(cfg, st.config_slice), **inputs)
         write_table(root, st.output, out, name=task.episode_id, partition={"model": task.model})
@@ -115,14 +112,25 @@ def _run_task(root: str, task: Task, cfg: AppConfig) -> int:
     return rows
 
 
+def _read_stored(table: str, loc: packs.Location | None) -> pa.Table:
+    return spec(table).schema.empty_table() if loc is None else packs.read(loc, table)
+
+
+def _task_inputs(root: Path, tasks: list[Task]) -> list[dict[str, packs.Location | None]]:
+    """Per task, where its episode's rows of each table its stages read are (read once for all tasks)."""
+    tables = {t for task in tasks for name in task.stages for t in stage(name).inputs}
+    where = {t: packs.locations(root, t) for t in sorted(tables)}
+    return [{t: where[t].get(task.episode_id) for t in tables} for task in tasks]
+
+
 def _recorded(root: Path) -> dict[str, dict[str, str]]:
     state = DerivedState(root)
     return {s.name: state.read(s.name) for s in episode_stages()}
 
 
-def _present(root: Path) -> dict[str, dict[str, Path]]:
-    """Per per-episode output table, its parts by episode id."""
-    return {s.output: {p.stem: p for p in table_files(root, s.output)} for s in episode_stages()}
+def _present(root: Path) -> dict[str, dict[str, packs.Location]]:
+    """Per per-episode output table, where each episode's rows are (a loose part or a pack's range)."""
+    return {s.output: packs.locations(root, s.output) for s in episode_stages()}
 
 
 def _episodes(root: Path) -> pl.DataFrame:
@@ -179,9 +187,9 @@ def _store_inputs(root: Path, names: tuple[str, ...], cfg: AppConfig, made: Mapp
         elif name == "matches":
             with_rows = set(out["episode_metrics"]["episode_id"].unique().to_list()) \
                 if "episode_metrics" in out else None
-            paths = {eid: path for eid, path in _present(root)["matches"].items()
-                     if (with_rows is None or eid in with_rows) and _written_with(path, chash)}
-            out[name] = _Parts(paths, REBUILD_COLUMNS)
+            where = {eid: loc for eid, loc in _present(root)["matches"].items()
+                     if (with_rows is None or eid in with_rows) and _written_with(loc, chash)}
+            out[name] = _Parts(where, REBUILD_COLUMNS)
         elif spec(name).kind == "base":
             # Rows of an older schema would read with nulls (outcomes.recorded_at), which change the winner.
             old = outdated_message(store.manifest())
@@ -194,37 +202,44 @@ def _store_inputs(root: Path, names: tuple[str, ...], cfg: AppConfig, made: Mapp
 
 
 class _Parts(Mapping[str, pa.Table]):
-    """Per-episode parts by episode id, each read when it is looked up, so that a stage that turns every
-    part into something smaller (the aggregate stage rebuilds the matches) never holds all of them."""
+    """Per-episode rows by episode id, each read when it is looked up, so that a stage that turns every
+    episode's rows into something smaller (the aggregate stage rebuilds the matches) never holds all of them.
+    Looked up in order, a pack's row groups are each decoded once (:class:`~loopgap.store.packs.Reader`)."""
 
-    def __init__(self, paths: Mapping[str, Path], columns: tuple[str, ...], table: str = "matches") -> None:
-        self._paths = dict(paths)
-        self._table = table
-        self._columns = list(columns)
+    def __init__(self, where: Mapping[str, packs.Location], columns: tuple[str, ...], table: str = "matches") -> None:
+        self._where = dict(sorted(where.items()))
+        self._reader = packs.Reader(table, columns)
 
     def __getitem__(self, key: str) -> pa.Table:
         # Give back what decoding the previous part left in the allocator's caches (mimalloc keeps it: +80 MB
         # of resident memory on 20 episodes of 8,000 rows, for 11 MB of rebuilt matches).
         pa.default_memory_pool().release_unused()
-        return read_part(self._paths[key], self._table, self._columns)
+        return self._reader.read(self._where[key])
 
     def __iter__(self) -> Iterator[str]:
-        return iter(self._paths)
+        return iter(self._where)
 
     def __len__(self) -> int:
-        return len(self._paths)
+        return len(self._where)
 
 
-def _written_with(path: Path, chash: str) -> bool:
-    """Whether a per-episode part holds rows of the configuration ``chash`` (from its footer's statistics;
-    a part without rows holds rows of any)."""
-    meta = pq.ParquetFile(path).metadata
-    if meta.num_rows == 0:
+def _written_with(loc: packs.Location, chash: str) -> bool:
+    """Whether an episode's rows are of the configuration ``chash`` (from the footer's statistics of the row
+    groups holding them, else from the column itself; no rows are rows of any configuration)."""
+    meta = pq.ParquetFile(loc.path).metadata
+    start, stop = loc.rows if loc.rows is not None else (0, meta.num_rows)
+    if start == stop:
         return True
     col = meta.schema.names.index("config_hash")
-    stats = [meta.row_group(i).column(col).statistics for i in range(meta.num_row_groups)]
-    return all(st is not None and st.has_min_max and st.min == st.max == chash for st in stats
-               if st is None or st.num_values)
+    groups, _ = row_group_span(meta, start, stop)
+    stats = [meta.row_group(i).column(col).statistics for i in groups]
+    if all(st is not None and st.has_min_max and st.min == st.max == chash for st in stats):
+        return True
+    if loc.rows is None:
+        return False
+    # A row group of a pack can hold several episodes' rows: read this one's.
+    values = packs.read(loc, "matches", ["config_hash"]).column(0)
+    return bool(pc.all(pc.equal(values, chash)).as_py())
 
 
 def _run_store_stage(root: Path, name: str, cfg: AppConfig, made: dict[str, Any]) -> StageResult | None:
@@ -351,14 +366,16 @@ def recompute(
         state = DerivedState(root)
         recorded = _recorded(root)
         present = _present(root)
+        tasks = list(the_plan.tasks)
+        # An episode's rows in a pack must go before it is written loose again: a loose part whose episode is a
+        # member of its partition's pack is superseded (packs.live_files), and would not be read.
+        for table, where in present.items():
+            again = {t.episode_id for t in tasks if any(stage(n).output == table for n in t.stages)}
+            packs.drop(root, table, (set(the_plan.removed) | again) & where.keys())
         for eid in the_plan.removed:
-            for parts in present.values():
-                if eid in parts:
-                    parts[eid].unlink(missing_ok=True)
             for fps in recorded.values():
                 fps.pop(eid, None)
         done = 0
-        tasks = list(the_plan.tasks)
         try:
             for t in _execute(str(root), tasks, cfg, jobs):
                 for name, fp in t.fingerprints.items():
@@ -393,6 +410,7 @@ def recompute(
             elif "correlate" in the_plan.store_stages:
                 report.note = (f"correlations skipped: {agg.models.n_models} usable model(s), at least "
                                f"{MIN_MODELS} are needed")
+        report.packed = packs.compact(root)
         refresh_catalog(root)
     report.seconds = time.perf_counter() - t0
     return report
@@ -401,14 +419,15 @@ def recompute(
 def _execute(root: str, tasks: list[Task], cfg: AppConfig, jobs: int) -> Iterator[Task]:
     """Run the tasks, here or in worker processes; yields each task once its parts are written, in order."""
     workers = jobs if jobs > 0 else (os.cpu_count() or 1)
+    stored = _task_inputs(Path(root), tasks)
     if workers <= 1 or len(tasks) <= 1:
-        for t in tasks:
-            _run_task(root, t, cfg)
+        for t, inputs in zip(tasks, stored, strict=True):
+            _run_task(root, t, cfg, inputs)
             yield t
         return
     # The parent holds polars and DuckDB thread pools: process_pool never forks it (see loopgap._procs).
     with process_pool(min(workers, len(tasks)), preload=["loopgap.pipeline.runner"]) as pool:
-        futures = {pool.submit(_run_task, root, t, cfg): t for t in tasks}
+        futures = {pool.submit(_run_task, root, t, cfg, inputs): t for t, inputs in zip(tasks, stored, strict=True)}
         for fut, t in futures.items():
             fut.result()
             yield t

@@ -23,8 +23,9 @@ import pyarrow as pa
 
 from loopgap.config import QueryConfig
 from loopgap.errors import StoreError
-from loopgap.store.layout import CATALOG_FILE, manifest_dir, table_dir, table_files
+from loopgap.store.layout import CATALOG_FILE, PACK_INDEX_DIR, manifest_dir, table_dir
 from loopgap.store.manifest import Manifest
+from loopgap.store.packs import live_files
 from loopgap.store.sandbox import SandboxedConnection
 from loopgap.store.schemas import TABLES, polars_schema, spec
 
@@ -69,7 +70,7 @@ class Store:
         """
         s = spec(name)
         schema = polars_schema(name)
-        files = table_files(self.root, name)
+        files = live_files(self.root, name)
         if not files:
             return pl.LazyFrame(schema=schema)
         # The files themselves, not a glob: a root such as ``st[ab]`` would glob another store's parts.
@@ -94,10 +95,10 @@ class Store:
     def _layout_state(self) -> tuple[tuple[str, int], ...]:
         """The modification times of every directory that holds parts or manifest entries.
 
-        Adding, replacing (a rename) or removing a part changes its directory's, so an unchanged state means
-        the connection's file lists still hold.
+        Adding, replacing (a rename) or removing a part or a pack changes its directory's, and rewriting a
+        pack index its folder's, so an unchanged state means the connection's file lists still hold.
         """
-        dirs = [manifest_dir(self.root)]
+        dirs = [manifest_dir(self.root), manifest_dir(self.root) / PACK_INDEX_DIR]
         for name in TABLES:
             d = table_dir(self.root, name)
             dirs.append(d)
@@ -149,7 +150,7 @@ class Store:
         """Rows per table (from Parquet footers, without reading data)."""
         import pyarrow.parquet as pq
 
-        return {name: sum(pq.ParquetFile(p).metadata.num_rows for p in table_files(self.root, name))
+        return {name: sum(pq.ParquetFile(p).metadata.num_rows for p in live_files(self.root, name))
                 for name in TABLES}
 
 

@@ -13,23 +13,24 @@ from __future__ import annotations
 from pathlib import Path
 
 from loopgap.errors import StoreError
+from loopgap.store import packs
 from loopgap.store.io import sweep_temporaries
 from loopgap.store.layout import (
     DERIVED_STATE_DIR,
+    PACK_INDEX_DIR,
     TMP_SUFFIX,
     catalog_temporaries,
     manifest_dir,
-    part_path,
-    table_files,
 )
 from loopgap.store.manifest import Manifest, ManifestEntry
 from loopgap.store.schemas import BASE_TABLES, DERIVED_TABLES
 
 
 def remove_parts(root: Path, entry: ManifestEntry) -> None:
-    """Delete every part a manifest entry records (the entry itself stays)."""
-    for table, model in entry.parts:
-        part_path(root, table, entry.source_id, {"model": model}).unlink(missing_ok=True)
+    """Delete the rows of every part a manifest entry records (the entry itself stays): its loose parts, or
+    its members of packs (which are written again without them)."""
+    for table in dict.fromkeys(table for table, _ in entry.parts):
+        packs.drop(root, table, [entry.source_id])
 
 
 def _sweep_dir(d: Path) -> int:
@@ -44,8 +45,9 @@ def _sweep_dir(d: Path) -> int:
 def heal(root: str | Path) -> int:
     """Repair what a killed run left behind; returns how many files were removed.
 
-    Removes temporary files (the catalog's too), parts of base tables that no manifest entry owns, and the
-    superseded episode of an unfinished ``--replace``. Call it with the store lock held.
+    Removes temporary files (the catalog's too), parts of base tables that no manifest entry owns (loose,
+    or members of packs), the superseded episode of an unfinished ``--replace``, and what a killed compaction
+    left (:func:`loopgap.store.packs.heal`). Call it with the store lock held.
 
     Raises:
         StoreError: A manifest entry cannot be parsed: its parts would look like orphans, so nothing is removed.
@@ -61,7 +63,7 @@ def heal(root: str | Path) -> int:
     for tmp in catalog_temporaries(root):
         tmp.unlink(missing_ok=True)
         n += 1
-    n += _sweep_dir(mdir)
+    n += _sweep_dir(mdir) + _sweep_dir(mdir / PACK_INDEX_DIR)
     for entry in list(manifest.entries.values()):
         old = manifest.entries.get(entry.replaces or "")
         if old is not None and old.source_id != entry.source_id:
@@ -70,18 +72,18 @@ def heal(root: str | Path) -> int:
             n += 1
     owned = {e.source_id for e in manifest.entries.values() if e.status != "quarantined"}
     for table in BASE_TABLES:
-        for part in table_files(root, table):
-            if part.stem not in owned:
-                part.unlink(missing_ok=True)
-                n += 1
+        n += packs.heal(root, table, owned)
     return n
 
 
 def heal_derived(root: str | Path) -> int:
     """Remove the temporaries a killed recompute left (derived tables, pipeline state); returns how many.
 
-    Parts of the derived tables are not removed here: recompute replaces or removes them from its plan, and
-    the fingerprints recorded after them say which are current. Call it with the store lock held.
+    Parts of the derived tables are not removed here, but for those a pack supersedes (a killed compaction):
+    recompute replaces or removes them from its plan, and the fingerprints recorded after them say which are
+    current. Call it with the store lock held.
     """
     root = Path(root)
-    return sweep_temporaries(root, DERIVED_TABLES) + _sweep_dir(manifest_dir(root) / DERIVED_STATE_DIR)
+    n = sweep_temporaries(root, DERIVED_TABLES) + _sweep_dir(manifest_dir(root) / DERIVED_STATE_DIR)
+    n += _sweep_dir(manifest_dir(root) / PACK_INDEX_DIR)
+    return n + sum(packs.heal(root, table) for table in DERIVED_TABLES if table in packs.PACKED_TABLES)

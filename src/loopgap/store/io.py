@@ -66,6 +66,17 @@ def _write(data: pa.Table, sink: Path | pa.NativeFile, table: str) -> None:
                    write_statistics=True)
 
 
+def open_writer(path: Path, table: str, schema: pa.Schema) -> pq.ParquetWriter:
+    """A Parquet writer with the store's settings, for a file written in pieces (a pack's row groups)."""
+    dictionary, encodings, compression, levels = _SETTINGS[table]
+    names = set(schema.names)
+    return pq.ParquetWriter(path, schema, compression={k: v for k, v in compression.items() if k in names},
+                            compression_level={k: v for k, v in levels.items() if k in names},
+                            use_dictionary=[c for c in dictionary if c in names],
+                            column_encoding={k: v for k, v in encodings.items() if k in names},
+                            write_statistics=True)
+
+
 def write_parquet(data: pa.Table, path: Path, table: str) -> None:
     """Write a conformed table to ``path`` with the store's settings (not atomic; see :func:`write_table`)."""
     _write(data, path, table)
@@ -99,15 +110,18 @@ def _without_partition(data: pa.Table, table: str, partition: Mapping[str, str] 
     return data.drop_columns(list(keys))
 
 
-def read_part(path: str | Path, table: str, columns: Sequence[str] | None = None) -> pa.Table:
+def read_part(path: str | Path, table: str, columns: Sequence[str] | None = None,
+              rows: tuple[int, int] | None = None) -> pa.Table:
     """Read one part with its partition columns put back from the path (``model=<m>`` directories).
 
     A part written before the partition columns moved out of the files still holds them; it reads the same.
 
     Args:
-        path: The part's file, under its table's directory.
+        path: The part's file (or pack), under its table's directory.
         table: Table name.
         columns: Read only these (default: every column of the table's schema, in its order).
+        rows: Only the rows ``[start, stop)`` of the file (a member of a pack), reading only the row groups
+            that hold them.
 
     Returns:
         The rows, with the schema's types.
@@ -116,13 +130,46 @@ def read_part(path: str | Path, table: str, columns: Sequence[str] | None = None
     wanted = list(columns) if columns is not None else s.schema.names
     part = pq.ParquetFile(path)
     stored = part.schema_arrow.names
-    data = part.read(columns=[c for c in wanted if c in stored], use_threads=False)
+    read = [c for c in wanted if c in stored]
+    if rows is None:
+        data = part.read(columns=read, use_threads=False)
+    else:
+        data = read_rows(part, rows, read)
+    return with_partition_columns(data, path, table, wanted)
+
+
+def read_rows(part: pq.ParquetFile, rows: tuple[int, int], columns: Sequence[str]) -> pa.Table:
+    """Rows ``[start, stop)`` of an open Parquet file, decoding only the row groups that hold them."""
+    groups, first = row_group_span(part.metadata, *rows)
+    if not groups:
+        return part.schema_arrow.empty_table().select(list(columns))
+    data = part.read_row_groups(list(groups), columns=list(columns), use_threads=False)
+    return data.slice(rows[0] - first, rows[1] - rows[0])
+
+
+def row_group_span(meta: pq.FileMetaData, start: int, stop: int) -> tuple[tuple[int, ...], int]:
+    """The row groups holding rows ``[start, stop)`` of a file, and the file row its first group starts at."""
+    groups: list[int] = []
+    first = offset = 0
+    for i in range(meta.num_row_groups):
+        n = meta.row_group(i).num_rows
+        if offset < stop and offset + n > start:
+            if not groups:
+                first = offset
+            groups.append(i)
+        offset += n
+    return tuple(groups), first
+
+
+def with_partition_columns(data: pa.Table, path: str | Path, table: str, wanted: Sequence[str]) -> pa.Table:
+    """``data`` (read from ``path``) with the partition columns taken from the path, in ``wanted``'s order."""
+    s = spec(table)
     values = partition_values(path, table)
     for key in s.partition_by:
-        if key in wanted and key not in stored:
+        if key in wanted and key not in data.column_names:
             data = data.append_column(s.schema.field(key),
                                       pa.array([values[key]] * data.num_rows, s.schema.field(key).type))
-    return data.select(wanted)
+    return data.select(list(wanted))
 
 
 def stored_partition_columns(path: str | Path, table: str) -> list[str]:

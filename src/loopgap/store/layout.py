@@ -5,7 +5,9 @@
     <root>/tables/<table>/model=<m>/<part>.parquet     base tables, one part per ingested file
     <root>/derived/<table>/[model=<m>/]<part>.parquet  derived tables (pipeline stages)
     <root>/manifest/<source_id>.json                   one entry per ingested (or quarantined) file
+    <root>/.../model=<m>/pack-<digest>.parquet          a pack: many parts of one partition in one file
     <root>/manifest/derived/<stage>.json               fingerprints of a pipeline stage's parts, by episode
+    <root>/manifest/packs/<table>.json                 which parts each of a table's packs holds
     <root>/catalog.duckdb                              a view per table, for any DuckDB client
     <root>/README.md                                   what the store holds and how to open it
 
@@ -31,6 +33,10 @@ from loopgap.store.schemas import spec
 MANIFEST_DIR = "manifest"
 #: Under the manifest directory: the pipeline's fingerprints (not entries: the entry glob skips it).
 DERIVED_STATE_DIR = "derived"
+#: Under the manifest directory: the pack index of each table (:mod:`loopgap.store.packs`).
+PACK_INDEX_DIR = "packs"
+#: A pack's file name starts with this; a part's name is an id (hex), which never does.
+PACK_PREFIX = "pack-"
 #: What recompute kept before its state moved under the manifest (issue 12); removed by the next recompute.
 LEGACY_DERIVED_STATE = ("_state", "_matches")
 CATALOG_FILE = "catalog.duckdb"
@@ -134,6 +140,17 @@ def derived_state_path(root: str | Path, stage: str) -> Path:
     if not stage or "/" in stage or stage.startswith("."):
         raise ValueError(f"bad stage name {stage!r}")
     return manifest_dir(root) / DERIVED_STATE_DIR / f"{stage}.json"
+
+
+def pack_index_path(root: str | Path, table: str) -> Path:
+    """The file saying which parts each of a table's packs holds."""
+    spec(table)
+    return manifest_dir(root) / PACK_INDEX_DIR / f"{table}.json"
+
+
+def is_pack(path: str | Path) -> bool:
+    """Whether a table's file is a pack (else it is a part, named by its id)."""
+    return Path(path).name.startswith(PACK_PREFIX)
 
 
 def legacy_derived_paths(root: str | Path) -> list[Path]:

@@ -34,8 +34,9 @@ import pyarrow as pa
 from loopgap.config import QueryConfig
 from loopgap.errors import QueryError
 from loopgap.store.catalog import Source, create_views
-from loopgap.store.layout import glob_escape, manifest_dir, manifest_files, table_files
+from loopgap.store.layout import glob_escape, manifest_dir, manifest_files
 from loopgap.store.manifest import Manifest, outdated_message
+from loopgap.store.packs import live_files
 from loopgap.store.schemas import TABLES
 from loopgap.store.views import VIEWS
 
@@ -171,7 +172,7 @@ class SandboxedConnection:
         root_abs = self.root.resolve()
         sources: dict[str, Source] = {}
         self._paths: dict[str, list[Path]] = {}
-        for name, files in [*((t, table_files(root_abs, t)) for t in TABLES), ("manifest", manifest_files(root_abs))]:
+        for name, files in [*((t, live_files(root_abs, t)) for t in TABLES), ("manifest", manifest_files(root_abs))]:
             sources[name] = [glob_escape(p) for p in files] or None
             self._paths[name] = files
         # The store's three folders, not its thousands of files: DuckDB checks every path it opens against

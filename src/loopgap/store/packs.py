@@ -1,0 +1,380 @@
+"""Packs: the parts of one partition merged into one file, so that a query opens tens of files, not thousands.
+
+Ingest writes one part per input file and recompute one per episode (``<id>.parquet``, a *loose* part). A
+Longest6-scale store (576 episodes) then has 576 files per table, and opening them dominated the named
+queries: ``collision_actor_detections`` took 1.21 s over loose parts and 0.59 s over one file per model
+(``benchmarks/bench_named_queries.py``). :func:`compact`, run at the end of ingest and of recompute, merges a
+partition's loose parts and its pack into one new pack, ``pack-<digest>.parquet``:
+
+* each member's rows in one contiguous range, members in id order, so one member is read back by decoding
+  only the row groups that hold its range (:func:`read`);
+* row groups of about :data:`TARGET_GROUP_ROWS` rows, cut only between members (a member larger than the
+  store's row group size is split as any part is). Smaller groups cost the queries: one group per member
+  took 0.76 s for the query above.
+
+A partition is packed again once its loose parts number :data:`MIN_LOOSE`, or an eighth of its pack's
+members if that is more, so that a store growing one episode at a time rewrites each pack about every
+eighth of its size, not on every ingest.
+
+The pack index, ``manifest/packs/<table>.json`` (``{partition: {"file": name, "members": {id: [start,
+stop]}}}``), is the commit record. It is written after the new pack is in place and before the files the
+pack supersedes are removed, so at any moment, a killed run included:
+
+* a pack the index does not name is what a killed compaction left, and is not read;
+* a loose part whose id is a member of its partition's pack is superseded, and is not read.
+
+:func:`live_files` is the table minus those; every reader in loopgap goes through it, so none sees a row
+twice. The catalog's views (for other DuckDB clients) glob the folders, so for the few milliseconds between
+the index write and the removals, or after a ``kill -9`` there until the next ingest or recompute heals the
+store (:func:`heal`), they can see a member twice. A damaged or missing index with packs present is refused,
+never read as "no packs": that would make every packed row look like an orphan.
+
+Writes happen with the store's lock held (ingest, recompute), like every other write.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Collection, Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import orjson
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from loopgap.errors import StoreError
+from loopgap.store.io import (
+    ROW_GROUP_SIZE,
+    atomic_write_bytes,
+    open_writer,
+    read_part,
+    row_group_span,
+    with_partition_columns,
+)
+from loopgap.store.layout import PACK_PREFIX, is_pack, pack_index_path, table_files, temp_path
+from loopgap.store.schemas import TABLES, spec
+
+#: Rows a pack's row group holds at least (but the last), cut between members: measured on a Longest6-scale
+#: store, 2**18 kept the named queries at 0.49-0.60 s where one group per member took 0.72-0.76 s.
+TARGET_GROUP_ROWS = 1 << 18
+#: A partition is packed once it holds this many loose parts ...
+MIN_LOOSE = 4
+#: ... or once its loose parts number its pack's members divided by this, whichever is more.
+GROWTH_DIVISOR = 8
+#: Tables that can be packed: the partitioned ones (the others are one file each).
+PACKED_TABLES = tuple(name for name in TABLES if spec(name).partition_by)
+#: Key of a pack's members in its Parquet footer, so that a pack describes itself without the index.
+FOOTER_KEY = b"loopgap.pack.members"
+
+
+@dataclass(frozen=True)
+class Pack:
+    """One partition's pack.
+
+    Attributes:
+        file: Its file name in the partition's directory.
+        members: Per member id, its rows ``(start, stop)`` in the file.
+    """
+
+    file: str
+    members: Mapping[str, tuple[int, int]]
+
+
+@dataclass(frozen=True)
+class Location:
+    """Where one member's rows are: a loose part (``rows`` None) or a range of a pack."""
+
+    path: Path
+    rows: tuple[int, int] | None = None
+
+
+# --- the index --------------------------------------------------------------------------------------------
+
+
+def read_index(root: str | Path, table: str) -> dict[str, Pack]:
+    """A table's pack index, by partition directory name (``model=<m>``, as on disk).
+
+    Raises:
+        StoreError: The index is damaged, or missing while the table holds packs.
+    """
+    path = pack_index_path(root, table)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        packs = _pack_files(root, table)
+        if packs:
+            raise StoreError(root, f"{path} is missing but {len(packs)} pack(s) of {table} are present (e.g. "
+                             f"{packs[0]}); nothing was read or changed: restore the index") from None
+        return {}
+    except OSError as exc:
+        raise StoreError(root, f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        data = orjson.loads(raw)
+        return {str(part): Pack(str(p["file"]), {str(k): (int(v[0]), int(v[1])) for k, v in p["members"].items()})
+                for part, p in data.items()}
+    except (orjson.JSONDecodeError, AttributeError, KeyError, TypeError, ValueError, IndexError):
+        raise StoreError(root, f"{path} is damaged (not a pack index); nothing was read or changed: restore "
+                         "it") from None
+
+
+def _write_index(root: str | Path, table: str, index: Mapping[str, Pack]) -> None:
+    data = {part: {"file": p.file, "members": {k: list(v) for k, v in sorted(p.members.items())}}
+            for part, p in sorted(index.items())}
+    atomic_write_bytes(pack_index_path(root, table), orjson.dumps(data, option=orjson.OPT_INDENT_2))
+
+
+def _pack_files(root: str | Path, table: str) -> list[Path]:
+    return [f for f in table_files(root, table) if is_pack(f)]
+
+
+# --- reading ----------------------------------------------------------------------------------------------
+
+
+def _split(root: str | Path, table: str, files: list[Path] | None = None
+           ) -> tuple[dict[str, Pack], list[Path], list[Path]]:
+    """The index, the live files and the superseded ones (packs the index does not name, loose members)."""
+    files = table_files(root, table) if files is None else files
+    if not any(is_pack(f) for f in files) and not pack_index_path(root, table).exists():
+        return {}, files, []
+    index = read_index(root, table)
+    live: list[Path] = []
+    stale: list[Path] = []
+    for f in files:
+        pack = index.get(f.parent.name)
+        if is_pack(f):
+            (live if pack is not None and pack.file == f.name else stale).append(f)
+        else:
+            (stale if pack is not None and f.stem in pack.members else live).append(f)
+    return index, live, stale
+
+
+def live_files(root: str | Path, table: str) -> list[Path]:
+    """Every file of a table that holds current rows: the table's files but those a pack supersedes.
+
+    Raises:
+        StoreError: The table's pack index is damaged, or missing while it holds packs.
+    """
+    return _split(root, table)[1]
+
+
+def locations(root: str | Path, table: str) -> dict[str, Location]:
+    """Where each member of a table is, by id (an episode id, or the source id a part is named by)."""
+    index, live, _ = _split(root, table)
+    out: dict[str, Location] = {}
+    for f in live:
+        if is_pack(f):
+            out.update({m: Location(f, rows) for m, rows in index[f.parent.name].members.items()})
+        else:
+            out[f.stem] = Location(f)
+    return out
+
+
+class Reader:
+    """Reads members one after another, keeping each pack's footer open and its last row groups decoded,
+    so that reading a pack's members in order decodes each row group once.
+
+    Args:
+        table: Table name.
+        columns: Columns to read (default: the schema's), partition columns included.
+    """
+
+    def __init__(self, table: str, columns: Iterable[str] | None = None) -> None:
+        self.table = table
+        self.columns = list(columns) if columns is not None else spec(table).schema.names
+        self._files: dict[Path, pq.ParquetFile] = {}
+        self._last: tuple[Path, tuple[int, ...], pa.Table] | None = None
+
+    def read(self, loc: Location) -> pa.Table:
+        """One member's rows."""
+        if loc.rows is None:
+            return read_part(loc.path, self.table, self.columns)
+        part = self._files.get(loc.path)
+        if part is None:
+            part = self._files[loc.path] = pq.ParquetFile(loc.path)
+        stored = [c for c in self.columns if c in part.schema_arrow.names]
+        start, stop = loc.rows
+        groups, first = row_group_span(part.metadata, start, stop)
+        last = self._last
+        if last is not None and last[0] == loc.path and last[1] == groups:
+            data = last[2]
+        elif not groups:
+            data = part.schema_arrow.empty_table().select(stored)
+        else:
+            data = part.read_row_groups(list(groups), columns=stored, use_threads=False)
+            self._last = (loc.path, groups, data)
+        return with_partition_columns(data.slice(start - first, stop - start), loc.path, self.table, self.columns)
+
+
+def read(loc: Location, table: str, columns: Iterable[str] | None = None) -> pa.Table:
+    """One member's rows, with the partition columns (see :class:`Reader` to read many)."""
+    return read_part(loc.path, table, list(columns) if columns is not None else None, loc.rows)
+
+
+# --- writing ----------------------------------------------------------------------------------------------
+
+
+def _stored_schema(table: str) -> pa.Schema:
+    s = spec(table)
+    return pa.schema([f for f in s.schema if f.name not in s.partition_by])
+
+
+def _pack_name(members: Mapping[str, int]) -> str:
+    h = hashlib.sha256()
+    for m, n in sorted(members.items()):
+        h.update(f"{m}:{n}\n".encode())
+    return f"{PACK_PREFIX}{h.hexdigest()[:16]}.parquet"
+
+
+def _write_pack(root: str | Path, directory: Path, table: str, sources: Mapping[str, Location], reader: Reader) -> Pack:
+    """Write one pack of ``sources`` (by member id) into ``directory``, atomically; returns it."""
+    counts: dict[str, int] = {}
+    for m, loc in sources.items():
+        counts[m] = loc.rows[1] - loc.rows[0] if loc.rows is not None else pq.ParquetFile(loc.path).metadata.num_rows
+    members: dict[str, tuple[int, int]] = {}
+    offset = 0
+    for m in sorted(counts):
+        members[m] = (offset, offset + counts[m])
+        offset += counts[m]
+    name = _pack_name(counts)
+    schema = _stored_schema(table).with_metadata({FOOTER_KEY: orjson.dumps({k: list(v) for k, v in members.items()})})
+    final = directory / name
+    tmp = temp_path(final)
+    try:
+        writer = open_writer(tmp, table, schema)
+        try:
+            buffered: list[pa.Table] = []
+            rows = 0
+            for m in members:
+                data = reader.read(sources[m])
+                if data.num_rows != counts[m]:
+                    raise StoreError(root, f"{sources[m].path}: {data.num_rows} rows read, "
+                                     f"{counts[m]} expected; the pack was not written")
+                buffered.append(data.select(schema.names).cast(schema.remove_metadata()))
+                rows += data.num_rows
+                if rows >= TARGET_GROUP_ROWS:
+                    writer.write_table(pa.concat_tables(buffered), row_group_size=ROW_GROUP_SIZE)
+                    buffered, rows = [], 0
+            if buffered:
+                writer.write_table(pa.concat_tables(buffered), row_group_size=ROW_GROUP_SIZE)
+        finally:
+            writer.close()
+        tmp.replace(final)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return Pack(name, members)
+
+
+def _threshold(pack: Pack | None) -> int:
+    return max(MIN_LOOSE, len(pack.members) // GROWTH_DIVISOR if pack is not None else 0)
+
+
+def compact(root: str | Path, tables: Iterable[str] = PACKED_TABLES, *, min_loose: int | None = None) -> int:
+    """Pack every partition with enough loose parts (see the module's docstring); returns the packs written.
+
+    Args:
+        root: Store root (its lock held).
+        tables: Tables to consider (default: every partitioned table).
+        min_loose: Pack a partition holding at least this many loose parts (default: the growth rule;
+            1 packs every loose part).
+
+    Raises:
+        StoreError: A pack index is damaged, or a part reads back with another row count than its footer's.
+    """
+    written = 0
+    for table in tables:
+        index, live, stale = _split(root, table)
+        loose: dict[str, list[Path]] = {}
+        for f in live:
+            if not is_pack(f):
+                loose.setdefault(f.parent.name, []).append(f)
+        new_index = dict(index)
+        superseded = list(stale)
+        reader = Reader(table, _stored_schema(table).names)
+        for part, files in sorted(loose.items()):
+            old = index.get(part)
+            if len(files) < (min_loose if min_loose is not None else _threshold(old)):
+                continue
+            if not pack_index_path(root, table).exists():
+                # An index first, even empty: a pack written before its table had one would otherwise be
+                # found, after a kill, with no index at all, which is refused rather than read as "no packs".
+                _write_index(root, table, {})
+            directory = files[0].parent
+            sources = {m: Location(directory / old.file, rows) for m, rows in old.members.items()} if old else {}
+            sources.update({f.stem: Location(f) for f in files})
+            pack = _write_pack(root, directory, table, sources, reader)
+            new_index[part] = pack
+            superseded += files
+            if old is not None and old.file != pack.file:
+                superseded.append(directory / old.file)
+            written += 1
+        if new_index != index:
+            _write_index(root, table, new_index)
+        for f in superseded:
+            f.unlink(missing_ok=True)
+    return written
+
+
+def drop(root: str | Path, table: str, ids: Collection[str]) -> int:
+    """Remove the rows of these members (loose parts or pack members); returns the files removed or rewritten.
+
+    A pack holding any of them is written again without them (or removed, if nothing else is left in it).
+    """
+    wanted = set(ids)
+    if not wanted:
+        return 0
+    index, live, stale = _split(root, table)
+    changed = 0
+    new_index = dict(index)
+    superseded: list[Path] = []
+    reader = Reader(table, _stored_schema(table).names)
+    for f in live:
+        if not is_pack(f):
+            if f.stem in wanted:
+                superseded.append(f)
+            continue
+        old = index[f.parent.name]
+        gone = wanted & old.members.keys()
+        if not gone:
+            continue
+        keep = {m: Location(f, rows) for m, rows in old.members.items() if m not in gone}
+        if keep:
+            new_index[f.parent.name] = _write_pack(root, f.parent, table, keep, reader)
+        else:
+            del new_index[f.parent.name]
+        superseded.append(f)
+    if new_index != index:
+        _write_index(root, table, new_index)
+    for f in superseded:
+        f.unlink(missing_ok=True)
+        changed += 1
+    return changed
+
+
+def heal(root: str | Path, table: str, owned: Collection[str] | None = None) -> int:
+    """Remove what a killed compaction or drop left, and, with ``owned``, every member not in it; returns
+    how many files were removed or rewritten. Call it with the store's lock held.
+
+    Raises:
+        StoreError: The table's pack index is damaged, or missing while it holds packs.
+    """
+    index, live, stale = _split(root, table)
+    for f in stale:
+        f.unlink(missing_ok=True)
+    n = len(stale)
+    if owned is not None:
+        keep = set(owned)
+        orphans = {m for f in live for m in (index[f.parent.name].members if is_pack(f) else (f.stem,))} - keep
+        n += drop(root, table, orphans)
+    return n
+
+
+def pack_count(root: str | Path) -> dict[str, tuple[int, int]]:
+    """Per packed table, (packs, loose parts) in its live files (``loopgap status``)."""
+    out = {}
+    for table in PACKED_TABLES:
+        live = live_files(root, table)
+        packs = sum(1 for f in live if is_pack(f))
+        out[table] = (packs, len(live) - packs)
+    return out

@@ -1,0 +1,78 @@
+"""``recompute`` over packed tables (loopgap.store.packs) computes what it computes over loose parts.
+
+The oracle is the same study recomputed with packing turned off: every derived table must hold the same rows,
+after a first run, after a metric-configuration change (every episode's rows leave their packs and come back),
+with ``--jobs 2`` (workers read their inputs from packs), and after an episode is replaced (its derived rows
+leave the packs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from loopgap.config import AppConfig, CorrelateConfig
+from loopgap.ingest import ingest_paths
+from loopgap.pipeline.runner import recompute
+from loopgap.store import open_store, packs
+from loopgap.store.layout import is_pack, table_files
+from loopgap.store.schemas import DERIVED_TABLES, TABLES
+
+CFG = AppConfig(correlate=CorrelateConfig(n_resamples=200))  # as the conftest's pipeline_cfg
+OTHER = dataclasses.replace(CFG, metrics=dataclasses.replace(CFG.metrics, max_range_m=40.0))
+pytestmark = pytest.mark.filterwarnings("ignore::loopgap.pipeline.stats.UndefinedCorrelationWarning")
+
+
+def _rows(root: Path) -> dict[str, list[object]]:
+    """Every table's rows in a canonical order (floats exact): what two stores must agree on."""
+    store = open_store(root)
+    out = {}
+    for t in TABLES:
+        cols = [c for c in store.table(t).collect_schema().names() if c not in ("ingested_at",)]
+        out[t] = store.table(t).select(cols).collect().sort(cols, nulls_last=True).rows()
+    return out
+
+
+@pytest.fixture
+def pair(study_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Callable[..., None]:
+    """``step(fn)`` runs ``fn(root)`` on a packed copy of the study (MIN_LOOSE 1) and on a loose one (packing
+    off), then checks both hold the same rows and the packed copy holds packs only."""
+    loose = Path(shutil.copytree(study_store, tmp_path / "loose"))
+
+    def step(fn: Callable[[Path], object]) -> None:
+        monkeypatch.setattr(packs, "MIN_LOOSE", 1)
+        fn(study_store)
+        monkeypatch.setattr(packs, "MIN_LOOSE", 10**9)
+        fn(loose)
+        assert _rows(study_store) == _rows(loose)
+        for t in DERIVED_TABLES:
+            if t in packs.PACKED_TABLES:
+                assert all(is_pack(f) for f in table_files(study_store, t)), t
+                assert not any(is_pack(f) for f in table_files(loose, t)), t
+
+    return step
+
+
+def test_recompute_over_packs_equals_recompute_over_loose_parts(pair: Callable[..., None],
+                                                                write_study_episode: Callable[..., None],
+                                                                tmp_path: Path) -> None:
+    pair(lambda root: recompute(root, CFG))
+    pair(lambda root: recompute(root, OTHER, jobs=2))
+    pair(lambda root: recompute(root, CFG, force=True))
+
+    logs = tmp_path / "new-logs"
+    logs.mkdir()
+    # Model 0's route 1 recorded again (here without its outcome): a replacement, so the old episode's derived
+    # rows must leave model 0's packs.
+    write_study_episode(logs / "route01_rep0.mcap", 0, 1, outcome=False)
+
+    def replace(root: Path) -> None:
+        assert ingest_paths([logs], root, replace=True, jobs=1).count("replaced") == 1
+        report = recompute(root, CFG)
+        assert len(report.plan.removed) == 1 and report.computed == 1
+
+    pair(replace)
