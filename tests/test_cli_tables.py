@@ -105,3 +105,17 @@ def test_simulate_summary_says_1_route_not_1_routes() -> None:
     result = SimulationResult(out_dir="o", episodes=(), models=("perfect",), wall_s=1.0, frames=10,
                               params={"models": 1, "routes": 1, "route_length_m": 50.0, "hz": 10.0, "seed": 0})
     assert summary_spec(result).title == "0 episodes: 1 model x 1 route x 50.0 m at 10.0 Hz, seed 0"
+
+
+def test_status_shows_the_files_a_query_opens(monkeypatch: pytest.MonkeyPatch) -> None:
+    from loopgap.pipeline import runner
+
+    status = runner.StoreStatus(root=Path("/s"), rows={"episodes": 40, "frames": 5, "model_metrics": 1},
+                                files_by_status={"ok": 40}, quarantined=(), plan=None, has_correlations=False,
+                                files={"episodes": (2, 1), "frames": (0, 5), "model_metrics": (0, 1)})
+    monkeypatch.setattr(runner, "store_status", lambda root, cfg: status)
+    res = CliRunner().invoke(cli, ["status", "--store", "/s"])
+    assert res.exit_code == 0, res.output
+    assert re.search(r"│ episodes +│ +40 │ 2 packs, 1 part +│", res.output), res.output
+    assert re.search(r"│ frames +│ +5 │ 5 parts +│", res.output)
+    assert re.search(r"│ model_metrics +│ +1 │ 1 part +│", res.output)

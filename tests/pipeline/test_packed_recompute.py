@@ -9,6 +9,7 @@ leave the packs).
 from __future__ import annotations
 
 import dataclasses
+import re
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -76,3 +77,21 @@ def test_recompute_over_packs_equals_recompute_over_loose_parts(pair: Callable[.
         assert len(report.plan.removed) == 1 and report.computed == 1
 
     pair(replace)
+
+
+def test_cli_recompute_says_what_it_packed(study_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from click.testing import CliRunner
+
+    from loopgap.cli import cli
+
+    toml = tmp_path / "loopgap.toml"
+    toml.write_text("[correlate]\nn_resamples = 200\n")
+    monkeypatch.setattr(packs, "MIN_LOOSE", 3)  # the study has 3 episodes per model
+    res = CliRunner().invoke(cli, ["--config", str(toml), "recompute", "--store", str(study_store)])
+    assert res.exit_code == 0, res.output
+    # 5 models x 10 partitioned tables; model_metrics and correlations are one file each.
+    assert "packed 50 table partition(s) (their parts merged into one file each)" in res.output
+    res = CliRunner().invoke(cli, ["--config", str(toml), "recompute", "--store", str(study_store)])
+    assert "packed" not in res.output, "nothing left to pack"
+    res = CliRunner().invoke(cli, ["status", "--store", str(study_store)])
+    assert re.search(r"│ frames +│ +300 │ 5 packs │", res.output), res.output

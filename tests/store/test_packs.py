@@ -25,7 +25,7 @@ from loopgap.store.heal import heal
 from loopgap.store.layout import is_pack, pack_index_path, table_files
 from loopgap.store.schemas import BASE_TABLES
 
-# Four episodes of one model reach the default threshold (packs.MIN_LOOSE): ingest packs that model; the
+# Four episodes of one model reach the default threshold (packs.MIN_LOOSE): compact packs that model; the
 # fifth, of its own model, stays loose.
 MODELS = ("pp@1", "pp@1", "pp@1", "pp@1", "cp@2")
 
@@ -47,17 +47,21 @@ def _members(root: Path) -> dict[str, dict[str, object]]:
 
 
 @pytest.fixture
-def loose(tmp_path: Path, store_kit: SimpleNamespace, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """A store of MODELS' logs with every part loose (packing turned off while it is ingested)."""
-    monkeypatch.setattr(packs, "MIN_LOOSE", 10**9)
+def loose(tmp_path: Path, store_kit: SimpleNamespace) -> Path:
+    """A store of MODELS' logs as ingest leaves it: every part loose (recompute packs them)."""
     root = store_kit.ingested(tmp_path / "store", MODELS)
-    monkeypatch.undo()
     assert not any(is_pack(f) for t in BASE_TABLES for f in table_files(root, t))
     return root
 
 
-def test_ingest_packs_a_partition_once_it_has_enough_parts(tmp_path: Path, store_kit: SimpleNamespace) -> None:
-    root = store_kit.ingested(tmp_path / "store", MODELS)
+def _packed(store_kit: SimpleNamespace, root: Path) -> Path:
+    root = store_kit.ingested(root, MODELS)
+    assert packs.compact(root) == len(BASE_TABLES)
+    return root
+
+
+def test_a_partition_is_packed_once_it_has_enough_parts(tmp_path: Path, store_kit: SimpleNamespace) -> None:
+    root = _packed(store_kit, tmp_path / "store")
     for t in BASE_TABLES:
         files = table_files(root, t)
         by_dir = {d: [f.name for f in files if f.parent.name == d] for d in {f.parent.name for f in files}}
@@ -93,7 +97,7 @@ def test_a_pack_describes_itself_and_cuts_row_groups_between_members(loose: Path
     pack = packs.read_index(loose, "frames")["model=pp@1"]
     f = pq.ParquetFile(table_files(loose, "frames")[-1].parent / pack.file)
     assert [f.metadata.row_group(i).num_rows for i in range(f.metadata.num_row_groups)] == [24, 24]
-    footer = orjson.loads(f.schema_arrow.metadata[packs.FOOTER_KEY])
+    footer = orjson.loads(f.metadata.metadata[packs.FOOTER_KEY])
     assert {k: tuple(v) for k, v in footer.items()} == dict(pack.members)
     assert [v for _, v in sorted(pack.members.items(), key=lambda kv: kv[1])] == [(0, 12), (12, 24), (24, 36),
                                                                                    (36, 48)]
@@ -106,6 +110,7 @@ def test_growth_rule(tmp_path: Path, store_kit: SimpleNamespace) -> None:
     assert packs._threshold(None) == packs.MIN_LOOSE == 4
     assert packs._threshold(packs.Pack("p", {str(i): (i, i + 1) for i in range(40)})) == 5
     root = store_kit.ingested(tmp_path / "store", ("pp@1",) * 3)
+    assert packs.compact(root) == 0
     assert not any(is_pack(f) for f in table_files(root, "frames")), "3 loose parts stay loose"
 
 
@@ -128,7 +133,7 @@ def test_drop_rewrites_the_pack_without_the_member(loose: Path) -> None:
 
 def test_replace_of_a_packed_episode(tmp_path: Path, store_kit: SimpleNamespace, make_episode: object) -> None:
     """``ingest --replace`` of an episode inside a pack: its old rows leave the pack, the new ones are read."""
-    root = store_kit.ingested(tmp_path / "store", MODELS)
+    root = _packed(store_kit, tmp_path / "store")
     logs = tmp_path / "store-logs"
     old = {e.source_id for e in open_store(root).manifest().entries.values() if e.route_id == 1}
     assert old <= packs.read_index(root, "frames")["model=pp@1"].members.keys()
@@ -142,7 +147,7 @@ def test_replace_of_a_packed_episode(tmp_path: Path, store_kit: SimpleNamespace,
 
 
 def test_heal_removes_members_no_entry_owns(tmp_path: Path, store_kit: SimpleNamespace) -> None:
-    root = store_kit.ingested(tmp_path / "store", MODELS)
+    root = _packed(store_kit, tmp_path / "store")
     victim = sorted(packs.read_index(root, "frames")["model=pp@1"].members)[0]
     (root / "manifest" / f"{victim}.json").unlink()
     assert heal(root) == len(BASE_TABLES)
@@ -152,7 +157,7 @@ def test_heal_removes_members_no_entry_owns(tmp_path: Path, store_kit: SimpleNam
 
 
 def test_a_damaged_or_missing_index_is_refused_with_one_line(tmp_path: Path, store_kit: SimpleNamespace) -> None:
-    root = store_kit.ingested(tmp_path / "store", MODELS)
+    root = _packed(store_kit, tmp_path / "store")
     index = pack_index_path(root, "frames")
     saved = index.read_bytes()
     index.write_bytes(b"{not json")
@@ -173,7 +178,7 @@ def test_pandas_pyarrow_and_polars_read_a_packed_table_folder(tmp_path: Path, st
     import polars as pl
     import pyarrow.dataset as ds
 
-    root = store_kit.ingested(tmp_path / "store", MODELS)
+    root = _packed(store_kit, tmp_path / "store")
     folder = root / "tables" / "frames"
     assert len(pd.read_parquet(folder)) == 12 * 5
     assert ds.dataset(folder, partitioning="hive").count_rows() == 12 * 5

@@ -69,5 +69,7 @@ def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, for
         out.print(f"computed {report.computed} episode(s); {report.models} model(s) aggregated, "
                   f"{report.excluded} episode(s) excluded from correlations; {report.correlations} correlations "
                   f"in {report.seconds:.1f} s")
+    if report.packed:
+        out.print(f"packed {report.packed} table partition(s) (their parts merged into one file each)")
     if report.note:
         out.print(f"[yellow]note[/yellow]: {report.note}")

@@ -12,11 +12,24 @@ from loopgap.cli._common import loaded_config, make_console
 from loopgap.tabular import Column, TableSpec, fit_width, to_rich
 
 
-def rows_spec(root: str | Path, rows: Mapping[str, int]) -> TableSpec:
-    """Rows per store table: ``{table, rows}``, the counts right-aligned with thousands separators."""
-    cols = (Column("table", ("table",), align="left"), Column("rows", ("rows",), lambda n: f"{n:,}"))
-    return TableSpec(name="store_rows", title=f"store {root}", caption="", columns=cols,
-                     rows=tuple({"table": name, "rows": n} for name, n in rows.items()))
+def rows_spec(root: str | Path, rows: Mapping[str, int],
+              files: Mapping[str, tuple[int, int]] | None = None) -> TableSpec:
+    """Rows per store table: ``{table, rows}``, the counts right-aligned with thousands separators; with
+    ``files`` (per table, its packs and loose parts) also the files a query opens, ``{files}``."""
+    cols = [Column("table", ("table",), align="left"), Column("rows", ("rows",), lambda n: f"{n:,}")]
+    if files is not None:
+        cols.append(Column("files", ("files",), align="left"))
+    return TableSpec(name="store_rows", title=f"store {root}", caption="", columns=tuple(cols),
+                     rows=tuple({"table": name, "rows": n, **({"files": _files(*files.get(name, (0, 0)))}
+                                                               if files is not None else {})}
+                                for name, n in rows.items()))
+
+
+def _files(n_packs: int, n_loose: int) -> str:
+    parts = [f"{n_packs} pack{'s' * (n_packs != 1)}"] if n_packs else []
+    if n_loose or not n_packs:
+        parts.append(f"{n_loose} part{'s' * (n_loose != 1)}")
+    return ", ".join(parts)
 
 
 @click.command(name="status")
@@ -25,7 +38,8 @@ def rows_spec(root: str | Path, rows: Mapping[str, int]) -> TableSpec:
 def command(ctx: click.Context, store: str | None) -> None:
     """Show what the store holds and which derived results are out of date.
 
-    Rows per table, ingested files by status (ok, incomplete, quarantined, with the reasons), how
+    Rows and files per table (packs: many parts merged into one file; parts: one file each),
+    ingested files by status (ok, incomplete, quarantined, with the reasons), how
     many episodes `loopgap recompute` would compute for the current configuration, and which
     store-wide stages (aggregate, correlate) are stale and why (outcomes added since the last
     recompute, a configuration change, recomputed episodes). If the store was moved or copied, it
@@ -47,7 +61,7 @@ def command(ctx: click.Context, store: str | None) -> None:
     # the command its error message names, so it rebuilds it here.
     if ensure_catalog(st.root):
         console.print(f"rebuilt {escape(str(Path(st.root) / 'catalog.duckdb'))} for the store's new place")
-    view = to_rich(rows_spec(st.root, st.rows))
+    view = to_rich(rows_spec(st.root, st.rows, st.files or None))
     fit_width(console, view)
     console.print(view)
     files = ", ".join(f"{n} {status}" for status, n in sorted(st.files_by_status.items())) or "none"

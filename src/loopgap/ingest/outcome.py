@@ -81,7 +81,6 @@ class IngestReport:
         root: The store.
         healed: Files :func:`~loopgap.store.heal.heal` removed.
         unreadable: One line per directory that could not be listed (its files were not seen).
-        packed: Partitions packed at the end (:func:`~loopgap.store.packs.compact`).
     """
 
     files: tuple[FileOutcome, ...]
@@ -91,7 +90,6 @@ class IngestReport:
     root: str
     healed: int = 0
     unreadable: tuple[str, ...] = ()
-    packed: int = 0
 
     def count(self, action: str) -> int:
         """Files with that action."""

@@ -35,8 +35,6 @@ from loopgap.ingest.workers import run_workers
 from loopgap.store.heal import heal
 from loopgap.store.lock import store_lock
 from loopgap.store.manifest import Manifest
-from loopgap.store.packs import compact
-from loopgap.store.schemas import BASE_TABLES
 
 
 def ingest_paths(
@@ -117,10 +115,9 @@ def ingest_paths(
             outcome, n = committer.commit_leaderboard(f, model)
             bytes_read += n
             result[str(f)] = done(outcome)
-        packed = compact(root, BASE_TABLES)
         from loopgap.store.catalog import catalog_is_current, refresh_catalog  # DuckDB only in the parent
 
         if committer.changed or not catalog_is_current(root):
             refresh_catalog(root)
     return IngestReport(tuple(outcomes), tuple(found.empty), time.perf_counter() - t0,
-                        bytes_read, str(root), healed, tuple(found.unreadable), packed)
+                        bytes_read, str(root), healed, tuple(found.unreadable))

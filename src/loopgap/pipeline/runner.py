@@ -296,6 +296,8 @@ class StoreStatus:
     has_correlations: bool
     #: Why the store must be upgraded before its outcomes can be read (empty when it is current).
     upgrade: str = ""
+    #: Per table, the packs and the loose parts its readers open (:func:`loopgap.store.packs.file_counts`).
+    files: dict[str, tuple[int, int]] = field(default_factory=dict)
 
 
 def store_status(root: str | Path, cfg: AppConfig) -> StoreStatus:
@@ -317,7 +319,7 @@ def store_status(root: str | Path, cfg: AppConfig) -> StoreStatus:
     the_plan = _plan(root, episodes, cfg) if episodes.height else None
     rows = store.row_counts()
     return StoreStatus(root, rows, by_status, quarantined, the_plan, rows.get("correlations", 0) > 0,
-                       outdated_message(store.manifest()))
+                       outdated_message(store.manifest()), packs.file_counts(root))
 
 
 def recompute(

@@ -3,8 +3,9 @@
 Ingest writes one part per input file and recompute one per episode (``<id>.parquet``, a *loose* part). A
 Longest6-scale store (576 episodes) then has 576 files per table, and opening them dominated the named
 queries: ``collision_actor_detections`` took 1.21 s over loose parts and 0.59 s over one file per model
-(``benchmarks/bench_named_queries.py``). :func:`compact`, run at the end of ingest and of recompute, merges a
-partition's loose parts and its pack into one new pack, ``pack-<digest>.parquet``:
+(``benchmarks/bench_named_queries.py``). :func:`compact`, run at the end of every recompute (for base and
+derived tables alike), merges a partition's loose parts and its pack into one new pack,
+``pack-<digest>.parquet``:
 
 * each member's rows in one contiguous range, members in id order, so one member is read back by decoding
   only the row groups that hold its range (:func:`read`);
@@ -35,7 +36,9 @@ Writes happen with the store's lock held (ingest, recompute), like every other w
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Collection, Iterable, Mapping
+from collections import deque
+from collections.abc import Collection, Iterable, Iterator, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -227,43 +230,64 @@ def _pack_name(members: Mapping[str, int]) -> str:
 
 
 def _write_pack(root: str | Path, directory: Path, table: str, sources: Mapping[str, Location], reader: Reader) -> Pack:
-    """Write one pack of ``sources`` (by member id) into ``directory``, atomically; returns it."""
-    counts: dict[str, int] = {}
-    for m, loc in sources.items():
-        counts[m] = loc.rows[1] - loc.rows[0] if loc.rows is not None else pq.ParquetFile(loc.path).metadata.num_rows
+    """Write one pack of ``sources`` (by member id) into ``directory``, atomically; returns it.
+
+    Loose parts are decoded in a small thread pool, a few ahead of the writer (pyarrow decodes without the
+    GIL); a pack's members are read in the calling thread, through ``reader``'s row-group cache.
+    """
+    schema = _stored_schema(table)
+    order = sorted(sources)
     members: dict[str, tuple[int, int]] = {}
-    offset = 0
-    for m in sorted(counts):
-        members[m] = (offset, offset + counts[m])
-        offset += counts[m]
-    name = _pack_name(counts)
-    schema = _stored_schema(table).with_metadata({FOOTER_KEY: orjson.dumps({k: list(v) for k, v in members.items()})})
-    final = directory / name
-    tmp = temp_path(final)
+    tmp = temp_path(directory / f"{PACK_PREFIX}new.parquet")
     try:
         writer = open_writer(tmp, table, schema)
         try:
             buffered: list[pa.Table] = []
-            rows = 0
-            for m in members:
-                data = reader.read(sources[m])
-                if data.num_rows != counts[m]:
-                    raise StoreError(root, f"{sources[m].path}: {data.num_rows} rows read, "
-                                     f"{counts[m]} expected; the pack was not written")
-                buffered.append(data.select(schema.names).cast(schema.remove_metadata()))
+            rows = offset = 0
+            for m, data in _read_ahead(order, sources, reader, schema.names):
+                members[m] = (offset, offset + data.num_rows)
+                offset += data.num_rows
+                buffered.append(data if data.schema.equals(schema) else data.cast(schema))
                 rows += data.num_rows
                 if rows >= TARGET_GROUP_ROWS:
                     writer.write_table(pa.concat_tables(buffered), row_group_size=ROW_GROUP_SIZE)
                     buffered, rows = [], 0
             if buffered:
                 writer.write_table(pa.concat_tables(buffered), row_group_size=ROW_GROUP_SIZE)
+            writer.add_key_value_metadata({FOOTER_KEY: orjson.dumps({k: list(v) for k, v in members.items()})})
         finally:
             writer.close()
-        tmp.replace(final)
+        name = _pack_name({m: b - a for m, (a, b) in members.items()})
+        tmp.replace(directory / name)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     return Pack(name, members)
+
+
+#: Loose parts decoded ahead of the pack writer (bounds the memory a compaction holds).
+_READ_AHEAD = 4
+
+
+def _read_ahead(order: list[str], sources: Mapping[str, Location], reader: Reader,
+                columns: list[str]) -> Iterator[tuple[str, pa.Table]]:
+    """Each member's rows (without partition columns), in ``order``."""
+    def loose(path: Path) -> pa.Table:
+        return pq.ParquetFile(path).read(columns=columns, use_threads=False)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        pending: deque[tuple[str, Future[pa.Table] | None]] = deque()
+        it = iter(order)
+        for m in it:
+            pending.append((m, pool.submit(loose, sources[m].path) if sources[m].rows is None else None))
+            if len(pending) >= _READ_AHEAD:
+                break
+        while pending:
+            m, fut = pending.popleft()
+            nxt = next(it, None)
+            if nxt is not None:
+                pending.append((nxt, pool.submit(loose, sources[nxt].path) if sources[nxt].rows is None else None))
+            yield m, fut.result() if fut is not None else reader.read(sources[m])
 
 
 def _threshold(pack: Pack | None) -> int:
@@ -370,10 +394,10 @@ def heal(root: str | Path, table: str, owned: Collection[str] | None = None) -> 
     return n
 
 
-def pack_count(root: str | Path) -> dict[str, tuple[int, int]]:
-    """Per packed table, (packs, loose parts) in its live files (``loopgap status``)."""
+def file_counts(root: str | Path) -> dict[str, tuple[int, int]]:
+    """Per table, (packs, loose parts) among the files its readers open (``loopgap status``)."""
     out = {}
-    for table in PACKED_TABLES:
+    for table in TABLES:
         live = live_files(root, table)
         packs = sum(1 for f in live if is_pack(f))
         out[table] = (packs, len(live) - packs)

@@ -457,8 +457,9 @@ def tables_markdown() -> str:
         "(a test regenerates it and compares).",
         "",
         f"Schema version: {SCHEMA_VERSION}. Base tables live under `<root>/tables/<table>/model=<m>/"
-        "<episode_id>.parquet`, derived tables under `<root>/derived/<table>/`. Every table is a view of the same "
-        "name in `<root>/catalog.duckdb`.",
+        "<episode_id>.parquet`, derived tables under `<root>/derived/<table>/`; `loopgap recompute` merges a "
+        "partition's parts into `pack-<digest>.parquet` files (docs/ingest.md, Packs). Every table is a view of "
+        "the same name in `<root>/catalog.duckdb`.",
         "",
     ]
     for name, s in TABLES.items():
