@@ -140,12 +140,25 @@ class SimConfig:
             raise ValueError(f"stop_sign_penalty must be in [0, 1], got {self.stop_sign_penalty}")
 
 
+#: Named evaluation ranges (``[metrics] max_range_m = "devkit"``), class -> metres; ``*`` is every other class.
+#: "devkit" is nuScenes' ``detection_cvpr_2019`` ``class_range`` (nuscenes-devkit, eval/detection/configs).
+RANGE_PRESETS: dict[str, dict[str, float]] = {
+    "study": {"*": 50.0},
+    "devkit": {"car": 50.0, "truck": 50.0, "bus": 50.0, "trailer": 50.0, "construction_vehicle": 50.0,
+               "pedestrian": 40.0, "motorcycle": 40.0, "bicycle": 40.0, "traffic_cone": 30.0, "barrier": 30.0},
+    "kitti": {"*": math.inf},
+}
+
+
 @dataclass(frozen=True)
 class MetricsConfig:
     """Offline detection and planner metrics (see docs/metrics.md)."""
 
-    #: Objects farther than this BEV distance from the ego are not evaluated (kept: d < max_range_m).
-    max_range_m: float = 50.0
+    #: Evaluation range (BEV distance from the ego; an object is kept when d < range): one number for every
+    #: class, a table of class -> metres naming every evaluated class, or a preset of :data:`RANGE_PRESETS`:
+    #: "study" (50 m for every class, the study's), "devkit" (the nuScenes devkit's ``class_range``: car 50 m,
+    #: pedestrian 40 m) or "kitti" (no limit: KITTI's eval has no range filter). ``inf`` means no limit.
+    max_range_m: float | dict[str, float] | str = 50.0
     #: Evaluated classes, in order; a box's class code is its index here (ARCHITECTURE.md: car, pedestrian).
     classes: tuple[str, ...] = ("car", "pedestrian")
     #: Source class name (CARLA or ours) -> evaluated class; names not listed are not evaluated.
@@ -157,7 +170,9 @@ class MetricsConfig:
             "walker": "pedestrian",
         }
     )
-    #: Edges of the distance bins in metres (0-20, 20-40, 40-50 m); each bin keeps lo <= d < hi.
+    #: Edges of the distance bins in metres (0-20, 20-40, 40-50 m); each bin keeps lo <= d < hi, capped at the
+    #: class's range, and the last bin ends at the class's range whatever the last edge (so that every object
+    #: in range is in exactly one bin). A bin that starts at or beyond every class's range is left out.
     distance_bins_m: tuple[float, ...] = (0.0, 20.0, 40.0, 50.0)
     #: KITTI protocol: 3D IoU a true positive must exceed, per class (KITTI's strict setting).
     kitti_min_overlap: dict[str, float] = field(default_factory=lambda: {"car": 0.7, "pedestrian": 0.5})
@@ -184,8 +199,7 @@ class MetricsConfig:
     absent_class: str = "devkit"
 
     def __post_init__(self) -> None:
-        if not self.max_range_m > 0:  # also refuses nan, which would keep no object at all
-            raise ValueError(f"max_range_m must be > 0 (inf for no limit), got {self.max_range_m}")
+        self.class_ranges_m  # noqa: B018 - raises on a bad max_range_m
         if self.nds_weighting not in ("study", "devkit"):
             raise ValueError(f"nds_weighting must be 'study' or 'devkit', got {self.nds_weighting!r}")
         if self.absent_class not in ("devkit", "skip"):
@@ -205,6 +219,40 @@ class MetricsConfig:
             raise ValueError("nusc_min_precision must be in [0, 1) and nusc_min_recall in [0, 1]")
         if self.kitti_num_sample_pts < 2:
             raise ValueError(f"kitti_num_sample_pts must be >= 2, got {self.kitti_num_sample_pts}")
+
+    @property
+    def class_ranges_m(self) -> tuple[float, ...]:
+        """The evaluation range of every class, in :attr:`classes` order (``max_range_m`` resolved).
+
+        Raises:
+            ValueError: An unknown preset, a class without a range (or a range for a class not evaluated),
+                or a range that is not > 0.
+        """
+        spec = self.max_range_m
+        if isinstance(spec, str):
+            if spec not in RANGE_PRESETS:
+                raise ValueError(f"max_range_m: unknown preset {spec!r} (known: {', '.join(RANGE_PRESETS)})")
+            preset = RANGE_PRESETS[spec]
+            missing = [c for c in self.classes if c not in preset and "*" not in preset]
+            if missing:
+                raise ValueError(f"max_range_m preset {spec!r} has no range for class {missing[0]!r}; give a "
+                                 "table of class -> metres instead")
+            ranges = tuple(float(preset.get(c, preset.get("*", math.nan))) for c in self.classes)
+        elif isinstance(spec, dict):
+            missing = [c for c in self.classes if c not in spec]
+            extra = sorted(set(spec) - set(self.classes))
+            if missing or extra:
+                what = f"has no range for class {missing[0]!r}" if missing else f"names class {extra[0]!r}, " \
+                    f"which is not evaluated (classes: {', '.join(self.classes)})"
+                raise ValueError(f"max_range_m {what}")
+            ranges = tuple(float(spec[c]) for c in self.classes)
+        else:
+            ranges = (float(spec),) * len(self.classes)
+        for c, r in zip(self.classes, ranges, strict=True):
+            if not r > 0:  # also refuses nan, which would keep no object at all
+                shown = f"{r} for {c!r}" if isinstance(spec, dict | str) else f"{r}"
+                raise ValueError(f"max_range_m must be > 0 (inf for no limit), got {shown}")
+        return ranges
 
 
 @dataclass(frozen=True)
@@ -337,6 +385,20 @@ def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
+def _same_kind(value: Any, hint: Any) -> bool:
+    """Whether ``value`` is of the kind ``hint`` takes: a number, a string, a list or a table."""
+    origin = typing.get_origin(hint)
+    if hint in (float, int):
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if hint is str or hint is bool:
+        return isinstance(value, hint)
+    if origin is dict:
+        return isinstance(value, dict)
+    if origin is tuple:
+        return isinstance(value, list | tuple)
+    return False
+
+
 def _coerce(value: Any, hint: Any, key: str, source: str) -> Any:
     """Check ``value`` against the annotation ``hint``; return it converted (list -> tuple, int -> float)."""
     origin = typing.get_origin(hint)
@@ -366,6 +428,11 @@ def _coerce(value: Any, hint: Any, key: str, source: str) -> Any:
         kt, vt = args if args else (Any, Any)
         return {_coerce(k, kt, key, source): _coerce(v, vt, f"{key}.{k}", source) for k, v in value.items()}
     if origin in (typing.Union, types.UnionType):
+        # A value of one option's kind (a number, a table, a string) is checked against that option alone, so
+        # that its error is the one reported ("expected a number, got nan", not every option's complaint).
+        kinds = [o for o in args if _same_kind(value, o)]
+        if len(kinds) == 1:
+            return _coerce(value, kinds[0], key, source)
         errors = []
         for option in args:
             if option is type(None):

@@ -25,7 +25,7 @@ import pyarrow.compute as pc
 from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics import BoxSet, Matches
-from loopgap.pipeline.metrics.matching import DetMatches, GtMatches, slice_ranges_m
+from loopgap.pipeline.metrics.matching import DetMatches, GtMatches, slice_masks
 from loopgap.store.schemas import spec
 
 PROTOCOLS = ("kitti", "nuscenes")
@@ -52,10 +52,10 @@ def source_rows(boxes: BoxSet, matched: DetMatches | GtMatches, cfg: MetricsConf
     Raises:
         ValueError: The replay disagrees with the matches (the kernel's selection changed).
     """
-    dist = boxes.dist_m
-    keep = np.flatnonzero((boxes.class_id >= 0) & (dist < cfg.max_range_m))
+    masks = slice_masks(boxes.dist_m, boxes.class_id, cfg)
+    keep = np.flatnonzero(masks[0])
     keep = keep[np.argsort(boxes.frame_idx[keep], kind="stable")]
-    parts = [keep[(dist[keep] >= lo) & (dist[keep] < hi)] for lo, hi in slice_ranges_m(cfg)]
+    parts = [keep[m[keep]] for m in masks]
     rows = np.concatenate(parts) if parts else np.zeros(0, np.int64)
     if (rows.shape != matched.frame_idx.shape or not np.array_equal(boxes.frame_idx[rows], matched.frame_idx)
             or not np.array_equal(boxes.class_id[rows], matched.class_id)):

@@ -23,7 +23,8 @@ correlation column is ``column_name(metric, class, bin)``, e.g. ``ATE[car]@0-20m
 ``NDS-noATE``, ``NDS-noASE``, ``NDS-noAOE``, ``NDS-noAVE``, ``NDS-noTP`` and ``ID-nuScenes-AP``, ``ID-ATE``
 ... ``ID-NDS`` (nuScenes protocol at ``nusc_dist_th_m``); ``ADE``, ``FDE`` (metres). ``class_name`` is a
 class or ``"all"`` (class mean);
-``distance_bin`` is ``"all"`` (d < max_range_m) or ``"0-20m"``, ``"20-40m"``, ``"40-50m"``.
+``distance_bin`` is ``"all"`` (d < the class's range, ``MetricsConfig.class_ranges_m``) or a bin, ``"0-20m"``,
+``"20-40m"``, ``"40-50m"`` by default (the last bin ends at each class's range: ``matching.slice_ranges_m``).
 
 Two levels (STYLE.md §2.3), for other groupings (pooled per model, per route, ...)::
 

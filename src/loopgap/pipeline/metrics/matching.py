@@ -1,9 +1,9 @@
 """Matching step: per frame and class, ground truth against detections, for both protocols at once.
 
 The output, :class:`Matches`, is the sufficient statistic of every detection metric (STYLE.md §2.3): one row
-per detection and one per ground truth, per *evaluation slice* (slice 0 = the whole range ``d < max_range_m``,
-then one slice per distance bin ``lo <= d < hi``). Boxes are filtered by slice before matching, as the devkit
-filters by ``class_range`` (``filter_eval_boxes``); a distance bin is thus exactly "the devkit run with only
+per detection and one per ground truth, per *evaluation slice* (slice 0 = the whole range ``d < range`` of the
+box's class, then one slice per distance bin ``lo <= d < hi``, see :func:`slice_ranges_m`). Boxes are filtered by
+slice before matching, as the devkit filters by ``class_range`` (``filter_eval_boxes``); a distance bin is thus exactly "the devkit run with only
 the boxes of that bin" (the answer given in nuscenes-devkit#865 and mmdet3d#1943). :func:`concat_matches`
 concatenates the matches of many episodes; :func:`loopgap.pipeline.metrics.summary.summarize` turns any such
 concatenation into metrics.
@@ -50,6 +50,7 @@ __all__ = [
     "id_weight",
     "match_episode",
     "slice_labels",
+    "slice_masks",
     "slice_ranges_m",
 ]
 
@@ -192,17 +193,43 @@ def id_weight(dist_m: NDArrayFloat, cfg: MetricsConfig) -> NDArrayFloat:
     return 1.0 / np.maximum(np.asarray(dist_m, dtype=np.float64), cfg.id_min_distance_m) ** cfg.id_power
 
 
-def slice_ranges_m(cfg: MetricsConfig) -> list[tuple[float, float]]:
-    """``[lo, hi)`` distance range of every slice: the whole range first, then the bins (capped at range)."""
+def _bins(cfg: MetricsConfig) -> list[tuple[float, float, bool]]:
+    """The distance bins kept: ``(lo, hi, last)`` from the edges, leaving out those that start at or beyond
+    every class's range; ``last`` marks the one that ends at each class's range."""
+    reach = max(cfg.class_ranges_m)
     edges = cfg.distance_bins_m
-    bins = [(lo, min(hi, cfg.max_range_m)) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
-    return [(0.0, cfg.max_range_m), *bins]
+    kept = [(lo, hi) for lo, hi in zip(edges[:-1], edges[1:], strict=True) if lo < reach]
+    return [(lo, hi, i == len(kept) - 1) for i, (lo, hi) in enumerate(kept)]
+
+
+def slice_ranges_m(cfg: MetricsConfig) -> NDArrayFloat:
+    """``[lo, hi)`` distance range of every slice and class, ``(S, C, 2)`` in ``cfg.classes`` order.
+
+    Slice 0 is the whole range, ``[0, range)``; then one slice per distance bin, ``[lo, min(hi, range))``, where
+    the last bin ends at the class's range whatever its nominal edge, so that the bins partition the whole
+    range from the first edge on (an object in range is in exactly one bin). A bin beyond a class's range is
+    empty for that class: the devkit's ``class_range`` filter applied per bin.
+    """
+    ranges = np.asarray(cfg.class_ranges_m, dtype=np.float64)
+    out = [np.stack([np.zeros_like(ranges), ranges], axis=1)]
+    for lo, hi, last in _bins(cfg):
+        out.append(np.stack([np.full_like(ranges, lo), ranges if last else np.minimum(hi, ranges)], axis=1))
+    return np.stack(out)
 
 
 def slice_labels(cfg: MetricsConfig) -> tuple[str, ...]:
-    """Labels of the slices: ``"all"`` then :func:`~loopgap.pipeline.metrics.names.bin_label` per distance bin."""
-    edges = cfg.distance_bins_m
-    return (ALL, *(bin_label(lo, hi) for lo, hi in zip(edges[:-1], edges[1:], strict=True)))
+    """Labels of the slices: ``"all"`` then :func:`~loopgap.pipeline.metrics.names.bin_label` per distance bin
+    (the last bin's upper edge is the largest class range: ``"40-50m"`` by default, ``"40m+"`` without limit)."""
+    reach = max(cfg.class_ranges_m)
+    return (ALL, *(bin_label(lo, reach if last else hi) for lo, hi, last in _bins(cfg)))
+
+
+def slice_masks(dist_m: NDArrayFloat, class_id: NDArrayInt, cfg: MetricsConfig) -> list[NDArrayBool]:
+    """Per slice, which boxes it holds: ``(N,)`` distances and class codes (-1: not evaluated) -> ``S x (N,)``."""
+    ranges = slice_ranges_m(cfg)
+    known = class_id >= 0
+    cls = np.where(known, class_id, 0)
+    return [known & (dist_m >= r[cls, 0]) & (dist_m < r[cls, 1]) for r in ranges]
 
 
 def concat_matches(parts: Sequence[Matches]) -> Matches:
@@ -315,14 +342,14 @@ def match_episode(gt: BoxSet, det: BoxSet, *, cfg: MetricsConfig) -> Matches:
     det_parts, gt_parts = [], []
     gt_offset = 0
     # Candidates are found once on the whole range; every bin is a subset of it (bins are capped at the range).
-    g_all = _canonical(gt, (gt.class_id >= 0) & (gt.dist_m < cfg.max_range_m))
-    d_all = _canonical(det, (det.class_id >= 0) & (det.dist_m < cfg.max_range_m))
+    g_all = _canonical(gt, slice_masks(gt.dist_m, gt.class_id, cfg)[0])
+    d_all = _canonical(det, slice_masks(det.dist_m, det.class_id, cfg)[0])
     keys_gt, keys_det = frame_class_keys(g_all.frame_idx, g_all.class_id, d_all.frame_idx, d_all.class_id, n_cls)
     nusc_all = _nusc_candidates(g_all, d_all, keys_gt, keys_det, cfg)
     kitti_all = _kitti_candidates(g_all, d_all, keys_gt, keys_det, cfg)
-    gd, dd = g_all.dist_m, d_all.dist_m
-    for sid, (lo, hi) in enumerate(slice_ranges_m(cfg)):
-        in_g, in_d = (gd >= lo) & (gd < hi), (dd >= lo) & (dd < hi)
+    in_gt = slice_masks(g_all.dist_m, g_all.class_id, cfg)
+    in_det = slice_masks(d_all.dist_m, d_all.class_id, cfg)
+    for sid, (in_g, in_d) in enumerate(zip(in_gt, in_det, strict=True)):
         g, d = g_all.take(in_g), d_all.take(in_d)
         nusc = _restrict(nusc_all, in_g, in_d)
         kitti = _restrict(kitti_all, in_g, in_d)

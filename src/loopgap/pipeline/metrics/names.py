@@ -20,6 +20,7 @@ Distance-bin labels are ``"{lo:g}-{hi:g}m"`` (``"0-20m"``, ``"20-40m"``, ``"40-5
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from typing import Literal, get_args
@@ -55,7 +56,7 @@ FAMILIES: tuple[Family, ...] = get_args(Family)
 ALL = "all"
 #: Delimiters of a column name: ``metric[class]@bin``. No registered name contains them.
 CLASS_OPEN, CLASS_CLOSE, BIN_SEP = "[", "]", "@"
-_BIN_RE = re.compile(r"^(?P<lo>\d+(?:\.\d+)?)-(?P<hi>\d+(?:\.\d+)?)m$")
+_BIN_RE = re.compile(r"^(?P<lo>\d+(?:\.\d+)?)(?:-(?P<hi>\d+(?:\.\d+)?)m|m\+)$")
 
 
 class UnknownMetricError(KeyError):
@@ -144,8 +145,9 @@ def registered(family: Family | None = None) -> tuple[MetricSpec, ...]:
 
 
 def bin_label(lo_m: float, hi_m: float) -> str:
-    """The label of the distance bin ``lo <= d < hi``: ``bin_label(0, 20) == "0-20m"``."""
-    return f"{lo_m:g}-{hi_m:g}m"
+    """The label of the distance bin ``lo <= d < hi``: ``bin_label(0, 20) == "0-20m"``, ``bin_label(40, inf) ==
+    "40m+"`` (a bin without upper limit)."""
+    return f"{lo_m:g}m+" if math.isinf(hi_m) else f"{lo_m:g}-{hi_m:g}m"
 
 
 def parse_bin(label: str) -> tuple[float, float] | None:
@@ -159,7 +161,7 @@ def parse_bin(label: str) -> tuple[float, float] | None:
     m = _BIN_RE.match(label)
     if m is None:
         raise UnknownMetricError(label, "not a distance-bin label such as '0-20m' or 'all'")
-    return float(m["lo"]), float(m["hi"])
+    return float(m["lo"]), float(m["hi"]) if m["hi"] is not None else math.inf
 
 
 @dataclass(frozen=True, kw_only=True)
