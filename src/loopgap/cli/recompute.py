@@ -21,7 +21,9 @@ def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, for
     Per episode: the matches of detections to ground truth under both protocols (table matches), then
     KITTI AP and AOS (3D IoU, R40), ID-AP, nuScenes AP and TP errors at 1 m, NDS and its ablations,
     ID-NDS, ADE/FDE, per class and distance bin (table episode_metrics). Then the per-model means over
-    routes (model_metrics) and the correlations with DS, #collisions, RC and IS (correlations). Stages
+    routes (model_metrics: every complete episode, outcome or not) and the correlations with DS,
+    #collisions, RC and IS over the models with outcomes (correlations; none for logs without
+    outcomes, open-loop evaluation, which the summary line says). Stages
     whose fingerprint (inputs, code version, configuration) is unchanged are skipped; running it twice is
     safe.
 
@@ -65,11 +67,18 @@ def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, for
     if report.skipped and not p.store_stages:
         out.print(f"computed {report.computed} episode(s); {', '.join(report.skipped)} up to date (nothing they "
                   f"read changed since the last recompute) in {report.seconds:.1f} s")
+    elif report.coverage is not None:
+        cov = report.coverage
+        # model_metrics holds every evaluated model; the correlations only those with outcomes (open-loop
+        # episodes have none), so the two counts are said apart.
+        out.print(f"computed {report.computed} episode(s); {cov.models} model(s) in model_metrics "
+                  f"({cov.evaluated} episode(s)), {cov.models_correlated} with outcomes; {report.excluded} "
+                  f"episode(s) excluded from correlations; {report.correlations} correlations in "
+                  f"{report.seconds:.1f} s", soft_wrap=True)
     else:
-        out.print(f"computed {report.computed} episode(s); {report.models} model(s) aggregated, "
-                  f"{report.excluded} episode(s) excluded from correlations; {report.correlations} correlations "
-                  f"in {report.seconds:.1f} s")
+        out.print(f"computed {report.computed} episode(s); {report.correlations} correlations in "
+                  f"{report.seconds:.1f} s")
     if report.packed:
         out.print(f"packed {report.packed} table partition(s) (their parts merged into one file each)")
     if report.note:
-        out.print(f"[yellow]note[/yellow]: {report.note}")
+        out.print(f"[yellow]note[/yellow]: {report.note}", soft_wrap=True)

@@ -39,7 +39,9 @@ def command(ctx: click.Context, store: str | None) -> None:
     """Show what the store holds and which derived results are out of date.
 
     Rows and files per table (packs: many parts merged into one file; parts: one file each),
-    ingested files by status (ok, incomplete, quarantined, with the reasons), how
+    ingested files by status (ok, incomplete, quarantined, with the reasons), how many
+    episodes and models have offline metrics (model_metrics) and how many have outcomes (the
+    correlations; none when no episode has one: open-loop evaluation), how
     many episodes `loopgap recompute` would compute for the current configuration, and which
     store-wide stages (aggregate, correlate) are stale and why (outcomes added since the last
     recompute, a configuration change, recomputed episodes). If the store was moved or copied, it
@@ -51,7 +53,7 @@ def command(ctx: click.Context, store: str | None) -> None:
       loopgap status && loopgap recompute      # bring everything up to date
     """
     from loopgap.pipeline.plan import stale_lines
-    from loopgap.pipeline.runner import store_status
+    from loopgap.pipeline.runner import MIN_MODELS, store_status
     from loopgap.store.catalog import ensure_catalog
 
     cfg = loaded_config(ctx).config
@@ -74,6 +76,10 @@ def command(ctx: click.Context, store: str | None) -> None:
     if st.plan is None:
         console.print("no episodes yet: run `loopgap ingest`")
         return
+    if st.coverage is not None:
+        # Why there are no correlations (no outcomes: open-loop evaluation), or what they leave out.
+        for line in st.coverage.lines(MIN_MODELS):
+            console.print(line, soft_wrap=not console.is_terminal)
     lines = stale_lines(st.plan)
     if lines:
         # Piped: one line each, for grep.

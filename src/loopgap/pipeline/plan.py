@@ -121,7 +121,7 @@ STAGES: tuple[Stage, ...] = (
     # Inputs: the tables as polars frames (episode_metrics and matches of the current configuration only;
     # matches as {episode_id: rows} of the episodes with metrics).
     Stage("aggregate", ("episodes", "episode_metrics", "outcomes", "matches"), "model_metrics",
-          stages.CODE_VERSION, "metrics", _aggregate, "store",
+          f"{stages.CODE_VERSION}.{stages.AGGREGATE_VERSION}", "metrics", _aggregate, "store",
           "per model: mean over routes of the per-route means, outcomes, pooled metrics from the matches"),
     # Input: the aggregate stage's result of the same run (model_metrics and the per-model and per-route
     # tables it was written from), so nothing is read twice.

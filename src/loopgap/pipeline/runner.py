@@ -37,9 +37,10 @@ from loopgap.errors import StoreError
 from loopgap.ingest.upgrade import outdated_message, upgrade_store
 from loopgap.pipeline import stages
 from loopgap.pipeline.correlations import CorrelationStudy
+from loopgap.pipeline.coverage import Coverage, coverage
 from loopgap.pipeline.match_table import REBUILD_COLUMNS
 from loopgap.pipeline.plan import MIN_MODELS, STAGES, Plan, StageResult, Task, episode_stages, plan, stage
-from loopgap.store import open_store, packs, refresh_catalog, write_table
+from loopgap.store import Store, open_store, packs, refresh_catalog, write_table
 from loopgap.store.heal import heal_derived
 from loopgap.store.io import row_group_span
 from loopgap.store.layout import legacy_derived_paths, table_files
@@ -88,6 +89,8 @@ class RecomputeReport:
     packed: int = 0
     #: The aggregates and correlations computed (None on a dry run or with too few models).
     analysis: Analysis | None = None
+    #: What the aggregates rest on (None when the aggregate stage did not run).
+    coverage: Coverage | None = None
 
 
 # --- per-episode stages -----------------------------------------------------------------------------------
@@ -298,6 +301,9 @@ class StoreStatus:
     upgrade: str = ""
     #: Per table, the packs and the loose parts its readers open (:func:`loopgap.store.packs.file_counts`).
     files: dict[str, tuple[int, int]] = field(default_factory=dict)
+    #: How many episodes and models have offline metrics and outcomes now (None: no episode metrics of the
+    #: current configuration, or the store must be upgraded first).
+    coverage: Coverage | None = None
 
 
 def store_status(root: str | Path, cfg: AppConfig) -> StoreStatus:
@@ -318,8 +324,20 @@ def store_status(root: str | Path, cfg: AppConfig) -> StoreStatus:
     episodes = _episodes(root)
     the_plan = _plan(root, episodes, cfg) if episodes.height else None
     rows = store.row_counts()
+    upgrade = outdated_message(store.manifest())
     return StoreStatus(root, rows, by_status, quarantined, the_plan, rows.get("correlations", 0) > 0,
-                       outdated_message(store.manifest()), packs.file_counts(root))
+                       upgrade, packs.file_counts(root),
+                       None if upgrade or not rows.get("episode_metrics") else _coverage(store, episodes, cfg))
+
+
+def _coverage(store: Store, episodes: pl.DataFrame, cfg: AppConfig) -> Coverage | None:
+    """What the store's episodes have now, by the aggregate stage's rule (:mod:`loopgap.pipeline.coverage`)."""
+    chash = stages.config_hash(cfg.metrics)
+    with_metrics = (store.table("episode_metrics").filter(pl.col("config_hash") == chash).select("episode_id")
+                    .unique().collect()["episode_id"].to_list())
+    if not with_metrics:
+        return None
+    return coverage(stages.roles_of(episodes, store.table("outcomes").collect()), with_metrics)
 
 
 def recompute(
@@ -405,13 +423,13 @@ def recompute(
         if agg is not None:
             report.models = agg.models.n_models
             report.excluded = len(agg.excluded)
+            report.coverage = agg.coverage
             corr = made.get(stage("correlate").output)
             if corr is not None:
                 report.analysis = Analysis(aggregates=agg, result=corr)
                 report.correlations = report.rows["correlations"]
             elif "correlate" in the_plan.store_stages:
-                report.note = (f"correlations skipped: {agg.models.n_models} usable model(s), at least "
-                               f"{MIN_MODELS} are needed")
+                report.note = agg.coverage.lines(MIN_MODELS)[-1]
         report.packed = packs.compact(root)
         refresh_catalog(root)
     report.seconds = time.perf_counter() - t0

@@ -32,6 +32,7 @@ import pyarrow as pa
 
 from loopgap.config import CorrelateConfig, MetricsConfig
 from loopgap.pipeline.correlations import CorrelationStudy, ExcludedEpisode, ModelTable, RouteTable
+from loopgap.pipeline.coverage import Coverage, coverage, episode_roles
 from loopgap.pipeline.match_table import matches_from_table, matches_table, source_rows
 from loopgap.pipeline.metrics import (
     BoxSet,
@@ -49,6 +50,9 @@ from loopgap.store.views import OUTCOME_KEY, outcome_sql
 
 #: Bump when a stage's output would change for the same inputs and configuration; it forces a recompute.
 CODE_VERSION = "2"  # 2: distance-bin labels carry their unit ("0-20m", was "0-20")
+#: Bump when only the aggregate stage's output changes (its stage version is ``CODE_VERSION.AGGREGATE_VERSION``),
+#: so that it reruns without recomputing every episode.
+AGGREGATE_VERSION = "1"  # 1: offline means over every complete episode, outcome or not (open-loop evaluation)
 #: Online outcomes, as named in the correlations, and the ``outcomes`` column each comes from.
 OUTCOME_COLUMNS: Mapping[str, str] = {
     "DS": "driving_score",
@@ -184,21 +188,26 @@ def _column_names(df: pl.DataFrame) -> pl.Series:
     return keys.replace_strict(spelled, return_dtype=pl.String)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Aggregates:
     """The output of :func:`aggregate`.
 
     Attributes:
         model_metrics: ``model_metrics`` rows.
-        models: One row per model (the correlations' input).
+        models: One row per model with outcomes (the correlations' input).
         routes: One row per (model, route), repetitions averaged (the route-level view's input).
         excluded: Episodes left out of the correlations and why.
+        evaluated: One row per model with offline metrics, outcome or not: the wide view of the offline
+            ``route_mean`` rows of ``model_metrics``, with the model's outcomes (NaN where it has none).
+        coverage: How many episodes and models each part rests on.
     """
 
     model_metrics: pa.Table
     models: ModelTable
     routes: RouteTable
     excluded: tuple[ExcludedEpisode, ...]
+    evaluated: ModelTable
+    coverage: Coverage
 
 
 def choose_outcomes(outcomes: pl.DataFrame) -> pl.DataFrame:
@@ -227,6 +236,13 @@ def choose_outcomes(outcomes: pl.DataFrame) -> pl.DataFrame:
                                                 "candidates": pl.Int64()}))
 
 
+def roles_of(episodes: pl.DataFrame, outcomes: pl.DataFrame) -> pl.DataFrame:
+    """:func:`~loopgap.pipeline.coverage.episode_roles` of the ``episodes`` and ``outcomes`` tables, each
+    episode with the outcome the ``outcome`` view gives it (:func:`choose_outcomes`)."""
+    chosen = choose_outcomes(outcomes).select(*OUTCOME_KEY, *OUTCOME_COLUMNS.values())
+    return episode_roles(episodes, chosen)
+
+
 def aggregate(
     *,
     episodes: pl.DataFrame,
@@ -238,6 +254,13 @@ def aggregate(
 ) -> Aggregates:
     """Per-model aggregates and the correlation inputs.
 
+    The offline means (``route_mean`` and ``pooled`` rows) are over every complete episode with metrics,
+    outcome or not; the outcome rows, the per-model table and the per-route table the correlations run over
+    are over the episodes with an outcome only (:func:`episode_roles`). Where every complete episode has
+    an outcome the two sets are one, and the per-model table is the wide view of ``model_metrics`` bit for
+    bit; a model with some routes lacking an outcome is correlated over the routes that have one, while its
+    offline means in ``model_metrics`` are over all its routes.
+
     Args:
         episodes: The ``episodes`` table.
         episode_rows: The ``episode_metrics`` table (current configuration only).
@@ -248,33 +271,25 @@ def aggregate(
             class mean are always added.
 
     Returns:
-        ``model_metrics`` rows and the per-model and per-route tables.
+        ``model_metrics`` rows, the per-model and per-route tables, the excluded episodes, the per-model
+        offline table of every evaluated model and the coverage.
     """
-    chosen = choose_outcomes(outcomes)
-    eps = episodes.select("episode_id", "model", "route_id", "repetition", "status")
-    joined = eps.join(chosen.select("model", "route_id", "repetition", *OUTCOME_COLUMNS.values()),
-                      on=["model", "route_id", "repetition"], how="left")
-    excluded: list[ExcludedEpisode] = []
-    usable_ids: list[str] = []
-    for row in joined.sort("model", "route_id", "repetition").iter_rows(named=True):
-        reason = ""
-        if row["status"] != "ok":
-            reason = "incomplete log (truncated, or no outcome)"
-        elif row["driving_score"] is None:
-            reason = "no outcome"
-        if reason:
-            excluded.append(ExcludedEpisode(episode_id=row["episode_id"], model=row["model"],
-                                            route=str(row["route_id"]), reason=reason))
-        else:
-            usable_ids.append(row["episode_id"])
-    usable = joined.filter(pl.col("episode_id").is_in(usable_ids))
+    roles = roles_of(episodes, outcomes)
+    excluded = tuple(ExcludedEpisode(episode_id=row["episode_id"], model=row["model"], route=str(row["route_id"]),
+                                     reason=row["reason"])
+                     for row in roles.filter(~pl.col("correlated")).sort("model", "route_id", "repetition")
+                     .iter_rows(named=True))
+    usable_ids = roles.filter(pl.col("correlated"))["episode_id"].to_list()
+    complete_ids = roles.filter(pl.col("complete"))["episode_id"].to_list()
+    usable = roles.filter(pl.col("correlated"))
     chash = config_hash(cfg)
 
     # Route-level table: per (model, route), the mean over repetitions of every metric column and outcome.
     # Correlation columns: the class mean over the whole range and per distance bin, plus configured slices.
     slices = [f"{c}|{b}" for c, b in correlated]
-    long = episode_rows.filter(pl.col("episode_id").is_in(usable_ids))
-    long = long.with_columns(_column_names(long), (pl.col("class") + "|" + pl.col("distance_bin")).alias("_slice"))
+    named = episode_rows.with_columns(_column_names(episode_rows),
+                                      (pl.col("class") + "|" + pl.col("distance_bin")).alias("_slice"))
+    long = named.filter(pl.col("episode_id").is_in(usable_ids))
     keep = long.filter((pl.col("class") == "all") | pl.col("_slice").is_in(slices))
     per_ep = keep.pivot(on="column", index="episode_id", values="value", aggregate_function="first")
     per_ep = per_ep.join(usable.select("episode_id", "model", "route_id", *OUTCOME_COLUMNS.values()),
@@ -290,19 +305,21 @@ def aggregate(
         online={name: per_route[col].to_numpy().astype(np.float64) for name, col in OUTCOME_COLUMNS.items()},
     )
 
-    # Per-model values, computed once: every (metric, class, bin) as the mean over routes of the per-route
-    # mean over repetitions, the outcomes likewise (collisions summed). model_metrics stores them (with the
-    # pooled variant) and the correlations' ModelTable is their wide view.
-    n_routes = per_route.group_by("model").agg(pl.len().alias("n_routes"))
-    n_eps = per_ep.group_by("model").agg(pl.len().alias("n_episodes"))
-    counts = n_routes.join(n_eps, on="model")
-    route_long = group_mean(long, ["model", "route_id", "metric", "class", "distance_bin"], ["value"],
-                            order=["episode_id"])
-    mean_rows = (group_mean(route_long, ["model", "metric", "class", "distance_bin"], ["value"], order=["route_id"])
-                 .with_columns(pl.lit("route_mean").alias("aggregation")))
+    # Per-model values, each computed once: every (metric, class, bin) as the mean over routes of the
+    # per-route mean over repetitions, the outcomes likewise (collisions summed). The correlations' ModelTable
+    # is the wide view of the means over the episodes with outcomes; model_metrics stores the means over
+    # every complete episode (the same rows where every complete episode has an outcome), with the pooled
+    # variant.
     model_outcomes = group_mean(per_route, ["model"], list(OUTCOME_COLUMNS.values()), order=["route_id"],
                                 summed=[OUTCOME_COLUMNS[name] for name in SUMMED_OUTCOMES])
-    models = _model_table(mean_rows, model_outcomes, metric_cols)
+    models = _model_table(_route_means(long), model_outcomes, metric_cols)
+    evaluated_long = named.filter(pl.col("episode_id").is_in(complete_ids))
+    mean_rows = _route_means(evaluated_long)
+    evaluated_cols = sorted(evaluated_long.filter((pl.col("class") == "all") | pl.col("_slice").is_in(slices))
+                            ["column"].unique().to_list())
+    evaluated_models = mean_rows.select("model").unique().sort("model")
+    evaluated = _model_table(mean_rows, evaluated_models.join(model_outcomes, on="model", how="left"),
+                             evaluated_cols)
     outcome_rows = pl.DataFrame({
         "model": list(models.models) * len(OUTCOME_COLUMNS),
         "metric": [name for name in OUTCOME_COLUMNS for _ in models.models],
@@ -310,15 +327,35 @@ def aggregate(
         "value": np.concatenate([models.online[name] for name in OUTCOME_COLUMNS]) if models.models else [],
         "aggregation": [("route_sum" if name in SUMMED_OUTCOMES else "route_mean")
                         for name in OUTCOME_COLUMNS for _ in models.models],
-    }, schema_overrides={"value": pl.Float64})
-    pooled = _pooled_rows(usable, matches, cfg)
-    rows = pl.concat([mean_rows.select(outcome_rows.columns), outcome_rows, pooled.select(outcome_rows.columns)],
-                     how="vertical_relaxed")
-    rows = rows.join(counts, on="model", how="left").with_columns(
+    }, schema_overrides={"model": pl.String, "metric": pl.String, "value": pl.Float64, "aggregation": pl.String})
+    evaluated_eps = roles.filter(pl.col("complete"))
+    pooled = _pooled_rows(evaluated_eps, matches, cfg)
+    # n_routes and n_episodes: what each row is a mean over (the outcome rows: the routes with an outcome).
+    offline = pl.concat([mean_rows.select(outcome_rows.columns), pooled.select(outcome_rows.columns)],
+                        how="vertical_relaxed").join(_counts(evaluated_long), on="model", how="left")
+    online = outcome_rows.join(_counts(per_ep), on="model", how="left")
+    rows = pl.concat([offline, online], how="vertical_relaxed").with_columns(
         pl.col("value").fill_nan(None), pl.lit(chash).alias("config_hash"),
         pl.col("n_routes").fill_null(0).cast(pl.Int64), pl.col("n_episodes").fill_null(0).cast(pl.Int64))
     rows = rows.sort("model", "aggregation", "metric", "class", "distance_bin")
-    return Aggregates(model_metrics=rows.to_arrow(), models=models, routes=routes, excluded=tuple(excluded))
+    cov = coverage(roles, episode_rows["episode_id"].unique().to_list())
+    return Aggregates(model_metrics=rows.to_arrow(), models=models, routes=routes, excluded=excluded,
+                      evaluated=evaluated, coverage=cov)
+
+
+def _route_means(long: pl.DataFrame) -> pl.DataFrame:
+    """Per (model, metric, class, bin), the mean over routes of the per-route mean over repetitions
+    (``aggregation = 'route_mean'``)."""
+    route_long = group_mean(long, ["model", "route_id", "metric", "class", "distance_bin"], ["value"],
+                            order=["episode_id"])
+    return (group_mean(route_long, ["model", "metric", "class", "distance_bin"], ["value"], order=["route_id"])
+            .with_columns(pl.lit("route_mean").alias("aggregation")))
+
+
+def _counts(rows: pl.DataFrame) -> pl.DataFrame:
+    """Per model, the routes and episodes of ``rows`` (``episode_id``, ``model``, ``route_id`` columns)."""
+    return rows.group_by("model").agg(pl.col("route_id").n_unique().alias("n_routes").cast(pl.Int64),
+                                      pl.col("episode_id").n_unique().alias("n_episodes").cast(pl.Int64))
 
 
 def group_mean(df: pl.DataFrame, keys: Sequence[str], values: Sequence[str], order: Sequence[str], *,

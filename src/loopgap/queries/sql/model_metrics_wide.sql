@@ -4,8 +4,7 @@
 -- param: distance_bin VARCHAR = 'all'  distance bin of the detection metrics ('0-20m', ..., or 'all')
 -- param: aggregation VARCHAR = 'route_mean' IN ('route_mean', 'pooled')  route_mean (mean over routes, the study's protocol) or pooled (all the model's matches at once)
 WITH m AS (
-    SELECT model, metric, value, n_routes,
-           metric IN ('ADE', 'FDE', 'DS', 'RC', 'IS', 'collisions') AS fixed
+    SELECT model, metric, value, n_routes
     FROM model_metrics
     WHERE (metric IN ('ADE', 'FDE', 'DS', 'RC', 'IS', 'collisions') AND class = 'all' AND distance_bin = 'all'
            AND aggregation IN ('route_mean', 'route_sum'))
@@ -29,7 +28,7 @@ SELECT model,
        max(value) FILTER (WHERE metric = 'RC') AS "RC",
        max(value) FILTER (WHERE metric = 'IS') AS "IS",
        max(value) FILTER (WHERE metric = 'collisions') AS collisions,
-       max(n_routes) FILTER (WHERE fixed) AS n_routes
+       max(n_routes) AS n_routes
 FROM m
 GROUP BY model
 ORDER BY model
