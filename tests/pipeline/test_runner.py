@@ -153,7 +153,7 @@ def test_incomplete_and_outcome_less_episodes_are_excluded(study_store: Path, tm
     recompute(study_store, CFG)
     study = build_study(study_store, CFG)
     assert [(e.model, e.route, e.reason) for e in study.aggregates.excluded] == [
-        ("m4@72h", "3", "incomplete log (truncated, or no outcome)")]
+        ("m4@72h", "3", "no outcome")]
     rows = open_store(study_store).table("episode_metrics").filter(pl.col("route_id") == 3).collect()
     assert rows.height > 0, "its offline metrics are still computed"
     assert study.aggregates.models.n_models == 5
