@@ -24,6 +24,7 @@ _LAZY: dict[str, str] = {
     "Store": "loopgap.store.api",
     "run_query": "loopgap.queries",
     "run_named": "loopgap.queries",
+    "evaluate": "loopgap.pipeline.eval",
     "LoopgapError": "loopgap.errors",
     "ConfigError": "loopgap.errors",
     "CorruptLogError": "loopgap.errors",
@@ -59,6 +60,7 @@ __all__ = [
     "UnknownQueryError",
     "UnknownTableError",
     "__version__",
+    "evaluate",
     "open_store",
     "run_named",
     "run_query",
@@ -81,6 +83,7 @@ if TYPE_CHECKING:
         StoreError,
         UnknownTableError,
     )
+    from loopgap.pipeline.eval import evaluate
     from loopgap.queries import ParamError, UnknownQueryError, run_named, run_query
     from loopgap.store.api import Store, open_store
 

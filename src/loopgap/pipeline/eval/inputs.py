@@ -1,0 +1,361 @@
+"""Reading ground truth and detections for ``loopgap eval``: Parquet/Arrow tables or nuScenes results JSON.
+
+The IO edge of :mod:`loopgap.pipeline.eval`: each reader returns a :class:`RawBoxes` (plain arrays, class names
+still strings); :mod:`~loopgap.pipeline.eval.engine` does the rest. The layouts are documented in docs/eval.md.
+
+Tables hold one row per box in the store's column names (``loopgap schema detections``): ``frame_idx``,
+``class``, ``x_m`` ... ``yaw_rad`` (ego frame), optional ``vx_mps``/``vy_mps``, ``score`` (detections), and
+optionally ``num_pts`` and ``attribute``. A frame is identified by ``frame_idx`` together with ``episode_id``
+(when the table has it) and the ``group_by`` column.
+
+nuScenes JSON is the ``results`` layout of a submission, ``{"results": {sample_token: [box, ...]}}``, for both
+files; boxes are global (``translation``, ``size`` as w, l, h, ``rotation`` as a w, x, y, z quaternion,
+``velocity``), so each sample's ego position comes from a box's ``ego_translation`` (the devkit's field, set by
+its ``add_center_dist``: the box centre minus the ego position) unless ``ego_frame`` says the translations are
+already ego-relative.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from loopgap._typing import NDArrayAny, NDArrayFloat, NDArrayInt
+from loopgap.errors import LoopgapError
+
+__all__ = ["TABLE_COLUMNS", "EvalInputError", "RawBoxes", "read_boxes"]
+
+#: Table columns: name -> (required for ground truth, required for detections, meaning).
+TABLE_COLUMNS: dict[str, tuple[bool, bool, str]] = {
+    "frame_idx": (True, True, "frame of the box (integer or string); with episode_id and --group-by, the frame key"),
+    "class": (True, True, "class name (e.g. car, pedestrian, or a nuScenes detection class)"),
+    "x_m": (True, True, "box centre, forward (m, ego frame)"),
+    "y_m": (True, True, "box centre, left (m, ego frame)"),
+    "z_m": (True, True, "box centre, up (m, ego frame)"),
+    "length_m": (True, True, "extent along the heading (m)"),
+    "width_m": (True, True, "extent across the heading (m)"),
+    "height_m": (True, True, "vertical extent (m)"),
+    "yaw_rad": (True, True, "heading, counter-clockwise from +x (rad)"),
+    "vx_mps": (False, False, "velocity over ground, forward (m/s); null or absent = unknown"),
+    "vy_mps": (False, False, "velocity over ground, left (m/s); null or absent = unknown"),
+    "score": (False, True, "detection confidence"),
+    "num_pts": (False, False, "LiDAR points in the box; ground truth with 0 is dropped, as the devkit does"),
+    "attribute": (False, False, "nuScenes attribute name, for AAE ('' or null = none)"),
+}
+
+_BOX_COLUMNS = ("x_m", "y_m", "z_m", "length_m", "width_m", "height_m", "yaw_rad")
+
+
+class EvalInputError(LoopgapError):
+    """A ground-truth or detection file that ``loopgap eval`` cannot read (one line naming the file)."""
+
+    def __init__(self, source: str | Path, problem: str) -> None:
+        self.source = str(source)
+        self.problem = problem
+        super().__init__(f"{self.source}: {problem}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RawBoxes:
+    """The boxes of one input, classes still names.
+
+    Attributes:
+        source: The file (or ``"<table>"``), for messages.
+        frame_key: ``(N,)`` object array, the frame of each box (hashable: token, int, or tuple).
+        frames: Every frame of the input in its order, those without boxes included (a JSON sample with an
+            empty list); the devkit's sample order.
+        class_name: ``(N,)`` object array of class names.
+        boxes: ``(N, 7)`` ``x, y, z, l, w, h, yaw``, ego-centred (nuScenes JSON: global axes).
+        velocity_mps: ``(N, 2)``, NaN where unknown.
+        score: ``(N,)`` confidence (ground truth: 1).
+        attribute: ``(N,)`` object array of attribute names (``""`` = none).
+        num_pts: ``(N,)`` LiDAR points (-1 = unknown).
+        group: Frame -> group label (only with ``group_by``).
+    """
+
+    source: str
+    frame_key: NDArrayAny
+    frames: tuple[Any, ...]
+    class_name: NDArrayAny
+    boxes: NDArrayFloat
+    velocity_mps: NDArrayFloat
+    score: NDArrayFloat
+    attribute: NDArrayAny
+    num_pts: NDArrayInt
+    group: dict[Any, str] | None
+
+    def __len__(self) -> int:
+        return int(self.boxes.shape[0])
+
+
+def read_boxes(
+    source: str | Path | pa.Table | Mapping[str, Any],
+    *,
+    is_gt: bool,
+    group_by: str | None = None,
+    ego_frame: bool = False,
+) -> tuple[str, RawBoxes, dict[Any, NDArrayFloat]]:
+    """Read one input.
+
+    Args:
+        source: A ``.parquet``/``.arrow``/``.feather`` file or folder of Parquet files, a ``.json`` results
+            file, a ``pyarrow.Table`` (or anything ``pyarrow.table`` accepts), or a loaded results dict.
+        is_gt: Ground truth (scores not required) or detections.
+        group_by: Column (tables) or box key (JSON) naming each frame's group.
+        ego_frame: JSON only: translations are already ego-relative (no ``ego_translation`` needed).
+
+    Returns:
+        ``(format, boxes, ego)``: ``"table"`` or ``"nuscenes-json"``, the boxes (JSON: still global, see
+        :func:`centre_on_ego`), and per JSON sample the ego positions its boxes give (empty for tables).
+
+    Raises:
+        EvalInputError: A missing file, column or key, a malformed file, a bad value.
+    """
+    if isinstance(source, Mapping):
+        return ("nuscenes-json", *_from_results(source, "<results>", is_gt, group_by, ego_frame))
+    if isinstance(source, str | Path):
+        path = Path(source)
+        if not path.exists():
+            raise EvalInputError(path, "no such file")
+        if path.suffix.lower() == ".json":
+            return ("nuscenes-json", *_from_results(_load_json(path), str(path), is_gt, group_by, ego_frame))
+        return "table", _from_table(_load_table(path), str(path), is_gt, group_by), {}
+    try:
+        table = source if isinstance(source, pa.Table) else pa.table(source)
+    except (TypeError, ValueError, pa.ArrowException) as exc:
+        raise EvalInputError("<table>", f"not a table: {exc}") from None
+    return "table", _from_table(table, "<table>", is_gt, group_by), {}
+
+
+def _load_json(path: Path) -> Mapping[str, Any]:
+    try:
+        text = path.read_bytes()
+    except OSError as exc:
+        raise EvalInputError(path, f"cannot read: {exc.strerror or exc}") from None
+    try:
+        import orjson
+
+        data = orjson.loads(text)
+    except ValueError:
+        # orjson refuses NaN, which Python's json (and so the devkit) writes for unknown velocities.
+        try:
+            data = json.loads(text)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise EvalInputError(path, f"not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise EvalInputError(path, "expected a JSON object with a 'results' key (a nuScenes results file)")
+    return data
+
+
+def _load_table(path: Path) -> pa.Table:
+    try:
+        if path.is_dir() or path.suffix.lower() in (".parquet", ".pq"):
+            import pyarrow.dataset as ds
+
+            return ds.dataset(path, format="parquet", partitioning="hive").to_table()
+        if path.suffix.lower() in (".arrow", ".feather", ".ipc"):
+            import pyarrow.feather as feather
+
+            return feather.read_table(path)
+    except (OSError, pa.ArrowException) as exc:
+        raise EvalInputError(path, f"not a readable table: {str(exc).splitlines()[0]}") from None
+    raise EvalInputError(path, "unknown format (expected .json, .parquet, .arrow/.feather, or a folder of Parquet)")
+
+
+# --- tables -------------------------------------------------------------------------------------------------
+
+
+def _column(table: pa.Table, name: str, source: str, fill: float = np.nan) -> NDArrayFloat:
+    col = table.column(name)
+    if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type) or pa.types.is_null(col.type)):
+        raise EvalInputError(source, f"column '{name}' must be numeric, got {col.type}")
+    return np.asarray(pc.fill_null(col.cast(pa.float64()), fill).to_numpy(zero_copy_only=False), dtype=np.float64)
+
+
+def _from_table(table: pa.Table, source: str, is_gt: bool, group_by: str | None) -> RawBoxes:
+    names = set(table.column_names)
+    required = [c for c, (g, d, _) in TABLE_COLUMNS.items() if (g if is_gt else d)]
+    if group_by is not None:
+        required.append(group_by)
+    missing = [c for c in required if c not in names]
+    if missing:
+        what = "ground truth" if is_gt else "detections"
+        raise EvalInputError(source, f"missing column '{missing[0]}' ({what} need: {', '.join(required)})")
+    if "model" in names and not is_gt and pc.count_distinct(table.column("model")).as_py() > 1:
+        raise EvalInputError(source, "holds the detections of several models (column 'model'); evaluate one at a "
+                                     "time (filter the table first)")
+    n = table.num_rows
+    boxes = np.stack([_column(table, c, source) for c in _BOX_COLUMNS], axis=1) if n else np.zeros((0, 7))
+    if not np.isfinite(boxes).all():
+        bad = int(np.flatnonzero(~np.isfinite(boxes).all(axis=1))[0])
+        raise EvalInputError(source, f"row {bad}: box columns must be finite and not null")
+    vel = np.stack([_column(table, c, source) if c in names else np.full(n, np.nan) for c in ("vx_mps", "vy_mps")],
+                   axis=1)
+    score = _column(table, "score", source) if "score" in names and not is_gt else np.ones(n)
+    if not np.isfinite(score).all():
+        raise EvalInputError(source, f"row {int(np.flatnonzero(~np.isfinite(score))[0])}: score must be finite")
+    num_pts = _column(table, "num_pts", source, fill=-1).astype(np.int64) if "num_pts" in names else np.full(n, -1)
+    attribute = (np.asarray(pc.fill_null(table.column("attribute").cast(pa.string()), "").to_pylist(), dtype=object)
+                 if "attribute" in names else np.full(n, "", dtype=object))
+    classes = table.column("class")
+    if classes.null_count:
+        raise EvalInputError(source, "column 'class' has nulls")
+    class_name = np.asarray(classes.cast(pa.string()).to_pylist(), dtype=object)
+    key_cols = [c for c in (group_by, "episode_id", "frame_idx") if c is not None and c in names]
+    key_cols = list(dict.fromkeys(key_cols))
+    for c in key_cols:
+        if table.column(c).null_count:
+            raise EvalInputError(source, f"column '{c}' has nulls")
+    parts = [table.column(c).to_pylist() for c in key_cols]
+    frame_key = np.empty(n, dtype=object)
+    frame_key[:] = parts[0] if len(parts) == 1 else list(zip(*parts, strict=True))
+    frames = tuple(dict.fromkeys(frame_key.tolist()))
+    group = None
+    if group_by is not None:
+        labels = [str(v) for v in table.column(group_by).to_pylist()]
+        group = dict(zip(frame_key.tolist(), labels, strict=True))
+    return RawBoxes(source=source, frame_key=frame_key, frames=frames, class_name=class_name, boxes=boxes,
+                    velocity_mps=vel, score=score, attribute=attribute, num_pts=num_pts, group=group)
+
+
+# --- nuScenes results JSON ----------------------------------------------------------------------------------
+
+
+def _vector(box: Mapping[str, Any], key: str, n: int, where: str, source: str) -> list[float]:
+    try:
+        v = [float(x) for x in box[key]]
+    except KeyError:
+        raise EvalInputError(source, f"{where}: missing '{key}'") from None
+    except (TypeError, ValueError):
+        raise EvalInputError(source, f"{where}: '{key}' must be a list of {n} numbers") from None
+    if len(v) != n:
+        raise EvalInputError(source, f"{where}: '{key}' must be a list of {n} numbers, got {len(v)}")
+    return v
+
+
+def _yaw(q: NDArrayFloat) -> NDArrayFloat:
+    """Yaw of ``(N, 4)`` w, x, y, z quaternions: the devkit's ``quaternion_yaw`` (the heading of the rotated
+    x axis), from the rotation matrix's first column; any scale of q gives the same angle."""
+    w, x, y, z = q.T
+    return np.arctan2(2.0 * (x * y + w * z), w * w + x * x - y * y - z * z)
+
+
+def _from_results(
+    data: Mapping[str, Any], source: str, is_gt: bool, group_by: str | None, ego_frame: bool
+) -> tuple[RawBoxes, dict[Any, NDArrayFloat]]:
+    results = data.get("results")
+    if not isinstance(results, Mapping):
+        raise EvalInputError(source, "no 'results' object (expected a nuScenes results file: "
+                                     "{\"results\": {sample_token: [box, ...]}})")
+    tokens: list[str] = []
+    trans: list[list[float]] = []
+    size: list[list[float]] = []
+    rot: list[list[float]] = []
+    vel: list[list[float]] = []
+    names: list[Any] = []
+    score: list[float] = []
+    attr: list[str] = []
+    pts: list[int] = []
+    ego_of: dict[Any, NDArrayFloat] = {}
+    group: dict[Any, str] | None = {} if group_by is not None else None
+    for token, boxes in results.items():
+        if not isinstance(boxes, Sequence) or isinstance(boxes, str):
+            raise EvalInputError(source, f"results['{token}']: expected a list of boxes")
+        for i, box in enumerate(boxes):
+            where = f"results['{token}'][{i}]"
+            if not isinstance(box, Mapping):
+                raise EvalInputError(source, f"{where}: expected a box object")
+            tokens.append(token)
+            t = _vector(box, "translation", 3, where, source)
+            trans.append(t)
+            size.append(_vector(box, "size", 3, where, source))
+            rot.append(_vector(box, "rotation", 4, where, source))
+            vel.append(_vector(box, "velocity", 2, where, source) if box.get("velocity") is not None
+                       else [np.nan, np.nan])
+            if "detection_name" not in box:
+                raise EvalInputError(source, f"{where}: missing 'detection_name'")
+            names.append(box["detection_name"])
+            if not is_gt:
+                if "detection_score" not in box:
+                    raise EvalInputError(source, f"{where}: missing 'detection_score'")
+                try:
+                    score.append(float(box["detection_score"]))
+                except (TypeError, ValueError):
+                    raise EvalInputError(source, f"{where}: 'detection_score' must be a number") from None
+            attr.append(str(box.get("attribute_name") or ""))
+            pts.append(int(box.get("num_pts", -1)))
+            et = box.get("ego_translation")
+            # The devkit's default (0, 0, 0) means "not computed" (DetectionBox.deserialize without the key).
+            if et is not None and token not in ego_of:
+                e = _vector(box, "ego_translation", 3, where, source)
+                if any(e):
+                    ego_of[token] = np.asarray(t) - np.asarray(e)
+            if group is not None:
+                if group_by not in box:
+                    continue
+                label = str(box[group_by])
+                if group.setdefault(token, label) != label:
+                    raise EvalInputError(source, f"{where}: '{group_by}' is {label!r}, another box of the sample "
+                                                 f"says {group[token]!r}")
+    n = len(tokens)
+    s = np.asarray(size, dtype=np.float64).reshape(n, 3)
+    boxes_arr = np.zeros((n, 7))
+    boxes_arr[:, 0:3] = np.asarray(trans, dtype=np.float64).reshape(n, 3)
+    # nuScenes sizes are width, length, height; ours length, width, height.
+    boxes_arr[:, 3], boxes_arr[:, 4], boxes_arr[:, 5] = s[:, 1], s[:, 0], s[:, 2]
+    boxes_arr[:, 6] = _yaw(np.asarray(rot, dtype=np.float64).reshape(n, 4))
+    if not np.isfinite(boxes_arr).all():
+        bad = int(np.flatnonzero(~np.isfinite(boxes_arr).all(axis=1))[0])
+        raise EvalInputError(source, f"sample '{tokens[bad]}': a box with a non-finite translation, size or rotation")
+    sc = np.asarray(score, dtype=np.float64) if not is_gt else np.ones(n)
+    if not np.isfinite(sc).all():
+        raise EvalInputError(source, f"sample '{tokens[int(np.flatnonzero(~np.isfinite(sc))[0])]}': "
+                                     "detection_score must be finite")
+    frame_key = np.empty(n, dtype=object)
+    frame_key[:] = tokens
+    if ego_frame:
+        ego_of = {}
+    raw = RawBoxes(source=source, frame_key=frame_key, frames=tuple(results),
+                   class_name=np.asarray(names, dtype=object), boxes=boxes_arr,
+                   velocity_mps=np.asarray(vel, dtype=np.float64).reshape(n, 2), score=sc,
+                   attribute=np.asarray(attr, dtype=object), num_pts=np.asarray(pts, dtype=np.int64), group=group)
+    return raw, ego_of
+
+
+def centre_on_ego(raw: RawBoxes, ego: Mapping[Any, NDArrayFloat], *, what: str) -> RawBoxes:
+    """Global boxes moved so that each sample's ego is at the origin (axes kept: distances, yaw and velocity
+    differences do not depend on them).
+
+    Args:
+        raw: Boxes of a nuScenes JSON input.
+        ego: Sample -> ego position (both files' ``ego_translation`` combined).
+        what: ``"ground truth"`` or ``"detections"``, for the message.
+
+    Raises:
+        EvalInputError: A sample with boxes whose ego position no box gives.
+    """
+    if not len(raw):
+        return raw
+    for key in dict.fromkeys(raw.frame_key.tolist()):
+        if key not in ego:
+            raise EvalInputError(raw.source, f"sample '{key}': no box of the sample has 'ego_translation', so the "
+                                             "distance to the ego is unknown (add it to the ground truth, as the "
+                                             "devkit's add_center_dist does, or pass --ego-frame if translations "
+                                             "are ego-relative)")
+    keys = raw.frame_key
+    uniq = list(dict.fromkeys(keys.tolist()))
+    idx = {k: i for i, k in enumerate(uniq)}
+    codes = np.fromiter((idx[k] for k in keys.tolist()), dtype=np.int64, count=len(keys))
+    origin = np.stack([ego[k] for k in uniq])[codes]
+    boxes = raw.boxes.copy()
+    boxes[:, 0:3] -= origin
+    return RawBoxes(source=raw.source, frame_key=raw.frame_key, frames=raw.frames, class_name=raw.class_name,
+                    boxes=boxes, velocity_mps=raw.velocity_mps, score=raw.score, attribute=raw.attribute,
+                    num_pts=raw.num_pts, group=raw.group)
