@@ -12,7 +12,9 @@ from typing import Any, TypeAlias
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
+from loopgap._typing import NDArrayAny, NDArrayInt
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.eval.engine import (
     ALL_GROUPS,
@@ -84,10 +86,27 @@ def _metrics_config(base: MetricsConfig, classes: tuple[str, ...], max_range_m: 
         raise EvalInputError("eval", str(exc)) from None
 
 
-def _encode(raw: RawBoxes, frame_code: dict[Any, int], code_of: dict[str, int]) -> tuple[BoxSet, np.ndarray]:
-    frames = np.fromiter((frame_code[k] for k in raw.frame_key.tolist()), dtype=np.int64, count=len(raw))
-    cls = np.fromiter((code_of.get(str(c).lower(), -1) for c in raw.class_name.tolist()), dtype=np.int64,
-                      count=len(raw))
+def _frame_codes(gt: RawBoxes, det: RawBoxes) -> tuple[NDArrayInt, NDArrayInt, pa.Array]:
+    """Frame codes of both inputs in the devkit's sample order (the detections' samples first, then those only
+    the ground truth has) and the frame keys by code."""
+    parts = [a for a in (det.frames, gt.frames, det.frame_key, gt.frame_key) if a is not None]
+    if len({a.type for a in parts}) > 1:  # an integer frame_idx in one table, a string in the other
+        parts = [a.cast(pa.string()) for a in parts]
+    enc = pa.concat_arrays(parts).dictionary_encode()
+    codes = enc.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+    n_gt, n_det = len(gt), len(det)
+    end = len(codes)
+    return codes[end - n_gt:], codes[end - n_gt - n_det:end - n_gt], enc.dictionary
+
+
+def _class_codes(raw: RawBoxes, code_of: dict[str, int]) -> NDArrayInt:
+    enc = pc.utf8_lower(raw.class_name).dictionary_encode()
+    lookup = np.array([code_of.get(c, -1) for c in enc.dictionary.to_pylist()] + [-1], dtype=np.int64)
+    return lookup[enc.indices.to_numpy(zero_copy_only=False)]
+
+
+def _encode(raw: RawBoxes, frames: NDArrayInt, code_of: dict[str, int]) -> tuple[BoxSet, NDArrayAny]:
+    cls = _class_codes(raw, code_of)
     keep = (cls >= 0) & (raw.num_pts != 0)  # the devkit drops boxes without LiDAR points (num_pts == 0)
     idx = np.flatnonzero(keep)
     idx = idx[np.argsort(frames[idx], kind="stable")]
@@ -98,36 +117,48 @@ def _encode(raw: RawBoxes, frame_code: dict[Any, int], code_of: dict[str, int]) 
     return boxes, raw.attribute[idx]
 
 
+def _names(raw: RawBoxes) -> list[str]:
+    return [str(c) for c in pc.unique(raw.class_name).to_pylist()]
+
+
 def _check_classes(gt: RawBoxes, det: RawBoxes, classes: tuple[str, ...], chosen: bool, fmt: str) -> None:
     wanted = {c.lower() for c in classes}
-    for raw in (gt, det):
-        names = {str(c) for c in dict.fromkeys(raw.class_name.tolist())}
-        unknown = sorted(c for c in names if c.lower() not in wanted)
-        if unknown and not chosen:
-            known = "nuScenes detection classes" if fmt == "nuscenes-json" else "classes"
-            raise EvalInputError(raw.source, f"unknown class {unknown[0]!r} (evaluated {known}: {', '.join(classes)}; "
-                                             "choose others with --classes)")
-    if chosen:
-        seen = {str(c).lower() for raw in (gt, det) for c in dict.fromkeys(raw.class_name.tolist())}
-        absent = [c for c in classes if c.lower() not in seen]
-        if absent and not (fmt == "nuscenes-json" and absent[0] in NUSCENES_CLASSES):
-            raise EvalInputError(f"{gt.source}, {det.source}", f"unknown class {absent[0]!r}: no box of it in "
-                                 f"either file (classes there: {', '.join(sorted(seen)) or 'none'})")
+    if not chosen:
+        for raw in (gt, det):
+            unknown = sorted(c for c in _names(raw) if c.lower() not in wanted)
+            if unknown:
+                known = "nuScenes detection classes" if fmt == "nuscenes-json" else "classes"
+                raise EvalInputError(raw.source, f"unknown class {unknown[0]!r} (evaluated {known}: "
+                                                 f"{', '.join(classes)}; choose others with --classes)")
+        return
+    seen = {c.lower() for raw in (gt, det) for c in _names(raw)}
+    absent = [c for c in classes if c.lower() not in seen]
+    if absent and not (fmt == "nuscenes-json" and absent[0] in NUSCENES_CLASSES):
+        raise EvalInputError(f"{gt.source}, {det.source}", f"unknown class {absent[0]!r}: no box of it in "
+                             f"either file (classes there: {', '.join(sorted(seen)) or 'none'})")
 
 
-def _groups(gt: RawBoxes, det: RawBoxes, frames: list[Any], group_by: str) -> tuple[np.ndarray, tuple[str, ...]]:
-    label_of = dict(det.group or {})
-    for k, v in (gt.group or {}).items():
-        if label_of.setdefault(k, v) != v:
-            raise EvalInputError(gt.source, f"frame {k!r}: '{group_by}' is {v!r} here, {label_of[k]!r} in {det.source}")
-    used = set(gt.frame_key.tolist()) | set(det.frame_key.tolist())
-    for raw in (gt, det):
-        for k in dict.fromkeys(raw.frame_key.tolist()):
-            if k not in label_of:
-                raise EvalInputError(raw.source, f"frame {k!r}: no box of it has '{group_by}'")
-    labels = tuple(dict.fromkeys(label_of[k] for k in frames if k in used))
+def _groups(gt: RawBoxes, det: RawBoxes, gt_frames: NDArrayInt, det_frames: NDArrayInt, keys: pa.Array,
+            group_by: str) -> tuple[NDArrayInt, tuple[str, ...]]:
+    """Group code of every frame (-1: a frame without boxes) and the group labels, in order of appearance."""
+    label = np.full(len(keys), None, dtype=object)
+    for raw, frames in ((det, det_frames), (gt, gt_frames)):
+        assert raw.group is not None
+        row_label = np.asarray(raw.group.to_pylist(), dtype=object)
+        if (row_label == None).any():  # noqa: E711 - elementwise
+            k = keys[int(frames[np.flatnonzero(row_label == None)[0]])].as_py()  # noqa: E711
+            raise EvalInputError(raw.source, f"frame {k!r}: no box of it has '{group_by}'")
+        unset = label[frames] == None  # noqa: E711
+        label[frames[unset]] = row_label[unset]
+        clash = np.flatnonzero(label[frames] != row_label)
+        if len(clash):
+            i = int(clash[0])
+            raise EvalInputError(raw.source, f"frame {keys[int(frames[i])].as_py()!r}: '{group_by}' is "
+                                             f"{row_label[i]!r} here, {label[frames[i]]!r} elsewhere")
+    used = label[label != None]  # noqa: E711
+    labels = tuple(dict.fromkeys(used.tolist()))
     code = {g: i for i, g in enumerate(labels)}
-    return np.array([code.get(label_of.get(k, ""), -1) for k in frames], dtype=np.int64), labels
+    return np.array([code.get(v, -1) for v in label.tolist()], dtype=np.int64), labels
 
 
 def evaluate(
@@ -190,12 +221,11 @@ def evaluate(
     _check_classes(gt_raw, det_raw, cls, chosen, fmt_gt)
     rng = max_range_m if max_range_m is not None else ("devkit" if fmt_gt == "nuscenes-json" else base.max_range_m)
     cfg = _metrics_config(base, cls, dict(rng) if isinstance(rng, Mapping) else rng)
-    frames = list(dict.fromkeys([*det_raw.frames, *gt_raw.frames]))
-    frame_code = {k: i for i, k in enumerate(frames)}
+    gt_frames, det_frames, frames = _frame_codes(gt_raw, det_raw)
     code_of = {c.lower(): i for i, c in enumerate(cls)}
-    gt, gt_attr = _encode(gt_raw, frame_code, code_of)
-    det, det_attr = _encode(det_raw, frame_code, code_of)
-    frame_group, groups = (_groups(gt_raw, det_raw, frames, group_by) if group_by is not None
+    gt, gt_attr = _encode(gt_raw, gt_frames, code_of)
+    det, det_attr = _encode(det_raw, det_frames, code_of)
+    frame_group, groups = (_groups(gt_raw, det_raw, gt_frames, det_frames, frames, group_by) if group_by is not None
                            else (np.zeros(len(frames), dtype=np.int64), ()))
     prep = Prepared(gt=gt, det=det, gt_attribute=gt_attr, det_attribute=det_attr, frame_group=frame_group,
                     groups=groups, classes=cls)

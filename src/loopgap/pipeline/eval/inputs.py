@@ -68,28 +68,29 @@ class RawBoxes:
 
     Attributes:
         source: The file (or ``"<table>"``), for messages.
-        frame_key: ``(N,)`` object array, the frame of each box (hashable: token, int, or tuple).
+        frame_key: ``(N,)`` frame of each box (a sample token, a ``frame_idx``, or the key columns joined).
         frames: Every frame of the input in its order, those without boxes included (a JSON sample with an
-            empty list); the devkit's sample order.
-        class_name: ``(N,)`` object array of class names.
+            empty list: the devkit's sample order); ``None`` for tables (the order of first appearance).
+        class_name: ``(N,)`` class names.
         boxes: ``(N, 7)`` ``x, y, z, l, w, h, yaw``, ego-centred (nuScenes JSON: global axes).
         velocity_mps: ``(N, 2)``, NaN where unknown.
         score: ``(N,)`` confidence (ground truth: 1).
         attribute: ``(N,)`` object array of attribute names (``""`` = none).
         num_pts: ``(N,)`` LiDAR points (-1 = unknown).
-        group: Frame -> group label (only with ``group_by``).
+        group: ``(N,)`` group label of each box's frame (only with ``group_by``; JSON: null where the sample
+            names none).
     """
 
     source: str
-    frame_key: NDArrayAny
-    frames: tuple[Any, ...]
-    class_name: NDArrayAny
+    frame_key: pa.Array
+    frames: pa.Array | None
+    class_name: pa.Array
     boxes: NDArrayFloat
     velocity_mps: NDArrayFloat
     score: NDArrayFloat
     attribute: NDArrayAny
     num_pts: NDArrayInt
-    group: dict[Any, str] | None
+    group: pa.Array | None
 
     def __len__(self) -> int:
         return int(self.boxes.shape[0])
@@ -202,27 +203,30 @@ def _from_table(table: pa.Table, source: str, is_gt: bool, group_by: str | None)
     if not np.isfinite(score).all():
         raise EvalInputError(source, f"row {int(np.flatnonzero(~np.isfinite(score))[0])}: score must be finite")
     num_pts = _column(table, "num_pts", source, fill=-1).astype(np.int64) if "num_pts" in names else np.full(n, -1)
-    attribute = (np.asarray(pc.fill_null(table.column("attribute").cast(pa.string()), "").to_pylist(), dtype=object)
+    attribute = (_decoded(pc.fill_null(table.column("attribute").cast(pa.string()), ""))
                  if "attribute" in names else np.full(n, "", dtype=object))
     classes = table.column("class")
     if classes.null_count:
         raise EvalInputError(source, "column 'class' has nulls")
-    class_name = np.asarray(classes.cast(pa.string()).to_pylist(), dtype=object)
-    key_cols = [c for c in (group_by, "episode_id", "frame_idx") if c is not None and c in names]
-    key_cols = list(dict.fromkeys(key_cols))
+    key_cols = list(dict.fromkeys(c for c in (group_by, "episode_id", "frame_idx") if c is not None and c in names))
     for c in key_cols:
         if table.column(c).null_count:
             raise EvalInputError(source, f"column '{c}' has nulls")
-    parts = [table.column(c).to_pylist() for c in key_cols]
-    frame_key = np.empty(n, dtype=object)
-    frame_key[:] = parts[0] if len(parts) == 1 else list(zip(*parts, strict=True))
-    frames = tuple(dict.fromkeys(frame_key.tolist()))
-    group = None
-    if group_by is not None:
-        labels = [str(v) for v in table.column(group_by).to_pylist()]
-        group = dict(zip(frame_key.tolist(), labels, strict=True))
-    return RawBoxes(source=source, frame_key=frame_key, frames=frames, class_name=class_name, boxes=boxes,
-                    velocity_mps=vel, score=score, attribute=attribute, num_pts=num_pts, group=group)
+    if len(key_cols) == 1:
+        frame_key = table.column(key_cols[0]).combine_chunks()
+    else:  # one string key per frame; the separator cannot occur in a printed number or a sane name
+        frame_key = pc.binary_join_element_wise(*(table.column(c).cast(pa.string()) for c in key_cols),
+                                                "\x1f").combine_chunks()
+    group = table.column(group_by).cast(pa.string()).combine_chunks() if group_by is not None else None
+    return RawBoxes(source=source, frame_key=frame_key, frames=None,
+                    class_name=classes.cast(pa.string()).combine_chunks(), boxes=boxes, velocity_mps=vel,
+                    score=score, attribute=attribute, num_pts=num_pts, group=group)
+
+
+def _decoded(column: pa.ChunkedArray) -> NDArrayAny:
+    """A string column as an object array, decoding each distinct value once."""
+    enc = column.combine_chunks().dictionary_encode()
+    return np.asarray(enc.dictionary.to_pylist() + [""], dtype=object)[enc.indices.to_numpy(zero_copy_only=False)]
 
 
 # --- nuScenes results JSON ----------------------------------------------------------------------------------
@@ -264,7 +268,7 @@ def _from_results(
     attr: list[str] = []
     pts: list[int] = []
     ego_of: dict[Any, NDArrayFloat] = {}
-    group: dict[Any, str] | None = {} if group_by is not None else None
+    group: dict[str, str] | None = {} if group_by is not None else None
     for token, boxes in results.items():
         if not isinstance(boxes, Sequence) or isinstance(boxes, str):
             raise EvalInputError(source, f"results['{token}']: expected a list of boxes")
@@ -318,14 +322,16 @@ def _from_results(
     if not np.isfinite(sc).all():
         raise EvalInputError(source, f"sample '{tokens[int(np.flatnonzero(~np.isfinite(sc))[0])]}': "
                                      "detection_score must be finite")
-    frame_key = np.empty(n, dtype=object)
-    frame_key[:] = tokens
     if ego_frame:
         ego_of = {}
-    raw = RawBoxes(source=source, frame_key=frame_key, frames=tuple(results),
-                   class_name=np.asarray(names, dtype=object), boxes=boxes_arr,
+    if not all(isinstance(c, str) for c in dict.fromkeys(names)):
+        raise EvalInputError(source, "every 'detection_name' must be a string")
+    labels = pa.array([group.get(t) for t in tokens], pa.string()) if group is not None else None
+    raw = RawBoxes(source=source, frame_key=pa.array(tokens, pa.string()),
+                   frames=pa.array([str(t) for t in results], pa.string()),
+                   class_name=pa.array(names, pa.string()), boxes=boxes_arr,
                    velocity_mps=np.asarray(vel, dtype=np.float64).reshape(n, 2), score=sc,
-                   attribute=np.asarray(attr, dtype=object), num_pts=np.asarray(pts, dtype=np.int64), group=group)
+                   attribute=np.asarray(attr, dtype=object), num_pts=np.asarray(pts, dtype=np.int64), group=labels)
     return raw, ego_of
 
 
@@ -343,16 +349,16 @@ def centre_on_ego(raw: RawBoxes, ego: Mapping[Any, NDArrayFloat], *, what: str) 
     """
     if not len(raw):
         return raw
-    for key in dict.fromkeys(raw.frame_key.tolist()):
+    keys = raw.frame_key.to_pylist()
+    for key in dict.fromkeys(keys):
         if key not in ego:
             raise EvalInputError(raw.source, f"sample '{key}': no box of the sample has 'ego_translation', so the "
                                              "distance to the ego is unknown (add it to the ground truth, as the "
                                              "devkit's add_center_dist does, or pass --ego-frame if translations "
                                              "are ego-relative)")
-    keys = raw.frame_key
-    uniq = list(dict.fromkeys(keys.tolist()))
+    uniq = list(dict.fromkeys(keys))
     idx = {k: i for i, k in enumerate(uniq)}
-    codes = np.fromiter((idx[k] for k in keys.tolist()), dtype=np.int64, count=len(keys))
+    codes = np.fromiter((idx[k] for k in keys), dtype=np.int64, count=len(keys))
     origin = np.stack([ego[k] for k in uniq])[codes]
     boxes = raw.boxes.copy()
     boxes[:, 0:3] -= origin
