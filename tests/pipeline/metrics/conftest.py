@@ -4,6 +4,8 @@
 * ``kitti_ref``: a slow, independent KITTI AP/AOS reference -- per-frame Python loops and shapely polygons,
   following OpenPCDet ``kitti_object_eval_python/eval.py`` (``compute_statistics_jit``, ``get_thresholds``,
   ``eval_class``, ``get_mAP_R40``) line by line for the 3D metric with no ignored boxes.
+* ``kitti_ref_curves``: the same reference's enveloped precision and AOS curves (``eval_class``'s
+  ``precision`` and ``orientation``), for samplings other than R40.
 """
 
 from __future__ import annotations
@@ -140,8 +142,9 @@ def _get_thresholds(scores, num_gt, num_sample_pts=41):
     return thresholds
 
 
-def kitti_reference(gt_frames, det_frames, min_overlap: float, num_sample_pts: int = 41) -> tuple[float, float]:
-    """AP_R40 and AOS_R40 of one class.
+def kitti_reference_curves(gt_frames, det_frames, min_overlap: float, num_sample_pts: int = 41
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """The enveloped precision and AOS curves of one class, ``(num_sample_pts,)`` each.
 
     Args:
         gt_frames: per frame, an ``(G, 7)`` array of ground-truth boxes.
@@ -171,6 +174,12 @@ def kitti_reference(gt_frames, det_frames, min_overlap: float, num_sample_pts: i
     for i in range(len(thresholds)):
         precision[i] = np.max(precision[i:])
         aos[i] = np.max(aos[i:])
+    return precision, aos
+
+
+def kitti_reference(gt_frames, det_frames, min_overlap: float, num_sample_pts: int = 41) -> tuple[float, float]:
+    """AP_R40 and AOS_R40 of one class (arguments as :func:`kitti_reference_curves`)."""
+    precision, aos = kitti_reference_curves(gt_frames, det_frames, min_overlap, num_sample_pts)
     return float(precision[1:].sum() / 40), float(aos[1:].sum() / 40)
 
 
@@ -184,3 +193,9 @@ def scene() -> Callable[..., tuple[BoxSet, BoxSet]]:
 def kitti_ref() -> Callable[..., Any]:
     """The :func:`kitti_reference` oracle."""
     return kitti_reference
+
+
+@pytest.fixture(scope="session")
+def kitti_ref_curves() -> Callable[..., Any]:
+    """The :func:`kitti_reference_curves` oracle."""
+    return kitti_reference_curves

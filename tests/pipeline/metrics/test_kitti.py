@@ -1,4 +1,4 @@
-"""KITTI AP_R40 / AOS: hand-derived cases, the coincident-box case and a slow shapely reference."""
+"""KITTI AP_R40 / AOS and AP_R11 / AOS_R11: hand-derived cases, the coincident-box case and a slow shapely reference."""
 
 from __future__ import annotations
 
@@ -140,3 +140,107 @@ def test_no_ground_truth_gives_zero() -> None:
     s = summarize(match_episode(BoxSet.empty(), _boxes([0], [_car(0, 0)], [0.5]), cfg=_CFG), cfg=_CFG)
     assert s.value("AP", "car") == 0.0
     assert s.value("AOS", "car") == 0.0
+
+
+def test_hand_derived_r11() -> None:
+    # One frame, ten 2 x 2 m cars 10 m apart, each detected exactly (IoU 1), scores 1.0, 0.9, ..., 0.1; the
+    # car of score 0.6 is detected rotated by 90 degrees (a square: IoU 1, similarity (1 + cos 90deg)/2 = 0.5).
+    # Three false positives far away, scores 0.95, 0.55, 0.52.
+    # 10 ground truths: every TP score is a threshold (recall steps of 0.1 > 1/40), slots 0..9.
+    # At the k-th TP (tp = k + 1): fp = 0, 1, 1, 1, 1, 3, 3, 3, 3, 3 ->
+    #   p   = 1, 2/3, 3/4, 4/5, 5/6, 6/9, 7/10, 8/11, 9/12, 10/13
+    #   aos = 1, 2/3, 3/4, 4/5, 4.5/6, 5.5/9, 6.5/10, 7.5/11, 8.5/12, 9.5/13 (one TP counts 0.5 from k = 4 on).
+    # Envelope max(p[i:]): p = 1, 5/6 (x4), 10/13 (x5), then 0; aos = 1, 4/5 (x3), 3/4, 9.5/13 (x5), then 0.
+    # R11 samples slots 0, 4, 8 (recall 0, 0.1, 0.2 of 0..1 in 40 steps; slots 12..40 are 0):
+    #   AP-R11 = (1 + 5/6 + 10/13) / 11, AOS-R11 = (1 + 3/4 + 9.5/13) / 11;
+    # R40 sums slots 1..40: AP = (4 * 5/6 + 5 * 10/13) / 40, AOS = (3 * 4/5 + 3/4 + 5 * 9.5/13) / 40.
+    scores = [1.0 - 0.1 * k for k in range(10)]
+    gt = _boxes([0] * 10, [_car(10.0 * k, 0, 0, 2, 2) for k in range(10)])
+    det_rows = [_car(10.0 * k, 0, np.pi / 2 if k == 4 else 0.0, 2, 2) for k in range(10)]
+    det_rows += [_car(10.0 * k, 50.0, 0, 2, 2) for k in range(3)]
+    det = _boxes([0] * 13, det_rows, [*scores, 0.95, 0.55, 0.52])
+    s = summarize(match_episode(gt, det, cfg=_CFG), cfg=_CFG)
+    assert s.value("AP-R11", "car") == pytest.approx((1 + 5 / 6 + 10 / 13) / 11, abs=1e-12)
+    assert s.value("AOS-R11", "car") == pytest.approx((1 + 3 / 4 + 9.5 / 13) / 11, abs=1e-12)
+    assert s.value("AP", "car") == pytest.approx((4 * 5 / 6 + 5 * 10 / 13) / 40, abs=1e-12)
+    assert s.value("AOS", "car") == pytest.approx((3 * 4 / 5 + 3 / 4 + 5 * 9.5 / 13) / 40, abs=1e-12)
+    # Class mean: no pedestrian ground truth -> 0 counted (absent_class = "devkit").
+    assert s.value("AP-R11") == pytest.approx(s.value("AP-R11", "car") / 2, abs=1e-15)
+
+
+def test_r11_of_perfect_detections() -> None:
+    # 4 ground truths fill slots 0..3 only: R11 sees slot 0 alone -> 1/11 (R40: 3/40, the test above).
+    # 80 ground truths fill all 41 slots with precision 1 -> R11 = 1.
+    rows = [_car(10 * i, 0) for i in range(4)]
+    few = summarize(match_episode(_boxes([0, 0, 1, 1], rows), _boxes([0, 0, 1, 1], rows, [0.9, 0.8, 0.7, 0.6]),
+                                  cfg=_CFG), cfg=_CFG)  # fmt: skip
+    assert few.value("AP-R11", "car") == pytest.approx(1 / 11, abs=1e-12)
+    rows = [_car(10.0 * (i % 8), 10.0 * (i // 8)) for i in range(80)]
+    frames = [i % 4 for i in range(80)]
+    many = summarize(match_episode(_boxes(frames, rows), _boxes(frames, rows, list(np.linspace(1, 0.01, 80))),
+                                   cfg=_CFG), cfg=_CFG)  # fmt: skip
+    assert many.value("AP-R11", "car") == pytest.approx(1.0, abs=1e-12)
+    assert many.value("AOS-R11", "car") == pytest.approx(1.0, abs=1e-12)
+
+
+def _kitti_get_map(prec: np.ndarray, stride: int = 4) -> float:
+    """KITTI's ``get_mAP`` (eval.py), as a plain loop: every ``stride``-th slot of the curve, summed, / 11."""
+    sums = 0.0
+    for i in range(0, len(prec), stride):
+        sums = sums + prec[i]
+    return sums / 11
+
+
+@pytest.mark.parametrize(
+    ("seed", "n_frames", "kwargs"),
+    [
+        (20, 4, {"noise_m": 0.2, "extent_m": 10.0}),
+        (21, 4, {"noise_m": 0.3, "extent_m": 3.0, "n_fp": 6}),  # crowded: thresholds change the matching
+        (22, 12, {"noise_m": 0.15, "n_objects": 10, "extent_m": 12.0}),  # > 40 cars: get_thresholds thins
+        (23, 6, {"noise_m": 0.4, "miss_rate": 0.5, "extent_m": 5.0}),
+    ],
+    ids=["sparse", "crowded", "thinned", "misses"],
+)
+def test_r11_of_random_scenes_equals_kitti_sampling_of_reference_curve(
+    scene: Scene, kitti_ref_curves: Callable[..., Any], seed: int, n_frames: int, kwargs: dict[str, float]
+) -> None:
+    cfg = MetricsConfig(max_range_m=1e6, distance_bins_m=(0.0, 1e6), kitti_min_overlap={"car": 0.5, "pedestrian": 0.25})
+    gt, det = scene(seed, n_frames=n_frames, **kwargs)
+    s = summarize(match_episode(gt, det, cfg=cfg), cfg=cfg)
+    frames = sorted(set(gt.frame_idx.tolist()) | set(det.frame_idx.tolist()))
+    nonzero = 0
+    for c, name in enumerate(cfg.classes):
+        gt_frames = [gt.boxes[(gt.frame_idx == f) & (gt.class_id == c)] for f in frames]
+        det_frames = []
+        for f in frames:
+            sel = (det.frame_idx == f) & (det.class_id == c)
+            det_frames.append((det.boxes[sel], det.score[sel]))
+        prec, aos = kitti_ref_curves(gt_frames, det_frames, cfg.kitti_min_overlap[name])
+        assert s.value("AP-R11", name) == pytest.approx(_kitti_get_map(prec), abs=1e-12, rel=0)
+        assert s.value("AOS-R11", name) == pytest.approx(_kitti_get_map(aos), abs=1e-12, rel=0)
+        nonzero += _kitti_get_map(prec) > 0 and np.count_nonzero(prec[4::4]) > 0
+    assert nonzero  # the scenes reach past slot 0, so the sampling itself is exercised
+
+
+def test_r11_with_other_sample_counts(scene: Scene, kitti_ref_curves: Callable[..., Any]) -> None:
+    # 21 points: recall 0, 0.1, ..., 1 are slots 0, 2, ..., 20; 25 points have no slot at every tenth -> NaN.
+    gt, det = scene(24, n_frames=6, noise_m=0.2, extent_m=10.0)
+    frames = sorted(set(gt.frame_idx.tolist()) | set(det.frame_idx.tolist()))
+    gt_frames = [gt.boxes[(gt.frame_idx == f) & (gt.class_id == 0)] for f in frames]
+    det_frames = [(det.boxes[(det.frame_idx == f) & (det.class_id == 0)],
+                   det.score[(det.frame_idx == f) & (det.class_id == 0)]) for f in frames]
+    base = {"max_range_m": 1e6, "distance_bins_m": (0.0, 1e6), "kitti_min_overlap": {"car": 0.5, "pedestrian": 0.25}}
+    cfg = MetricsConfig(**base, kitti_num_sample_pts=21)  # type: ignore[arg-type]
+    s = summarize(match_episode(gt, det, cfg=cfg), cfg=cfg)
+    prec, _ = kitti_ref_curves(gt_frames, det_frames, 0.5, 21)
+    assert s.value("AP-R11", "car") == pytest.approx(_kitti_get_map(prec, stride=2), abs=1e-12, rel=0)
+    cfg = MetricsConfig(**base, kitti_num_sample_pts=25)  # type: ignore[arg-type]
+    s = summarize(match_episode(gt, det, cfg=cfg), cfg=cfg)
+    assert np.isnan(s.value("AP-R11", "car")) and np.isnan(s.value("AOS-R11", "car"))
+    assert np.isfinite(s.value("AP", "car"))
+
+
+def test_r11_without_ground_truth_is_zero() -> None:
+    s = summarize(match_episode(BoxSet.empty(), _boxes([0], [_car(0, 0)], [0.5]), cfg=_CFG), cfg=_CFG)
+    assert s.value("AP-R11", "car") == 0.0
+    assert s.value("AOS-R11", "car") == 0.0

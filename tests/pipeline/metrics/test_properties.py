@@ -66,7 +66,8 @@ def test_perfect_detections(scene: Scene, seed: int, n_frames: int) -> None:
     # Not ID-AP: KITTI's get_thresholds on a weighted recall can leave trailing slots empty when one near
     # object's weight jumps the recall by more than 1/40 (docs/metrics.md); uniform weights give AP exactly.
     assert v[("ID-AP", "car", "all")] <= 1.0
-    for metric in ("AP", "AOS", "nuScenes-AP", "ID-nuScenes-AP", "NDS", "ID-NDS"):
+    for metric in ("AP", "AOS", "AP-R11", "AOS-R11", "nuScenes-AP", "ID-nuScenes-AP", "NDS", "ID-NDS", "NDS-devkit",
+                   "ID-NDS-devkit"):
         assert v[(metric, "car", "all")] == pytest.approx(1.0, abs=1e-12), metric
     for metric in ("ATE", "ASE", "AOE", "AVE", "ID-ATE", "ID-ASE", "ID-AOE", "ID-AVE"):
         assert v[(metric, "car", "all")] == pytest.approx(0.0, abs=1e-12), metric
@@ -82,8 +83,8 @@ def test_bounds(scene: Scene, args: dict[str, float]) -> None:
             assert 0.0 <= value <= 1.0 + 1e-12, (metric, cls, dbin, value)
         else:
             assert value >= 0.0, (metric, cls, dbin, value)
-        if metric == "AOS":
-            assert value <= v[("AP", cls, dbin)] + 1e-12
+        if metric in ("AOS", "AOS-R11"):
+            assert value <= v[(metric.replace("AOS", "AP"), cls, dbin)] + 1e-12
 
 
 @settings(max_examples=25, deadline=None)
@@ -122,7 +123,7 @@ def test_uniform_weights_equal_unweighted(scene: Scene, args: dict[str, float], 
     # A minimum distance beyond every box makes every weight 1 / d_min: the ID metrics must equal the plain ones.
     cfg = dataclasses.replace(_CFG, id_min_distance_m=d_min)
     v = _values(*scene(**args), cfg)
-    pairs = [("ID-AP", "AP"), ("ID-nuScenes-AP", "nuScenes-AP"), ("ID-NDS", "NDS")]
+    pairs = [("ID-AP", "AP"), ("ID-nuScenes-AP", "nuScenes-AP"), ("ID-NDS", "NDS"), ("ID-NDS-devkit", "NDS-devkit")]
     pairs += [(f"ID-{t}", t) for t in ("ATE", "ASE", "AOE", "AVE")]
     for (metric, cls, dbin), value in v.items():
         for weighted, plain in pairs:

@@ -94,11 +94,13 @@ def test_evaluate_episode_rows_and_perfect_plans() -> None:
     assert result.value("ADE") == 0.0
     assert result.value("FDE") == 0.0
     keys = result.as_dict().keys()
-    for metric in DETECTION_METRICS:
+    # The study weighting is NDS itself; only the other weighting has its own name.
+    emitted = [m for m in DETECTION_METRICS if m not in ("NDS-study", "ID-NDS-study")]
+    for metric in emitted:
         for cls in ("car", "pedestrian", "all"):
             for dbin in ("all", "0-20m", "20-40m", "40-50m"):
                 assert (metric, cls, dbin) in keys
-    assert len(result.rows) == len(DETECTION_METRICS) * 3 * 4 + 2
+    assert len(result.rows) == len(emitted) * 3 * 4 + 2
     with pytest.raises(ValueError, match="both"):
         evaluate_episode(gt, det, cfg=_CFG, plan_m=plan)
 

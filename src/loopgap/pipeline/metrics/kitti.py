@@ -1,16 +1,20 @@
-"""KITTI AP (R40) and AOS of one group of matches.
+"""KITTI AP and AOS (R40 and R11) of one group of matches.
 
 Source: the KITTI object eval as ported in OpenPCDet ``pcdet/datasets/kitti/kitti_object_eval_python/eval.py``
-(``get_thresholds``, ``eval_class``, ``get_mAP_R40``), metric 2 (3D):
+(``get_thresholds``, ``eval_class``, ``get_mAP``, ``get_mAP_R40``), metric 2 (3D):
 
 * thresholds: the scores of the first-pass true positives, sorted descending, thinned by ``get_thresholds`` to at
   most 41 values approximating recall 0, 1/40, ..., 1;
 * at each threshold t (detections with score >= t): ``recall = tp / n_gt``, ``precision = tp / (tp + fp)``,
   ``aos = sum((1 + cos dyaw) / 2 over tp) / (tp + fp)``; slots past the last threshold stay 0;
 * envelope ``p[i] = max(p[i:])`` (also for aos);
-* ``AP_R40 = sum(p[1:41]) / 40`` (recall 0 excluded, Simonelli et al. 2019), in [0, 1] (KITTI prints x 100).
+* ``AP_R40 = sum(p[1:41]) / 40`` (recall 0 excluded, Simonelli et al. 2019), in [0, 1] (KITTI prints x 100);
+* ``AP_R11 = sum(p[0:41:4]) / 11`` (``get_mAP``: the slots of recall 0, 0.1, ..., 1 on the same 41-point
+  curve, the original devkit's 11-point AP); AOS likewise. With another ``num_sample_pts`` the recall levels
+  k/10 fall on slots ``k (n - 1) / 10``, which exist only when ``n - 1`` is a multiple of 10; otherwise R11
+  is NaN (KITTI's ``get_mAP`` hard-codes the stride 4 of its 41 points).
 
-No ground truth: no threshold, AP = AOS = 0 (what ``eval_class`` yields).
+No ground truth: no threshold, AP = AOS = 0 for both samplings (what ``eval_class`` yields).
 
 Deliberate differences: AOS uses the yaw difference of the 3D matches (KITTI's uses the observation angle
 alpha on 2D image boxes, meaningless without a camera); no difficulty levels (no ignored boxes).
@@ -29,16 +33,25 @@ import numpy as np
 from loopgap._typing import NDArrayBool, NDArrayFloat
 from loopgap.pipeline.metrics.nuscenes import devkit_order
 
-__all__ = ["KittiResult", "get_thresholds", "kitti_ap"]
+__all__ = ["KittiResult", "get_thresholds", "kitti_ap", "r11_slots"]
+
+
+def r11_slots(num_sample_pts: int) -> slice | None:
+    """The slots of recall 0, 0.1, ..., 1 on a ``num_sample_pts`` curve (``0:41:4`` for KITTI's 41), or None
+    when the curve has no slot at every tenth."""
+    steps = num_sample_pts - 1
+    return slice(0, num_sample_pts, steps // 10) if steps % 10 == 0 else None
 
 
 @dataclass(frozen=True, kw_only=True)
 class KittiResult:
-    """R40 AP and AOS of one group.
+    """AP and AOS of one group, R40 and R11 from the same curve.
 
     Attributes:
         ap: AP_R40 in [0, 1].
         aos: AOS_R40 in [0, 1] (0 for the weighted variant, which has no AOS).
+        ap_r11: AP_R11 in [0, 1] (NaN when ``n_pts - 1`` is not a multiple of 10).
+        aos_r11: AOS_R11 in [0, 1] (same).
         precision: ``(n_pts,)`` enveloped precision at the thresholds.
         thresholds: ``(T,)`` score thresholds, ``T <= n_pts``.
         has_gt: Whether the group had any ground truth.
@@ -46,6 +59,8 @@ class KittiResult:
 
     ap: float
     aos: float
+    ap_r11: float
+    aos_r11: float
     precision: NDArrayFloat
     thresholds: NDArrayFloat
     has_gt: bool
@@ -94,7 +109,7 @@ def kitti_ap(
     pass1_weight: NDArrayFloat | None = None,
     num_sample_pts: int = 41,
 ) -> KittiResult:
-    """AP_R40 and AOS_R40 of one class (and slice) from its KITTI matches.
+    """AP and AOS (R40 and R11) of one class (and slice) from its KITTI matches.
 
     Args:
         score: ``(N,)`` detection scores.
@@ -107,12 +122,14 @@ def kitti_ap(
             ``(i + 1) / num_gt`` for the thresholds.
         pass1_weight: ``(N,)`` weight of each first-pass true positive's ground truth; needed with
             ``gt_weight``.
-        num_sample_pts: 41 for R40.
+        num_sample_pts: 41 for R40 (and KITTI's R11).
 
     Returns:
         AP and AOS with the precision curve and thresholds.
     """
     zeros = np.zeros(num_sample_pts)
+    r11 = r11_slots(num_sample_pts)
+    empty_r11 = 0.0 if r11 is not None else float("nan")
     scale = 1.0
     if gt_weight is not None:
         if pass1_weight is None:
@@ -121,7 +138,8 @@ def kitti_ap(
         scale = float(np.max(gt_weight, initial=0.0))
         num_gt = float(np.sum(gt_weight / scale)) if scale > 0 else 0.0
     if num_gt == 0:
-        return KittiResult(ap=0.0, aos=0.0, precision=zeros, thresholds=np.zeros(0), has_gt=False)
+        return KittiResult(ap=0.0, aos=0.0, ap_r11=empty_r11, aos_r11=empty_r11, precision=zeros,
+                           thresholds=np.zeros(0), has_gt=False)
     tp_idx = np.flatnonzero(pass1_tp)
     # Tie order only matters for the weighted recall; the devkit-style order keeps it deterministic.
     order = tp_idx[devkit_order(score[tp_idx])]
@@ -129,7 +147,8 @@ def kitti_ap(
     recall = np.cumsum(w) / num_gt
     thresholds = get_thresholds(score[order], recall, num_sample_pts)
     if len(thresholds) == 0:
-        return KittiResult(ap=0.0, aos=0.0, precision=zeros, thresholds=thresholds, has_gt=True)
+        return KittiResult(ap=0.0, aos=0.0, ap_r11=empty_r11, aos_r11=empty_r11, precision=zeros,
+                           thresholds=thresholds, has_gt=True)
     by_score = np.argsort(score)  # sums over score >= t: the order among equal scores is irrelevant
     s_sorted = score[by_score]
     # Totals over the detections with score >= t: suffix sums of the deltas in ascending score order.
@@ -146,5 +165,8 @@ def kitti_ap(
     precision = np.maximum.accumulate(precision[::-1])[::-1]
     aos = np.maximum.accumulate(aos[::-1])[::-1]
     ap = float(precision[1:].sum() / (num_sample_pts - 1))
-    return KittiResult(ap=ap, aos=float(aos[1:].sum() / (num_sample_pts - 1)), precision=precision,
-                       thresholds=thresholds, has_gt=True)
+    ap_r11 = aos_r11 = float("nan")
+    if r11 is not None:
+        ap_r11, aos_r11 = float(precision[r11].sum() / 11), float(aos[r11].sum() / 11)
+    return KittiResult(ap=ap, aos=float(aos[1:].sum() / (num_sample_pts - 1)), ap_r11=ap_r11, aos_r11=aos_r11,
+                       precision=precision, thresholds=thresholds, has_gt=True)

@@ -31,6 +31,7 @@ __all__ = [
     "CLASS_CLOSE",
     "CLASS_OPEN",
     "FAMILIES",
+    "NDS_WEIGHTINGS",
     "Column",
     "Family",
     "MetricSpec",
@@ -250,7 +251,16 @@ def unweighted(name: str) -> str | None:
 _KITTI = (
     ("AP", "KITTI 3D AP, R40 (IoU >= 0.7 car, 0.5 pedestrian)"),
     ("AOS", "KITTI average orientation similarity on the 3D matches, R40"),
+    ("AP-R11", "KITTI 3D AP, R11 (the original devkit's 11 recall points 0, 0.1, ..., 1), same matches as AP"),
+    ("AOS-R11", "KITTI AOS on the 3D matches, R11, same curve as AOS"),
 )
+#: The two NDS weightings (``MetricsConfig.nds_weighting``). ``NDS`` uses the configured one; the other is
+#: stored beside it as ``NDS-<weighting>`` (and ``ID-NDS-<weighting>``), so every store holds both.
+NDS_WEIGHTINGS = ("study", "devkit")
+_NDS_WEIGHTING_DOCS = {
+    "study": "AP/2 + mean(TP scores)/2",
+    "devkit": "(w AP + sum TP scores) / (w + n), w = 5",
+}
 _TP = (
     ("ATE", "m", "nuScenes average translation error (BEV centre distance)"),
     ("ASE", "1", "nuScenes average scale error, 1 - aligned 3D IoU"),
@@ -277,10 +287,16 @@ def _register_study_metrics() -> None:
     for name, _, _ in _TP:
         add(f"NDS-no{name}", True, "1", "detection", f"NDS without its {name} term (ablation)")
     add("NDS-noTP", True, "1", "detection", "NDS without any TP term (ablation)")
+    for weighting in NDS_WEIGHTINGS:
+        add(f"NDS-{weighting}", True, "1", "detection",
+            f"NDS with the {weighting} weighting {_NDS_WEIGHTING_DOCS[weighting]} (stored when NDS uses the other)")
     add("ID-nuScenes-AP", True, "1", "inverse-distance", "nuScenes AP, inverse-distance weighted")
     for name, unit, doc in _TP:
         add(f"ID-{name}", False, unit, "inverse-distance", f"{doc}, inverse-distance weighted")
     add("ID-NDS", True, "1", "inverse-distance", "NDS from the inverse-distance AP and TP errors")
+    for weighting in NDS_WEIGHTINGS:
+        add(f"ID-NDS-{weighting}", True, "1", "inverse-distance",
+            f"ID-NDS with the {weighting} weighting (stored when ID-NDS uses the other)")
     add("ADE", False, "m", "planner", "mean L2 between the plans given ground truth and given perception")
     add("FDE", False, "m", "planner", "L2 between the last waypoints of those two plans")
     add("DS", True, "1", "outcome", "driving score RC x IS, in [0, 100]")

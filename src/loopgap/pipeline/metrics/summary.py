@@ -3,8 +3,9 @@
 For each slice (``"all"`` = whole range, then each distance bin) and each class, and for the class mean
 (class ``"all"``):
 
-KITTI family (``kitti.py``): ``AP`` (3D IoU, R40), ``AOS``, ``ID-AP``. Class mean: the plain mean of the
-per-class values (KITTI reports per class; a class without ground truth scores 0, as in ``eval_class``).
+KITTI family (``kitti.py``): ``AP`` (3D IoU, R40), ``AOS``, ``AP-R11``, ``AOS-R11`` (the same curves sampled
+at KITTI's 11 recall points), ``ID-AP``. Class mean: the plain mean of the per-class values (KITTI reports per
+class; a class without ground truth scores 0, as in ``eval_class``).
 
 nuScenes family (``nuscenes.py``, centre distance ``nusc_dist_th_m``): ``nuScenes-AP``, ``ATE`` (m),
 ``ASE``, ``AOE`` (rad), ``AVE`` (m/s), ``NDS`` and its ablations ``NDS-noATE`` ... ``NDS-noTP``; the
@@ -15,7 +16,9 @@ A class without ground truth counts with AP 0 and errors 1 (devkit ``no_predicti
 
 NDS (study weighting, the default): ``NDS = AP / 2 + mean_{enabled TP terms} max(0, 1 - err) / 2``; with no
 TP term enabled it is AP. Devkit weighting: ``(w * AP + sum max(0, 1 - err)) / (w + n)`` (w = 5,
-nuscenes-devkit ``data_classes.py: nd_score``).
+nuscenes-devkit ``data_classes.py: nd_score``). ``NDS``, ``ID-NDS`` and the ablations use the weighting of
+``nds_weighting``; the other weighting of the same AP and errors is emitted beside them as ``NDS-<other>`` and
+``ID-NDS-<other>`` (``NDS-devkit``, ``ID-NDS-devkit`` by default), so one pass stores both.
 """
 
 from __future__ import annotations
@@ -28,13 +31,15 @@ from loopgap._typing import NDArrayBool
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics.kitti import kitti_ap
 from loopgap.pipeline.metrics.matching import Matches
-from loopgap.pipeline.metrics.names import get_metric, registered
+from loopgap.pipeline.metrics.names import NDS_WEIGHTINGS, get_metric, registered
 from loopgap.pipeline.metrics.nuscenes import TP_ERRORS, nusc_ap_and_errors
 
 __all__ = ["DETECTION_METRICS", "DetectionSummary", "MetricRow", "nds_score", "summarize"]
 
-#: Every detection metric :func:`summarize` emits, in row order (the registry's detection and
-#: inverse-distance families, :mod:`loopgap.pipeline.metrics.names`).
+#: Every detection metric :func:`summarize` can emit, in row order (the registry's detection and
+#: inverse-distance families, :mod:`loopgap.pipeline.metrics.names`). A configuration emits all but the
+#: ``NDS-<w>`` and ``ID-NDS-<w>`` of its own ``nds_weighting`` w (those are ``NDS`` and ``ID-NDS``) and the
+#: ablations of TP terms it does not use.
 DETECTION_METRICS: tuple[str, ...] = tuple(
     s.name for s in registered() if s.family in ("detection", "inverse-distance")
 )
@@ -82,7 +87,8 @@ class DetectionSummary:
         return self.as_dict()[(metric, class_name, distance_bin)]
 
 
-def nds_score(ap: float, errors: dict[str, float], terms: tuple[str, ...], cfg: MetricsConfig) -> float:
+def nds_score(ap: float, errors: dict[str, float], terms: tuple[str, ...], cfg: MetricsConfig,
+              *, weighting: str | None = None) -> float:
     """NDS from an AP and TP errors.
 
     Args:
@@ -90,12 +96,13 @@ def nds_score(ap: float, errors: dict[str, float], terms: tuple[str, ...], cfg: 
         errors: TP errors by name.
         terms: The TP terms that count.
         cfg: ``nds_weighting`` ("study" or "devkit") and ``nds_mean_ap_weight``.
+        weighting: "study" or "devkit" instead of ``cfg.nds_weighting``.
 
     Returns:
         The NDS; NaN if the AP or an included error is NaN.
     """
     tp_scores = [max(0.0, 1.0 - errors[t]) if np.isfinite(errors[t]) else np.nan for t in terms]
-    if cfg.nds_weighting == "devkit":
+    if (weighting or cfg.nds_weighting) == "devkit":
         w = cfg.nds_mean_ap_weight
         return float((w * ap + sum(tp_scores)) / (w + len(tp_scores)))
     if not tp_scores:
@@ -104,9 +111,13 @@ def nds_score(ap: float, errors: dict[str, float], terms: tuple[str, ...], cfg: 
 
 
 def _nds_family(prefix: str, ap: float, errors: dict[str, float], cfg: MetricsConfig) -> dict[str, float]:
-    """NDS (or ID-NDS) and, for the unweighted one, its ablations."""
+    """NDS (or ID-NDS) under the configured weighting and under the other one, and, for the unweighted one,
+    the ablations (configured weighting)."""
     terms = tuple(cfg.nds_tp_metrics)
     out = {f"{prefix}NDS": nds_score(ap, errors, terms, cfg)}
+    for other in NDS_WEIGHTINGS:
+        if other != cfg.nds_weighting:
+            out[f"{prefix}NDS-{other}"] = nds_score(ap, errors, terms, cfg, weighting=other)
     if not prefix:
         for t in TP_ERRORS:
             if t in terms:
@@ -137,7 +148,8 @@ def _class_values(m: Matches, det_sel: NDArrayBool, gt_sel: NDArrayBool, cfg: Me
         score, tp, errors, n_gt, gt_weight=g.weight[gt_sel], tp_weight=d.nusc_gt_weight[det_sel],
         fp_weight=d.weight[det_sel], min_recall=mr, min_precision=mp,
     )  # fmt: skip
-    out = {"AP": kit.ap, "AOS": kit.aos, "ID-AP": kit_w.ap, "nuScenes-AP": nus.ap, "ID-nuScenes-AP": nus_w.ap}
+    out = {"AP": kit.ap, "AOS": kit.aos, "AP-R11": kit.ap_r11, "AOS-R11": kit.aos_r11, "ID-AP": kit_w.ap,
+           "nuScenes-AP": nus.ap, "ID-nuScenes-AP": nus_w.ap}
     for t in TP_ERRORS:
         out[t] = nus.errors[t]
         out[f"ID-{t}"] = nus_w.errors[t]
@@ -161,7 +173,7 @@ def _class_mean(per_class: list[dict[str, float]], cfg: MetricsConfig) -> dict[s
         vals = np.array([v[key] for v in per_class])
         return float(np.mean(vals[~np.isnan(vals)])) if (~np.isnan(vals)).any() else float("nan")
 
-    out = {k: mean(k) for k in ("AP", "AOS", "ID-AP", "nuScenes-AP", "ID-nuScenes-AP")}
+    out = {k: mean(k) for k in ("AP", "AOS", "AP-R11", "AOS-R11", "ID-AP", "nuScenes-AP", "ID-nuScenes-AP")}
     errors = {t: nanmean(t) for t in TP_ERRORS}
     errors_w = {t: nanmean(f"ID-{t}") for t in TP_ERRORS}
     out.update(errors)
