@@ -125,7 +125,8 @@ def ablation_table(study: CorrelationStudy, cfg: ReportConfig | None = None) -> 
     o1, o2 = cfg.table1_outcomes
     metrics = study.metrics()
     names = [m for m in ("NDS",) if m in metrics]
-    names += [m for m in metrics if m.startswith("NDS-") and not has_distance_bin(m)]
+    # The TP-term ablations only: NDS-devkit / NDS-study are the same NDS under the other weighting.
+    names += [m for m in metrics if m.startswith("NDS-no") and not has_distance_bin(m)]
     names += [m for m in ("AP",) if m in metrics]
     rows = [_metric_row(study, m, (o1, o2)) for m in names]
     cols = _metric_columns() + _outcome_columns(o1, True) + _outcome_columns(o2, True)
