@@ -415,7 +415,9 @@ def _pooled_rows(usable: pl.DataFrame, matches: Mapping[str, Matches], cfg: Metr
     """Per model, every detection metric summarised over the concatenation of its episodes' matches."""
     out: list[dict[str, object]] = []
     for model in sorted(usable["model"].unique().to_list()):
-        ids = [i for i in usable.filter(pl.col("model") == model)["episode_id"].to_list() if i in matches]
+        # In episode id order, not the table's row order: that follows the files (a pack holds its episodes in
+        # id order, but a loose part sorts before the pack), and the pooled sums would differ in the last bit.
+        ids = sorted(i for i in usable.filter(pl.col("model") == model)["episode_id"].to_list() if i in matches)
         if not ids:
             continue
         summary = summarize(concat_matches([matches[i] for i in ids]), cfg=cfg)
