@@ -58,3 +58,18 @@ def test_model_table_is_the_wide_view_of_model_metrics(
                .sort("model")["value"].fill_null(np.nan).to_numpy())
         # Bit for bit: the two are one computation, not two that agree to rounding.
         np.testing.assert_array_equal(got, values, err_msg=name)
+
+
+def test_with_every_outcome_the_evaluated_table_is_the_correlated_one(
+    recomputed: tuple[Path, RecomputeReport], pipeline_cfg: AppConfig
+) -> None:
+    # Every episode has an outcome: the offline means over every complete episode (model_metrics) and those
+    # over the episodes with an outcome (the correlations) are one computation, bit for bit.
+    agg = build_study(recomputed[0], pipeline_cfg).aggregates
+    assert agg.evaluated.models == agg.models.models
+    assert agg.evaluated.offline.keys() == agg.models.offline.keys()
+    for name, values in agg.models.offline.items():
+        np.testing.assert_array_equal(agg.evaluated.offline[name], values, err_msg=name)
+    for name, values in agg.models.online.items():
+        np.testing.assert_array_equal(agg.evaluated.online[name], values, err_msg=name)
+    assert agg.coverage.correlated == agg.coverage.evaluated == 15 and not agg.excluded

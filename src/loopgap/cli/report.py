@@ -18,7 +18,9 @@ def command(ctx: click.Context, store: str | None, out: str | None) -> None:
     """Write the study's report from the store and print Table 1.
 
     Needs `loopgap recompute` first; when the store has changed since (new episodes or outcomes, a
-    configuration change), it says so on stderr and in a banner atop the report. Writes Table 1
+    configuration change), it says so on stderr and in a banner atop the report. A store whose
+    episodes have no outcomes (open-loop evaluation) gets the offline metrics per model and a
+    page saying why there are no correlations. Writes Table 1
     (metric, |r| with DS, |r| with #collisions) in Markdown, CSV, JSON and HTML with bootstrap CIs,
     the NDS ablation and inverse-distance tables, the figures (PNG and SVG) and report.html, a
     self-contained page with a findings paragraph.
@@ -31,14 +33,16 @@ def command(ctx: click.Context, store: str | None, out: str | None) -> None:
     # Imported here, not at module level: `loopgap --help` should not pay for torch and matplotlib.
     from rich.markup import escape
 
-    from loopgap.pipeline.plan import stale_lines
-    from loopgap.pipeline.runner import build_study, current_plan
-    from loopgap.report import render_report, table1_rich
+    from loopgap.pipeline.plan import MIN_MODELS, stage, stale_lines
+    from loopgap.pipeline.runner import build_aggregates, current_plan
+    from loopgap.report import model_metrics_rich, render_offline_report, render_report, table1_rich
     from loopgap.report.html import STALE_HEADLINE
     from loopgap.tabular import fit_width
     cfg = loaded_config(ctx).config
     root = Path(store or cfg.store.root)
-    analysis = build_study(root, cfg)
+    agg = build_aggregates(root, cfg)
+    # The correlate stage itself, on these aggregates: None without outcomes for enough models.
+    corr = stage("correlate").fn(model_metrics=agg, cfg=cfg.correlate)
     plan = current_plan(root, cfg)
     stale = stale_lines(plan) if plan is not None else []
     if stale:
@@ -46,17 +50,28 @@ def command(ctx: click.Context, store: str | None, out: str | None) -> None:
         make_console(stderr=True).print(f"loopgap: warning: {root}: not recomputed ({'; '.join(stale)}); run `loopgap "
                                         "recompute`", soft_wrap=True, markup=False)
     out_dir = Path(out) if out else root / cfg.report.out_dir
-    files = render_report(analysis.aggregates.models, analysis.result, out_dir, cfg.report,
-                          excluded=analysis.aggregates.excluded, correlate_cfg=cfg.correlate, stale=stale)
     console = make_console()
     if stale:
         console.print(f"[bold yellow]{escape(STALE_HEADLINE)}[/bold yellow]")
         for line in stale:
             console.print(f"  [yellow]{escape(line)}[/yellow]")
-    view = table1_rich(analysis.result, cfg.report)
+    if corr is None:
+        # Open-loop evaluation (no outcomes) or too few models with one: the offline metrics, and why alone.
+        files = render_offline_report(agg.evaluated, agg.coverage, out_dir, min_models=MIN_MODELS,
+                                      excluded=agg.excluded, stale=stale)
+        for line in agg.coverage.lines(MIN_MODELS):
+            console.print(escape(line), soft_wrap=not console.is_terminal)
+        view = model_metrics_rich(agg.evaluated)
+    else:
+        files = render_report(agg.models, corr.value, out_dir, cfg.report, excluded=agg.excluded,
+                              correlate_cfg=cfg.correlate, stale=stale, evaluated=agg.evaluated)
+        view = table1_rich(corr.value, cfg.report)
     fit_width(console, view)
     console.print(view)
-    if analysis.aggregates.excluded:
-        console.print(f"{len(analysis.aggregates.excluded)} episode(s) excluded from the correlations "
+    if corr is not None and agg.excluded:
+        console.print(f"{len(agg.excluded)} episode(s) excluded from the correlations "
                       "(incomplete or without outcome); see the report.")
+    if corr is not None and agg.evaluated.n_models > agg.models.n_models:
+        console.print(f"{agg.evaluated.n_models - agg.models.n_models} model(s) without outcomes have offline "
+                      "metrics only (in model_metrics and the report's 'Offline metrics of every model').")
     console.print(f"report: {files.html}")

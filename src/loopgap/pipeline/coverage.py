@@ -75,8 +75,8 @@ class Coverage:
             second = ("no correlations: no episode has an outcome (open-loop evaluation); the offline metrics "
                       "per model are in model_metrics")
         else:
-            second = (f"no correlations: they need at least {min_models} models with outcomes, "
-                      f"{self.models_correlated} have one; the offline metrics per model are in model_metrics")
+            second = (f"no correlations: they need outcomes for at least {min_models} models, only "
+                      f"{self.models_correlated} have any; the offline metrics per model are in model_metrics")
         return [first, second]
 
 
@@ -109,8 +109,7 @@ def episode_roles(episodes: pl.DataFrame, outcomes: pl.DataFrame) -> pl.DataFram
             carry over (``driving_score`` among them).
 
     Returns:
-        One row per episode, in the order of ``episodes`` (the pooled variant concatenates matches in this
-        order, which decides the last bit of a pooled value): ``episode_id``, ``model``, ``route_id``,
+        One row per episode, in the order of ``episodes``: ``episode_id``, ``model``, ``route_id``,
         ``repetition``, the outcome columns, ``complete``, ``correlated`` and ``reason`` (why it is not
         correlated, '' when it is).
     """

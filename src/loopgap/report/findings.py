@@ -12,6 +12,7 @@ from collections.abc import Sequence
 
 from loopgap.config import ReportConfig
 from loopgap.pipeline.correlations import CorrelationStudy, ExcludedEpisode
+from loopgap.pipeline.coverage import Coverage
 from loopgap.pipeline.metrics.names import has_distance_bin, unweighted
 from loopgap.pipeline.stats import CorrelationResult, fisher_z_interval
 from loopgap.report.formatting import fmt_ci, fmt_p, fmt_r, outcome_label, outcome_name
@@ -145,8 +146,43 @@ def exclusion_sentence(excluded: Sequence[ExcludedEpisode]) -> str:
     return f"{len(excluded)} {noun} excluded from the correlations ({parts}); they are listed below."
 
 
+def offline_only_sentence(models: Sequence[str]) -> str:
+    """One sentence naming the models with offline metrics but no outcome ('' when there are none)."""
+    if not models:
+        return ""
+    names = ", ".join(models[:8]) + (f" and {len(models) - 8} more" if len(models) > 8 else "")
+    noun = "model has" if len(models) == 1 else "models have"
+    return (f"{len(models)} {noun} offline metrics but no outcome ({names}): open-loop episodes, in model_metrics "
+            "and under 'Offline metrics of every model', not in the correlations.")
+
+
+def open_loop_findings(cov: Coverage, min_models: int) -> list[str]:
+    """The sentences of a report without correlations: why there are none, and where the metrics are.
+
+    Args:
+        cov: What the aggregates rest on.
+        min_models: The fewest models with outcomes the correlations need.
+    """
+    if cov.open_loop:
+        why = (f"None of the {cov.evaluated} episodes has an outcome (open-loop evaluation), so there is no "
+               "driving to correlate the offline metrics with.")
+    else:
+        why = (f"The correlations need outcomes for at least {min_models} models, and {cov.models_correlated} of "
+               f"the {cov.models} models have any ({cov.correlated} of {cov.evaluated} episodes).")
+    out = [why, f"The offline metrics of {cov.evaluated} episode{'s' * (cov.evaluated != 1)} of {cov.models} "
+                f"model{'s' * (cov.models != 1)} are below, each the mean over the model's routes, and in "
+                "model_metrics (loopgap query --name model_metrics_wide)."]
+    if cov.truncated:
+        out.append(f"{cov.truncated} truncated episode{'s are' if cov.truncated != 1 else ' is'} left out of "
+                   "them (a truncated log's metrics cover only the part before the cut).")
+    out.append("To correlate them with driving, ingest outcomes (each log's /episode/outcome, or the leaderboard's "
+               "results.json) and run loopgap recompute.")
+    return out
+
+
 def findings(
-    study: CorrelationStudy, cfg: ReportConfig | None = None, excluded: Sequence[ExcludedEpisode] = ()
+    study: CorrelationStudy, cfg: ReportConfig | None = None, excluded: Sequence[ExcludedEpisode] = (),
+    offline_only: Sequence[str] = (),
 ) -> list[str]:
     """The findings as a list of sentences, generated from the numbers.
 
@@ -154,6 +190,7 @@ def findings(
         study: The study's results.
         cfg: Which two outcomes lead (``table1_outcomes``).
         excluded: Episodes the caller left out of the correlations.
+        offline_only: Models with offline metrics but no outcome (not in the study).
 
     Returns:
         Sentences, in reading order.
@@ -168,4 +205,6 @@ def findings(
     out += _planner_sentence(study, o1)
     out += _precision_sentence(study, o1, n)
     out.append(exclusion_sentence(excluded))
+    if offline_only:
+        out.append(offline_only_sentence(offline_only))
     return out

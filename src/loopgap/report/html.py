@@ -17,7 +17,7 @@ PAGE_CSS = (
     TABLE_CSS
     + """
 body { font-family: system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; color: #222; margin: 0; }
-main { max-width: 64em; margin: 0 auto; padding: 1.5em 2em 4em; line-height: 1.45; }
+main { max-width: 72em; margin: 0 auto; padding: 1.5em 2em 4em; line-height: 1.45; }
 h1 { font-size: 1.6em; margin-bottom: 0.2em; } h2 { margin-top: 1.8em; border-bottom: 1px solid #ccc; }
 p.meta { color: #666; font-size: 0.9em; margin-top: 0; }
 p.findings { background: #f5f8fb; border-left: 4px solid #0072B2; padding: 0.8em 1em; }
@@ -59,13 +59,22 @@ def _figure_html(f: EmbeddedFigure) -> str:
 
 
 def _figures_section(figures: Sequence[EmbeddedFigure]) -> str:
+    if not figures:
+        return ""
     return '<section id="figures"><h2>Figures</h2>' + "".join(_figure_html(f) for f in figures) + "</section>"
+
+
+#: Past this many excluded episodes their list is collapsed (an open-loop store lists every episode).
+OPEN_EXCLUDED = 20
 
 
 def _excluded_html(excluded: Sequence[ExcludedEpisode]) -> str:
     out = f"<p>{html.escape(exclusion_sentence(excluded))}</p>"
     if excluded:
-        out += f'<div class="scroll">{to_html(excluded_table(excluded), caption=False)}</div>'
+        body = f'<div class="scroll">{to_html(excluded_table(excluded), caption=False)}</div>'
+        if len(excluded) > OPEN_EXCLUDED:
+            body = f"<details><summary>The {len(excluded)} episodes</summary>{body}</details>"
+        out += body
     return out
 
 
@@ -80,6 +89,7 @@ def render_page(
     excluded: Sequence[ExcludedEpisode],
     notes: Sequence[str],
     stale: Sequence[str] = (),
+    findings_title: str = "Findings",
 ) -> str:
     """Assemble the report page.
 
@@ -93,6 +103,7 @@ def render_page(
         excluded: Episodes left out of the correlations.
         notes: Paragraphs of the "how to read" section.
         stale: What the store's recompute plan says is out of date (a banner above the findings).
+        findings_title: The heading of the findings paragraph.
 
     Returns:
         The HTML document (no external resources).
@@ -105,7 +116,7 @@ def render_page(
         f'<h1>{esc(title)}</h1><p class="meta">{esc(meta)} · loopgap {esc(__version__)}</p>',
         *([f'<p class="stale" role="alert"><strong>{esc(STALE_HEADLINE)}</strong> '
            f'{esc("; ".join(stale))}.</p>'] if stale else []),
-        '<section id="findings"><h2>Findings</h2>',
+        f'<section id="findings"><h2>{esc(findings_title)}</h2>',
         f'<p class="findings">{esc(" ".join(findings))}</p></section>',
     ]
     for k, t in enumerate(main_tables):

@@ -12,7 +12,12 @@ Layout of ``out_dir``::
     correlations.{...}               every metric x outcome x method
     route_correlations.{...}, route_agreement.{...}   only when the route-level view was computed
     models.{...}                     the per-model inputs
+    offline_models.{...}             every model with offline metrics, only when some have no outcome
     excluded.csv                     episodes left out of the correlations
+
+Without correlations (no outcomes: open-loop evaluation, or too few models with one),
+:func:`render_offline_report` writes ``report.html``, ``model_metrics.{...}`` (the headline metrics per model),
+``offline_models.{...}`` (every column) and ``excluded.csv``.
     figures/correlation_summary.*, figures/correlation_summary_all.*, figures/summary_bars.*,
     figures/scatter_grid.*, figures/scatter/<metric>.* (metrics without a distance bin)
 """
@@ -29,9 +34,10 @@ from matplotlib.figure import Figure
 
 from loopgap.config import CorrelateConfig, ReportConfig
 from loopgap.pipeline.correlations import CorrelationStudy, ExcludedEpisode, ModelTable
+from loopgap.pipeline.coverage import Coverage
 from loopgap.pipeline.metrics.names import has_distance_bin
 from loopgap.report import figures as figs
-from loopgap.report.findings import findings
+from loopgap.report.findings import findings, open_loop_findings
 from loopgap.report.html import EmbeddedFigure, render_page
 from loopgap.report.tables import (
     ablation_table,
@@ -41,10 +47,12 @@ from loopgap.report.tables import (
     excluded_table,
     inverse_distance_table,
     model_table,
+    offline_models_table,
     prediction_table,
     route_agreement_table,
     table1,
 )
+from loopgap.report.terminal import model_metrics_table
 from loopgap.tabular import TableSpec, to_csv, to_html_page, to_json, to_markdown
 
 
@@ -146,6 +154,7 @@ def render_report(
     excluded: Sequence[ExcludedEpisode] = (),
     correlate_cfg: CorrelateConfig | None = None,
     stale: Sequence[str] = (),
+    evaluated: ModelTable | None = None,
 ) -> ReportFiles:
     """Write every table, figure and the HTML page.
 
@@ -158,11 +167,14 @@ def render_report(
         correlate_cfg: The configuration the study ran with, quoted in the page's notes.
         stale: What the store's recompute plan says is out of date, one phrase each
             (:func:`loopgap.pipeline.plan.stale_lines`); the page opens with a banner when there is any.
+        evaluated: Every model with offline metrics (``Aggregates.evaluated``); those not in ``table`` (no
+            outcome) are named in the findings and listed in ``offline_models``.
 
     Returns:
         The paths written.
     """
     cfg = cfg or ReportConfig()
+    offline_only = [m for m in evaluated.models if m not in table.models] if evaluated is not None else []
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     fig_dir = out / "figures"
@@ -180,6 +192,9 @@ def render_report(
     if study.route_agreement:
         details.append(route_agreement_table(study))
     details.append(model_table(table))
+    if offline_only:
+        assert evaluated is not None
+        details.append(offline_models_table(evaluated))
 
     written_tables = {t.name: _write_table(t, out) for t in (*main, *details)}
     (out / "excluded.csv").write_text(to_csv(excluded_table(excluded)), encoding="utf-8")
@@ -232,7 +247,7 @@ def render_report(
             fig, fig_dir / "scatter" / _safe_name(metric), cfg.figure_formats, cfg.figure_dpi
         )
 
-    sentences = findings(study, cfg, excluded)
+    sentences = findings(study, cfg, excluded, offline_only)
     n = max((r.n for r in study.correlations), default=0)
     level = study.correlations[0].confidence_level if study.correlations else 0.95
     meta = f"{n} models · {study.primary_method.capitalize()} correlations · {level * 100:g} % bootstrap CIs"
@@ -252,3 +267,59 @@ def render_report(
     html_path = out / "report.html"
     html_path.write_text(page, encoding="utf-8")
     return ReportFiles(out, html_path, written_tables, written_figs, tuple(sentences))
+
+
+def render_offline_report(
+    evaluated: ModelTable,
+    coverage: Coverage,
+    out_dir: str | Path,
+    *,
+    min_models: int,
+    excluded: Sequence[ExcludedEpisode] = (),
+    stale: Sequence[str] = (),
+) -> ReportFiles:
+    """The report of a store without correlations: why there are none, and the offline metrics per model.
+
+    Args:
+        evaluated: Every model with offline metrics (``Aggregates.evaluated``).
+        coverage: What the aggregates rest on (``Aggregates.coverage``).
+        out_dir: Output directory (created; existing files of the same names are overwritten).
+        min_models: The fewest models with outcomes the correlations need.
+        excluded: Episodes left out of the correlations.
+        stale: What the store's recompute plan says is out of date (a banner atop the page).
+
+    Returns:
+        The paths written (no figures).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    headline = model_metrics_table(evaluated)
+    full = offline_models_table(evaluated)
+    written = {t.name: _write_table(t, out) for t in (headline, full)}
+    (out / "excluded.csv").write_text(to_csv(excluded_table(excluded)), encoding="utf-8")
+    sentences = open_loop_findings(coverage, min_models)
+    kind = "open-loop evaluation" if coverage.open_loop else f"outcomes for {coverage.models_correlated} model(s)"
+    page = render_page(
+        title="Offline metrics per model",
+        meta=f"{coverage.models} models · {coverage.evaluated} episodes · {kind}: no correlations",
+        findings=sentences,
+        findings_title="No correlations",
+        main_tables=[headline],
+        figures=[],
+        detail_tables=[full],
+        excluded=excluded,
+        notes=[
+            "Each value is the mean over the model's routes of the per-route value (repetitions of a route "
+            "averaged first), over every complete episode: truncated logs are left out, an episode without an "
+            "outcome counts. model_metrics also holds every class and distance bin, and the pooled variant "
+            "(all the model's matches at once): loopgap query --name model_metrics_wide -p aggregation=pooled.",
+            f"The correlations need a driving outcome for at least {min_models} models: each log's "
+            "/episode/outcome, or a CARLA leaderboard results.json ingested beside the logs (docs/ingest.md). "
+            "Episodes without one are listed under Excluded episodes.",
+            "See docs/report.md for the full reading guide and docs/pipeline.md for which episodes count.",
+        ],
+        stale=stale,
+    )
+    html_path = out / "report.html"
+    html_path.write_text(page, encoding="utf-8")
+    return ReportFiles(out, html_path, written, {}, tuple(sentences))

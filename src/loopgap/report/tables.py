@@ -23,6 +23,8 @@ from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
+import numpy as np
+
 from loopgap.config import ReportConfig
 from loopgap.pipeline.correlations import CorrelationStudy, ExcludedEpisode, ModelTable
 from loopgap.pipeline.metrics.names import (
@@ -348,6 +350,25 @@ def model_table(table: ModelTable) -> TableSpec:
         caption="Offline metrics and outcomes per model (means over routes; #collisions is a total).",
         columns=cols,
         rows=tuple(rows),
+    )
+
+
+def offline_models_table(table: ModelTable) -> TableSpec:
+    """Every model with offline metrics (``model_metrics``' route means), with or without outcomes: the
+    outcome columns no model has are left out."""
+    drop = {k for k, v in table.online.items() if not np.isfinite(v).any()}
+    rows = tuple({k: v for k, v in row.items() if k not in drop} for row in table.to_rows())
+    keys = list(rows[0]) if rows else ["model"]
+    cols = tuple(
+        Column(k, (k,), (str if k == "model" else fmt_num), align="left" if k == "model" else "right") for k in keys
+    )
+    return TableSpec(
+        name="offline_models",
+        title="Offline metrics of every model",
+        caption="Every model with offline metrics, outcome or not: the means over its routes, as in model_metrics "
+        "(route_mean); outcomes where it has them (#collisions is a total).",
+        columns=cols,
+        rows=rows,
     )
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
+
 from loopgap.config import ReportConfig
 from loopgap.pipeline.correlations import CorrelationStudy, ModelTable
 from loopgap.report.formatting import fmt_num, outcome_label
@@ -42,13 +44,14 @@ def model_metrics_table(table: ModelTable, metrics: Sequence[str] = DEMO_MODEL_M
     Args:
         table: The per-model table the correlations ran on.
         metrics: Offline metric columns to show (those present).
-        outcomes: Outcome columns to show (those present).
+        outcomes: Outcome columns to show (those present, and known for some model: an open-loop store has
+            none).
 
     Returns:
         The table (rows: ``model`` and one float per shown column).
     """
     shown = [m for m in metrics if m in table.offline]
-    shown_out = [o for o in outcomes if o in table.online]
+    shown_out = [o for o in outcomes if o in table.online and np.isfinite(table.online[o]).any()]
     rows = tuple(
         {"model": model, **{m: float(table.offline[m][i]) for m in shown},
          **{o: float(table.online[o][i]) for o in shown_out}}
@@ -60,8 +63,8 @@ def model_metrics_table(table: ModelTable, metrics: Sequence[str] = DEMO_MODEL_M
     return TableSpec(
         name="model_metrics",
         title="Offline metrics per model (mean over routes)",
-        caption="TP errors, ADE and FDE: lower is better (m, 1 - IoU, rad, m/s, m, m). "
-                "#Col. is the total over the model's routes.",
+        caption="TP errors, ADE and FDE: lower is better (m, 1 - IoU, rad, m/s, m, m)."
+                + (" #Col. is the total over the model's routes." if "collisions" in shown_out else ""),
         columns=cols,
         rows=rows,
     )
