@@ -11,7 +11,9 @@ in frame order):
   ``--devkit-frames`` frames and scaled linearly to ``--frames`` when fewer (its cost is linear in the frames:
   the loop over predictions scans one sample's ground truth each);
 * the KITTI family (AP R40 and AOS, 3D IoU), whole range only;
-* everything ``evaluate_episode`` computes (both families, ID variants, ablations, the 3 distance bins).
+* everything ``evaluate_episode`` computes (both families, ID variants, ablations, the 3 distance bins);
+* ``summarize`` alone on that episode's matches: every metric from the matching's sufficient statistics
+  (where the variants that need no matching of their own, AP-R11, AOS-R11 and the second NDS weighting, cost).
 
 The two families are checked to agree with the devkit on the timed subset. Single-threaded: set
 ``OMP_NUM_THREADS=1`` etc. for a one-core figure (the kernels are NumPy without threads anyway).
@@ -26,7 +28,7 @@ import tracemalloc
 import numpy as np
 
 from loopgap.config import MetricsConfig
-from loopgap.pipeline.metrics import BoxSet, evaluate_episode
+from loopgap.pipeline.metrics import BoxSet, evaluate_episode, match_episode, summarize
 from loopgap.pipeline.metrics._greedy import frame_class_keys
 from loopgap.pipeline.metrics._kitti_matching import _kitti_match
 from loopgap.pipeline.metrics._nusc_matching import _nusc_errors, _nusc_match
@@ -171,6 +173,8 @@ def main() -> None:
     t_nus, _ = _best(lambda: nuscenes_family(gt, det, cfg), args.repeat)
     t_kit, _ = _best(lambda: kitti_family(gt, det, cfg), args.repeat)
     t_all, _ = _best(lambda: evaluate_episode(gt, det, cfg=cfg), 1)
+    matches = match_episode(gt, det, cfg=cfg)
+    t_sum, summary = _best(lambda: summarize(matches, cfg=cfg), args.repeat)
 
     sub = min(args.devkit_frames, args.frames)
     # The devkit gets the range filter its own loader applies (filter_eval_boxes: ego distance < class range),
@@ -189,6 +193,8 @@ def main() -> None:
     print(f"max |loopgap - devkit| on the timed subset             : {worst:.2e}")
     print(f"KITTI AP R40 + AOS (3D IoU), loopgap                   : {t_kit:8.3f} s")
     print(f"evaluate_episode (both families, ID, ablations, 4 slices): {t_all:8.3f} s")
+    n_rows = len(summary.rows)  # type: ignore[attr-defined]
+    print(f"summarize alone ({n_rows} rows: R40 + R11, both NDS weightings): {t_sum:8.3f} s")
     rate = len(gt) / t_all
     print(f"throughput of evaluate_episode                         : {rate:,.0f} ground truths / s")
     # Memory must be linear in the size of one episode: the peak of evaluate_episode on an episode and on one
