@@ -13,9 +13,9 @@ in-memory tables:
 Which outcome an episode gets: the one the ``outcome`` view keeps for its (model, route, repetition), by
 the precedence rule of :mod:`loopgap.store.views` (a leaderboard record over the log's own
 ``/episode/outcome``, then the newest ``recorded_at``, then the larger ``source_id``); :func:`choose_outcomes`
-runs that view's SQL, so the SQL users see and the aggregates cannot disagree. Incomplete episodes
-(truncated logs) and episodes without an outcome take no part in the correlations; their offline metrics are
-still computed and stored.
+runs that view's SQL, so the SQL users see and the aggregates cannot disagree. Which episodes count where
+is :mod:`loopgap.pipeline.coverage`'s rule: every complete (not truncated) episode in the offline means of
+``model_metrics``, outcome or not (open-loop evaluation); only those with an outcome in the correlations.
 """
 
 from __future__ import annotations
