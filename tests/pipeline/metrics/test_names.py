@@ -67,6 +67,16 @@ def test_directions_and_families() -> None:
     assert metric_family("NDS-noTP[car]") == "detection"
 
 
+def test_variant_names_of_issue_14() -> None:
+    # R11 and both NDS weightings are detection metrics where higher is better; each ID-NDS weighting pairs
+    # with its unweighted namesake (the report's inverse-distance table relies on it).
+    for name in ("AP-R11", "AOS-R11", "NDS-devkit", "NDS-study"):
+        assert names.get_metric(name).higher_is_better and metric_family(name) == "detection"
+    assert names.unweighted("ID-NDS-devkit[car]@0-20m") == "NDS-devkit[car]@0-20m"
+    assert names.unweighted("ID-NDS-study") == "NDS-study"
+    assert names.NDS_WEIGHTINGS == ("study", "devkit")
+
+
 def test_bin_labels() -> None:
     assert bin_label(0, 20) == "0-20m"
     assert bin_label(0.0, 2.5) == "0-2.5m"
