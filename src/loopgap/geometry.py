@@ -475,7 +475,23 @@ def bev_iou_pairs(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayFloat:
 
 def _iou3d_pairs_unchecked(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayFloat:
     """Unchecked :func:`iou3d_pairs`."""
+    return _iou3d_from_bev(a, b, _pair_intersection(a[:, BEV_OF_BOX], b[:, BEV_OF_BOX]))
+
+
+def _bev_iou3d_pairs_unchecked(a: NDArrayFloat, b: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """Rotated BEV IoU and 3D IoU of aligned ``(N, 7)`` box pairs from one BEV intersection per pair (unchecked).
+
+    The 3D IoU is the very value of :func:`iou3d_pairs` (same operations); the BEV IoU is that of
+    :func:`bev_iou_pairs` on the boxes' footprints. KITTI's BEV and 3D evaluations need both on the same pairs,
+    and the intersection is the costly part.
+    """
     inter_bev = _pair_intersection(a[:, BEV_OF_BOX], b[:, BEV_OF_BOX])
+    bev = _iou_from(inter_bev, a[:, 3] * a[:, 4], b[:, 3] * b[:, 4])
+    return bev, _iou3d_from_bev(a, b, inter_bev)
+
+
+def _iou3d_from_bev(a: NDArrayFloat, b: NDArrayFloat, inter_bev: NDArrayFloat) -> NDArrayFloat:
+    """3D IoU of aligned ``(N, 7)`` pairs given their BEV intersection areas."""
     top = np.minimum(a[:, 2] + 0.5 * a[:, 5], b[:, 2] + 0.5 * b[:, 5])
     bottom = np.maximum(a[:, 2] - 0.5 * a[:, 5], b[:, 2] - 0.5 * b[:, 5])
     inter = inter_bev * np.maximum(top - bottom, 0.0)

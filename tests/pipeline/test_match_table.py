@@ -14,7 +14,7 @@ from click.testing import CliRunner
 
 from loopgap.cli import cli
 from loopgap.config import MetricsConfig
-from loopgap.geometry import iou3d_pairs
+from loopgap.geometry import BEV_OF_BOX, bev_iou_pairs, iou3d_pairs
 from loopgap.pipeline import plan, stages
 from loopgap.pipeline.metrics import Matches, match_episode
 from loopgap.pipeline.runner import RecomputeReport
@@ -53,11 +53,12 @@ def test_rows_agree_with_the_kernels_evidence(recomputed: tuple[Path, RecomputeR
     m = match_episode(gt, det, cfg=CFG)
     rows = pl.from_arrow(_part(root, "matches", model, eid))
     assert isinstance(rows, pl.DataFrame)
-    assert rows.height == 2 * (len(m.det) + len(m.gt))
+    assert rows.height == 3 * (len(m.det) + len(m.gt))
     gt_ids = gt_t.column("id").to_numpy()
     checked = 0
     for protocol, tp, partner, affinity, column in (
         ("kitti", m.det.kitti_tp, m.det.kitti_gt, m.det.kitti_iou, "iou"),
+        ("kitti_bev", m.det.kitti_bev_tp, m.det.kitti_bev_gt, m.det.kitti_bev_iou, "iou"),
         ("nuscenes", m.det.nusc_tp, m.det.nusc_gt, m.det.trans_err_m, "center_dist_m"),
     ):
         d = rows.filter((pl.col("side") == "detection") & (pl.col("protocol") == protocol))
@@ -79,15 +80,19 @@ def test_rows_agree_with_the_kernels_evidence(recomputed: tuple[Path, RecomputeR
         assert g["tp"].sum() == int(tp.sum())
     assert checked > 50
 
-    # KITTI: the IoU is the boxes' 3D IoU and above the class's threshold; nuScenes: the distance below 1 m.
-    k = rows.filter((pl.col("side") == "detection") & (pl.col("protocol") == "kitti") & pl.col("tp"))
+    # KITTI: the IoU is the boxes' 3D IoU (kitti_bev: BEV IoU) and above the class's threshold; nuScenes: the
+    # distance below 1 m.
     box_cols = ["x_m", "y_m", "z_m", "length_m", "width_m", "height_m", "yaw_rad"]
     det_boxes = np.column_stack([det_t.column(c).to_numpy() for c in box_cols])
     gt_boxes = np.column_stack([gt_t.column(c).to_numpy() for c in box_cols])
-    for r in k.head(20).iter_rows(named=True):
-        want = iou3d_pairs(gt_boxes[r["partner_row_idx"]][None], det_boxes[r["row_idx"]][None])[0]
-        assert r["iou"] == pytest.approx(want, abs=1e-9) and r["iou"] > r["iou_threshold"]
-        assert r["iou_threshold"] == CFG.kitti_min_overlap[r["class"]]
+    for protocol in ("kitti", "kitti_bev"):
+        k = rows.filter((pl.col("side") == "detection") & (pl.col("protocol") == protocol) & pl.col("tp"))
+        assert k.height > 0
+        for r in k.head(20).iter_rows(named=True):
+            a, b = gt_boxes[r["partner_row_idx"]][None], det_boxes[r["row_idx"]][None]
+            want = iou3d_pairs(a, b)[0] if protocol == "kitti" else bev_iou_pairs(a[:, BEV_OF_BOX], b[:, BEV_OF_BOX])[0]
+            assert r["iou"] == pytest.approx(want, abs=1e-9) and r["iou"] > r["iou_threshold"]
+            assert r["iou_threshold"] == CFG.kitti_min_overlap[r["class"]]
     n = rows.filter((pl.col("protocol") == "nuscenes") & pl.col("tp"))
     assert (n["center_dist_m"] < n["center_dist_threshold_m"]).all()
     assert (n["center_dist_threshold_m"] == CFG.nusc_dist_th_m).all()
@@ -184,7 +189,7 @@ def test_matches_is_queryable_with_loopgap_query(recomputed: tuple[Path, Recompu
                                    "ORDER BY protocol"])
     assert res.exit_code == 0, res.output
     lines = [ln.replace('"', "") for ln in res.output.strip().splitlines()]
-    assert lines[0] == "protocol,n,tp" and [ln.split(",")[0] for ln in lines[1:]] == ["kitti", "nuscenes"]
+    assert lines[0] == "protocol,n,tp" and [ln.split(",")[0] for ln in lines[1:]] == ["kitti", "kitti_bev", "nuscenes"]
     # "Which detections matched which ground truth": every matched detection finds its partner by key.
     store = open_store(root)
     n_tp = store.sql("SELECT count(*) FROM matches WHERE side = 'detection' AND tp").column(0)[0].as_py()

@@ -7,8 +7,12 @@ partner's row). :func:`matches_from_table` rebuilds the exact arrays from those 
 summarised from the table (the ``episode_metrics`` stage, ``model_metrics``' pooled rows) equals the one
 summarised from the kernel's own output, bit for bit (tests/pipeline/test_match_table.py).
 
+Protocols: ``kitti`` (KITTI's 3D metric, 3D IoU), ``kitti_bev`` (KITTI's BEV metric: the same matching by
+rotated BEV IoU, the same columns with ``iou`` the BEV IoU) and ``nuscenes``.
+
 Row order is part of the contract: detection rows, then ground-truth rows; within a side, the ``kitti``
-rows, then the ``nuscenes`` rows; within those, the kernel's canonical order (slice, frame, input order).
+rows, then the ``kitti_bev`` rows, then the ``nuscenes`` rows; within those, the kernel's canonical order
+(slice, frame, input order).
 A part is read back in the order it was written.
 
 Pure: numpy and pyarrow in memory, no files.
@@ -22,18 +26,21 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
+from loopgap._typing import NDArrayAny, NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics import BoxSet, Matches
 from loopgap.pipeline.metrics.matching import DetMatches, GtMatches, slice_masks
 from loopgap.store.schemas import spec
 
-PROTOCOLS = ("kitti", "nuscenes")
+PROTOCOLS = ("kitti", "kitti_bev", "nuscenes")
+#: The prefix of the DetMatches / GtMatches fields of each KITTI protocol's rows.
+_KITTI_PREFIX = {"kitti": "kitti_", "kitti_bev": "kitti_bev_"}
 SIDES = ("detection", "ground_truth")
 
-#: Kernel-only columns of detection rows: table column -> DetMatches field, per protocol.
-_KITTI_DET = {"pass1_tp": "kitti_pass1_tp", "pass1_gt_weight": "kitti_pass1_gt_weight", "d_tp": "kitti_d_tp",
-              "d_fp": "kitti_d_fp", "d_sim": "kitti_d_sim", "d_tp_w": "kitti_d_tp_w", "d_fp_w": "kitti_d_fp_w"}
+#: Kernel-only columns of detection rows: table column -> DetMatches field (without its protocol prefix for the
+#: KITTI protocols), per protocol.
+_KITTI_DET = {"pass1_tp": "pass1_tp", "pass1_gt_weight": "pass1_gt_weight", "d_tp": "d_tp", "d_fp": "d_fp",
+              "d_sim": "d_sim", "d_tp_w": "d_tp_w", "d_fp_w": "d_fp_w"}
 _NUSC_DET = {"gt_weight": "nusc_gt_weight", "scale_err": "scale_err", "orient_err_rad": "orient_err_rad",
              "vel_err_mps": "vel_err_mps"}
 
@@ -102,7 +109,7 @@ def matches_table(
         cfg: The metric configuration (thresholds).
 
     Returns:
-        ``2 * (N + M)`` rows in the order the module docstring gives.
+        ``3 * (N + M)`` rows (one per protocol) in the order the module docstring gives.
     """
     d, g = m.det, m.gt
     n, k = len(d), len(g)
@@ -111,8 +118,9 @@ def matches_table(
     iou_th = np.array([cfg.kitti_min_overlap[c] for c in m.classes], dtype=np.float64)
     blocks: list[dict[str, pa.Array | np.ndarray | list]] = []
     for protocol in PROTOCOLS:
-        partner = d.kitti_gt if protocol == "kitti" else d.nusc_gt
-        tp = d.kitti_tp if protocol == "kitti" else d.nusc_tp
+        pre = _KITTI_PREFIX.get(protocol)
+        partner = getattr(d, f"{pre}gt") if pre else d.nusc_gt
+        tp = getattr(d, f"{pre}tp") if pre else d.nusc_tp
         has = partner >= 0
         safe = np.maximum(partner, 0)
         block: dict[str, pa.Array | np.ndarray | list] = {
@@ -122,10 +130,10 @@ def matches_table(
             "partner_row_idx": pa.array(gt_rows[safe] if k else np.zeros(n, np.int64), pa.int64(), mask=~has),
             "tp": tp, "score": pa.array(d.score, pa.float64()), "dist_m": d.dist_m, "weight": d.weight,
         }
-        if protocol == "kitti":
-            block["iou"] = _nullable(d.kitti_iou)
+        if pre:
+            block["iou"] = _nullable(getattr(d, f"{pre}iou"))
             block["iou_threshold"] = iou_th[d.class_id]
-            block.update({col: (_nullable(getattr(d, f)) if col != "pass1_tp" else getattr(d, f))
+            block.update({col: (_nullable(getattr(d, pre + f)) if col != "pass1_tp" else getattr(d, pre + f))
                           for col, f in _KITTI_DET.items()})
         else:
             block["center_dist_m"] = _nullable(d.trans_err_m)
@@ -133,7 +141,8 @@ def matches_table(
             block.update({col: _nullable(getattr(d, f)) for col, f in _NUSC_DET.items()})
         blocks.append(block)
     for protocol in PROTOCOLS:
-        det_partner = d.kitti_gt if protocol == "kitti" else d.nusc_gt
+        pre = _KITTI_PREFIX.get(protocol)
+        det_partner = getattr(d, f"{pre}gt") if pre else d.nusc_gt
         back = _partner_of_gt(det_partner, k)
         has = back >= 0
         safe = np.maximum(back, 0)
@@ -142,19 +151,19 @@ def matches_table(
             "frame_idx": g.frame_idx, "row_idx": gt_rows, "class": classes[g.class_id].tolist(),
             "gt_id": pa.array(gt_ids, pa.int64()),
             "partner_row_idx": pa.array(det_rows[safe] if n else np.zeros(k, np.int64), pa.int64(), mask=~has),
-            "tp": g.kitti_matched if protocol == "kitti" else g.nusc_matched,
+            "tp": getattr(g, f"{pre}matched") if pre else g.nusc_matched,
             "score": pa.nulls(k, pa.float64()), "dist_m": g.dist_m, "weight": g.weight,
         }
         # The partner's affinity on the ground truth's row too, so either side answers "how good a match".
-        if protocol == "kitti":
-            block["iou"] = _nullable(np.where(has, d.kitti_iou[safe] if n else np.nan, np.nan))
+        if pre:
+            block["iou"] = _nullable(np.where(has, getattr(d, f"{pre}iou")[safe] if n else np.nan, np.nan))
             block["iou_threshold"] = iou_th[g.class_id]
         else:
             block["center_dist_m"] = _nullable(np.where(has, d.trans_err_m[safe] if n else np.nan, np.nan))
             block["center_dist_threshold_m"] = np.full(k, cfg.nusc_dist_th_m)
         blocks.append(block)
     schema = spec("matches").schema
-    total = 2 * (n + k)
+    total = len(PROTOCOLS) * (n + k)
     columns: dict[str, pa.Array] = {}
     for f in schema:
         if f.name in ("episode_id", "model", "config_hash"):
@@ -239,20 +248,32 @@ def matches_from_table(t: pa.Table, *, slices: tuple[str, ...], classes: tuple[s
         The matches, equal array for array to the kernel's.
 
     Raises:
-        ValueError: Rows of a bin or class the configuration does not have, or the two protocols' rows of
+        ValueError: Rows of a bin or class the configuration does not have, or the protocols' rows of
             a side disagree (not one episode's rows, or out of order).
     """
-    dk, dn = _block(t, "detection", "kitti"), _block(t, "detection", "nuscenes")
-    gk, gn = _block(t, "ground_truth", "kitti"), _block(t, "ground_truth", "nuscenes")
-    for a, b in ((dk, dn), (gk, gn)):
-        if a.num_rows != b.num_rows or not (a.column("frame_idx").equals(b.column("frame_idx"))
-                                            and a.column("row_idx").equals(b.column("row_idx"))):
-            raise ValueError("matches: the kitti and nuscenes rows of a side do not line up")
+    dk, db, dn = (_block(t, "detection", p) for p in PROTOCOLS)
+    gk, gb, gn = (_block(t, "ground_truth", p) for p in PROTOCOLS)
+    for a, others in ((dk, (db, dn)), (gk, (gb, gn))):
+        for b in others:
+            if a.num_rows != b.num_rows or not (a.column("frame_idx").equals(b.column("frame_idx"))
+                                                and a.column("row_idx").equals(b.column("row_idx"))):
+                raise ValueError("matches: the kitti, kitti_bev and nuscenes rows of a side do not line up")
     gt_slice = _codes(gk.column("distance_bin"), slices, "distance_bin")
     gt_rows = _int(gk.column("row_idx"))
     det_slice = _codes(dk.column("distance_bin"), slices, "distance_bin")
     sorted_key, order = _gt_index(gt_slice, gt_rows)
     width = int(gt_rows.max(initial=0)) + 1
+
+    def kitti_fields(block: pa.Table, pre: str) -> dict[str, NDArrayAny]:
+        return {
+            f"{pre}tp": _bool(block.column("tp")),
+            f"{pre}gt": _lookup(sorted_key, order, width, det_slice, _int(block.column("partner_row_idx"))),
+            f"{pre}iou": _float(block.column("iou")),
+            f"{pre}pass1_tp": _bool(block.column("pass1_tp")),
+            **{pre + f: _float(block.column(col)) for col, f in _KITTI_DET.items() if col != "pass1_tp"},
+        }
+
+    nusc_fields: dict[str, NDArrayAny] = {f: _float(dn.column(col)) for col, f in _NUSC_DET.items()}
     det = DetMatches(
         slice_id=det_slice,
         frame_idx=_int(dk.column("frame_idx")),
@@ -263,12 +284,9 @@ def matches_from_table(t: pa.Table, *, slices: tuple[str, ...], classes: tuple[s
         nusc_tp=_bool(dn.column("tp")),
         nusc_gt=_lookup(sorted_key, order, width, det_slice, _int(dn.column("partner_row_idx"))),
         trans_err_m=_float(dn.column("center_dist_m")),
-        kitti_tp=_bool(dk.column("tp")),
-        kitti_gt=_lookup(sorted_key, order, width, det_slice, _int(dk.column("partner_row_idx"))),
-        kitti_iou=_float(dk.column("iou")),
-        kitti_pass1_tp=_bool(dk.column("pass1_tp")),
-        **{f: _float(dn.column(col)) for col, f in _NUSC_DET.items()},
-        **{f: _float(dk.column(col)) for col, f in _KITTI_DET.items() if col != "pass1_tp"},
+        **nusc_fields,
+        **kitti_fields(dk, "kitti_"),
+        **kitti_fields(db, "kitti_bev_"),
     )
     gt = GtMatches(
         slice_id=gt_slice,
@@ -278,5 +296,6 @@ def matches_from_table(t: pa.Table, *, slices: tuple[str, ...], classes: tuple[s
         weight=_float(gk.column("weight")),
         nusc_matched=_bool(gn.column("tp")),
         kitti_matched=_bool(gk.column("tp")),
+        kitti_bev_matched=_bool(gb.column("tp")),
     )
     return Matches(det=det, gt=gt, slices=tuple(slices), classes=tuple(classes))

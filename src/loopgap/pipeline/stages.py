@@ -49,7 +49,7 @@ from loopgap.pipeline.metrics.names import column_name
 from loopgap.store.views import OUTCOME_KEY, outcome_sql
 
 #: Bump when a stage's output would change for the same inputs and configuration; it forces a recompute.
-CODE_VERSION = "3"  # 2: distance-bin labels carry their unit ("0-20m", was "0-20"); 3: AP-R11, AOS-R11, NDS-devkit
+CODE_VERSION = "4"  # 2: bin labels carry their unit ("0-20m"); 3: AP-R11, AOS-R11, NDS-devkit; 4: AP-BEV, AOS-BEV
 #: Bump when only the aggregate stage's output changes (its stage version is ``CODE_VERSION.AGGREGATE_VERSION``),
 #: so that it reruns without recomputing every episode.
 AGGREGATE_VERSION = "1"  # 1: offline means over every complete episode, outcome or not (open-loop evaluation)

@@ -213,15 +213,16 @@ EPISODE_METRICS = _schema("Offline metrics per episode, long format (written by 
 
 MATCHES = _schema(
     "Which detection matched which ground truth: one row per detection and per ground truth of an episode, per "
-    "protocol (kitti: 3D IoU, nuscenes: BEV centre distance) and distance bin, as the metric kernels matched "
-    "them (written by the pipeline; model_metrics' pooled rows are summarised from it). A box appears in the "
-    "'all' bin and in the bin of its distance, if it is evaluated (known class, within range).", [
+    "protocol (kitti: 3D IoU, kitti_bev: BEV IoU, nuscenes: BEV centre distance) and distance bin, as the metric "
+    "kernels matched them (written by the pipeline; model_metrics' pooled rows are summarised from it). A box "
+    "appears in the 'all' bin and in the bin of its distance, if it is evaluated (known class, within range).", [
         _f("episode_id", _STR, "", "SHA-256 (hex) of the MCAP file's bytes.", categorical=True),
         _f("model", _STR, "", "Detector profile.", categorical=True),
         _f("route_id", _I32, "1", "Route index."),
         _f("protocol", _STR, "", "kitti (ground truth takes the free detection of largest 3D IoU, in array "
-           "order, every detection admitted) or nuscenes (detections by descending score take the nearest "
-           "free ground truth); see docs/metrics.md.", categorical=True),
+           "order, every detection admitted), kitti_bev (the same with the rotated BEV IoU of the footprints: "
+           "KITTI's BEV metric; its rows have the kitti columns) or nuscenes (detections by descending score "
+           "take the nearest free ground truth); see docs/metrics.md.", categorical=True),
         _f("distance_bin", _STR, "", "Range bin the boxes were matched in, such as '0-20m', or 'all' (whole "
            "range); boxes are filtered by bin before matching.", categorical=True),
         _f("side", _STR, "", "detection or ground_truth: which table the row's box comes from.",
@@ -238,7 +239,8 @@ MATCHES = _schema(
         _f("score", _F64, "1", "Detection confidence; null on ground-truth rows.", nullable=True),
         _f("dist_m", _F64, "m", "BEV distance of the box to the ego.", frame="ego"),
         _f("weight", _F64, "1", "Inverse-distance weight 1 / max(dist_m, id_min_distance_m) ** id_power."),
-        _f("iou", _F64, "1", "kitti: 3D IoU of the match; null when unmatched or on nuscenes rows.",
+        _f("iou", _F64, "1", "kitti: 3D IoU of the match, kitti_bev: its BEV IoU; null when unmatched or "
+           "on nuscenes rows.",
            nullable=True),
         _f("iou_threshold", _F64, "1", "kitti: the class's minimum overlap (a match needs iou > it); null on "
            "nuscenes rows.", nullable=True),

@@ -30,7 +30,7 @@ from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics import BoxSet, Matches, match_episode, summarize
 from loopgap.pipeline.metrics._greedy import frame_class_keys
 from loopgap.pipeline.metrics._nusc_matching import _nusc_candidates, _nusc_errors, _nusc_resolve
-from loopgap.pipeline.metrics.matching import DetMatches, GtMatches, slice_labels, slice_masks
+from loopgap.pipeline.metrics.matching import GT_INDEX_COLUMNS, DetMatches, GtMatches, slice_labels, slice_masks
 from loopgap.pipeline.metrics.nuscenes import nusc_ap_and_errors
 
 __all__ = ["ALL_GROUPS", "NUSCENES_CLASSES", "TP_METRICS", "Prepared", "devkit_fields", "devkit_metrics",
@@ -196,7 +196,7 @@ def _subset(m: Matches, det_keep: NDArrayBool, gt_keep: NDArrayBool) -> Matches:
     """The rows of some frames; matched ground-truth indices renumbered (a match never leaves its frame)."""
     new_index = np.cumsum(gt_keep) - 1
     det_cols = {k: v[det_keep] for k, v in m.det_columns().items()}
-    for key in ("nusc_gt", "kitti_gt"):
+    for key in GT_INDEX_COLUMNS:
         col = det_cols[key]
         det_cols[key] = np.where(col >= 0, new_index[np.maximum(col, 0)], -1)
     gt_cols = {k: v[gt_keep] for k, v in m.gt_columns().items()}

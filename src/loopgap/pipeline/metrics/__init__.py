@@ -19,7 +19,8 @@ One call for one episode (what the ``episode_metrics`` stage needs)::
 
 Metric names, registered in :mod:`~loopgap.pipeline.metrics.names` with direction, unit and family (a
 correlation column is ``column_name(metric, class, bin)``, e.g. ``ATE[car]@0-20m``): ``AP``, ``AOS``,
-``ID-AP`` (KITTI protocol, 3D IoU, R40); ``nuScenes-AP``, ``ATE``, ``ASE``, ``AOE``, ``AVE``, ``NDS``,
+``ID-AP`` (KITTI protocol, 3D IoU, R40), ``AP-R11``, ``AOS-R11``, and their BEV-IoU twins ``AP-BEV``,
+``AOS-BEV``, ``AP-BEV-R11``, ``AOS-BEV-R11``; ``nuScenes-AP``, ``ATE``, ``ASE``, ``AOE``, ``AVE``, ``NDS``,
 ``NDS-noATE``, ``NDS-noASE``, ``NDS-noAOE``, ``NDS-noAVE``, ``NDS-noTP`` and ``ID-nuScenes-AP``, ``ID-ATE``
 ... ``ID-NDS`` (nuScenes protocol at ``nusc_dist_th_m``); ``ADE``, ``FDE`` (metres). ``class_name`` is a
 class or ``"all"`` (class mean);

@@ -1,8 +1,10 @@
 """KITTI matching of one evaluation slice, solved once for every score threshold.
 
-``kitti_object_eval_python/eval.py: compute_statistics_jit``, 3D metric: ground-truth driven; each ground
-truth, in array order, takes the free detection of its frame and class with the largest 3D IoU
-``> min_overlap`` (strict; ties: the first detection). The match depends on the score threshold, so per
+``kitti_object_eval_python/eval.py: compute_statistics_jit``, 3D metric (and BEV metric, the same with the
+rotated BEV IoU of the footprints): ground-truth driven; each ground truth, in array order, takes the free
+detection of its frame and class with the largest IoU ``> min_overlap`` (strict; ties: the first detection).
+Both metrics use the class's one ``kitti_min_overlap``, as KITTI's default ``min_overlaps`` has the same row
+for its bev and 3d metrics. The match depends on the score threshold, so per
 connected component of candidate pairs it is solved for every distinct score level and the *change* of the
 counts from one level to the next is stored on the detection that opens the level (see
 :mod:`loopgap.pipeline.metrics.matching`). :func:`~loopgap.pipeline.metrics.matching.match_episode` is the
@@ -15,7 +17,7 @@ import numpy as np
 
 from loopgap._typing import NDArrayAny, NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
-from loopgap.geometry import _iou3d_pairs_unchecked
+from loopgap.geometry import _bev_iou3d_pairs_unchecked
 from loopgap.pipeline.metrics._greedy import components, greedy_rounds, near_pairs, rank_within, trivial_pairs
 from loopgap.pipeline.metrics.boxes import BoxSet
 
@@ -24,8 +26,17 @@ def _kitti_candidates(
     gt: BoxSet, det: BoxSet, keys_gt: NDArrayInt, keys_det: NDArrayInt, cfg: MetricsConfig
 ) -> tuple[NDArrayInt, NDArrayInt, NDArrayFloat]:
     """Same frame and class, 3D IoU ``> kitti_min_overlap`` of the class: ``(P,)`` gt, det, IoU."""
+    return _kitti_candidates_3d_bev(gt, det, keys_gt, keys_det, cfg)[0]
+
+
+def _kitti_candidates_3d_bev(
+    gt: BoxSet, det: BoxSet, keys_gt: NDArrayInt, keys_det: NDArrayInt, cfg: MetricsConfig
+) -> tuple[tuple[NDArrayInt, NDArrayInt, NDArrayFloat], tuple[NDArrayInt, NDArrayInt, NDArrayFloat]]:
+    """The candidates of the 3D metric and of the BEV metric (BEV IoU ``> kitti_min_overlap``), both in the
+    same pair order: ``((gt, det, IoU), (gt, det, BEV IoU))``. One BEV intersection per near pair serves both."""
     if len(gt) == 0 or len(det) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        empty = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        return empty, empty
     thr_of_class = np.array([cfg.kitti_min_overlap[c] for c in cfg.classes])
     rg = 0.5 * np.hypot(gt.boxes[:, 3], gt.boxes[:, 4])
     rd = 0.5 * np.hypot(det.boxes[:, 3], det.boxes[:, 4])
@@ -37,9 +48,10 @@ def _kitti_candidates(
     reach = (rg[gi] + rd[di]) * (1 + 1e-9) + 1e-9
     near = dx * dx + dy * dy <= reach * reach
     gi, di = gi[near], di[near]
-    iou = _iou3d_pairs_unchecked(gt.boxes[gi], det.boxes[di])
-    cand = iou > thr_of_class[det.class_id[di]]
-    return gi[cand], di[cand], iou[cand]
+    bev, iou = _bev_iou3d_pairs_unchecked(gt.boxes[gi], det.boxes[di])
+    thr = thr_of_class[det.class_id[di]]
+    cand, cand_bev = iou > thr, bev > thr
+    return (gi[cand], di[cand], iou[cand]), (gi[cand_bev], di[cand_bev], bev[cand_bev])
 
 
 def _kitti_match(
@@ -63,8 +75,11 @@ def _kitti_resolve(
     kiou: NDArrayFloat,
     wg: NDArrayFloat,
     wd: NDArrayFloat,
+    *,
+    prefix: str = "kitti_",
 ) -> dict[str, NDArrayFloat | NDArrayInt | NDArrayBool]:
-    """KITTI matching given the candidates."""
+    """KITTI matching given the candidates (3D or BEV); the columns' names start with ``prefix`` instead of
+    ``kitti_`` (``kitti_bev_`` for the BEV metric)."""
     n_gt, n_det = len(gt), len(det)
     out: dict[str, NDArrayFloat | NDArrayInt | NDArrayBool] = {
         "kitti_tp": np.zeros(n_det, dtype=bool),
@@ -80,7 +95,7 @@ def _kitti_resolve(
         "kitti_d_fp_w": wd.copy(),
     }
     if len(kgi) == 0:
-        return out
+        return _prefixed(out, prefix)
     sim = (1.0 + np.cos(gt.boxes[kgi, 6] - det.boxes[kdi, 6])) / 2.0
 
     # A pair that is a whole component: a true positive at every threshold up to the detection's score.
@@ -110,7 +125,15 @@ def _kitti_resolve(
                 arr[ud] = np.where(col >= 0, ug[np.maximum(col, 0)], -1)
             else:
                 arr[ud] = col
-    return out
+    return _prefixed(out, prefix)
+
+
+def _prefixed(cols: dict[str, NDArrayFloat | NDArrayInt | NDArrayBool], prefix: str
+              ) -> dict[str, NDArrayFloat | NDArrayInt | NDArrayBool]:
+    """The columns renamed from ``kitti_*`` to ``prefix*``."""
+    if prefix == "kitti_":
+        return cols
+    return {prefix + k.removeprefix("kitti_"): v for k, v in cols.items()}
 
 
 def _kitti_components(

@@ -3,8 +3,9 @@
 The output, :class:`Matches`, is the sufficient statistic of every detection metric (STYLE.md §2.3): one row
 per detection and one per ground truth, per *evaluation slice* (slice 0 = the whole range ``d < range`` of the
 box's class, then one slice per distance bin ``lo <= d < hi``, see :func:`slice_ranges_m`). Boxes are filtered by
-slice before matching, as the devkit filters by ``class_range`` (``filter_eval_boxes``); a distance bin is thus exactly "the devkit run with only
-the boxes of that bin" (the answer given in nuscenes-devkit#865 and mmdet3d#1943). :func:`concat_matches`
+slice before matching, as the devkit filters by ``class_range`` (``filter_eval_boxes``); a distance bin is
+thus exactly "the devkit run with only the boxes of that bin" (the answer given in nuscenes-devkit#865 and
+mmdet3d#1943). :func:`concat_matches`
 concatenates the matches of many episodes; :func:`loopgap.pipeline.metrics.summary.summarize` turns any such
 concatenation into metrics.
 
@@ -25,6 +26,11 @@ inverse-distance-weighted versions) from one level to the next is stored on the 
 level. For any threshold t, ``sum(delta[score >= t])`` is exactly KITTI's count at t, for any grouping.
 KITTI's first pass (threshold 0, each ground truth takes the highest-scoring candidate) gives the true
 positive scores from which the thresholds are chosen (``get_thresholds``).
+
+KITTI BEV metric (the same ``compute_statistics_jit`` with ``bev_box_overlap``): the same matching with the
+rotated BEV IoU of the footprints (no z) in place of the 3D IoU, and the same ``min_overlap`` per class; its
+columns are the ``kitti_bev_*`` twins of the ``kitti_*`` ones. A pair offset in z or of different heights can
+thus match in BEV and not in 3D.
 """
 
 from __future__ import annotations
@@ -37,12 +43,13 @@ import numpy as np
 from loopgap._typing import NDArrayAny, NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics._greedy import frame_class_keys
-from loopgap.pipeline.metrics._kitti_matching import _kitti_candidates, _kitti_resolve
+from loopgap.pipeline.metrics._kitti_matching import _kitti_candidates_3d_bev, _kitti_resolve
 from loopgap.pipeline.metrics._nusc_matching import _nusc_candidates, _nusc_errors, _nusc_resolve
 from loopgap.pipeline.metrics.boxes import BoxSet
 from loopgap.pipeline.metrics.names import ALL, bin_label
 
 __all__ = [
+    "GT_INDEX_COLUMNS",
     "DetMatches",
     "GtMatches",
     "Matches",
@@ -83,6 +90,8 @@ class DetMatches:
         kitti_d_sim: ``(N,)`` same for the summed orientation similarity (1 + cos dyaw) / 2.
         kitti_d_tp_w: ``(N,)`` same for the summed weight of the matched ground truths.
         kitti_d_fp_w: ``(N,)`` same for the summed weight of the false positives.
+        kitti_bev_tp ... kitti_bev_d_fp_w: the ten ``kitti_*`` columns above for KITTI's BEV metric (matching
+            by BEV IoU; ``kitti_bev_iou`` is the BEV IoU of the match).
     """
 
     slice_id: NDArrayInt
@@ -108,6 +117,16 @@ class DetMatches:
     kitti_d_sim: NDArrayFloat
     kitti_d_tp_w: NDArrayFloat
     kitti_d_fp_w: NDArrayFloat
+    kitti_bev_tp: NDArrayBool
+    kitti_bev_gt: NDArrayInt
+    kitti_bev_iou: NDArrayFloat
+    kitti_bev_pass1_tp: NDArrayBool
+    kitti_bev_pass1_gt_weight: NDArrayFloat
+    kitti_bev_d_tp: NDArrayFloat
+    kitti_bev_d_fp: NDArrayFloat
+    kitti_bev_d_sim: NDArrayFloat
+    kitti_bev_d_tp_w: NDArrayFloat
+    kitti_bev_d_fp_w: NDArrayFloat
 
     def __len__(self) -> int:
         return int(self.score.shape[0])
@@ -125,6 +144,7 @@ class GtMatches:
         weight: ``(M,)`` inverse-distance weight.
         nusc_matched: ``(M,)`` taken by a detection under the nuScenes protocol.
         kitti_matched: ``(M,)`` matched under the KITTI protocol with every detection admitted.
+        kitti_bev_matched: ``(M,)`` same under KITTI's BEV metric.
     """
 
     slice_id: NDArrayInt
@@ -134,6 +154,7 @@ class GtMatches:
     weight: NDArrayFloat
     nusc_matched: NDArrayBool
     kitti_matched: NDArrayBool
+    kitti_bev_matched: NDArrayBool
 
     def __len__(self) -> int:
         return int(self.dist_m.shape[0])
@@ -186,6 +207,11 @@ class Matches:
         if len({len(v) for v in det.values()}) > 1 or len({len(v) for v in gt.values()}) > 1:
             raise ValueError("match columns must all have the same length")
         return cls(det=DetMatches(**det), gt=GtMatches(**gt), slices=tuple(slices), classes=tuple(classes))
+
+
+#: The :class:`DetMatches` columns that index a :class:`GtMatches` row (-1: none); re-indexed whenever
+#: ground-truth rows are concatenated or subset.
+GT_INDEX_COLUMNS = ("nusc_gt", "kitti_gt", "kitti_bev_gt")
 
 
 def id_weight(dist_m: NDArrayFloat, cfg: MetricsConfig) -> NDArrayFloat:
@@ -255,7 +281,7 @@ def concat_matches(parts: Sequence[Matches]) -> Matches:
         cols = []
         for off, p in zip(offsets, parts, strict=True):
             col = getattr(p.det, f.name)
-            if f.name in ("nusc_gt", "kitti_gt"):
+            if f.name in GT_INDEX_COLUMNS:
                 col = np.where(col >= 0, col + off, -1)
             cols.append(col)
         det_cols[f.name] = np.concatenate(cols)
@@ -276,13 +302,15 @@ _Pairs = tuple[NDArrayInt, NDArrayInt, NDArrayFloat]
 
 
 def _match_slice(
-    gt: BoxSet, det: BoxSet, nusc: _Pairs, kitti: _Pairs, cfg: MetricsConfig
+    gt: BoxSet, det: BoxSet, nusc: _Pairs, kitti: _Pairs, kitti_bev: _Pairs, cfg: MetricsConfig
 ) -> tuple[dict[str, NDArrayAny], dict[str, NDArrayAny]]:
-    """Both protocols on one slice of canonical-order boxes, given its candidate pairs."""
+    """Both protocols (KITTI's 3D and BEV metrics) on one slice of canonical-order boxes, given its candidate
+    pairs."""
     wg, wd = id_weight(gt.dist_m, cfg), id_weight(det.dist_m, cfg)
     nusc_gt = _nusc_resolve(len(gt), det.score, *nusc)
     errors = _nusc_errors(gt, det, nusc_gt)
     kitti_cols = _kitti_resolve(gt, det, *kitti, wg, wd)
+    bev_cols = _kitti_resolve(gt, det, *kitti_bev, wg, wd, prefix="kitti_bev_")
     det_cols: dict[str, NDArrayAny] = {
         "frame_idx": det.frame_idx,
         "class_id": det.class_id,
@@ -294,12 +322,16 @@ def _match_slice(
         "nusc_gt_weight": np.where(nusc_gt >= 0, wg[np.maximum(nusc_gt, 0)] if len(gt) else np.nan, np.nan),
         **errors,
         **kitti_cols,
+        **bev_cols,
     }
     nusc_matched = np.zeros(len(gt), dtype=bool)
     nusc_matched[nusc_gt[nusc_gt >= 0]] = True
     kitti_gt = np.asarray(kitti_cols["kitti_gt"], dtype=np.int64)
     kitti_matched = np.zeros(len(gt), dtype=bool)
     kitti_matched[kitti_gt[kitti_gt >= 0]] = True
+    bev_gt = np.asarray(bev_cols["kitti_bev_gt"], dtype=np.int64)
+    bev_matched = np.zeros(len(gt), dtype=bool)
+    bev_matched[bev_gt[bev_gt >= 0]] = True
     gt_cols: dict[str, NDArrayAny] = {
         "frame_idx": gt.frame_idx,
         "class_id": gt.class_id,
@@ -307,6 +339,7 @@ def _match_slice(
         "weight": wg,
         "nusc_matched": nusc_matched,
         "kitti_matched": kitti_matched,
+        "kitti_bev_matched": bev_matched,
     }
     return det_cols, gt_cols
 
@@ -346,15 +379,16 @@ def match_episode(gt: BoxSet, det: BoxSet, *, cfg: MetricsConfig) -> Matches:
     d_all = _canonical(det, slice_masks(det.dist_m, det.class_id, cfg)[0])
     keys_gt, keys_det = frame_class_keys(g_all.frame_idx, g_all.class_id, d_all.frame_idx, d_all.class_id, n_cls)
     nusc_all = _nusc_candidates(g_all, d_all, keys_gt, keys_det, cfg)
-    kitti_all = _kitti_candidates(g_all, d_all, keys_gt, keys_det, cfg)
+    kitti_all, bev_all = _kitti_candidates_3d_bev(g_all, d_all, keys_gt, keys_det, cfg)
     in_gt = slice_masks(g_all.dist_m, g_all.class_id, cfg)
     in_det = slice_masks(d_all.dist_m, d_all.class_id, cfg)
     for sid, (in_g, in_d) in enumerate(zip(in_gt, in_det, strict=True)):
         g, d = g_all.take(in_g), d_all.take(in_d)
         nusc = _restrict(nusc_all, in_g, in_d)
         kitti = _restrict(kitti_all, in_g, in_d)
-        det_cols, gt_cols = _match_slice(g, d, nusc, kitti, cfg)
-        for key in ("nusc_gt", "kitti_gt"):
+        kitti_bev = _restrict(bev_all, in_g, in_d)
+        det_cols, gt_cols = _match_slice(g, d, nusc, kitti, kitti_bev, cfg)
+        for key in GT_INDEX_COLUMNS:
             det_cols[key] = np.where(det_cols[key] >= 0, det_cols[key] + gt_offset, -1)
         det_cols["slice_id"] = np.full(len(d), sid, dtype=np.int64)
         gt_cols["slice_id"] = np.full(len(g), sid, dtype=np.int64)

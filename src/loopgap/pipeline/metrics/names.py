@@ -253,6 +253,10 @@ _KITTI = (
     ("AOS", "KITTI average orientation similarity on the 3D matches, R40"),
     ("AP-R11", "KITTI 3D AP, R11 (the original devkit's 11 recall points 0, 0.1, ..., 1), same matches as AP"),
     ("AOS-R11", "KITTI AOS on the 3D matches, R11, same curve as AOS"),
+    ("AP-BEV", "KITTI BEV AP, R40: matched by rotated BEV IoU (same thresholds as AP)"),
+    ("AOS-BEV", "KITTI average orientation similarity on the BEV matches, R40"),
+    ("AP-BEV-R11", "KITTI BEV AP, R11, same matches as AP-BEV"),
+    ("AOS-BEV-R11", "KITTI AOS on the BEV matches, R11, same curve as AOS-BEV"),
 )
 #: The two NDS weightings (``MetricsConfig.nds_weighting``). ``NDS`` uses the configured one; the other is
 #: stored beside it as ``NDS-<weighting>`` (and ``ID-NDS-<weighting>``), so every store holds both.

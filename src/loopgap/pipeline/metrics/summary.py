@@ -4,7 +4,8 @@ For each slice (``"all"`` = whole range, then each distance bin) and each class,
 (class ``"all"``):
 
 KITTI family (``kitti.py``): ``AP`` (3D IoU, R40), ``AOS``, ``AP-R11``, ``AOS-R11`` (the same curves sampled
-at KITTI's 11 recall points), ``ID-AP``. Class mean: the plain mean of the per-class values (KITTI reports per
+at KITTI's 11 recall points), ``AP-BEV``, ``AOS-BEV``, ``AP-BEV-R11``, ``AOS-BEV-R11`` (the same from the BEV
+IoU matches), ``ID-AP``. Class mean: the plain mean of the per-class values (KITTI reports per
 class; a class without ground truth scores 0, as in ``eval_class``).
 
 nuScenes family (``nuscenes.py``, centre distance ``nusc_dist_th_m``): ``nuScenes-AP``, ``ATE`` (m),
@@ -43,6 +44,10 @@ __all__ = ["DETECTION_METRICS", "DetectionSummary", "MetricRow", "nds_score", "s
 DETECTION_METRICS: tuple[str, ...] = tuple(
     s.name for s in registered() if s.family in ("detection", "inverse-distance")
 )
+
+
+#: The KITTI metrics whose class mean is the plain mean.
+_KITTI_MEANS = ("AP", "AOS", "AP-R11", "AOS-R11", "AP-BEV", "AOS-BEV", "AP-BEV-R11", "AOS-BEV-R11")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -135,6 +140,10 @@ def _class_values(m: Matches, det_sel: NDArrayBool, gt_sel: NDArrayBool, cfg: Me
         score, d.kitti_d_tp[det_sel], d.kitti_d_fp[det_sel], d.kitti_d_sim[det_sel],
         d.kitti_pass1_tp[det_sel], n_gt, num_sample_pts=cfg.kitti_num_sample_pts,
     )  # fmt: skip
+    bev = kitti_ap(
+        score, d.kitti_bev_d_tp[det_sel], d.kitti_bev_d_fp[det_sel], d.kitti_bev_d_sim[det_sel],
+        d.kitti_bev_pass1_tp[det_sel], n_gt, num_sample_pts=cfg.kitti_num_sample_pts,
+    )  # fmt: skip
     kit_w = kitti_ap(
         score, d.kitti_d_tp_w[det_sel], d.kitti_d_fp_w[det_sel], np.zeros(len(score)),
         d.kitti_pass1_tp[det_sel], n_gt, gt_weight=g.weight[gt_sel],
@@ -148,8 +157,9 @@ def _class_values(m: Matches, det_sel: NDArrayBool, gt_sel: NDArrayBool, cfg: Me
         score, tp, errors, n_gt, gt_weight=g.weight[gt_sel], tp_weight=d.nusc_gt_weight[det_sel],
         fp_weight=d.weight[det_sel], min_recall=mr, min_precision=mp,
     )  # fmt: skip
-    out = {"AP": kit.ap, "AOS": kit.aos, "AP-R11": kit.ap_r11, "AOS-R11": kit.aos_r11, "ID-AP": kit_w.ap,
-           "nuScenes-AP": nus.ap, "ID-nuScenes-AP": nus_w.ap}
+    out = {"AP": kit.ap, "AOS": kit.aos, "AP-R11": kit.ap_r11, "AOS-R11": kit.aos_r11,
+           "AP-BEV": bev.ap, "AOS-BEV": bev.aos, "AP-BEV-R11": bev.ap_r11, "AOS-BEV-R11": bev.aos_r11,
+           "ID-AP": kit_w.ap, "nuScenes-AP": nus.ap, "ID-nuScenes-AP": nus_w.ap}
     for t in TP_ERRORS:
         out[t] = nus.errors[t]
         out[f"ID-{t}"] = nus_w.errors[t]
@@ -173,7 +183,7 @@ def _class_mean(per_class: list[dict[str, float]], cfg: MetricsConfig) -> dict[s
         vals = np.array([v[key] for v in per_class])
         return float(np.mean(vals[~np.isnan(vals)])) if (~np.isnan(vals)).any() else float("nan")
 
-    out = {k: mean(k) for k in ("AP", "AOS", "AP-R11", "AOS-R11", "ID-AP", "nuScenes-AP", "ID-nuScenes-AP")}
+    out = {k: mean(k) for k in (*_KITTI_MEANS, "ID-AP", "nuScenes-AP", "ID-nuScenes-AP")}
     errors = {t: nanmean(t) for t in TP_ERRORS}
     errors_w = {t: nanmean(f"ID-{t}") for t in TP_ERRORS}
     out.update(errors)
