@@ -6,6 +6,9 @@
   ``eval_class``, ``get_mAP_R40``) line by line for the 3D metric with no ignored boxes.
 * ``kitti_ref_curves``: the same reference's enveloped precision and AOS curves (``eval_class``'s
   ``precision`` and ``orientation``), for samplings other than R40.
+
+Both take ``metric="bev"`` for KITTI's BEV metric: the same statistics with ``bev_box_overlap`` (shapely
+intersection area of the footprints / union area, :func:`bev_iou`) instead of the 3D IoU.
 """
 
 from __future__ import annotations
@@ -93,6 +96,17 @@ def iou3d(a: np.ndarray, b: np.ndarray) -> float:
     return inter / union if union > 0 else 0.0
 
 
+def bev_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """BEV IoU of two ``(7,)`` boxes: footprint intersection area / union area (z and height ignored)."""
+    pa, pb = _polygon(a), _polygon(b)
+    inter = pa.intersection(pb).area
+    union = pa.area + pb.area - inter
+    return inter / union if union > 0 else 0.0
+
+
+_OVERLAPS = {"3d": iou3d, "bev": bev_iou}
+
+
 def _statistics(overlaps, gt_yaw, dt_yaw, dt_scores, min_overlap, thresh, compute_fp):
     n_det, n_gt = overlaps.shape
     assigned = [False] * n_det
@@ -142,19 +156,21 @@ def _get_thresholds(scores, num_gt, num_sample_pts=41):
     return thresholds
 
 
-def kitti_reference_curves(gt_frames, det_frames, min_overlap: float, num_sample_pts: int = 41
-                           ) -> tuple[np.ndarray, np.ndarray]:
+def kitti_reference_curves(gt_frames, det_frames, min_overlap: float, num_sample_pts: int = 41, *,
+                           metric: str = "3d") -> tuple[np.ndarray, np.ndarray]:
     """The enveloped precision and AOS curves of one class, ``(num_sample_pts,)`` each.
 
     Args:
         gt_frames: per frame, an ``(G, 7)`` array of ground-truth boxes.
         det_frames: per frame, a tuple ``((D, 7) boxes, (D,) scores)``.
-        min_overlap: 3D IoU a match must exceed.
+        min_overlap: IoU a match must exceed.
         num_sample_pts: 41.
+        metric: ``"3d"`` (3D IoU) or ``"bev"`` (BEV IoU).
     """
+    overlap = _OVERLAPS[metric]
     overlaps = []
     for g, (d, _) in zip(gt_frames, det_frames, strict=True):
-        ov = [[iou3d(d[j], g[i]) for i in range(len(g))] for j in range(len(d))]
+        ov = [[overlap(d[j], g[i]) for i in range(len(g))] for j in range(len(d))]
         overlaps.append(np.array(ov).reshape(len(d), len(g)))
     num_gt = sum(len(g) for g in gt_frames)
     scores = []
@@ -177,9 +193,10 @@ def kitti_reference_curves(gt_frames, det_frames, min_overlap: float, num_sample
     return precision, aos
 
 
-def kitti_reference(gt_frames, det_frames, min_overlap: float, num_sample_pts: int = 41) -> tuple[float, float]:
+def kitti_reference(gt_frames, det_frames, min_overlap: float, num_sample_pts: int = 41, *,
+                    metric: str = "3d") -> tuple[float, float]:
     """AP_R40 and AOS_R40 of one class (arguments as :func:`kitti_reference_curves`)."""
-    precision, aos = kitti_reference_curves(gt_frames, det_frames, min_overlap, num_sample_pts)
+    precision, aos = kitti_reference_curves(gt_frames, det_frames, min_overlap, num_sample_pts, metric=metric)
     return float(precision[1:].sum() / 40), float(aos[1:].sum() / 40)
 
 
