@@ -26,6 +26,16 @@ DISPLAY_NAMES: dict[str, str] = {
     "NDS-noTP": "NDS without TP terms",
     "nuScenes-AP": "nuScenes AP (centre distance)",
     "ID-nuScenes-AP": "Inverse-distance nuScenes AP",
+    "AP-R11": "Average Precision, 11 recall points",
+    "AOS-R11": "Avg. Orientation Similarity, 11 recall points",
+    "AP-BEV": "BEV Average Precision (rotated BEV IoU)",
+    "AOS-BEV": "BEV Avg. Orientation Similarity",
+    "AP-BEV-R11": "BEV AP, 11 recall points",
+    "AOS-BEV-R11": "BEV AOS, 11 recall points",
+    "NDS-devkit": "NDS, devkit weighting",
+    "NDS-study": "NDS, study weighting",
+    "ID-NDS-devkit": "Inverse-distance NDS, devkit weighting",
+    "ID-NDS-study": "Inverse-distance NDS, study weighting",
 }
 
 #: Outcome labels as the paper's column headers write them.
