@@ -197,9 +197,18 @@ class MetricsConfig:
     #: A class without ground truth: "devkit" = AP 0 and TP errors 1, counted in class means (nuScenes and
     #: KITTI); "skip" = left out of class means (its own values are NaN).
     absent_class: str = "devkit"
+    #: Classes whose own metrics (whole range: ``AP[car]``, ``NDS[car]``, ...) are correlated beside the class
+    #: means. Cars by default: the planner (PlanT, and loopgap's agent: ``[agent] planner_classes``) reacts to
+    #: vehicles only, while the headline AP, AOS and NDS average cars and pedestrians as the study does, so the
+    #: report can show whether the class mean helps or hurts.
+    correlated_classes: tuple[str, ...] = ("car",)
 
     def __post_init__(self) -> None:
         self.class_ranges_m  # noqa: B018 - raises on a bad max_range_m
+        unknown = [c for c in self.correlated_classes if c not in self.classes]
+        if unknown:
+            raise ValueError(f"correlated_classes names {unknown[0]!r}, which is not evaluated (classes: "
+                             f"{', '.join(self.classes)})")
         if self.nds_weighting not in ("study", "devkit"):
             raise ValueError(f"nds_weighting must be 'study' or 'devkit', got {self.nds_weighting!r}")
         if self.absent_class not in ("devkit", "skip"):
@@ -307,6 +316,10 @@ class ReportConfig:
     table1_metrics: tuple[str, ...] = ("NDS", "AP", "ADE", "AOS", "FDE")
     #: The two outcomes of Table 1 and of the correlation-summary figure (x axis, y axis).
     table1_outcomes: tuple[str, ...] = ("DS", "collisions")
+    #: The class set of Table 1's leading columns, which its rows are sorted by: "all" (the class mean over
+    #: ``[metrics] classes``, the study's Table 1) or a class of ``[metrics] correlated_classes`` ("car": what
+    #: the planner sees). The other variants are shown beside it.
+    table1_headline: str = "all"
     #: Metrics in the correlation-summary figure, the bar chart and the scatter grid (the paper's Figure 2:
     #: Table 1 plus the inverse-distance variants); those present are shown.
     summary_metrics: tuple[str, ...] = ("NDS", "AP", "AOS", "ID-AP", "ID-NDS", "ADE", "FDE")

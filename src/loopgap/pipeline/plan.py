@@ -89,7 +89,7 @@ def _aggregate(*, episodes: pl.DataFrame, episode_metrics: pl.DataFrame, outcome
     """``aggregate`` over the stored rows: matches arrive as ``{episode_id: rows}`` and are rebuilt."""
     rebuilt = {eid: stages.stored_matches(rows, cfg) for eid, rows in matches.items()}
     agg = stages.aggregate(episodes=episodes, episode_rows=episode_metrics, outcomes=outcomes, matches=rebuilt,
-                           cfg=cfg)
+                           cfg=cfg, correlated=(("all", "all"), *((c, "all") for c in cfg.correlated_classes)))
     return StageResult(agg.model_metrics, agg)
 
 

@@ -87,8 +87,35 @@ def _metric_row(study: CorrelationStudy, metric: str, outcomes: Sequence[str]) -
     return row
 
 
+def table1_classes(study: CorrelationStudy, metrics: Sequence[str]) -> list[str]:
+    """The classes whose own whole-range variant of a Table 1 metric is correlated (``AP[car]``: ``car``)."""
+    out = set()
+    for name in study.metrics():
+        try:
+            col = parse_column(name)
+        except UnknownMetricError:
+            continue
+        if col.class_name != ALL and col.distance_bin == ALL and col.metric in metrics:
+            out.add(col.class_name)
+    return sorted(out)
+
+
+def _variant(study: CorrelationStudy, metric: str, class_name: str, outcome: str) -> str | None:
+    """The correlated column of ``metric`` for a class set ("all": the class mean), or None; a metric without
+    per-class values (ADE, FDE: the plan is one for all classes) is its own variant for every class set."""
+    if class_name != ALL:
+        per_class = column_name(metric, class_name, ALL)
+        if study.get(per_class, outcome) is not None:
+            return per_class
+    return metric if study.get(metric, outcome) is not None else None
+
+
 def table1(study: CorrelationStudy, cfg: ReportConfig | None = None) -> TableSpec:
     """Table 1 in the study's layout: |r| with DS and with #collisions, CIs beside, sorted by |r| with DS.
+
+    The leading columns are of ``ReportConfig.table1_headline``'s class set (the class mean by default, as in
+    the study); every other correlated class set (``[metrics] correlated_classes``: car only by default)
+    follows with its |r| beside them, so the table shows whether averaging over classes helps or hurts.
 
     Args:
         study: The study's results.
@@ -99,22 +126,52 @@ def table1(study: CorrelationStudy, cfg: ReportConfig | None = None) -> TableSpe
     """
     cfg = cfg or ReportConfig()
     o1, o2 = cfg.table1_outcomes
-    present = [m for m in cfg.table1_metrics if study.get(m, o1) is not None]
-    rows = [_metric_row(study, m, (o1, o2)) for m in present]
+    classes = table1_classes(study, cfg.table1_metrics)
+    lead = cfg.table1_headline if cfg.table1_headline in classes else ALL
+    others = [c for c in (ALL, *classes) if c != lead]
+    rows = []
+    for m in cfg.table1_metrics:
+        name = _variant(study, m, lead, o1)
+        if name is None:
+            continue
+        row = {**_metric_row(study, name, (o1, o2)), "metric": m, "display": display_name(m), "column": name}
+        for c in others:
+            for o in (o1, o2):
+                other = _variant(study, m, c, o)
+                res = study.get(other, o) if other is not None and other != name else None
+                row[f"abs_r_{o}[{c}]"] = res.abs_r if res is not None else math.nan
+        rows.append(row)
     rows.sort(key=lambda r: -r[f"abs_r_{o1}"] if math.isfinite(r[f"abs_r_{o1}"]) else math.inf)
     method = study.primary_method.capitalize()
     cols = _metric_columns() + _outcome_columns(o1, True) + _outcome_columns(o2, True)
+    for c in others:
+        cols += tuple(Column(f"|r| {outcome_label(o)} {_class_set(c)}", (f"abs_r_{o}[{c}]",), fmt_r, highlight=True)
+                      for o in (o1, o2))
+    beside = "; " + ", ".join(f"{_class_set(c)}: the same metric's {_class_set_text(c)} variant" for c in others) \
+        if others else ""
+    if cfg.table1_headline not in (lead, ALL):
+        beside += (f" ([report] table1_headline {cfg.table1_headline!r} has no correlations: add it to [metrics] "
+                   "correlated_classes)")
     return TableSpec(
         name="table1",
         title=f"Table 1: {method} correlation between offline metrics and driving outcomes",
         caption=(
             f"Absolute values of {method}'s r over {_n_models(study)} models, as in the study; "
             "bootstrap percentile CIs (models resampled) on the |r| scale. "
-            "Best in green, worst in red (bold and italic in Markdown)."
+            f"Leading columns: the {_class_set_text(lead)} metrics{beside} (ADE and FDE have no class: one "
+            "plan for all). Best in green, worst in red (bold and italic in Markdown)."
         ),
         columns=_ci_label(cols, _level(study)),
         rows=tuple(rows),
     )
+
+
+def _class_set(class_name: str) -> str:
+    return "(class mean)" if class_name == ALL else f"({class_name})"
+
+
+def _class_set_text(class_name: str) -> str:
+    return "class-mean" if class_name == ALL else f"{class_name}-only"
 
 
 def _n_models(study: CorrelationStudy) -> int:
