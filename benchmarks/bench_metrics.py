@@ -10,10 +10,12 @@ in frame order):
 * the same with nuscenes-devkit ``accumulate`` + ``calc_ap`` + ``calc_tp`` per class, timed on the first
   ``--devkit-frames`` frames and scaled linearly to ``--frames`` when fewer (its cost is linear in the frames:
   the loop over predictions scans one sample's ground truth each);
-* the KITTI family (AP R40 and AOS, 3D IoU), whole range only;
+* the KITTI family (AP R40 and AOS, 3D IoU), whole range only, and the same with BEV AP/AOS beside it (one
+  BEV intersection per pair serves both IoUs; a second matching);
 * everything ``evaluate_episode`` computes (both families, ID variants, ablations, the 3 distance bins);
 * ``summarize`` alone on that episode's matches: every metric from the matching's sufficient statistics
-  (where the variants that need no matching of their own, AP-R11, AOS-R11 and the second NDS weighting, cost).
+  (where the variants that need no matching of their own, AP-R11, AOS-R11 and the second NDS weighting, cost;
+  the BEV AP/AOS add one more kitti_ap per group).
 
 The two families are checked to agree with the devkit on the timed subset. Single-threaded: set
 ``OMP_NUM_THREADS=1`` etc. for a one-core figure (the kernels are NumPy without threads anyway).
@@ -30,7 +32,7 @@ import numpy as np
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics import BoxSet, evaluate_episode, match_episode, summarize
 from loopgap.pipeline.metrics._greedy import frame_class_keys
-from loopgap.pipeline.metrics._kitti_matching import _kitti_match
+from loopgap.pipeline.metrics._kitti_matching import _kitti_candidates_3d_bev, _kitti_match, _kitti_resolve
 from loopgap.pipeline.metrics._nusc_matching import _nusc_errors, _nusc_match
 from loopgap.pipeline.metrics.kitti import kitti_ap
 from loopgap.pipeline.metrics.matching import _canonical, id_weight
@@ -110,6 +112,26 @@ def kitti_family(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> dict[str, float
     return out
 
 
+def kitti_3d_bev_family(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> dict[str, float]:
+    """KITTI AP R40 and AOS over the whole range, per class, with the 3D and with the BEV IoU."""
+    g = _canonical(gt, gt.dist_m < cfg.max_range_m)
+    d = _canonical(det, det.dist_m < cfg.max_range_m)
+    wg, wd = id_weight(g.dist_m, cfg), id_weight(d.dist_m, cfg)
+    pairs_3d, pairs_bev = _kitti_candidates_3d_bev(g, d, *_keys(g, d), cfg)
+    out = {}
+    for tag, pairs in (("3D", pairs_3d), ("BEV", pairs_bev)):
+        k = _kitti_resolve(g, d, *pairs, wg, wd)
+        for c, name in enumerate(cfg.classes):
+            sel = d.class_id == c
+            r = kitti_ap(
+                d.score[sel], np.asarray(k["kitti_d_tp"])[sel], np.asarray(k["kitti_d_fp"])[sel],
+                np.asarray(k["kitti_d_sim"])[sel], np.asarray(k["kitti_pass1_tp"])[sel],
+                float((g.class_id == c).sum()),
+            )  # fmt: skip
+            out[f"{name}/AP-{tag}"], out[f"{name}/AOS-{tag}"] = r.ap, r.aos
+    return out
+
+
 def devkit_family(gt: BoxSet, det: BoxSet) -> tuple[dict[str, float], float]:
     """nuscenes-devkit accumulate + calc_ap + calc_tp per class at 1 m; returns values and seconds."""
     from nuscenes.eval.common.data_classes import EvalBoxes
@@ -172,6 +194,7 @@ def main() -> None:
 
     t_nus, _ = _best(lambda: nuscenes_family(gt, det, cfg), args.repeat)
     t_kit, _ = _best(lambda: kitti_family(gt, det, cfg), args.repeat)
+    t_kit_bev, _ = _best(lambda: kitti_3d_bev_family(gt, det, cfg), args.repeat)
     t_all, _ = _best(lambda: evaluate_episode(gt, det, cfg=cfg), 1)
     matches = match_episode(gt, det, cfg=cfg)
     t_sum, summary = _best(lambda: summarize(matches, cfg=cfg), args.repeat)
@@ -192,9 +215,10 @@ def main() -> None:
     print(f"speed-up vs devkit                                     : {t_dev / t_nus:8.1f} x")
     print(f"max |loopgap - devkit| on the timed subset             : {worst:.2e}")
     print(f"KITTI AP R40 + AOS (3D IoU), loopgap                   : {t_kit:8.3f} s")
+    print(f"KITTI AP R40 + AOS, 3D and BEV IoU, loopgap            : {t_kit_bev:8.3f} s")
     print(f"evaluate_episode (both families, ID, ablations, 4 slices): {t_all:8.3f} s")
     n_rows = len(summary.rows)  # type: ignore[attr-defined]
-    print(f"summarize alone ({n_rows} rows: R40 + R11, both NDS weightings): {t_sum:8.3f} s")
+    print(f"summarize alone ({n_rows} rows: R40 + R11, 3D + BEV, both NDS weightings): {t_sum:8.3f} s")
     rate = len(gt) / t_all
     print(f"throughput of evaluate_episode                         : {rate:,.0f} ground truths / s")
     # Memory must be linear in the size of one episode: the peak of evaluate_episode on an episode and on one
