@@ -113,8 +113,8 @@ def matches_table(
     """
     d, g = m.det, m.gt
     n, k = len(d), len(g)
-    classes = np.asarray(m.classes, dtype=object)
-    slices = np.asarray(m.slices, dtype=object)
+    classes = pa.array(m.classes, pa.string())
+    slices = pa.array(m.slices, pa.string())
     iou_th = np.array([cfg.kitti_min_overlap[c] for c in m.classes], dtype=np.float64)
     blocks: list[dict[str, pa.Array | np.ndarray | list]] = []
     for protocol in PROTOCOLS:
@@ -124,8 +124,9 @@ def matches_table(
         has = partner >= 0
         safe = np.maximum(partner, 0)
         block: dict[str, pa.Array | np.ndarray | list] = {
-            "protocol": [protocol] * n, "distance_bin": slices[d.slice_id].tolist(), "side": ["detection"] * n,
-            "frame_idx": d.frame_idx, "row_idx": det_rows, "class": classes[d.class_id].tolist(),
+            "protocol": _repeat(protocol, n), "distance_bin": _labels(slices, d.slice_id),
+            "side": _repeat("detection", n), "frame_idx": d.frame_idx, "row_idx": det_rows,
+            "class": _labels(classes, d.class_id),
             "gt_id": pa.array(gt_ids[safe] if k else np.zeros(n, np.int64), pa.int64(), mask=~has),
             "partner_row_idx": pa.array(gt_rows[safe] if k else np.zeros(n, np.int64), pa.int64(), mask=~has),
             "tp": tp, "score": pa.array(d.score, pa.float64()), "dist_m": d.dist_m, "weight": d.weight,
@@ -147,8 +148,9 @@ def matches_table(
         has = back >= 0
         safe = np.maximum(back, 0)
         block = {
-            "protocol": [protocol] * k, "distance_bin": slices[g.slice_id].tolist(), "side": ["ground_truth"] * k,
-            "frame_idx": g.frame_idx, "row_idx": gt_rows, "class": classes[g.class_id].tolist(),
+            "protocol": _repeat(protocol, k), "distance_bin": _labels(slices, g.slice_id),
+            "side": _repeat("ground_truth", k), "frame_idx": g.frame_idx, "row_idx": gt_rows,
+            "class": _labels(classes, g.class_id),
             "gt_id": pa.array(gt_ids, pa.int64()),
             "partner_row_idx": pa.array(det_rows[safe] if n else np.zeros(k, np.int64), pa.int64(), mask=~has),
             "tp": getattr(g, f"{pre}matched") if pre else g.nusc_matched,
@@ -176,6 +178,17 @@ def matches_table(
         parts = [_as_arrow(b[f.name], f.type) if f.name in b else pa.nulls(_len(b), f.type) for b in blocks]
         columns[f.name] = pa.concat_arrays(parts) if parts else pa.array([], f.type)
     return pa.Table.from_arrays(list(columns.values()), schema=schema)
+
+
+def _labels(labels: pa.Array, codes: NDArrayInt) -> pa.Array:
+    """The label of each code as a string array (a take in Arrow: a Python list of strings per row costs a
+    quarter of the table's build time)."""
+    return labels.take(pa.array(codes, pa.int64()))
+
+
+def _repeat(value: str, n: int) -> pa.Array:
+    """``n`` copies of one string."""
+    return _labels(pa.array([value], pa.string()), np.zeros(n, np.int64))
 
 
 def _len(block: Mapping[str, object]) -> int:
