@@ -18,14 +18,16 @@ from loopgap.cli._common import JOBS, loaded_config, make_console
 def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, force: bool) -> None:
     """Recompute the offline metrics of every ingested episode, then aggregate and correlate.
 
-    Per episode: the matches of detections to ground truth under both protocols (table matches), then
-    KITTI AP and AOS (3D IoU, R40), ID-AP, nuScenes AP and TP errors at 1 m, NDS and its ablations,
-    ID-NDS, ADE/FDE, per class and distance bin (table episode_metrics). Then the per-model means over
-    routes (model_metrics: every complete episode, outcome or not) and the correlations with DS,
-    #collisions, RC and IS over the models with outcomes (correlations; none for logs without
-    outcomes, open-loop evaluation, which the summary line says). Stages
-    whose fingerprint (inputs, code version, configuration) is unchanged are skipped; running it twice is
-    safe.
+    Per episode: the matches of detections to ground truth under KITTI's 3D and BEV IoU and nuScenes'
+    centre distance (table matches), then KITTI AP and AOS (3D and BEV IoU, R40 and R11), ID-AP,
+    nuScenes AP and TP errors at 1 m, NDS (both weightings) and its ablations, ID-NDS, ADE/FDE, per
+    class and distance bin (table episode_metrics). Then the per-model means over routes
+    (model_metrics: every complete episode, outcome or not) and the correlations with DS,
+    #collisions, RC and IS over the models with outcomes, for the class means and the classes of
+    [metrics] correlated_classes (correlations; none for logs without outcomes, open-loop
+    evaluation, which the summary line says). Last, each table's loose parts are packed into one
+    file per model once there are enough (loopgap status shows them). Stages whose fingerprint
+    (inputs, code version, configuration) is unchanged are skipped; running it twice is safe.
 
     \b
     Example:
