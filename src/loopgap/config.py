@@ -197,9 +197,10 @@ class MetricsConfig:
     #: A class without ground truth: "devkit" = AP 0 and TP errors 1, counted in class means (nuScenes and
     #: KITTI); "skip" = left out of class means (its own values are NaN).
     absent_class: str = "devkit"
-    #: Classes whose own metrics (whole range: ``AP[car]``, ``NDS[car]``, ...) are correlated beside the class
-    #: means. Cars by default: the planner (PlanT, and loopgap's agent: ``[agent] planner_classes``) reacts to
-    #: vehicles only, while the headline AP, AOS and NDS average cars and pedestrians as the study does, so the
+    #: Classes whose own headline metrics (whole range: ``AP[car]``, ``AOS[car]``, ``NDS[car]`` and the ID-AP,
+    #: ID-NDS variants; ``stages.CLASS_CORRELATED_METRICS``) are correlated beside the class means. Cars by
+    #: default: the planner (PlanT, and loopgap's agent: ``[agent] planner_classes``) reacts to vehicles only,
+    #: while the headline AP, AOS and NDS average cars and pedestrians as the study does, so the
     #: report can show whether the class mean helps or hurts.
     correlated_classes: tuple[str, ...] = ("car",)
 

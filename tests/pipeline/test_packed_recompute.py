@@ -1,9 +1,9 @@
 """``recompute`` over packed tables (loopgap.store.packs) computes what it computes over loose parts.
 
 The oracle is the same study recomputed with packing turned off: every derived table must hold the same rows,
-after a first run, after a metric-configuration change (every episode's rows leave their packs and come back),
-with ``--jobs 2`` (workers read their inputs from packs), and after an episode is replaced (its derived rows
-leave the packs).
+after a first run, after a metric-configuration change with ``--jobs 2`` (every episode's rows leave their packs
+and come back; workers read their inputs from packs), and after an episode is replaced (its derived rows leave
+the packs).
 """
 
 from __future__ import annotations
@@ -62,8 +62,8 @@ def test_recompute_over_packs_equals_recompute_over_loose_parts(pair: Callable[.
                                                                 write_study_episode: Callable[..., None],
                                                                 tmp_path: Path) -> None:
     pair(lambda root: recompute(root, CFG))
+    # A configuration change recomputes every episode: each one's rows leave their packs and come back.
     pair(lambda root: recompute(root, OTHER, jobs=2))
-    pair(lambda root: recompute(root, CFG, force=True))
 
     logs = tmp_path / "new-logs"
     logs.mkdir()
@@ -73,7 +73,7 @@ def test_recompute_over_packs_equals_recompute_over_loose_parts(pair: Callable[.
 
     def replace(root: Path) -> None:
         assert ingest_paths([logs], root, replace=True, jobs=1).count("replaced") == 1
-        report = recompute(root, CFG)
+        report = recompute(root, OTHER)
         assert len(report.plan.removed) == 1 and report.computed == 1
 
     pair(replace)

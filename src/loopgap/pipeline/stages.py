@@ -243,6 +243,11 @@ def roles_of(episodes: pl.DataFrame, outcomes: pl.DataFrame) -> pl.DataFrame:
     return episode_roles(episodes, chosen)
 
 
+#: The metrics a configured class slice (``[metrics] correlated_classes``) is correlated for: the headline
+#: detection metrics of Table 1 and of the summary figure, and their inverse-distance variants.
+CLASS_CORRELATED_METRICS = ("AP", "AOS", "NDS", "ID-AP", "ID-NDS")
+
+
 def aggregate(
     *,
     episodes: pl.DataFrame,
@@ -290,7 +295,10 @@ def aggregate(
     named = episode_rows.with_columns(_column_names(episode_rows),
                                       (pl.col("class") + "|" + pl.col("distance_bin")).alias("_slice"))
     long = named.filter(pl.col("episode_id").is_in(usable_ids))
-    keep = long.filter((pl.col("class") == "all") | pl.col("_slice").is_in(slices))
+    # A configured class slice brings the headline metrics only: every metric per class would add a column for
+    # each (and the correlation stage's time grows with the columns: +45 % correlations for cars alone).
+    keep = long.filter((pl.col("class") == "all")
+                       | (pl.col("_slice").is_in(slices) & pl.col("metric").is_in(CLASS_CORRELATED_METRICS)))
     per_ep = keep.pivot(on="column", index="episode_id", values="value", aggregate_function="first")
     per_ep = per_ep.join(usable.select("episode_id", "model", "route_id", *OUTCOME_COLUMNS.values()),
                          on="episode_id", how="inner")
