@@ -297,8 +297,9 @@ def aggregate(
     long = named.filter(pl.col("episode_id").is_in(usable_ids))
     # A configured class slice brings the headline metrics only: every metric per class would add a column for
     # each (and the correlation stage's time grows with the columns: +45 % correlations for cars alone).
-    keep = long.filter((pl.col("class") == "all")
-                       | (pl.col("_slice").is_in(slices) & pl.col("metric").is_in(CLASS_CORRELATED_METRICS)))
+    columns = (pl.col("class") == "all") | (pl.col("_slice").is_in(slices)
+                                            & pl.col("metric").is_in(CLASS_CORRELATED_METRICS))
+    keep = long.filter(columns)
     per_ep = keep.pivot(on="column", index="episode_id", values="value", aggregate_function="first")
     per_ep = per_ep.join(usable.select("episode_id", "model", "route_id", *OUTCOME_COLUMNS.values()),
                          on="episode_id", how="inner")
@@ -323,8 +324,7 @@ def aggregate(
     models = _model_table(_route_means(long), model_outcomes, metric_cols)
     evaluated_long = named.filter(pl.col("episode_id").is_in(complete_ids))
     mean_rows = _route_means(evaluated_long)
-    evaluated_cols = sorted(evaluated_long.filter((pl.col("class") == "all") | pl.col("_slice").is_in(slices))
-                            ["column"].unique().to_list())
+    evaluated_cols = sorted(evaluated_long.filter(columns)["column"].unique().to_list())
     evaluated_models = mean_rows.select("model").unique().sort("model")
     evaluated = _model_table(mean_rows, evaluated_models.join(model_outcomes, on="model", how="left"),
                              evaluated_cols)
