@@ -394,13 +394,17 @@ def route_agreement_table(study: CorrelationStudy) -> TableSpec:
     )
 
 
+def _per_model_columns(rows: Sequence[dict[str, Any]]) -> tuple[Column, ...]:
+    """One column per key of the per-model rows: the model's name, then its numbers."""
+    keys = list(rows[0]) if rows else ["model"]
+    return tuple(Column(k, (k,), (str if k == "model" else fmt_num), align="left" if k == "model" else "right")
+                 for k in keys)
+
+
 def model_table(table: ModelTable) -> TableSpec:
     """The per-model inputs of the correlations."""
     rows = table.to_rows()
-    keys = list(rows[0]) if rows else ["model"]
-    cols = tuple(
-        Column(k, (k,), (str if k == "model" else fmt_num), align="left" if k == "model" else "right") for k in keys
-    )
+    cols = _per_model_columns(rows)
     return TableSpec(
         name="models",
         title="Per-model values",
@@ -415,10 +419,7 @@ def offline_models_table(table: ModelTable) -> TableSpec:
     outcome columns no model has are left out."""
     drop = {k for k, v in table.online.items() if not np.isfinite(v).any()}
     rows = tuple({k: v for k, v in row.items() if k not in drop} for row in table.to_rows())
-    keys = list(rows[0]) if rows else ["model"]
-    cols = tuple(
-        Column(k, (k,), (str if k == "model" else fmt_num), align="left" if k == "model" else "right") for k in keys
-    )
+    cols = _per_model_columns(rows)
     return TableSpec(
         name="offline_models",
         title="Offline metrics of every model",

@@ -200,6 +200,24 @@ def kitti_reference(gt_frames, det_frames, min_overlap: float, num_sample_pts: i
     return float(precision[1:].sum() / 40), float(aos[1:].sum() / 40)
 
 
+def per_frame(gt: BoxSet, det: BoxSet, class_id: int) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
+    """One class of a scene as the slow references take it: per frame (of either set), the ground-truth boxes,
+    and the detections' boxes with their scores."""
+    frames = sorted(set(gt.frame_idx.tolist()) | set(det.frame_idx.tolist()))
+    gt_frames = [gt.boxes[(gt.frame_idx == f) & (gt.class_id == class_id)] for f in frames]
+    det_frames = []
+    for f in frames:
+        sel = (det.frame_idx == f) & (det.class_id == class_id)
+        det_frames.append((det.boxes[sel], det.score[sel]))
+    return gt_frames, det_frames
+
+
+@pytest.fixture(scope="session")
+def class_frames() -> Callable[..., tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]]:
+    """The :func:`per_frame` splitter."""
+    return per_frame
+
+
 @pytest.fixture(scope="session")
 def scene() -> Callable[..., tuple[BoxSet, BoxSet]]:
     """The :func:`random_scene` generator."""

@@ -95,17 +95,15 @@ def test_the_devkit_preset_changes_what_the_study_preset_gives(scene: Scene) -> 
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_kitti_preset_is_an_unfiltered_evaluation(scene: Scene, kitti_ref: Callable[..., Any], seed: int) -> None:
+def test_kitti_preset_is_an_unfiltered_evaluation(scene: Scene, kitti_ref: Callable[..., Any],
+                                                  class_frames: Callable[..., Any], seed: int) -> None:
     cfg = MetricsConfig(max_range_m="kitti", kitti_min_overlap={"car": 0.5, "pedestrian": 0.25})
     # Spread to 80 m and crowded enough that thresholds change the matching.
     gt, det = scene(seed, n_frames=4, n_objects=10, extent_m=80.0, noise_m=0.3)
     assert (gt.dist_m > 60).any()
     s = summarize(match_episode(gt, det, cfg=cfg), cfg=cfg)
-    frames = sorted(set(gt.frame_idx.tolist()) | set(det.frame_idx.tolist()))
     for c, name in enumerate(cfg.classes):
-        gt_frames = [gt.boxes[(gt.frame_idx == f) & (gt.class_id == c)] for f in frames]
-        det_frames = [(det.boxes[(det.frame_idx == f) & (det.class_id == c)],
-                       det.score[(det.frame_idx == f) & (det.class_id == c)]) for f in frames]
+        gt_frames, det_frames = class_frames(gt, det, c)
         ap, aos = kitti_ref(gt_frames, det_frames, cfg.kitti_min_overlap[name])
         assert s.value("AP", name) == pytest.approx(ap, abs=1e-9, rel=0)
         assert s.value("AOS", name) == pytest.approx(aos, abs=1e-9, rel=0)

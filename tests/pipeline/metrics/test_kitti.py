@@ -119,18 +119,14 @@ def test_threshold_is_strict() -> None:
     ids=["sparse", "crowded", "very-crowded", "misses"],
 )
 def test_random_scenes_equal_slow_reference(
-    scene: Scene, kitti_ref: Callable[..., Any], seed: int, kwargs: dict[str, float]
+    scene: Scene, kitti_ref: Callable[..., Any], class_frames: Callable[..., Any], seed: int,
+    kwargs: dict[str, float],
 ) -> None:
     cfg = MetricsConfig(max_range_m=1e6, distance_bins_m=(0.0, 1e6), kitti_min_overlap={"car": 0.5, "pedestrian": 0.25})
     gt, det = scene(seed, n_frames=4, **kwargs)
     s = summarize(match_episode(gt, det, cfg=cfg), cfg=cfg)
-    frames = sorted(set(gt.frame_idx.tolist()) | set(det.frame_idx.tolist()))
     for c, name in enumerate(cfg.classes):
-        gt_frames = [gt.boxes[(gt.frame_idx == f) & (gt.class_id == c)] for f in frames]
-        det_frames = []
-        for f in frames:
-            sel = (det.frame_idx == f) & (det.class_id == c)
-            det_frames.append((det.boxes[sel], det.score[sel]))
+        gt_frames, det_frames = class_frames(gt, det, c)
         ap, aos = kitti_ref(gt_frames, det_frames, cfg.kitti_min_overlap[name])
         assert s.value("AP", name) == pytest.approx(ap, abs=1e-9, rel=0)
         assert s.value("AOS", name) == pytest.approx(aos, abs=1e-9, rel=0)
@@ -202,19 +198,15 @@ def _kitti_get_map(prec: np.ndarray, stride: int = 4) -> float:
     ids=["sparse", "crowded", "thinned", "misses"],
 )
 def test_r11_of_random_scenes_equals_kitti_sampling_of_reference_curve(
-    scene: Scene, kitti_ref_curves: Callable[..., Any], seed: int, n_frames: int, kwargs: dict[str, float]
+    scene: Scene, kitti_ref_curves: Callable[..., Any], class_frames: Callable[..., Any], seed: int, n_frames: int,
+    kwargs: dict[str, float],
 ) -> None:
     cfg = MetricsConfig(max_range_m=1e6, distance_bins_m=(0.0, 1e6), kitti_min_overlap={"car": 0.5, "pedestrian": 0.25})
     gt, det = scene(seed, n_frames=n_frames, **kwargs)
     s = summarize(match_episode(gt, det, cfg=cfg), cfg=cfg)
-    frames = sorted(set(gt.frame_idx.tolist()) | set(det.frame_idx.tolist()))
     nonzero = 0
     for c, name in enumerate(cfg.classes):
-        gt_frames = [gt.boxes[(gt.frame_idx == f) & (gt.class_id == c)] for f in frames]
-        det_frames = []
-        for f in frames:
-            sel = (det.frame_idx == f) & (det.class_id == c)
-            det_frames.append((det.boxes[sel], det.score[sel]))
+        gt_frames, det_frames = class_frames(gt, det, c)
         prec, aos = kitti_ref_curves(gt_frames, det_frames, cfg.kitti_min_overlap[name])
         assert s.value("AP-R11", name) == pytest.approx(_kitti_get_map(prec), abs=1e-12, rel=0)
         assert s.value("AOS-R11", name) == pytest.approx(_kitti_get_map(aos), abs=1e-12, rel=0)
@@ -222,13 +214,11 @@ def test_r11_of_random_scenes_equals_kitti_sampling_of_reference_curve(
     assert nonzero  # the scenes reach past slot 0, so the sampling itself is exercised
 
 
-def test_r11_with_other_sample_counts(scene: Scene, kitti_ref_curves: Callable[..., Any]) -> None:
+def test_r11_with_other_sample_counts(scene: Scene, kitti_ref_curves: Callable[..., Any],
+                                      class_frames: Callable[..., Any]) -> None:
     # 21 points: recall 0, 0.1, ..., 1 are slots 0, 2, ..., 20; 25 points have no slot at every tenth -> NaN.
     gt, det = scene(24, n_frames=6, noise_m=0.2, extent_m=10.0)
-    frames = sorted(set(gt.frame_idx.tolist()) | set(det.frame_idx.tolist()))
-    gt_frames = [gt.boxes[(gt.frame_idx == f) & (gt.class_id == 0)] for f in frames]
-    det_frames = [(det.boxes[(det.frame_idx == f) & (det.class_id == 0)],
-                   det.score[(det.frame_idx == f) & (det.class_id == 0)]) for f in frames]
+    gt_frames, det_frames = class_frames(gt, det, 0)
     base = {"max_range_m": 1e6, "distance_bins_m": (0.0, 1e6), "kitti_min_overlap": {"car": 0.5, "pedestrian": 0.25}}
     cfg = MetricsConfig(**base, kitti_num_sample_pts=21)  # type: ignore[arg-type]
     s = summarize(match_episode(gt, det, cfg=cfg), cfg=cfg)

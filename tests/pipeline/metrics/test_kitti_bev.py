@@ -78,19 +78,15 @@ def test_bev_ignores_height_but_not_footprint() -> None:
     ids=["sparse", "crowded", "very-crowded", "thinned", "misses"],
 )
 def test_random_scenes_equal_slow_bev_reference(
-    scene: Scene, kitti_ref_curves: Callable[..., Any], seed: int, n_frames: int, kwargs: dict[str, float]
+    scene: Scene, kitti_ref_curves: Callable[..., Any], class_frames: Callable[..., Any], seed: int, n_frames: int,
+    kwargs: dict[str, float],
 ) -> None:
     cfg = MetricsConfig(max_range_m=1e6, distance_bins_m=(0.0, 1e6), kitti_min_overlap={"car": 0.5, "pedestrian": 0.25})
     gt, det = scene(seed, n_frames=n_frames, **kwargs)
     s = summarize(match_episode(gt, det, cfg=cfg), cfg=cfg)
-    frames = sorted(set(gt.frame_idx.tolist()) | set(det.frame_idx.tolist()))
     differs = 0
     for c, name in enumerate(cfg.classes):
-        gt_frames = [gt.boxes[(gt.frame_idx == f) & (gt.class_id == c)] for f in frames]
-        det_frames = []
-        for f in frames:
-            sel = (det.frame_idx == f) & (det.class_id == c)
-            det_frames.append((det.boxes[sel], det.score[sel]))
+        gt_frames, det_frames = class_frames(gt, det, c)
         prec, aos = kitti_ref_curves(gt_frames, det_frames, cfg.kitti_min_overlap[name], metric="bev")
         # R40 as get_mAP_R40, R11 as get_mAP (slots 0, 4, ..., 40).
         want = {"AP-BEV": prec[1:].sum() / 40, "AOS-BEV": aos[1:].sum() / 40,
