@@ -223,7 +223,7 @@ def test_the_aggregate_reads_only_matches_of_the_current_configuration(recompute
     # group say "mixed", and each episode's own rows decide.
     n = rows.num_rows
     pq.write_table(pa.concat_tables([rows, other.cast(rows.schema)]), tmp_path / "pack.parquet", row_group_size=2 * n)
-    assert _written_with(Location(tmp_path / "pack.parquet", (0, n)), chash)
-    assert not _written_with(Location(tmp_path / "pack.parquet", (n, 2 * n)), chash)
-    assert _written_with(Location(tmp_path / "pack.parquet", (n, 2 * n)), "0" * 16)
-    assert _written_with(Location(tmp_path / "pack.parquet", (n, n)), "1" * 16)
+    assert _written_with(Location(tmp_path / "pack.parquet", ((0, n),)), chash)
+    assert not _written_with(Location(tmp_path / "pack.parquet", ((n, 2 * n),)), chash)
+    assert _written_with(Location(tmp_path / "pack.parquet", ((n, 2 * n),)), "0" * 16)
+    assert _written_with(Location(tmp_path / "pack.parquet", ((n, n),)), "1" * 16)

@@ -48,7 +48,8 @@ def _ts(frame: int) -> int:
     return START_NS + frame * 100_000_000
 
 
-def _episode(rng: np.random.Generator, model: str, route: int, rep: int, eid: str) -> dict[str, list[dict]]:
+def _episode(rng: np.random.Generator, model: str, route: int, rep: int, eid: str,
+             bev_rng: np.random.Generator) -> dict[str, list[dict]]:
     rows: dict[str, list[dict]] = {t: [] for t in ("frames", "ground_truth", "detections", "matches", "tracks",
                                                     "events")}
     base = {"episode_id": eid, "model": model, "route_id": route}
@@ -85,9 +86,12 @@ def _episode(rng: np.random.Generator, model: str, route: int, rep: int, eid: st
             rows["detections"].append({**base, "frame_idx": f, "timestamp_ns": _ts(f), "class": cls, "x_m": x,
                                        "y_m": y, "z_m": 0.0, "length_m": 4.0, "width_m": 2.0, "height_m": 1.5,
                                        "yaw_rad": 0.0, "score": score})
-        for protocol in ("kitti", "nuscenes"):
-            # kitti's stricter overlap misses some of what nuscenes' centre distance finds
-            found = {gid for *_, gid in dets if gid is not None and (protocol == "nuscenes" or rng.random() < 0.8)}
+        for protocol in ("kitti", "kitti_bev", "nuscenes"):
+            # kitti's stricter overlap misses some of what nuscenes' centre distance finds, BEV less than 3D.
+            # kitti_bev draws from a generator of its own, so the other protocols' rows are as they were.
+            r = bev_rng if protocol == "kitti_bev" else rng
+            p_found = {"kitti": 0.8, "kitti_bev": 0.9, "nuscenes": 1.0}[protocol]
+            found = {gid for *_, gid in dets if gid is not None and (p_found == 1.0 or r.random() < p_found)}
             for bin_name, lo, hi in (("all", 0.0, MAX_RANGE_M), *BINS):
                 common = {**base, "protocol": protocol, "distance_bin": bin_name, "frame_idx": f,
                           "weight": 1.0, "config_hash": "c"}
@@ -103,8 +107,8 @@ def _episode(rng: np.random.Generator, model: str, route: int, rep: int, eid: st
                         rows["matches"].append({
                             **common, "side": "detection", "row_idx": row, "class": cls,
                             "gt_id": gid if tp else None, "tp": tp, "score": score, "dist_m": d,
-                            "iou": rng.uniform(0.5, 0.9) if tp and protocol == "kitti" else None,
-                            "center_dist_m": rng.uniform(0, 1) if tp and protocol == "nuscenes" else None})
+                            "iou": r.uniform(0.5, 0.9) if tp and protocol != "nuscenes" else None,
+                            "center_dist_m": r.uniform(0, 1) if tp and protocol == "nuscenes" else None})
     for track_id in range(int(rng.integers(3, 7))):
         birth = int(rng.integers(0, N_FRAMES - 3))
         life = int(rng.integers(2, N_FRAMES - birth + 1))
@@ -146,12 +150,13 @@ def _arrow(table: str, rows: list[dict]) -> pa.Table:
 def build(root: Path, seed: int = 13) -> Fixture:
     """Write the store under ``root``; returns it with the rows written."""
     rng = np.random.default_rng(seed)
+    bev_rng = np.random.default_rng(seed + 1)
     per_model: dict[str, dict[str, list[dict]]] = {m: {} for m in MODELS}
     everything: dict[str, list[dict]] = {}
     t0 = datetime(2024, 5, 1, tzinfo=UTC)
     for k, (model, route, rep) in enumerate(EPISODES):
         eid = f"{model[0]}{route}{rep}" + "0" * 61
-        rows = _episode(rng, model, route, rep, eid)
+        rows = _episode(rng, model, route, rep, eid, bev_rng)
         rows["episodes"] = [{"episode_id": eid, "model": model, "route_id": route, "town": "Town05",
                              "repetition": rep, "hz": HZ, "detector": model.split("@")[0], "planner": "p",
                              "source": "test", "seed": k, "contract_version": 1, "status": "ok",

@@ -69,7 +69,7 @@ def test_name_runs_the_query_with_its_parameters(named_store: Any) -> None:
     (["--name", "worst_route"], "unknown named query 'worst_route' (known: collision_actor_detections, "),
     (["--name", "worst_routes", "-p", "n=three"], "query worst_routes: parameter n: expected INTEGER"),
     (["--name", "worst_routes", "-p", "top=3"], "query worst_routes: unknown parameter top"),
-    (["--name", "recall_by_distance", "-p", "protocol=waymo"], "is not one of 'nuscenes', 'kitti'"),
+    (["--name", "recall_by_distance", "-p", "protocol=waymo"], "is not one of 'nuscenes', 'kitti', 'kitti_bev'"),
     (["select 1", "--max-rows", "-1"], "--max-rows must be at least 1, got -1"),
     (["select 1", "--max-rows", "0"], "--max-rows must be at least 1, got 0"),
 ])

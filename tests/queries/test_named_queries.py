@@ -125,14 +125,16 @@ def test_metric_vs_ds(named_store: Any) -> None:
     _same(run_named(named_store.root, "metric_vs_ds", params), expected)
 
 
-def test_recall_by_distance(named_store: Any) -> None:
-    gt = named_store.tables["matches"].filter(pl.col("side") == "ground_truth", pl.col("protocol") == "kitti")
+@pytest.mark.parametrize("protocol", ["kitti", "kitti_bev", "nuscenes"])
+def test_recall_by_distance(named_store: Any, protocol: str) -> None:
+    gt = named_store.tables["matches"].filter(pl.col("side") == "ground_truth", pl.col("protocol") == protocol)
+    assert not gt.is_empty()
     agg = [pl.len().alias("ground_truths"), pl.col("tp").sum().alias("found")]
     per_class = gt.group_by("model", "class", "distance_bin").agg(agg)
     pooled = gt.group_by("model", "distance_bin").agg(agg).with_columns(pl.lit("all").alias("class"))
     expected = (pl.concat([per_class, pooled.select(per_class.columns)])
                 .with_columns((pl.col("found") / pl.col("ground_truths")).alias("recall")))
-    result = run_named(named_store.root, "recall_by_distance", {"protocol": "kitti"})
+    result = run_named(named_store.root, "recall_by_distance", {"protocol": protocol})
     _same(result, expected, order=["model", "class", "distance_bin"])
     # Rows come class by class (the pooled 'all' last), bins from near to far with 'all' last.
     a = [(r["class"], r["distance_bin"]) for r in result.to_pylist() if r["model"] == "a@1"]

@@ -6,6 +6,7 @@ through polars) and each member's own rows (its loose part, read before it was p
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import signal
@@ -14,7 +15,9 @@ import sys
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import orjson
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -98,9 +101,9 @@ def test_a_pack_describes_itself_and_cuts_row_groups_between_members(loose: Path
     f = pq.ParquetFile(table_files(loose, "frames")[-1].parent / pack.file)
     assert [f.metadata.row_group(i).num_rows for i in range(f.metadata.num_row_groups)] == [24, 24]
     footer = orjson.loads(f.metadata.metadata[packs.FOOTER_KEY])
-    assert {k: tuple(v) for k, v in footer.items()} == dict(pack.members)
-    assert [v for _, v in sorted(pack.members.items(), key=lambda kv: kv[1])] == [(0, 12), (12, 24), (24, 36),
-                                                                                   (36, 48)]
+    assert {k: packs._ranges(v) for k, v in footer.items()} == dict(pack.members)
+    assert [v for _, v in sorted(pack.members.items(), key=lambda kv: kv[1])] == [((0, 12),), ((12, 24),),
+                                                                                   ((24, 36),), ((36, 48),)]
     assert list(pack.members) == sorted(pack.members), "members in id order"
     assert "model" not in f.schema_arrow.names, "the partition column lives in the directory name only"
 
@@ -247,3 +250,158 @@ def test_kill_inside_compact_or_drop(loose: Path, tmp_path: Path, op: str, point
     files = {str(f.relative_to(loose)): f.read_bytes() for t in BASE_TABLES for f in table_files(loose, t)}
     assert files == {str(f.relative_to(clean)): f.read_bytes() for t in BASE_TABLES for f in table_files(clean, t)}
     assert pack_index_path(loose, "frames").read_bytes() == pack_index_path(clean, "frames").read_bytes()
+
+
+# --- clustered packs (matches: one segment per protocol and distance bin) ----------------------------------
+
+_PROTOCOLS = ("kitti", "kitti_bev", "nuscenes")
+_BINS = ("all", "0-20m", "20-40m")
+
+
+def _matches_part(rng: np.random.Generator, eid: str, *, interleaved: bool) -> pa.Table:
+    """A synthetic ``matches`` part: runs of (protocol, distance bin) in the match stage's order, or, with
+    ``interleaved``, in a shuffled order where one value comes back after another (a part the pack must still
+    give back row for row)."""
+    from loopgap.store.schemas import spec
+
+    values = [(p, b) for p in _PROTOCOLS for b in _BINS]
+    runs = [values[i] for i in rng.permutation(len(values))] + values[:3] if interleaved else values
+    keys = [v for v in runs for _ in range(int(rng.integers(1, 9)))]
+    n = len(keys)
+    schema = spec("matches").schema
+    cols: dict[str, pa.Array] = {}
+    for f in schema:
+        if f.name == "protocol":
+            cols[f.name] = pa.array([k[0] for k in keys], f.type)
+        elif f.name == "distance_bin":
+            cols[f.name] = pa.array([k[1] for k in keys], f.type)
+        elif f.name in ("episode_id", "model", "config_hash", "side", "class"):
+            value = {"episode_id": eid, "model": "pp@1", "config_hash": "c" * 16, "side": "detection",
+                     "class": "car"}[f.name]
+            cols[f.name] = pa.array([value] * n, f.type)
+        elif pa.types.is_boolean(f.type):
+            cols[f.name] = pa.array(rng.random(n) < 0.5, f.type)
+        elif pa.types.is_integer(f.type):
+            cols[f.name] = pa.array(np.arange(n), f.type)  # row_idx, frame_idx: the part's own row order
+        else:
+            cols[f.name] = pa.array(rng.random(n), f.type)
+    return pa.Table.from_pydict(cols, schema=schema)
+
+
+@pytest.fixture
+def clustered(tmp_path: Path) -> tuple[Path, dict[str, object]]:
+    """A store holding eight loose ``matches`` parts of one model (two of them with interleaved runs, one
+    empty), and each part's rows as written."""
+    from loopgap.store.io import write_table
+
+    rng = np.random.default_rng(7)
+    root = tmp_path / "store"
+    parts = {}
+    for i in range(8):
+        eid = f"{i:02d}" + "e" * 62
+        data = _matches_part(rng, eid, interleaved=i in (2, 5))
+        data = data.slice(0, 0) if i == 6 else data
+        write_table(root, "matches", data, name=eid, partition={"model": "pp@1"})
+        parts[eid] = packs.read(packs.locations(root, "matches")[eid], "matches").to_pylist()
+    return root, parts
+
+
+def _sql_rows(root: Path) -> list[dict[str, object]]:
+    return open_store(root).sql("select * exclude (model) from matches order by episode_id, row_idx").to_pylist()
+
+
+def test_a_clustered_pack_gives_every_member_back_as_written(clustered: tuple[Path, dict[str, object]],
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    root, parts = clustered
+    # Small groups, so that segments hold several: each group at least 10 rows, cut between members.
+    monkeypatch.setattr(packs, "TARGET_GROUP_ROWS", 90)
+    monkeypatch.setattr(packs, "MIN_CLUSTERED_GROUP_ROWS", 10)
+    before = _sql_rows(root)
+    assert packs.compact(root, ["matches"], min_loose=1) == 1
+    (pack_file,) = table_files(root, "matches")
+    assert is_pack(pack_file) and not list(pack_file.parent.glob(".*")), "no temporaries left"
+    where = packs.locations(root, "matches")
+    assert sorted(where) == sorted(parts)
+    for eid, rows in parts.items():
+        assert packs.read(where[eid], "matches").to_pylist() == rows, eid
+    reader = packs.Reader("matches")
+    for eid in [*sorted(parts), *sorted(parts, reverse=True)]:
+        assert reader.read(where[eid]).to_pylist() == parts[eid], eid
+    assert _sql_rows(root) == before
+    # Every row group holds one (protocol, distance bin), the segments in sorted order, and within one
+    # segment the groups are cut only between members, once they reach 10 rows.
+    meta = pq.ParquetFile(pack_file).metadata
+    names = meta.schema.names
+    seen = []
+    for g in range(meta.num_row_groups):
+        st = [meta.row_group(g).column(names.index(c)).statistics for c in ("protocol", "distance_bin")]
+        assert all(s.min == s.max for s in st), g
+        seen.append((st[0].min, st[1].min))
+    assert seen == sorted(seen) and set(seen) == {(p, b) for p in _PROTOCOLS for b in _BINS}
+    members = packs.read_index(root, "matches")["model=pp@1"].members
+    assert members[f"{6:02d}" + "e" * 62] == ((len(before), len(before)),), "an empty member stays a member"
+    # Nine values shuffled, then three again (one of them may continue the shuffled last run).
+    assert len(members[f"{2:02d}" + "e" * 62]) >= len(_PROTOCOLS) * len(_BINS) + 2, "interleaved: a value twice"
+    ends = {b for ranges in members.values() for _, b in ranges}
+    starts = np.cumsum([0] + [meta.row_group(g).num_rows for g in range(meta.num_row_groups)]).tolist()
+    for g in range(meta.num_row_groups):
+        assert starts[g + 1] in ends, "a group ends where a member's run ends"
+        last_of_segment = g + 1 == meta.num_row_groups or seen[g] != seen[g + 1]
+        assert meta.row_group(g).num_rows >= 10 or last_of_segment, g
+
+
+def test_reading_a_clustered_pack_in_id_order_decodes_each_group_once(clustered: tuple[Path, dict[str, object]],
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    root, parts = clustered
+    monkeypatch.setattr(packs, "TARGET_GROUP_ROWS", 90)
+    monkeypatch.setattr(packs, "MIN_CLUSTERED_GROUP_ROWS", 10)
+    packs.compact(root, ["matches"], min_loose=1)
+    decoded: list[int] = []
+    real = pq.ParquetFile.read_row_group
+
+    def counting(self: pq.ParquetFile, i: int, *args: object, **kwargs: object) -> object:
+        decoded.append(i)
+        return real(self, i, *args, **kwargs)
+
+    monkeypatch.setattr(pq.ParquetFile, "read_row_group", counting)
+    reader = packs.Reader("matches", ["protocol", "row_idx"])
+    where = packs.locations(root, "matches")
+    for eid in sorted(parts):
+        reader.read(where[eid])
+    (pack_file,) = table_files(root, "matches")
+    assert sorted(decoded) == list(range(pq.ParquetFile(pack_file).metadata.num_row_groups))
+
+
+def test_an_index_of_one_range_per_member_reads_as_before(loose: Path) -> None:
+    """Stores packed before clustering hold ``[start, stop]`` per member: the same members, the same rows."""
+    packs.compact(loose, ["frames"], min_loose=1)
+    path = pack_index_path(loose, "frames")
+    new = packs.read_index(loose, "frames")
+    before = _members(loose)["frames"]
+    old = {part: {"file": p.file, "members": {m: list(r[0]) for m, r in p.members.items()}}
+           for part, p in new.items()}
+    path.write_bytes(orjson.dumps(old))
+    assert packs.read_index(loose, "frames") == new
+    assert _members(loose)["frames"] == before
+
+
+def test_a_pack_of_the_old_layout_is_clustered_by_the_next_compaction(
+        clustered: tuple[Path, dict[str, object]], monkeypatch: pytest.MonkeyPatch) -> None:
+    """A store packed before ``matches`` was clustered: the next compaction writes its packs again,
+    clustered, under a new name (the index describes the old file until it is written), with nothing loose."""
+    from loopgap.store import schemas
+
+    root, parts = clustered
+    plain = dataclasses.replace(schemas.TABLES["matches"], cluster_by=())
+    monkeypatch.setitem(schemas.TABLES, "matches", plain)
+    packs.compact(root, ["matches"], min_loose=1)
+    old = packs.read_index(root, "matches")["model=pp@1"]
+    assert old.cluster_by == () and all(len(r) == 1 for r in old.members.values())
+    monkeypatch.undo()
+    assert packs.compact(root, ["matches"]) == 1
+    new = packs.read_index(root, "matches")["model=pp@1"]
+    assert new.cluster_by == ("protocol", "distance_bin") and new.file != old.file
+    assert [f.name for f in table_files(root, "matches")] == [new.file]
+    where = packs.locations(root, "matches")
+    assert {eid: packs.read(where[eid], "matches").to_pylist() for eid in parts} == parts
+    assert packs.compact(root, ["matches"]) == 0, "clustered now: nothing to do"

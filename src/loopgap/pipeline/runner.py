@@ -42,7 +42,7 @@ from loopgap.pipeline.match_table import REBUILD_COLUMNS
 from loopgap.pipeline.plan import MIN_MODELS, STAGES, Plan, StageResult, Task, episode_stages, plan, stage
 from loopgap.store import Store, open_store, packs, refresh_catalog, write_table
 from loopgap.store.heal import heal_derived
-from loopgap.store.io import row_group_span
+from loopgap.store.io import group_starts, row_groups_of
 from loopgap.store.layout import legacy_derived_paths, table_files
 from loopgap.store.lock import store_lock
 from loopgap.store.manifest import DerivedState, Manifest
@@ -230,12 +230,13 @@ def _written_with(loc: packs.Location, chash: str) -> bool:
     """Whether an episode's rows are of the configuration ``chash`` (from the footer's statistics of the row
     groups holding them, else from the column itself; no rows are rows of any configuration)."""
     meta = pq.ParquetFile(loc.path).metadata
-    start, stop = loc.rows if loc.rows is not None else (0, meta.num_rows)
-    if start == stop:
+    ranges = loc.rows if loc.rows is not None else ((0, meta.num_rows),)
+    starts = group_starts(meta)
+    groups = {g for a, b in ranges for g in row_groups_of(starts, a, b)}
+    if not groups:
         return True
     col = meta.schema.names.index("config_hash")
-    groups, _ = row_group_span(meta, start, stop)
-    stats = [meta.row_group(i).column(col).statistics for i in groups]
+    stats = [meta.row_group(i).column(col).statistics for i in sorted(groups)]
     if all(st is not None and st.has_min_max and st.min == st.max == chash for st in stats):
         return True
     if loc.rows is None:

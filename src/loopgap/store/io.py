@@ -17,10 +17,12 @@ it pays (the timings are in docs/ingest.md, Performance):
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -111,7 +113,7 @@ def _without_partition(data: pa.Table, table: str, partition: Mapping[str, str] 
 
 
 def read_part(path: str | Path, table: str, columns: Sequence[str] | None = None,
-              rows: tuple[int, int] | None = None) -> pa.Table:
+              rows: Sequence[tuple[int, int]] | None = None) -> pa.Table:
     """Read one part with its partition columns put back from the path (``model=<m>`` directories).
 
     A part written before the partition columns moved out of the files still holds them; it reads the same.
@@ -120,8 +122,8 @@ def read_part(path: str | Path, table: str, columns: Sequence[str] | None = None
         path: The part's file (or pack), under its table's directory.
         table: Table name.
         columns: Read only these (default: every column of the table's schema, in its order).
-        rows: Only the rows ``[start, stop)`` of the file (a member of a pack), reading only the row groups
-            that hold them.
+        rows: Only these row ranges ``[start, stop)`` of the file, concatenated in this order (a member of a
+            pack), reading only the row groups that hold them.
 
     Returns:
         The rows, with the schema's types.
@@ -138,27 +140,33 @@ def read_part(path: str | Path, table: str, columns: Sequence[str] | None = None
     return with_partition_columns(data, path, table, wanted)
 
 
-def read_rows(part: pq.ParquetFile, rows: tuple[int, int], columns: Sequence[str]) -> pa.Table:
-    """Rows ``[start, stop)`` of an open Parquet file, decoding only the row groups that hold them."""
-    groups, first = row_group_span(part.metadata, *rows)
+def read_rows(part: pq.ParquetFile, rows: Sequence[tuple[int, int]], columns: Sequence[str]) -> pa.Table:
+    """Row ranges ``[start, stop)`` of an open Parquet file, in the given order, decoding only the row groups
+    that hold them (each once)."""
+    starts = group_starts(part.metadata)
+    groups = sorted({g for a, b in rows for g in row_groups_of(starts, a, b)})
     if not groups:
         return part.schema_arrow.empty_table().select(list(columns))
-    data = part.read_row_groups(list(groups), columns=list(columns), use_threads=False)
-    return data.slice(rows[0] - first, rows[1] - rows[0])
+    data = part.read_row_groups(groups, columns=list(columns), use_threads=False)
+    # Row r of the file is row at[r's group] + r - starts[r's group] of ``data``.
+    at = dict(zip(groups, np.cumsum([0] + [starts[g + 1] - starts[g] for g in groups[:-1]]).tolist(), strict=True))
+    pieces = [data.slice(at[gs[0]] + a - starts[gs[0]], b - a)
+              for a, b in rows if (gs := row_groups_of(starts, a, b))]
+    return pa.concat_tables(pieces) if pieces else data.slice(0, 0)
 
 
-def row_group_span(meta: pq.FileMetaData, start: int, stop: int) -> tuple[tuple[int, ...], int]:
-    """The row groups holding rows ``[start, stop)`` of a file, and the file row its first group starts at."""
-    groups: list[int] = []
-    first = offset = 0
-    for i in range(meta.num_row_groups):
-        n = meta.row_group(i).num_rows
-        if offset < stop and offset + n > start:
-            if not groups:
-                first = offset
-            groups.append(i)
-        offset += n
-    return tuple(groups), first
+def group_starts(meta: pq.FileMetaData) -> list[int]:
+    """The file row each row group starts at, and the file's row count last (``num_row_groups + 1`` values)."""
+    return np.cumsum([0] + [meta.row_group(i).num_rows for i in range(meta.num_row_groups)]).tolist()
+
+
+def row_groups_of(starts: Sequence[int], start: int, stop: int) -> range:
+    """The row groups holding rows ``[start, stop)``, given :func:`group_starts`; empty for an empty range."""
+    if stop <= start:
+        return range(0)
+    first = bisect.bisect_right(starts, start) - 1
+    last = bisect.bisect_left(starts, stop) - 1
+    return range(first, last + 1)
 
 
 def with_partition_columns(data: pa.Table, path: str | Path, table: str, wanted: Sequence[str]) -> pa.Table:

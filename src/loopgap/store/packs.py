@@ -13,13 +13,26 @@ derived tables alike), merges a partition's loose parts and its pack into one ne
   store's row group size is split as any part is). Smaller groups cost the queries: one group per member
   took 0.76 s for the query above.
 
+A table with ``cluster_by`` columns (``matches``: protocol and distance bin) is packed *clustered*: the pack
+holds one segment per value of those columns, each segment the members' rows of that value in id order, and
+no row group spans two segments, so DuckDB skips the row groups of every value a query does not ask for
+(every query of ``matches`` names one protocol and one bin, a twelfth of the rows). A member is then one
+range per run of equal values in its part, and reads back as its part was, runs in their order. Its groups
+are smaller (:data:`TARGET_GROUP_ROWS` over the segments, at least :data:`MIN_CLUSTERED_GROUP_ROWS`), so
+that reading the members in order, which keeps one decoded group per segment, holds about as many rows as
+an unclustered pack's reader. On the Longest6-scale store the three queries over ``matches`` took 0.34-0.45
+s clustered, 0.57-0.71 s not.
+
 A partition is packed again once its loose parts number :data:`MIN_LOOSE`, or an eighth of its pack's
 members if that is more, so that a store growing one episode at a time rewrites each pack about every
-eighth of its size, not on every ingest.
+eighth of its size, not on every ingest. A pack of another layout than its table's is packed again at once:
+a store packed before ``matches`` was clustered is clustered by its next recompute.
 
-The pack index, ``manifest/packs/<table>.json`` (``{partition: {"file": name, "members": {id: [start,
-stop]}}}``), is the commit record. It is written after the new pack is in place and before the files the
-pack supersedes are removed, so at any moment, a killed run included:
+The pack index, ``manifest/packs/<table>.json`` (``{partition: {"file": name, "cluster_by": [column, ...],
+"members": {id: [[start, stop], ...]}}}``, ``cluster_by`` only where the pack is clustered; an index of one
+``[start, stop]`` per member, as older stores hold, reads the same), is the commit record. It is written
+after the new pack is in place and before the files the pack supersedes are removed, so at any moment, a
+killed run included:
 
 * a pack the index does not name is what a killed compaction left, and is not read;
 * a loose part whose id is a member of its partition's pack is superseded, and is not read.
@@ -35,32 +48,41 @@ Writes happen with the store's lock held (ingest, recompute), like every other w
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
-from collections import deque
-from collections.abc import Collection, Iterable, Iterator, Mapping
+from collections import OrderedDict, deque
+from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import orjson
 import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.ipc
 import pyarrow.parquet as pq
 
 from loopgap.errors import StoreError
 from loopgap.store.io import (
     ROW_GROUP_SIZE,
     atomic_write_bytes,
+    group_starts,
     open_writer,
     read_part,
-    row_group_span,
+    row_groups_of,
     with_partition_columns,
 )
-from loopgap.store.layout import PACK_PREFIX, is_pack, pack_index_path, table_files, temp_path
+from loopgap.store.layout import PACK_PREFIX, is_pack, pack_index_path, table_dir, table_files, temp_path
 from loopgap.store.schemas import TABLES, spec
 
 #: Rows a pack's row group holds at least (but the last), cut between members: measured on a Longest6-scale
 #: store, 2**18 kept the named queries at 0.49-0.60 s where one group per member took 0.72-0.76 s.
 TARGET_GROUP_ROWS = 1 << 18
+#: The least rows of a clustered pack's row group (but a segment's last): its target is TARGET_GROUP_ROWS over
+#: the segments (``matches``: 12), which for a Longest6 store would be about one member's run per group.
+#: Measured there: groups of 2**15 rows took 0.41-0.45 s for the matches queries, of 2**18 0.33-0.40 s.
+MIN_CLUSTERED_GROUP_ROWS = 1 << 16
 #: A partition is packed once it holds this many loose parts ...
 MIN_LOOSE = 4
 #: ... or once its loose parts number its pack's members divided by this, whichever is more.
@@ -71,25 +93,39 @@ PACKED_TABLES = tuple(name for name in TABLES if spec(name).partition_by)
 FOOTER_KEY = b"loopgap.pack.members"
 
 
+#: A member's rows in its pack: ranges ``(start, stop)`` of the file's rows, in the member's own row order.
+Ranges = tuple[tuple[int, int], ...]
+
+
 @dataclass(frozen=True)
 class Pack:
     """One partition's pack.
 
     Attributes:
         file: Its file name in the partition's directory.
-        members: Per member id, its rows ``(start, stop)`` in the file.
+        members: Per member id, its rows in the file (one range, or one per run of a clustered pack).
+        cluster_by: The columns it is clustered by (empty: not clustered).
     """
 
     file: str
-    members: Mapping[str, tuple[int, int]]
+    members: Mapping[str, Ranges]
+    cluster_by: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
 class Location:
-    """Where one member's rows are: a loose part (``rows`` None) or a range of a pack."""
+    """Where one member's rows are: a loose part (``rows`` None) or ranges of a pack."""
 
     path: Path
-    rows: tuple[int, int] | None = None
+    rows: Ranges | None = None
+
+
+def _ranges(value: object) -> Ranges:
+    """A member's ranges as the index or a footer holds them: ``[[a, b], ...]``, or an older ``[a, b]``."""
+    items = list(value)  # type: ignore[call-overload]
+    if len(items) == 2 and all(isinstance(v, int) for v in items):
+        return ((int(items[0]), int(items[1])),)
+    return tuple((int(a), int(b)) for a, b in items)
 
 
 # --- the index --------------------------------------------------------------------------------------------
@@ -114,7 +150,8 @@ def read_index(root: str | Path, table: str) -> dict[str, Pack]:
         raise StoreError(root, f"{path}: cannot read ({exc.strerror})") from None
     try:
         data = orjson.loads(raw)
-        return {str(part): Pack(str(p["file"]), {str(k): (int(v[0]), int(v[1])) for k, v in p["members"].items()})
+        return {str(part): Pack(str(p["file"]), {str(k): _ranges(v) for k, v in p["members"].items()},
+                                tuple(str(c) for c in p.get("cluster_by", ())))
                 for part, p in data.items()}
     except (orjson.JSONDecodeError, AttributeError, KeyError, TypeError, ValueError, IndexError):
         raise StoreError(root, f"{path} is damaged (not a pack index); nothing was read or changed: restore "
@@ -122,7 +159,8 @@ def read_index(root: str | Path, table: str) -> dict[str, Pack]:
 
 
 def _write_index(root: str | Path, table: str, index: Mapping[str, Pack]) -> None:
-    data = {part: {"file": p.file, "members": {k: list(v) for k, v in sorted(p.members.items())}}
+    data = {part: {"file": p.file, **({"cluster_by": list(p.cluster_by)} if p.cluster_by else {}),
+                   "members": {k: [list(r) for r in v] for k, v in sorted(p.members.items())}}
             for part, p in sorted(index.items())}
     atomic_write_bytes(pack_index_path(root, table), orjson.dumps(data, option=orjson.OPT_INDENT_2))
 
@@ -174,8 +212,9 @@ def locations(root: str | Path, table: str) -> dict[str, Location]:
 
 
 class Reader:
-    """Reads members one after another, keeping each pack's footer open and its last row groups decoded,
-    so that reading a pack's members in order decodes each row group once.
+    """Reads members one after another, keeping each pack's footer open and its last decoded row groups, so
+    that reading a pack's members in id order decodes each row group once (a clustered pack's members in
+    order walk all its segments at once: the reader keeps a group per segment).
 
     Args:
         table: Table name.
@@ -185,28 +224,46 @@ class Reader:
     def __init__(self, table: str, columns: Iterable[str] | None = None) -> None:
         self.table = table
         self.columns = list(columns) if columns is not None else spec(table).schema.names
-        self._files: dict[Path, pq.ParquetFile] = {}
-        self._last: tuple[Path, tuple[int, ...], pa.Table] | None = None
+        self._files: dict[Path, tuple[pq.ParquetFile, list[int]]] = {}
+        self._groups: OrderedDict[tuple[Path, int], pa.Table] = OrderedDict()
+        self._keep = 3
 
     def read(self, loc: Location) -> pa.Table:
         """One member's rows."""
         if loc.rows is None:
             return read_part(loc.path, self.table, self.columns)
-        part = self._files.get(loc.path)
-        if part is None:
-            part = self._files[loc.path] = pq.ParquetFile(loc.path)
+        opened = self._files.get(loc.path)
+        if opened is None:
+            part = pq.ParquetFile(loc.path)
+            opened = self._files[loc.path] = (part, group_starts(part.metadata))
+        part, starts = opened
         stored = [c for c in self.columns if c in part.schema_arrow.names]
-        start, stop = loc.rows
-        groups, first = row_group_span(part.metadata, start, stop)
-        last = self._last
-        if last is not None and last[0] == loc.path and last[1] == groups:
-            data = last[2]
-        elif not groups:
-            data = part.schema_arrow.empty_table().select(stored)
-        else:
-            data = part.read_row_groups(list(groups), columns=stored, use_threads=False)
-            self._last = (loc.path, groups, data)
-        return with_partition_columns(data.slice(start - first, stop - start), loc.path, self.table, self.columns)
+        pieces = []
+        behind: list[tuple[Path, int]] = []
+        for a, b in loc.rows:
+            groups = row_groups_of(starts, a, b)
+            for g in groups:
+                data = self._group(loc.path, part, g, stored)
+                lo, hi = max(a, starts[g]), min(b, starts[g + 1])
+                pieces.append(data.slice(lo - starts[g], hi - lo))
+            # A range's groups before its last hold no later member's rows (members lie in id order).
+            behind += [(loc.path, g) for g in groups[:-1]]
+        for key in behind:
+            self._groups.pop(key, None)
+        # What is left: the last group of each range, where the next member's rows begin; and a bound.
+        self._keep = max(self._keep, len(loc.rows) + 1)
+        while len(self._groups) > self._keep:
+            self._groups.popitem(last=False)
+        data = pa.concat_tables(pieces) if pieces else part.schema_arrow.empty_table().select(stored)
+        return with_partition_columns(data, loc.path, self.table, self.columns)
+
+    def _group(self, path: Path, part: pq.ParquetFile, g: int, columns: list[str]) -> pa.Table:
+        key = (path, g)
+        data = self._groups.get(key)
+        if data is None:
+            data = self._groups[key] = part.read_row_group(g, columns=columns, use_threads=False)
+        self._groups.move_to_end(key)
+        return data
 
 
 def read(loc: Location, table: str, columns: Iterable[str] | None = None) -> pa.Table:
@@ -222,8 +279,10 @@ def _stored_schema(table: str) -> pa.Schema:
     return pa.schema([f for f in s.schema if f.name not in s.partition_by])
 
 
-def _pack_name(members: Mapping[str, int]) -> str:
-    h = hashlib.sha256()
+def _pack_name(members: Mapping[str, int], cluster_by: Sequence[str] = ()) -> str:
+    # The layout is part of the name: a pack written again clustered must not take its old name, which the
+    # index still describes with the old ranges until it is written.
+    h = hashlib.sha256(f"cluster_by:{','.join(cluster_by)}\n".encode() if cluster_by else b"")
     for m, n in sorted(members.items()):
         h.update(f"{m}:{n}\n".encode())
     return f"{PACK_PREFIX}{h.hexdigest()[:16]}.parquet"
@@ -236,33 +295,115 @@ def _write_pack(root: str | Path, directory: Path, table: str, sources: Mapping[
     GIL); a pack's members are read in the calling thread, through ``reader``'s row-group cache.
     """
     schema = _stored_schema(table)
+    keys = spec(table).cluster_by
     order = sorted(sources)
-    members: dict[str, tuple[int, int]] = {}
     tmp = temp_path(directory / f"{PACK_PREFIX}new.parquet")
     try:
         writer = open_writer(tmp, table, schema)
         try:
-            buffered: list[pa.Table] = []
-            rows = offset = 0
-            for m, data in _read_ahead(order, sources, reader, schema.names):
-                members[m] = (offset, offset + data.num_rows)
-                offset += data.num_rows
-                buffered.append(data if data.schema.equals(schema) else data.cast(schema))
-                rows += data.num_rows
-                if rows >= TARGET_GROUP_ROWS:
-                    writer.write_table(pa.concat_tables(buffered), row_group_size=ROW_GROUP_SIZE)
-                    buffered, rows = [], 0
-            if buffered:
-                writer.write_table(pa.concat_tables(buffered), row_group_size=ROW_GROUP_SIZE)
-            writer.add_key_value_metadata({FOOTER_KEY: orjson.dumps({k: list(v) for k, v in members.items()})})
+            rows = _read_ahead(order, sources, reader, schema.names)
+            members = (_write_clustered(writer, rows, schema, keys, directory) if keys
+                       else _write_plain(writer, rows, schema))
+            writer.add_key_value_metadata({FOOTER_KEY: orjson.dumps({k: [list(r) for r in v]
+                                                                     for k, v in members.items()})})
         finally:
             writer.close()
-        name = _pack_name({m: b - a for m, (a, b) in members.items()})
+        name = _pack_name({m: sum(b - a for a, b in v) for m, v in members.items()}, keys)
         tmp.replace(directory / name)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    return Pack(name, members)
+    return Pack(name, members, keys)
+
+
+def _write_plain(writer: pq.ParquetWriter, rows: Iterator[tuple[str, pa.Table]], schema: pa.Schema
+                 ) -> dict[str, Ranges]:
+    """Each member's rows in one range, in ``rows``' order, row groups cut between members."""
+    members: dict[str, Ranges] = {}
+    buffered: list[pa.Table] = []
+    n = offset = 0
+    for m, data in rows:
+        members[m] = ((offset, offset + data.num_rows),)
+        offset += data.num_rows
+        buffered.append(data if data.schema.equals(schema) else data.cast(schema))
+        n += data.num_rows
+        if n >= TARGET_GROUP_ROWS:
+            writer.write_table(pa.concat_tables(buffered), row_group_size=ROW_GROUP_SIZE)
+            buffered, n = [], 0
+    if buffered:
+        writer.write_table(pa.concat_tables(buffered), row_group_size=ROW_GROUP_SIZE)
+    return members
+
+
+def _runs(data: pa.Table, keys: Sequence[str]) -> list[tuple[tuple[object, ...], int, int]]:
+    """The maximal runs of rows with equal ``keys`` values: ``(values, start, stop)`` in row order."""
+    n = data.num_rows
+    if n == 0:
+        return []
+    change = np.zeros(n, dtype=bool)
+    change[0] = True
+    for k in keys:
+        col = data.column(k)
+        # A null beside anything counts as a change: runs of nulls are then one row each, and still exact.
+        differs = pc.fill_null(pc.not_equal(col.slice(1), col.slice(0, n - 1)), True)
+        change[1:] |= differs.to_numpy(zero_copy_only=False).astype(bool)
+    starts = np.flatnonzero(change).tolist()
+    cols = [data.column(k) for k in keys]
+    return [(tuple(c[a].as_py() for c in cols), a, b) for a, b in zip(starts, [*starts[1:], n], strict=True)]
+
+
+def _segment_order(value: tuple[object, ...]) -> tuple[tuple[bool, str], ...]:
+    return tuple((v is None, "" if v is None else str(v)) for v in value)
+
+
+def _write_clustered(writer: pq.ParquetWriter, rows: Iterator[tuple[str, pa.Table]], schema: pa.Schema,
+                     keys: Sequence[str], directory: Path) -> dict[str, Ranges]:
+    """One segment per value of ``keys``, each the members' runs of that value in ``rows``' order.
+
+    The runs are spilled to one Arrow IPC file per value (hidden temporaries beside the pack), so that a
+    pack is written in one pass over its members without holding them in memory.
+    """
+    spills: dict[tuple[object, ...], tuple[Path, pa.ipc.RecordBatchFileWriter]] = {}
+    layout: dict[tuple[object, ...], list[tuple[str, int, int]]] = {}  # value -> (member, run, rows)
+    runs_of: dict[str, int] = {}
+    options = pa.ipc.IpcWriteOptions(compression="lz4")
+    try:
+        for m, data in rows:
+            data = data if data.schema.equals(schema) else data.cast(schema)
+            found = _runs(data, keys)
+            runs_of[m] = len(found)
+            for i, (value, a, b) in enumerate(found):
+                if value not in spills:
+                    path = temp_path(directory / f"{PACK_PREFIX}segment-{len(spills)}.arrow")
+                    spills[value] = (path, pa.ipc.new_file(path, schema, options=options))
+                spills[value][1].write_table(data.slice(a, b - a))
+                layout.setdefault(value, []).append((m, i, b - a))
+        for _, w in spills.values():
+            w.close()
+        ranges: dict[str, list[tuple[int, int]]] = {m: [(0, 0)] * n for m, n in runs_of.items()}
+        target = max(TARGET_GROUP_ROWS // max(len(spills), 1), MIN_CLUSTERED_GROUP_ROWS)
+        offset = 0
+        for value in sorted(spills, key=_segment_order):
+            with pa.memory_map(str(spills[value][0])) as source:
+                segment = pa.ipc.open_file(source).read_all()
+            at = n = 0
+            for m, i, k in layout[value]:
+                ranges[m][i] = (offset, offset + k)
+                offset += k
+                n += k
+                if n >= target:
+                    writer.write_table(segment.slice(at, n), row_group_size=ROW_GROUP_SIZE)
+                    at, n = at + n, 0
+            if n:
+                writer.write_table(segment.slice(at, n), row_group_size=ROW_GROUP_SIZE)
+            del segment
+    finally:
+        for path, w in spills.values():
+            with contextlib.suppress(OSError, pa.ArrowInvalid):  # closed already, or its disk failed
+                w.close()
+            path.unlink(missing_ok=True)
+    # A member with no rows has no runs: an empty range keeps it a member.
+    return {m: tuple(r) if r else ((offset, offset),) for m, r in sorted(ranges.items())}
 
 
 #: Loose parts decoded ahead of the pack writer (bounds the memory a compaction holds).
@@ -313,18 +454,23 @@ def compact(root: str | Path, tables: Iterable[str] = PACKED_TABLES, *, min_loos
         for f in live:
             if not is_pack(f):
                 loose.setdefault(f.parent.name, []).append(f)
+        # A pack of another layout than its table's (written before the table was clustered) is packed again.
+        for part, pack in index.items():
+            if pack.cluster_by != spec(table).cluster_by:
+                loose.setdefault(part, [])
         new_index = dict(index)
         superseded = list(stale)
         reader = Reader(table, _stored_schema(table).names)
         for part, files in sorted(loose.items()):
             old = index.get(part)
-            if len(files) < (min_loose if min_loose is not None else _threshold(old)):
+            relayout = old is not None and old.cluster_by != spec(table).cluster_by
+            if len(files) < (min_loose if min_loose is not None else _threshold(old)) and not relayout:
                 continue
             if not pack_index_path(root, table).exists():
                 # An index first, even empty: a pack written before its table had one would otherwise be
                 # found, after a kill, with no index at all, which is refused rather than read as "no packs".
                 _write_index(root, table, {})
-            directory = files[0].parent
+            directory = files[0].parent if files else table_dir(root, table) / part
             sources = {m: Location(directory / old.file, rows) for m, rows in old.members.items()} if old else {}
             sources.update({f.stem: Location(f) for f in files})
             pack = _write_pack(root, directory, table, sources, reader)

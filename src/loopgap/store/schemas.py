@@ -313,6 +313,8 @@ class TableSpec:
         kind: ``base`` (under ``tables/``, one file per episode) or ``derived`` (under ``derived/``).
         partition_by: Hive partition columns of the directory layout.
         primary_key: Columns that identify a row.
+        cluster_by: Columns a pack groups its rows by, every row group holding one value of them, so that a
+            query filtering on them skips the other values' row groups (:mod:`loopgap.store.packs`).
     """
 
     name: str
@@ -320,6 +322,7 @@ class TableSpec:
     kind: Kind
     partition_by: tuple[str, ...]
     primary_key: tuple[str, ...]
+    cluster_by: tuple[str, ...] = ()
 
     @property
     def doc(self) -> str:
@@ -352,8 +355,11 @@ TABLES: Final[dict[str, TableSpec]] = {s.name: s for s in (
     TableSpec("waypoints", WAYPOINTS, "base", ("model",), (*_FK, "given", "waypoint_idx")),
     TableSpec("events", EVENTS, "base", ("model",), (*_FK, "type")),
     TableSpec("outcomes", OUTCOMES, "base", ("model",), ("source_id", "model", "route_id", "repetition")),
+    # Every query of matches names one protocol and one distance bin, and each is a sixth of the rows or less:
+    # clustered by them, the collision queries on a Longest6-scale store took 0.34-0.40 s, not 0.57-0.71 s.
     TableSpec("matches", MATCHES, "derived", ("model",),
-              ("episode_id", "protocol", "distance_bin", "side", "row_idx", "config_hash")),
+              ("episode_id", "protocol", "distance_bin", "side", "row_idx", "config_hash"),
+              cluster_by=("protocol", "distance_bin")),
     TableSpec("episode_metrics", EPISODE_METRICS, "derived", ("model",),
               ("episode_id", "metric", "class", "distance_bin", "config_hash")),
     TableSpec("model_metrics", MODEL_METRICS, "derived", (),
@@ -469,7 +475,10 @@ def tables_markdown() -> str:
         part = "/".join(f"{p}=<{p}>" for p in s.partition_by)
         lines += [f"## `{name}` ({s.kind})", "", s.doc, "",
                   f"Path: `<root>/{layout}/{name}/{part + '/' if part else ''}<part>.parquet`. "
-                  f"Key: {', '.join(f'`{k}`' for k in s.primary_key)}.", "",
+                  f"Key: {', '.join(f'`{k}`' for k in s.primary_key)}."
+                  + (f" Packs are clustered by {', '.join(f'`{k}`' for k in s.cluster_by)}: each row group holds "
+                     "one value of them, so a filter on them skips the others' row groups." if s.cluster_by else ""),
+                  "",
                   "| column | type | unit | frame | nullable | description |",
                   "|---|---|---|---|---|---|"]
         for row in describe(name):

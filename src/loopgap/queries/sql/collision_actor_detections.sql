@@ -1,7 +1,7 @@
 -- name: collision_actor_detections
--- description: How the detector saw each collision's other actor in the window_s seconds up to the collision (matches table, one protocol, whole range): frames the actor was evaluated, frames it was detected (a true positive matched to it), the last such frame, and the mean score, IoU (kitti) or centre distance (nuscenes) of those detections. Static collisions (actor -1) and actors the protocol never evaluated show 0 frames.
+-- description: How the detector saw each collision's other actor in the window_s seconds up to the collision (matches table, one protocol, whole range): frames the actor was evaluated, frames it was detected (a true positive matched to it), the last such frame, and the mean score, IoU (kitti, kitti_bev) or centre distance (nuscenes) of those detections. Static collisions (actor -1) and actors the protocol never evaluated show 0 frames.
 -- param: window_s DOUBLE = 2  seconds before the collision (the collision's own frame included)
--- param: protocol VARCHAR = 'nuscenes' IN ('nuscenes', 'kitti')  matching protocol: nuscenes (BEV centre distance) or kitti (3D IoU)
+-- param: protocol VARCHAR = 'nuscenes' IN ('nuscenes', 'kitti', 'kitti_bev')  matching protocol: nuscenes (BEV centre distance), kitti (3D IoU) or kitti_bev (KITTI's BEV IoU)
 -- param: model VARCHAR = NULL  only this detector profile (NULL: every model)
 WITH collisions AS (
     SELECT e.episode_id, e.model, e.route_id, e.frame_idx, e.type, e.actor_id,

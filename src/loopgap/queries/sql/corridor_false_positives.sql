@@ -4,7 +4,7 @@
 -- param: min_speed_mps DOUBLE = 1  slowest ego speed that counts (holding the brake at a standstill does not)
 -- param: half_width_m DOUBLE = 1.5  half-width of the corridor, metres left and right of the ego's x axis
 -- param: ahead_m DOUBLE = 30  length of the corridor ahead of the ego, metres
--- param: protocol VARCHAR = 'nuscenes' IN ('nuscenes', 'kitti')  matching protocol: nuscenes (BEV centre distance) or kitti (3D IoU)
+-- param: protocol VARCHAR = 'nuscenes' IN ('nuscenes', 'kitti', 'kitti_bev')  matching protocol: nuscenes (BEV centre distance), kitti (3D IoU) or kitti_bev (KITTI's BEV IoU)
 -- param: model VARCHAR = NULL  only this detector profile (NULL: every model)
 WITH hard AS (
     SELECT episode_id, model, route_id, frame_idx, speed_mps, brake

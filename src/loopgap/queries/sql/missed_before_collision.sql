@@ -2,7 +2,7 @@
 -- description: Ground truth within radius_m of the ego (BEV, box centre) in the window_s seconds up to each collision that the detector missed in at least one frame: one row per collision and object, with the frames it was within the radius and the frames it was not found (not a true positive of the protocol, whole range; an object the protocol does not evaluate, beyond its class's range, counts as missed).
 -- param: radius_m DOUBLE = 20  distance from the ego, metres
 -- param: window_s DOUBLE = 2  seconds before the collision (the collision's own frame included)
--- param: protocol VARCHAR = 'nuscenes' IN ('nuscenes', 'kitti')  matching protocol: nuscenes (BEV centre distance) or kitti (3D IoU)
+-- param: protocol VARCHAR = 'nuscenes' IN ('nuscenes', 'kitti', 'kitti_bev')  matching protocol: nuscenes (BEV centre distance), kitti (3D IoU) or kitti_bev (KITTI's BEV IoU)
 -- param: model VARCHAR = NULL  only this detector profile (NULL: every model)
 WITH collisions AS (
     SELECT episode_id, model, route_id, frame_idx, timestamp_ns, type, actor_id

@@ -1,6 +1,6 @@
 -- name: recall_by_distance
 -- description: Recall per model, class and distance bin: ground truths found over ground truths evaluated, pooled over all the model's frames (matches table, one protocol); class 'all' pools both classes, bin 'all' is the whole range.
--- param: protocol VARCHAR = 'nuscenes' IN ('nuscenes', 'kitti')  matching protocol: nuscenes (BEV centre distance) or kitti (3D IoU)
+-- param: protocol VARCHAR = 'nuscenes' IN ('nuscenes', 'kitti', 'kitti_bev')  matching protocol: nuscenes (BEV centre distance), kitti (3D IoU) or kitti_bev (KITTI's BEV IoU)
 -- param: model VARCHAR = NULL  only this detector profile (NULL: every model)
 WITH per_class AS (
     SELECT model, class, distance_bin, count(*) AS ground_truths, count_if(tp) AS found
