@@ -10,6 +10,10 @@ DEV_STAMP = $(VENV)/.installed-dev
 DUCKDB_CLI_PREV_VERSION = 1.5.6
 DUCKDB_CLI_PREV_DIR = $(VENV)/opt/duckdb-cli-1.5
 DUCKDB_CLI_PREV = $(DUCKDB_CLI_PREV_DIR)/duckdb_cli/duckdb
+# av2-api, for benchmarks/bench_eval.py, without its dependencies (pinned in constraints.txt): its metadata asks
+# for PyAV, kornia, nox, pyproj and opencv-python, which its detection eval does not import; what it does import
+# comes with the dev extras (pyproject.toml).
+AV2_NO_DEPS = av2
 PYTEST_ARGS ?=
 
 .PHONY: install install-dev demo test fuzz bench lint clean
@@ -31,6 +35,7 @@ $(DEV_STAMP): $(BIN)/python pyproject.toml constraints.txt
 	$(BIN)/python -m pip install -q -c constraints.txt -e ".[dev]"
 	$(BIN)/python -m pip install -q --no-deps --upgrade --target $(DUCKDB_CLI_PREV_DIR) \
 		duckdb-cli==$(DUCKDB_CLI_PREV_VERSION)
+	$(BIN)/python -m pip install -q --no-deps -c constraints.txt $(AV2_NO_DEPS)
 	@touch $(STAMP) $(DEV_STAMP)
 
 install: $(STAMP)
