@@ -42,16 +42,63 @@ def _kitti_candidates_3d_bev(
     rd = 0.5 * np.hypot(det.boxes[:, 3], det.boxes[:, 4])
     # Overlapping boxes have centres closer than the sum of their circumradii.
     radius = float(rg.max() + rd.max()) * (1 + 1e-9) + 1e-9
-    gi, di = near_pairs(keys_gt, gt.boxes[:, 0], keys_det, det.boxes[:, 0], radius)
-    dx = gt.boxes[gi, 0] - det.boxes[di, 0]
-    dy = gt.boxes[gi, 1] - det.boxes[di, 1]
+    # Contiguous copies: gathers from them are much faster than from the strided box columns.
+    xg, yg = np.ascontiguousarray(gt.boxes[:, 0]), np.ascontiguousarray(gt.boxes[:, 1])
+    xd, yd = np.ascontiguousarray(det.boxes[:, 0]), np.ascontiguousarray(det.boxes[:, 1])
+    gi, di = near_pairs(keys_gt, xg, keys_det, xd, radius)
+    dx = xg[gi] - xd[di]
+    dy = yg[gi] - yd[di]
     reach = (rg[gi] + rd[di]) * (1 + 1e-9) + 1e-9
     near = dx * dx + dy * dy <= reach * reach
     gi, di = gi[near], di[near]
-    bev, iou = _bev_iou3d_pairs_unchecked(gt.boxes[gi], det.boxes[di])
+    a, b = gt.boxes[gi], det.boxes[di]
     thr = thr_of_class[det.class_id[di]]
+    # The exact intersection is most of the matching's cost; about half the near pairs of a scene cannot
+    # reach the overlap, which a bound at a tenth of that cost shows. The others keep their order and values.
+    may = _may_reach(a, b, thr)
+    if not may.all():
+        gi, di, a, b, thr = gi[may], di[may], a[may], b[may], thr[may]
+    bev, iou = _bev_iou3d_pairs_unchecked(a, b)
     cand, cand_bev = iou > thr, bev > thr
     return (gi[cand], di[cand], iou[cand]), (gi[cand_bev], di[cand_bev], bev[cand_bev])
+
+
+#: Slack of :func:`_may_reach` on the IoU: far above the error of the computed intersection (~1e-11 of the
+#: area), so that no pair whose computed IoU exceeds the threshold is ever dropped.
+_REACH_SLACK = 1e-6
+
+
+def _may_reach(a: NDArrayFloat, b: NDArrayFloat, thr: NDArrayFloat) -> NDArrayBool:
+    """``(P,)`` whether the BEV or the 3D IoU of aligned ``(P, 7)`` box pairs can exceed ``thr``.
+
+    An upper bound of the BEV intersection: each box's bounding rectangle in the other's frame, clipped by the
+    other box (a box lies inside its bounding rectangle), and the smaller footprint. The IoUs it bounds
+    increase with the intersection, so a pair whose bounds stay below ``thr - _REACH_SLACK`` is no candidate
+    of either metric.
+    """
+    dyaw = a[:, 6] - b[:, 6]
+    c, s = np.abs(np.cos(dyaw)), np.abs(np.sin(dyaw))
+    dx, dy = a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]
+    area_a, area_b = a[:, 3] * a[:, 4], b[:, 3] * b[:, 4]
+    inter = np.minimum(area_a, area_b)
+    for p, q, sign in ((a, b, 1.0), (b, a, -1.0)):
+        cq, sq = np.cos(q[:, 6]), np.sin(q[:, 6])
+        ox, oy = sign * (cq * dx + sq * dy), sign * (cq * dy - sq * dx)  # p's centre in q's frame
+        ex, ey = 0.5 * (c * p[:, 3] + s * p[:, 4]), 0.5 * (s * p[:, 3] + c * p[:, 4])
+        hl, hw = 0.5 * q[:, 3], 0.5 * q[:, 4]
+        ix = np.maximum(np.minimum(ox + ex, hl) - np.maximum(ox - ex, -hl), 0.0)
+        iy = np.maximum(np.minimum(oy + ey, hw) - np.maximum(oy - ey, -hw), 0.0)
+        inter = np.minimum(inter, ix * iy)
+    top = np.minimum(a[:, 2] + 0.5 * a[:, 5], b[:, 2] + 0.5 * b[:, 5])
+    bottom = np.maximum(a[:, 2] - 0.5 * a[:, 5], b[:, 2] - 0.5 * b[:, 5])
+    inter_3d = inter * np.maximum(top - bottom, 0.0)
+    floor = thr - _REACH_SLACK
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bev = inter / (area_a + area_b - inter)
+        iou = inter_3d / (area_a * a[:, 5] + area_b * b[:, 5] - inter_3d)
+    # An empty union (NaN) keeps the pair: the exact IoU decides.
+    may: NDArrayBool = (bev >= floor) | (iou >= floor) | ~np.isfinite(bev) | ~np.isfinite(iou)
+    return may
 
 
 def _kitti_match(

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from loopgap._typing import NDArrayBool, NDArrayFloat
+from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.pipeline.metrics.nuscenes import devkit_order
 
 __all__ = ["KittiResult", "get_thresholds", "kitti_ap", "r11_slots"]
@@ -108,6 +108,8 @@ def kitti_ap(
     gt_weight: NDArrayFloat | None = None,
     pass1_weight: NDArrayFloat | None = None,
     num_sample_pts: int = 41,
+    order: NDArrayInt | None = None,
+    by_score: NDArrayInt | None = None,
 ) -> KittiResult:
     """AP and AOS (R40 and R11) of one class (and slice) from its KITTI matches.
 
@@ -123,6 +125,9 @@ def kitti_ap(
         pass1_weight: ``(N,)`` weight of each first-pass true positive's ground truth; needed with
             ``gt_weight``.
         num_sample_pts: 41 for R40 (and KITTI's R11).
+        order: ``devkit_order(score)`` and
+        by_score: ``np.argsort(score)``, when the caller has them already (the AP, AOS, BEV and ID variants of
+            one group share them: one sort each instead of two per call).
 
     Returns:
         AP and AOS with the precision curve and thresholds.
@@ -140,16 +145,22 @@ def kitti_ap(
     if num_gt == 0:
         return KittiResult(ap=0.0, aos=0.0, ap_r11=empty_r11, aos_r11=empty_r11, precision=zeros,
                            thresholds=np.zeros(0), has_gt=False)
-    tp_idx = np.flatnonzero(pass1_tp)
-    # Tie order only matters for the weighted recall; the devkit-style order keeps it deterministic.
-    order = tp_idx[devkit_order(score[tp_idx])]
-    w = np.ones(len(order)) if gt_weight is None or pass1_weight is None else pass1_weight[order] / scale
+    # Tie order only matters for the weighted recall; the devkit-style order keeps it deterministic. It is a
+    # strict order on (score, index), so the first-pass true positives in the order of all detections are
+    # exactly the devkit order of their own scores.
+    if order is None:
+        tp_idx = np.flatnonzero(pass1_tp)
+        tp_order = tp_idx[devkit_order(score[tp_idx])]
+    else:
+        tp_order = order[pass1_tp[order]]
+    w = np.ones(len(tp_order)) if gt_weight is None or pass1_weight is None else pass1_weight[tp_order] / scale
     recall = np.cumsum(w) / num_gt
-    thresholds = get_thresholds(score[order], recall, num_sample_pts)
+    thresholds = get_thresholds(score[tp_order], recall, num_sample_pts)
     if len(thresholds) == 0:
         return KittiResult(ap=0.0, aos=0.0, ap_r11=empty_r11, aos_r11=empty_r11, precision=zeros,
                            thresholds=thresholds, has_gt=True)
-    by_score = np.argsort(score)  # sums over score >= t: the order among equal scores is irrelevant
+    if by_score is None:
+        by_score = np.argsort(score)  # sums over score >= t: the order among equal scores is irrelevant
     s_sorted = score[by_score]
     # Totals over the detections with score >= t: suffix sums of the deltas in ascending score order.
     start = np.searchsorted(s_sorted, thresholds, side="left")

@@ -258,6 +258,15 @@ def slice_masks(dist_m: NDArrayFloat, class_id: NDArrayInt, cfg: MetricsConfig) 
     return [known & (dist_m >= r[cls, 0]) & (dist_m < r[cls, 1]) for r in ranges]
 
 
+def _in_range(dist_m: NDArrayFloat, class_id: NDArrayInt, cfg: MetricsConfig) -> NDArrayBool:
+    """``slice_masks(...)[0]`` alone: the boxes of a known class within its range."""
+    ranges = slice_ranges_m(cfg)[0]
+    known = class_id >= 0
+    cls = np.where(known, class_id, 0)
+    in_range: NDArrayBool = known & (dist_m >= ranges[cls, 0]) & (dist_m < ranges[cls, 1])
+    return in_range
+
+
 def concat_matches(parts: Sequence[Matches]) -> Matches:
     """Concatenate matches (of several episodes), keeping their order; ground-truth rows are re-indexed.
 
@@ -302,11 +311,12 @@ _Pairs = tuple[NDArrayInt, NDArrayInt, NDArrayFloat]
 
 
 def _match_slice(
-    gt: BoxSet, det: BoxSet, nusc: _Pairs, kitti: _Pairs, kitti_bev: _Pairs, cfg: MetricsConfig
+    gt: BoxSet, det: BoxSet, nusc: _Pairs, kitti: _Pairs, kitti_bev: _Pairs, dist: tuple[NDArrayFloat, NDArrayFloat],
+    weight: tuple[NDArrayFloat, NDArrayFloat],
 ) -> tuple[dict[str, NDArrayAny], dict[str, NDArrayAny]]:
     """Both protocols (KITTI's 3D and BEV metrics) on one slice of canonical-order boxes, given its candidate
-    pairs."""
-    wg, wd = id_weight(gt.dist_m, cfg), id_weight(det.dist_m, cfg)
+    pairs and the boxes' ``(gt, det)`` distances and inverse-distance weights."""
+    (dist_g, dist_d), (wg, wd) = dist, weight
     nusc_gt = _nusc_resolve(len(gt), det.score, *nusc)
     errors = _nusc_errors(gt, det, nusc_gt)
     kitti_cols = _kitti_resolve(gt, det, *kitti, wg, wd)
@@ -315,7 +325,7 @@ def _match_slice(
         "frame_idx": det.frame_idx,
         "class_id": det.class_id,
         "score": det.score,
-        "dist_m": det.dist_m,
+        "dist_m": dist_d,
         "weight": wd,
         "nusc_tp": nusc_gt >= 0,
         "nusc_gt": nusc_gt,
@@ -335,7 +345,7 @@ def _match_slice(
     gt_cols: dict[str, NDArrayAny] = {
         "frame_idx": gt.frame_idx,
         "class_id": gt.class_id,
-        "dist_m": gt.dist_m,
+        "dist_m": dist_g,
         "weight": wg,
         "nusc_matched": nusc_matched,
         "kitti_matched": kitti_matched,
@@ -375,19 +385,25 @@ def match_episode(gt: BoxSet, det: BoxSet, *, cfg: MetricsConfig) -> Matches:
     det_parts, gt_parts = [], []
     gt_offset = 0
     # Candidates are found once on the whole range; every bin is a subset of it (bins are capped at the range).
-    g_all = _canonical(gt, slice_masks(gt.dist_m, gt.class_id, cfg)[0])
-    d_all = _canonical(det, slice_masks(det.dist_m, det.class_id, cfg)[0])
+    g_all = _canonical(gt, _in_range(gt.dist_m, gt.class_id, cfg))
+    d_all = _canonical(det, _in_range(det.dist_m, det.class_id, cfg))
+    # The distances and weights of the kept boxes, once: every slice takes its part of them.
+    dist_g, dist_d = g_all.dist_m, d_all.dist_m
+    wg_all, wd_all = id_weight(dist_g, cfg), id_weight(dist_d, cfg)
     keys_gt, keys_det = frame_class_keys(g_all.frame_idx, g_all.class_id, d_all.frame_idx, d_all.class_id, n_cls)
     nusc_all = _nusc_candidates(g_all, d_all, keys_gt, keys_det, cfg)
     kitti_all, bev_all = _kitti_candidates_3d_bev(g_all, d_all, keys_gt, keys_det, cfg)
-    in_gt = slice_masks(g_all.dist_m, g_all.class_id, cfg)
-    in_det = slice_masks(d_all.dist_m, d_all.class_id, cfg)
+    in_gt = slice_masks(dist_g, g_all.class_id, cfg)
+    in_det = slice_masks(dist_d, d_all.class_id, cfg)
     for sid, (in_g, in_d) in enumerate(zip(in_gt, in_det, strict=True)):
-        g, d = g_all.take(in_g), d_all.take(in_d)
-        nusc = _restrict(nusc_all, in_g, in_d)
-        kitti = _restrict(kitti_all, in_g, in_d)
-        kitti_bev = _restrict(bev_all, in_g, in_d)
-        det_cols, gt_cols = _match_slice(g, d, nusc, kitti, kitti_bev, cfg)
+        whole = sid == 0 and bool(in_g.all()) and bool(in_d.all())  # slice 0 holds every kept box
+        g, d = (g_all, d_all) if whole else (g_all.take(in_g), d_all.take(in_d))
+        nusc = nusc_all if whole else _restrict(nusc_all, in_g, in_d)
+        kitti = kitti_all if whole else _restrict(kitti_all, in_g, in_d)
+        kitti_bev = bev_all if whole else _restrict(bev_all, in_g, in_d)
+        dist = (dist_g, dist_d) if whole else (dist_g[in_g], dist_d[in_d])
+        weight = (wg_all, wd_all) if whole else (wg_all[in_g], wd_all[in_d])
+        det_cols, gt_cols = _match_slice(g, d, nusc, kitti, kitti_bev, dist, weight)
         for key in GT_INDEX_COLUMNS:
             det_cols[key] = np.where(det_cols[key] >= 0, det_cols[key] + gt_offset, -1)
         det_cols["slice_id"] = np.full(len(d), sid, dtype=np.int64)

@@ -71,6 +71,21 @@ def cummean(x: NDArrayFloat, weights: NDArrayFloat | None = None) -> NDArrayFloa
     return np.divide(sum_vals, count_vals, out=np.zeros_like(sum_vals, dtype=float), where=count_vals != 0)
 
 
+def _cummean_rows(x: NDArrayFloat, weights: NDArrayFloat | None = None) -> NDArrayFloat:
+    """:func:`cummean` of every row of ``(K, N)`` ``x`` at once (the same operations along the last axis, so each
+    row equals ``cummean(x[k], weights)`` bit for bit; one call instead of ``K``)."""
+    nan = np.isnan(x)
+    if weights is None:
+        sum_vals = np.nancumsum(x.astype(float), axis=1)
+        count_vals = np.cumsum(~nan, axis=1)
+    else:
+        sum_vals = np.cumsum(np.where(nan, 0.0, weights * np.where(nan, 0.0, x)), axis=1)
+        count_vals = np.cumsum(np.where(nan, 0.0, weights), axis=1)
+    out = np.divide(sum_vals, count_vals, out=np.zeros_like(sum_vals, dtype=float), where=count_vals != 0)
+    out[nan.all(axis=1)] = 1.0
+    return out
+
+
 def devkit_order(score: NDArrayFloat) -> NDArrayInt:
     """Descending score, ties: larger index first -- the devkit's ``sorted((v, i))[::-1]``.
 
@@ -103,6 +118,7 @@ def nusc_ap_and_errors(
     fp_weight: NDArrayFloat | None = None,
     min_recall: float = 0.1,
     min_precision: float = 0.1,
+    order: NDArrayInt | None = None,
 ) -> NuscResult:
     """AP and TP errors of one class (and slice), from its matches.
 
@@ -116,6 +132,8 @@ def nusc_ap_and_errors(
         fp_weight: ``(N,)`` weight a false positive adds (its own); needed with ``gt_weight``.
         min_recall: Recall below which nothing is averaged.
         min_precision: Precision subtracted before averaging.
+        order: ``devkit_order(score)``, when the caller has it already (one sort per group serves its
+            unweighted and weighted calls).
 
     Returns:
         The AP and the four TP errors.
@@ -134,7 +152,8 @@ def nusc_ap_and_errors(
         fp_w_in = fp_weight / scale if scale > 0 else fp_w_in
     if npos == 0:
         return _no_predictions(False)
-    order = devkit_order(score)
+    if order is None:
+        order = devkit_order(score)
     tp_sorted = is_tp[order]
     if not tp_sorted.any():
         return _no_predictions(True)
@@ -158,9 +177,9 @@ def nusc_ap_and_errors(
     nonzero = np.nonzero(conf_interp)[0]
     last_ind = int(nonzero[-1]) if len(nonzero) else 0
     out = {}
-    matched_errors = errors[:, order[tp_sorted]]
+    means = _cummean_rows(errors[:, order[tp_sorted]], weights)
     for k, name in enumerate(TP_ERRORS):
-        tmp = cummean(matched_errors[k], weights)
+        tmp = means[k]
         curve = np.interp(conf_interp[::-1], match_conf[::-1], tmp[::-1])[::-1]
         out[name] = 1.0 if last_ind < first_ind else float(np.mean(curve[first_ind : last_ind + 1]))
 

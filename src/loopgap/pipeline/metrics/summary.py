@@ -28,12 +28,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from loopgap._typing import NDArrayBool
+from loopgap._typing import NDArrayAny, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics.kitti import kitti_ap
 from loopgap.pipeline.metrics.matching import Matches
 from loopgap.pipeline.metrics.names import NDS_WEIGHTINGS, get_metric, registered
-from loopgap.pipeline.metrics.nuscenes import TP_ERRORS, nusc_ap_and_errors
+from loopgap.pipeline.metrics.nuscenes import TP_ERRORS, devkit_order, nusc_ap_and_errors
 
 __all__ = ["DETECTION_METRICS", "DetectionSummary", "MetricRow", "nds_score", "summarize"]
 
@@ -131,31 +131,64 @@ def _nds_family(prefix: str, ap: float, errors: dict[str, float], cfg: MetricsCo
     return out
 
 
-def _class_values(m: Matches, det_sel: NDArrayBool, gt_sel: NDArrayBool, cfg: MetricsConfig) -> dict[str, float]:
-    """Every metric of one (slice, class) group, plus whether it has ground truth under key ``_has_gt``."""
-    d, g = m.det, m.gt
-    score = d.score[det_sel]
-    n_gt = float(gt_sel.sum())
+#: The :class:`~loopgap.pipeline.metrics.matching.DetMatches` columns the summary reads.
+_DET_COLUMNS = (
+    "score", "weight", "nusc_tp", "nusc_gt_weight", "trans_err_m", "scale_err", "orient_err_rad", "vel_err_mps",
+    "kitti_pass1_tp", "kitti_pass1_gt_weight", "kitti_d_tp", "kitti_d_fp", "kitti_d_sim", "kitti_d_tp_w",
+    "kitti_d_fp_w", "kitti_bev_pass1_tp", "kitti_bev_d_tp", "kitti_bev_d_fp", "kitti_bev_d_sim",
+)  # fmt: skip
+
+
+def _grouped(slice_id: NDArrayInt, class_id: NDArrayInt, n_slices: int, n_classes: int
+             ) -> tuple[NDArrayInt | None, NDArrayInt]:
+    """The rows of every (slice, class) group, contiguous and in their own order.
+
+    Returns:
+        ``order`` (``None`` when the rows are grouped already) and ``(S * C + 1,)`` bounds: group
+        ``s * C + c`` is ``rows[order][bounds[k]:bounds[k + 1]]``, the rows of ``slice_id == s & class_id == c``
+        in their order in ``rows`` (a stable sort), so each group's arrays equal the masked ones.
+    """
+    known = (slice_id >= 0) & (slice_id < n_slices) & (class_id >= 0) & (class_id < n_classes)
+    key = np.where(known, slice_id * n_classes + class_id, -1)
+    order = None if bool((key[1:] >= key[:-1]).all()) else np.argsort(key, kind="stable")
+    keys = key if order is None else key[order]
+    return order, np.searchsorted(keys, np.arange(n_slices * n_classes + 1), side="left")
+
+
+def _class_values(d: dict[str, NDArrayAny], gt_weight: NDArrayFloat, cfg: MetricsConfig) -> dict[str, float]:
+    """Every metric of one (slice, class) group, plus whether it has ground truth under key ``_has_gt``.
+
+    Args:
+        d: The group's detection rows, ``_DET_COLUMNS``.
+        gt_weight: ``(M,)`` inverse-distance weights of the group's ground truths.
+        cfg: Metrics configuration.
+    """
+    score = d["score"]
+    n_gt = float(len(gt_weight))
+    # One sort of the scores per group serves every curve (the devkit's order for the nuScenes curves and the
+    # KITTI thresholds, an ascending one for KITTI's sums): the same permutations each call would compute.
+    order, by_score = devkit_order(score), np.argsort(score)
+    n_pts = cfg.kitti_num_sample_pts
     kit = kitti_ap(
-        score, d.kitti_d_tp[det_sel], d.kitti_d_fp[det_sel], d.kitti_d_sim[det_sel],
-        d.kitti_pass1_tp[det_sel], n_gt, num_sample_pts=cfg.kitti_num_sample_pts,
+        score, d["kitti_d_tp"], d["kitti_d_fp"], d["kitti_d_sim"], d["kitti_pass1_tp"], n_gt,
+        num_sample_pts=n_pts, order=order, by_score=by_score,
     )  # fmt: skip
     bev = kitti_ap(
-        score, d.kitti_bev_d_tp[det_sel], d.kitti_bev_d_fp[det_sel], d.kitti_bev_d_sim[det_sel],
-        d.kitti_bev_pass1_tp[det_sel], n_gt, num_sample_pts=cfg.kitti_num_sample_pts,
+        score, d["kitti_bev_d_tp"], d["kitti_bev_d_fp"], d["kitti_bev_d_sim"], d["kitti_bev_pass1_tp"], n_gt,
+        num_sample_pts=n_pts, order=order, by_score=by_score,
     )  # fmt: skip
     kit_w = kitti_ap(
-        score, d.kitti_d_tp_w[det_sel], d.kitti_d_fp_w[det_sel], np.zeros(len(score)),
-        d.kitti_pass1_tp[det_sel], n_gt, gt_weight=g.weight[gt_sel],
-        pass1_weight=d.kitti_pass1_gt_weight[det_sel], num_sample_pts=cfg.kitti_num_sample_pts,
+        score, d["kitti_d_tp_w"], d["kitti_d_fp_w"], np.zeros(len(score)), d["kitti_pass1_tp"], n_gt,
+        gt_weight=gt_weight, pass1_weight=d["kitti_pass1_gt_weight"], num_sample_pts=n_pts, order=order,
+        by_score=by_score,
     )  # fmt: skip
-    errors = np.stack([d.trans_err_m[det_sel], d.scale_err[det_sel], d.orient_err_rad[det_sel], d.vel_err_mps[det_sel]])
-    tp = d.nusc_tp[det_sel]
+    errors = np.stack([d["trans_err_m"], d["scale_err"], d["orient_err_rad"], d["vel_err_mps"]])
+    tp = d["nusc_tp"]
     mr, mp = cfg.nusc_min_recall, cfg.nusc_min_precision
-    nus = nusc_ap_and_errors(score, tp, errors, n_gt, min_recall=mr, min_precision=mp)
+    nus = nusc_ap_and_errors(score, tp, errors, n_gt, min_recall=mr, min_precision=mp, order=order)
     nus_w = nusc_ap_and_errors(
-        score, tp, errors, n_gt, gt_weight=g.weight[gt_sel], tp_weight=d.nusc_gt_weight[det_sel],
-        fp_weight=d.weight[det_sel], min_recall=mr, min_precision=mp,
+        score, tp, errors, n_gt, gt_weight=gt_weight, tp_weight=d["nusc_gt_weight"], fp_weight=d["weight"],
+        min_recall=mr, min_precision=mp, order=order,
     )  # fmt: skip
     out = {"AP": kit.ap, "AOS": kit.aos, "AP-R11": kit.ap_r11, "AOS-R11": kit.aos_r11,
            "AP-BEV": bev.ap, "AOS-BEV": bev.aos, "AP-BEV-R11": bev.ap_r11, "AOS-BEV-R11": bev.aos_r11,
@@ -207,13 +240,20 @@ def summarize(matches: Matches, *, cfg: MetricsConfig) -> DetectionSummary:
         The long-format values.
     """
     d, g = matches.det, matches.gt
+    n_cls = len(matches.classes)
+    # Each column is gathered once into (slice, class) groups; a group is then a view, not a masked copy.
+    det_order, det_bounds = _grouped(d.slice_id, d.class_id, len(matches.slices), n_cls)
+    gt_order, gt_bounds = _grouped(g.slice_id, g.class_id, len(matches.slices), n_cls)
+    det_cols = {c: getattr(d, c) if det_order is None else getattr(d, c)[det_order] for c in _DET_COLUMNS}
+    gt_weight = g.weight if gt_order is None else g.weight[gt_order]
     rows: list[MetricRow] = []
     for sid, label in enumerate(matches.slices):
         per_class = []
         for cid, cname in enumerate(matches.classes):
-            values = _class_values(
-                matches, (d.slice_id == sid) & (d.class_id == cid), (g.slice_id == sid) & (g.class_id == cid), cfg
-            )
+            k = sid * n_cls + cid
+            lo, hi = det_bounds[k], det_bounds[k + 1]
+            values = _class_values({c: v[lo:hi] for c, v in det_cols.items()},
+                                   gt_weight[gt_bounds[k] : gt_bounds[k + 1]], cfg)
             per_class.append(values)
             absent = cfg.absent_class == "skip" and values["_has_gt"] == 0
             for name in DETECTION_METRICS:
