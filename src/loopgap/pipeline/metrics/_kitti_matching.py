@@ -71,33 +71,28 @@ _REACH_SLACK = 1e-6
 def _may_reach(a: NDArrayFloat, b: NDArrayFloat, thr: NDArrayFloat) -> NDArrayBool:
     """``(P,)`` whether the BEV or the 3D IoU of aligned ``(P, 7)`` box pairs can exceed ``thr``.
 
-    An upper bound of the BEV intersection: each box's bounding rectangle in the other's frame, clipped by the
-    other box (a box lies inside its bounding rectangle), and the smaller footprint. The IoUs it bounds
-    increase with the intersection, so a pair whose bounds stay below ``thr - _REACH_SLACK`` is no candidate
-    of either metric.
+    An upper bound of the BEV intersection: ``a``'s bounding rectangle in ``b``'s frame clipped by ``b`` (``a``
+    lies inside the rectangle), and the smaller footprint. The BEV IoU increases with the intersection, and the
+    3D IoU never exceeds it (with height overlap ``h <= min(h_a, h_b)``, the 3D union is at least ``h`` times
+    the BEV union while the 3D intersection is ``h`` times the BEV one), so a pair whose bound stays below
+    ``thr - _REACH_SLACK`` is no candidate of either metric. (The same bound from ``b`` in ``a``'s frame as
+    well keeps 1-2 % fewer pairs of a scene for twice the cost.)
     """
     dyaw = a[:, 6] - b[:, 6]
     c, s = np.abs(np.cos(dyaw)), np.abs(np.sin(dyaw))
     dx, dy = a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]
+    cb, sb = np.cos(b[:, 6]), np.sin(b[:, 6])
+    ox, oy = cb * dx + sb * dy, cb * dy - sb * dx  # a's centre in b's frame
+    ex, ey = 0.5 * (c * a[:, 3] + s * a[:, 4]), 0.5 * (s * a[:, 3] + c * a[:, 4])
+    hl, hw = 0.5 * b[:, 3], 0.5 * b[:, 4]
+    ix = np.maximum(np.minimum(ox + ex, hl) - np.maximum(ox - ex, -hl), 0.0)
+    iy = np.maximum(np.minimum(oy + ey, hw) - np.maximum(oy - ey, -hw), 0.0)
     area_a, area_b = a[:, 3] * a[:, 4], b[:, 3] * b[:, 4]
-    inter = np.minimum(area_a, area_b)
-    for p, q, sign in ((a, b, 1.0), (b, a, -1.0)):
-        cq, sq = np.cos(q[:, 6]), np.sin(q[:, 6])
-        ox, oy = sign * (cq * dx + sq * dy), sign * (cq * dy - sq * dx)  # p's centre in q's frame
-        ex, ey = 0.5 * (c * p[:, 3] + s * p[:, 4]), 0.5 * (s * p[:, 3] + c * p[:, 4])
-        hl, hw = 0.5 * q[:, 3], 0.5 * q[:, 4]
-        ix = np.maximum(np.minimum(ox + ex, hl) - np.maximum(ox - ex, -hl), 0.0)
-        iy = np.maximum(np.minimum(oy + ey, hw) - np.maximum(oy - ey, -hw), 0.0)
-        inter = np.minimum(inter, ix * iy)
-    top = np.minimum(a[:, 2] + 0.5 * a[:, 5], b[:, 2] + 0.5 * b[:, 5])
-    bottom = np.maximum(a[:, 2] - 0.5 * a[:, 5], b[:, 2] - 0.5 * b[:, 5])
-    inter_3d = inter * np.maximum(top - bottom, 0.0)
-    floor = thr - _REACH_SLACK
+    inter = np.minimum(np.minimum(area_a, area_b), ix * iy)
     with np.errstate(divide="ignore", invalid="ignore"):
         bev = inter / (area_a + area_b - inter)
-        iou = inter_3d / (area_a * a[:, 5] + area_b * b[:, 5] - inter_3d)
-    # An empty union (NaN) keeps the pair: the exact IoU decides.
-    may: NDArrayBool = (bev >= floor) | (iou >= floor) | ~np.isfinite(bev) | ~np.isfinite(iou)
+    # An empty union (NaN: two zero footprints) keeps the pair: the exact IoU decides.
+    may: NDArrayBool = ~(bev < thr - _REACH_SLACK)
     return may
 
 
