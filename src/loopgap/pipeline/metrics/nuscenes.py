@@ -76,7 +76,8 @@ def _cummean_rows(x: NDArrayFloat, weights: NDArrayFloat | None = None) -> NDArr
     row equals ``cummean(x[k], weights)`` bit for bit; one call instead of ``K``)."""
     nan = np.isnan(x)
     if weights is None:
-        sum_vals = np.nancumsum(x.astype(float), axis=1)
+        # What nancumsum computes (NaN -> 0, then cumsum), without its extra copies (it is 3x slower).
+        sum_vals = np.cumsum(np.where(nan, 0.0, x), axis=1)
         count_vals = np.cumsum(~nan, axis=1)
     else:
         sum_vals = np.cumsum(np.where(nan, 0.0, weights * np.where(nan, 0.0, x)), axis=1)
@@ -158,10 +159,14 @@ def nusc_ap_and_errors(
     if not tp_sorted.any():
         return _no_predictions(True)
     conf = score[order]
-    tp_w = tp_w_in[order]
-    fp_w = fp_w_in[order]
-    tp = np.cumsum(np.where(tp_sorted, tp_w, 0.0)).astype(float)
-    fp = np.cumsum(np.where(tp_sorted, 0.0, fp_w)).astype(float)
+    if weighted:
+        tp_w = tp_w_in[order]
+        tp = np.cumsum(np.where(tp_sorted, tp_w, 0.0))
+        fp = np.cumsum(np.where(tp_sorted, 0.0, fp_w_in[order]))
+    else:
+        # Counts: the cumulative sums of ones are exact, whichever way they are formed.
+        tp = np.cumsum(tp_sorted, dtype=np.float64)
+        fp = np.cumsum(~tp_sorted, dtype=np.float64)
     prec = tp / (fp + tp)
     rec = tp / float(npos)
     if weighted:
@@ -177,7 +182,8 @@ def nusc_ap_and_errors(
     nonzero = np.nonzero(conf_interp)[0]
     last_ind = int(nonzero[-1]) if len(nonzero) else 0
     out = {}
-    means = _cummean_rows(errors[:, order[tp_sorted]], weights)
+    # take: a column gather of a (4, N) array is ~5x faster than fancy indexing.
+    means = _cummean_rows(np.take(errors, order[tp_sorted], axis=1), weights)
     for k, name in enumerate(TP_ERRORS):
         tmp = means[k]
         curve = np.interp(conf_interp[::-1], match_conf[::-1], tmp[::-1])[::-1]
