@@ -162,11 +162,18 @@ def kitti_ap(
     if by_score is None:
         by_score = np.argsort(score)  # sums over score >= t: the order among equal scores is irrelevant
     s_sorted = score[by_score]
-    # Totals over the detections with score >= t: suffix sums of the deltas in ascending score order.
     start = np.searchsorted(s_sorted, thresholds, side="left")
-    stats = np.stack([d_tp[by_score], d_fp[by_score], d_sim[by_score]], axis=1)
-    suffix = np.vstack([np.cumsum(stats[::-1], axis=0)[::-1], np.zeros((1, 3))])
-    tp, fp, sim = suffix[start].T
+    # Totals over the detections with score >= t: running sums of the deltas from the highest score down, one
+    # contiguous cumsum per count (the additions, in their order, of a suffix sum over the ascending order);
+    # run[k] is the sum over the top k detections, k = n - start.
+    down = by_score[::-1]
+    top_k = len(score) - start
+
+    def total(delta: NDArrayFloat) -> NDArrayFloat:
+        run: NDArrayFloat = np.concatenate([np.zeros(1), np.cumsum(delta[down])])
+        return run[top_k]
+
+    tp, fp, sim = total(d_tp), total(d_fp), total(d_sim)
     # Sums of weight deltas can leave -1e-17 where the exact value is 0.
     fp = np.maximum(fp, 0.0)
     precision = zeros.copy()
