@@ -15,7 +15,13 @@ in frame order):
 * everything ``evaluate_episode`` computes (both families, ID variants, ablations, the 3 distance bins);
 * ``summarize`` alone on that episode's matches: every metric from the matching's sufficient statistics
   (where the variants that need no matching of their own, AP-R11, AOS-R11 and the second NDS weighting, cost;
-  the BEV AP/AOS add one more kitti_ap per group).
+  the BEV AP/AOS add one more kitti_ap per group);
+* where ``evaluate_episode``'s time goes, per 10,000 frames: the candidate pairs of each protocol (centre
+  distance; near pairs, their bound and the one BEV intersection that gives the 3D and the BEV IoU), each
+  protocol's greedy matching on the whole range, what the 3 distance bins and the assembly of the columns add,
+  and the summary's KITTI curves, nuScenes curves and the rest (NDS variants, class means, rows);
+* the ``matches`` rows of the match stage (``matches_table``) and their read-back (``matches_from_table``), the
+  Arrow side of ``loopgap recompute``'s per-episode work.
 
 The two families are checked to agree with the devkit on the timed subset. Single-threaded: set
 ``OMP_NUM_THREADS=1`` etc. for a one-core figure (the kernels are NumPy without threads anyway).
@@ -28,12 +34,14 @@ import time
 import tracemalloc
 
 import numpy as np
+import pyarrow as pa
 
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics import BoxSet, evaluate_episode, match_episode, summarize
+from loopgap.pipeline.metrics import summary as summary_module
 from loopgap.pipeline.metrics._greedy import frame_class_keys
 from loopgap.pipeline.metrics._kitti_matching import _kitti_candidates_3d_bev, _kitti_match, _kitti_resolve
-from loopgap.pipeline.metrics._nusc_matching import _nusc_errors, _nusc_match
+from loopgap.pipeline.metrics._nusc_matching import _nusc_candidates, _nusc_errors, _nusc_match, _nusc_resolve
 from loopgap.pipeline.metrics.kitti import kitti_ap
 from loopgap.pipeline.metrics.matching import _canonical, id_weight
 from loopgap.pipeline.metrics.nuscenes import nusc_ap_and_errors
@@ -75,14 +83,19 @@ def make_episode(frames: int, objects: int, seed: int = 0) -> tuple[BoxSet, BoxS
     return gt, det.take(np.argsort(det.frame_idx, kind="stable"))
 
 
+def _range_m(cfg: MetricsConfig) -> float:
+    """The one range of every class (the benchmark's configuration has one)."""
+    return max(cfg.class_ranges_m)
+
+
 def _keys(gt: BoxSet, det: BoxSet) -> tuple[np.ndarray, np.ndarray]:
     return frame_class_keys(gt.frame_idx, gt.class_id, det.frame_idx, det.class_id, len(_NAMES))
 
 
 def nuscenes_family(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> dict[str, float]:
     """The nuScenes family over the whole range (range filter included), per class and NDS."""
-    g = _canonical(gt, gt.dist_m < cfg.max_range_m)
-    d = _canonical(det, det.dist_m < cfg.max_range_m)
+    g = _canonical(gt, gt.dist_m < _range_m(cfg))
+    d = _canonical(det, det.dist_m < _range_m(cfg))
     matched = _nusc_match(g, d, *_keys(g, d), cfg)
     errors = _nusc_errors(g, d, matched)
     out = {}
@@ -98,8 +111,8 @@ def nuscenes_family(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> dict[str, fl
 
 def kitti_family(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> dict[str, float]:
     """KITTI AP R40 and AOS over the whole range, per class."""
-    g = _canonical(gt, gt.dist_m < cfg.max_range_m)
-    d = _canonical(det, det.dist_m < cfg.max_range_m)
+    g = _canonical(gt, gt.dist_m < _range_m(cfg))
+    d = _canonical(det, det.dist_m < _range_m(cfg))
     k = _kitti_match(g, d, *_keys(g, d), id_weight(g.dist_m, cfg), id_weight(d.dist_m, cfg), cfg)
     out = {}
     for c, name in enumerate(cfg.classes):
@@ -114,8 +127,8 @@ def kitti_family(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> dict[str, float
 
 def kitti_3d_bev_family(gt: BoxSet, det: BoxSet, cfg: MetricsConfig) -> dict[str, float]:
     """KITTI AP R40 and AOS over the whole range, per class, with the 3D and with the BEV IoU."""
-    g = _canonical(gt, gt.dist_m < cfg.max_range_m)
-    d = _canonical(det, det.dist_m < cfg.max_range_m)
+    g = _canonical(gt, gt.dist_m < _range_m(cfg))
+    d = _canonical(det, det.dist_m < _range_m(cfg))
     wg, wd = id_weight(g.dist_m, cfg), id_weight(d.dist_m, cfg)
     pairs_3d, pairs_bev = _kitti_candidates_3d_bev(g, d, *_keys(g, d), cfg)
     out = {}
@@ -172,6 +185,75 @@ def devkit_family(gt: BoxSet, det: BoxSet) -> tuple[dict[str, float], float]:
     return out, time.perf_counter() - t0
 
 
+def breakdown(gt: BoxSet, det: BoxSet, cfg: MetricsConfig, repeat: int) -> list[tuple[str, float]]:
+    """Seconds of each part of ``evaluate_episode`` on one episode (best of ``repeat``)."""
+    g = _canonical(gt, gt.dist_m < _range_m(cfg))
+    d = _canonical(det, det.dist_m < _range_m(cfg))
+    keys = _keys(g, d)
+    wg, wd = id_weight(g.dist_m, cfg), id_weight(d.dist_m, cfg)
+    t_nc, _ = _best(lambda: _nusc_candidates(g, d, *keys, cfg), repeat)
+    nusc = _nusc_candidates(g, d, *keys, cfg)
+    t_kc, _ = _best(lambda: _kitti_candidates_3d_bev(g, d, *keys, cfg), repeat)
+    k3, kb = _kitti_candidates_3d_bev(g, d, *keys, cfg)
+    t_nr, _ = _best(lambda: _nusc_errors(g, d, _nusc_resolve(len(g), d.score, *nusc)), repeat)
+    t_k3, _ = _best(lambda: _kitti_resolve(g, d, *k3, wg, wd), repeat)
+    t_kb, _ = _best(lambda: _kitti_resolve(g, d, *kb, wg, wd, prefix="kitti_bev_"), repeat)
+    t_match, matches = _best(lambda: match_episode(gt, det, cfg=cfg), repeat)
+    # The summary's kernels, timed inside one summarize call.
+    spent = {"kitti": 0.0, "nusc": 0.0}
+    originals = {"kitti": summary_module.kitti_ap, "nusc": summary_module.nusc_ap_and_errors}
+
+    def timed(name: str):  # type: ignore[no-untyped-def]
+        def call(*args, **kwargs):  # type: ignore[no-untyped-def]
+            t0 = time.perf_counter()
+            out = originals[name](*args, **kwargs)
+            spent[name] += time.perf_counter() - t0
+            return out
+        return call
+
+    t_sum = float("inf")
+    for _ in range(repeat):
+        spent.update(kitti=0.0, nusc=0.0)
+        summary_module.kitti_ap, summary_module.nusc_ap_and_errors = timed("kitti"), timed("nusc")  # type: ignore[assignment]
+        try:
+            t0 = time.perf_counter()
+            summarize(matches, cfg=cfg)  # type: ignore[arg-type]
+            t = time.perf_counter() - t0
+        finally:
+            summary_module.kitti_ap, summary_module.nusc_ap_and_errors = originals["kitti"], originals["nusc"]  # type: ignore[assignment]
+        if t < t_sum:
+            t_sum, kit, nus = t, spent["kitti"], spent["nusc"]
+    whole = t_nc + t_kc + t_nr + t_k3 + t_kb
+    return [
+        ("match: nuScenes candidates (centre distance)", t_nc),
+        ("match: KITTI candidates (near pairs, bound, BEV + 3D IoU)", t_kc),
+        ("match: nuScenes greedy + TP errors, whole range", t_nr),
+        ("match: KITTI 3D greedy + count deltas, whole range", t_k3),
+        ("match: KITTI BEV greedy + count deltas, whole range", t_kb),
+        ("match: 3 distance bins, slicing, columns", t_match - whole),
+        ("summary: KITTI curves (AP/AOS R40+R11, BEV, ID-AP)", kit),
+        ("summary: nuScenes curves (AP, TP errors, ID)", nus),
+        ("summary: grouping, NDS variants, class means, rows", t_sum - kit - nus),
+    ]
+
+
+def arrow_rows(gt: BoxSet, det: BoxSet, cfg: MetricsConfig, repeat: int) -> tuple[float, float, int]:
+    """Seconds to build the episode's ``matches`` rows and to read them back, and their count."""
+    from loopgap.pipeline.match_table import matches_from_table, matches_table, source_rows
+    from loopgap.pipeline.metrics import slice_labels
+    from loopgap.store.schemas import spec
+
+    m = match_episode(gt, det, cfg=cfg)
+    gt_rows, det_rows = source_rows(gt, m.gt, cfg), source_rows(det, m.det, cfg)
+    route = "0" if spec("matches").schema.field("route_id").type == pa.string() else 0
+    t_build, table = _best(lambda: matches_table(
+        m, episode_id="bench", model="bench", route_id=route, config_hash="0" * 16,  # type: ignore[arg-type]
+        det_rows=det_rows, gt_rows=gt_rows, gt_ids=gt_rows, cfg=cfg), repeat)
+    t_read, _ = _best(lambda: matches_from_table(table, slices=slice_labels(cfg), classes=tuple(cfg.classes)),  # type: ignore[arg-type]
+                      repeat)
+    return t_build, t_read, table.num_rows  # type: ignore[attr-defined]
+
+
 def _best(fn, repeat: int) -> tuple[float, object]:  # type: ignore[no-untyped-def]
     best, result = float("inf"), None
     for _ in range(repeat):
@@ -202,8 +284,8 @@ def main() -> None:
     sub = min(args.devkit_frames, args.frames)
     # The devkit gets the range filter its own loader applies (filter_eval_boxes: ego distance < class range),
     # so both sides see the same boxes; detection noise can push a box just past 50 m.
-    g_sub = gt.take((gt.frame_idx < sub) & (gt.dist_m < cfg.max_range_m))
-    d_sub = det.take((det.frame_idx < sub) & (det.dist_m < cfg.max_range_m))
+    g_sub = gt.take((gt.frame_idx < sub) & (gt.dist_m < _range_m(cfg)))
+    d_sub = det.take((det.frame_idx < sub) & (det.dist_m < _range_m(cfg)))
     runs = [devkit_family(g_sub, d_sub) for _ in range(max(1, min(args.repeat, 3)))]
     ref, t_dev_sub = runs[0][0], min(t for _, t in runs)  # best of a few runs, as for loopgap
     mine_sub = nuscenes_family(g_sub, d_sub, cfg)
@@ -221,6 +303,15 @@ def main() -> None:
     print(f"summarize alone ({n_rows} rows: R40 + R11, 3D + BEV, both NDS weightings): {t_sum:8.3f} s")
     rate = len(gt) / t_all
     print(f"throughput of evaluate_episode                         : {rate:,.0f} ground truths / s")
+    per_10k = 10_000 / args.frames
+    print(f"where evaluate_episode's time goes (per 10,000 frames, best of {args.repeat}):")
+    parts = breakdown(gt, det, cfg, args.repeat)
+    for name, t in parts:
+        print(f"  {name:<58}: {t * per_10k:8.3f} s")
+    print(f"  {'total':<58}: {sum(t for _, t in parts) * per_10k:8.3f} s")
+    t_build, t_read, n_rows = arrow_rows(gt, det, cfg, args.repeat)
+    print(f"match stage's matches rows ({n_rows:,}): build {t_build * per_10k:.3f} s, "
+          f"read back {t_read * per_10k:.3f} s per 10,000 frames")
     # Memory must be linear in the size of one episode: the peak of evaluate_episode on an episode and on one
     # twice as long should differ by about 2x (quadratic matching would give 4x).
     peaks = []
