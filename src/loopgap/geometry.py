@@ -88,9 +88,8 @@ BOX_SIZE: Final = slice(BOX_COLUMNS.index("l"), BOX_COLUMNS.index("h") + 1)
 
 #: Relative tolerance of the inside test (times the pair's largest box dimension, at least 1 m).
 _INSIDE_TOL = 1e-12
-#: Pairs per vectorised block: the (P, 4, 4) temporaries of 2048 pairs stay within a 1 MiB L2 cache (1.7x faster
-#: than 4096 on this project's 2-core AMD EPYC: 146k pairs in 182 vs 310 ms; 1024-1536 within 6 %; same values).
-_CHUNK = 2048
+#: Pairs per vectorised block (keeps the (P, 4, 4) temporaries in cache).
+_CHUNK = 4096
 # Box-frame corner offsets in counter-clockwise order: front-left, rear-left, rear-right, front-right.
 _CORNER_SX = np.array([0.5, -0.5, -0.5, 0.5])
 _CORNER_SY = np.array([0.5, 0.5, -0.5, -0.5])
