@@ -171,7 +171,8 @@ def kitti_ap(
 
     def total(delta: NDArrayFloat) -> NDArrayFloat:
         run: NDArrayFloat = np.concatenate([np.zeros(1), np.cumsum(delta[down])])
-        return run[top_k]
+        at: NDArrayFloat = run[top_k]
+        return at
 
     tp, fp, sim = total(d_tp), total(d_fp), total(d_sim)
     # Sums of weight deltas can leave -1e-17 where the exact value is 0.

@@ -150,6 +150,8 @@ def _grouped(slice_id: NDArrayInt, class_id: NDArrayInt, n_slices: int, n_classe
     """
     known = (slice_id >= 0) & (slice_id < n_slices) & (class_id >= 0) & (class_id < n_classes)
     key = np.where(known, slice_id * n_classes + class_id, -1)
+    if n_slices * n_classes < 2**15:
+        key = key.astype(np.int16)  # a stable sort of 16-bit keys is a radix sort (2x faster than int64's)
     order = None if bool((key[1:] >= key[:-1]).all()) else np.argsort(key, kind="stable")
     keys = key if order is None else key[order]
     return order, np.searchsorted(keys, np.arange(n_slices * n_classes + 1), side="left")
