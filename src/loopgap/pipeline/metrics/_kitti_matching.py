@@ -46,21 +46,24 @@ def _kitti_candidates_3d_bev(
     xg, yg = np.ascontiguousarray(gt.boxes[:, 0]), np.ascontiguousarray(gt.boxes[:, 1])
     xd, yd = np.ascontiguousarray(det.boxes[:, 0]), np.ascontiguousarray(det.boxes[:, 1])
     gi, di = near_pairs(keys_gt, xg, keys_det, xd, radius)
-    dx = xg[gi] - xd[di]
-    dy = yg[gi] - yd[di]
-    reach = (rg[gi] + rd[di]) * (1 + 1e-9) + 1e-9
-    near = dx * dx + dy * dy <= reach * reach
-    gi, di = gi[near], di[near]
-    a, b = gt.boxes[gi], det.boxes[di]
-    thr = thr_of_class[det.class_id[di]]
+    # np.take and one flatnonzero per mask: boolean masks and fancy row indexing are 2-4x slower.
+    dx = xg.take(gi) - xd.take(di)
+    dy = yg.take(gi) - yd.take(di)
+    reach = (rg.take(gi) + rd.take(di)) * (1 + 1e-9) + 1e-9
+    near = np.flatnonzero(dx * dx + dy * dy <= reach * reach)
+    gi, di = gi.take(near), di.take(near)
+    a, b = gt.boxes.take(gi, axis=0), det.boxes.take(di, axis=0)
+    thr = thr_of_class.take(det.class_id.take(di))
     # The exact intersection is most of the matching's cost; about half the near pairs of a scene cannot
     # reach the overlap, which a bound at a tenth of that cost shows. The others keep their order and values.
     may = _may_reach(a, b, thr)
     if not may.all():
-        gi, di, a, b, thr = gi[may], di[may], a[may], b[may], thr[may]
+        keep = np.flatnonzero(may)
+        gi, di, a, b, thr = gi.take(keep), di.take(keep), a.take(keep, axis=0), b.take(keep, axis=0), thr.take(keep)
     bev, iou = _bev_iou3d_pairs_unchecked(a, b)
-    cand, cand_bev = iou > thr, bev > thr
-    return (gi[cand], di[cand], iou[cand]), (gi[cand_bev], di[cand_bev], bev[cand_bev])
+    cand, cand_bev = np.flatnonzero(iou > thr), np.flatnonzero(bev > thr)
+    return ((gi.take(cand), di.take(cand), iou.take(cand)),
+            (gi.take(cand_bev), di.take(cand_bev), bev.take(cand_bev)))
 
 
 #: Slack of :func:`_may_reach` on the IoU: far above the error of the computed intersection (~1e-11 of the

@@ -25,12 +25,12 @@ def _nusc_candidates(
     xg, yg = np.ascontiguousarray(gt.boxes[:, 0]), np.ascontiguousarray(gt.boxes[:, 1])
     xd, yd = np.ascontiguousarray(det.boxes[:, 0]), np.ascontiguousarray(det.boxes[:, 1])
     gi, di = near_pairs(keys_gt, xg, keys_det, xd, th)
-    dx = xg[gi] - xd[di]
-    dy = yg[gi] - yd[di]
+    dx = xg.take(gi) - xd.take(di)
+    dy = yg.take(gi) - yd.take(di)
     # sqrt of the sum of squares, as np.linalg.norm in the devkit's center_distance.
     dist = np.sqrt(dx * dx + dy * dy)
-    cand = dist < th
-    return gi[cand], di[cand], dist[cand]
+    cand = np.flatnonzero(dist < th)
+    return gi.take(cand), di.take(cand), dist.take(cand)
 
 
 def _nusc_resolve(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: NDArrayInt, cdist: NDArrayFloat) -> NDArrayInt:
@@ -67,9 +67,9 @@ def _nusc_errors(gt: BoxSet, det: BoxSet, matched: NDArrayInt) -> dict[str, NDAr
     m = np.flatnonzero(matched >= 0)
     if len(m) == 0:
         return out
-    mg = matched[m]
-    g = gt.boxes[mg]
-    d = det.boxes[m]
+    mg = matched.take(m)
+    g = gt.boxes.take(mg, axis=0)  # np.take: fancy indexing of (N, 7) rows is ~4x slower
+    d = det.boxes.take(m, axis=0)
     dx, dy = d[:, 0] - g[:, 0], d[:, 1] - g[:, 1]
     out["trans_err_m"][m] = np.sqrt(dx * dx + dy * dy)
     mn = np.minimum(g[:, 3:6], d[:, 3:6])
@@ -81,6 +81,6 @@ def _nusc_errors(gt: BoxSet, det: BoxSet, matched: NDArrayInt) -> dict[str, NDAr
     period = 2 * np.pi
     diff = (g[:, 6] - d[:, 6] + period / 2) % period - period / 2
     out["orient_err_rad"][m] = np.abs(diff)
-    dv = det.velocity_mps[m] - gt.velocity_mps[mg]
+    dv = det.velocity_mps.take(m, axis=0) - gt.velocity_mps.take(mg, axis=0)
     out["vel_err_mps"][m] = np.sqrt(dv[:, 0] * dv[:, 0] + dv[:, 1] * dv[:, 1])
     return out

@@ -137,10 +137,13 @@ class BoxSet:
 
     def take(self, index: NDArrayInt | NDArrayBool) -> BoxSet:
         """The boxes selected by an index array or boolean mask."""
+        idx = np.asarray(index)
+        # One index for the five arrays, and np.take: a boolean mask or fancy index of (N, 7) rows is 2-4x slower.
+        idx = np.flatnonzero(idx) if idx.dtype == bool else idx.astype(np.intp, copy=False)
         return BoxSet(
-            frame_idx=self.frame_idx[index],
-            class_id=self.class_id[index],
-            boxes=self.boxes[index],
-            velocity_mps=self.velocity_mps[index],
-            score=self.score[index],
+            frame_idx=self.frame_idx.take(idx),
+            class_id=self.class_id.take(idx),
+            boxes=self.boxes.take(idx, axis=0),
+            velocity_mps=self.velocity_mps.take(idx, axis=0),
+            score=self.score.take(idx),
         )

@@ -357,10 +357,10 @@ def _match_slice(
 def _restrict(pairs: _Pairs, in_gt: NDArrayBool, in_det: NDArrayBool) -> _Pairs:
     """The candidate pairs with both boxes in a slice, re-indexed to the slice's boxes."""
     gi, di, value = pairs
-    keep = in_gt[gi] & in_det[di]
+    keep = np.flatnonzero(in_gt.take(gi) & in_det.take(di))
     gt_local = np.cumsum(in_gt) - 1
     det_local = np.cumsum(in_det) - 1
-    return gt_local[gi[keep]], det_local[di[keep]], value[keep]
+    return gt_local.take(gi.take(keep)), det_local.take(di.take(keep)), value.take(keep)
 
 
 def match_episode(gt: BoxSet, det: BoxSet, *, cfg: MetricsConfig) -> Matches:
@@ -397,12 +397,13 @@ def match_episode(gt: BoxSet, det: BoxSet, *, cfg: MetricsConfig) -> Matches:
     in_det = slice_masks(dist_d, d_all.class_id, cfg)
     for sid, (in_g, in_d) in enumerate(zip(in_gt, in_det, strict=True)):
         whole = sid == 0 and bool(in_g.all()) and bool(in_d.all())  # slice 0 holds every kept box
-        g, d = (g_all, d_all) if whole else (g_all.take(in_g), d_all.take(in_d))
+        i_g, i_d = np.flatnonzero(in_g), np.flatnonzero(in_d)
+        g, d = (g_all, d_all) if whole else (g_all.take(i_g), d_all.take(i_d))
         nusc = nusc_all if whole else _restrict(nusc_all, in_g, in_d)
         kitti = kitti_all if whole else _restrict(kitti_all, in_g, in_d)
         kitti_bev = bev_all if whole else _restrict(bev_all, in_g, in_d)
-        dist = (dist_g, dist_d) if whole else (dist_g[in_g], dist_d[in_d])
-        weight = (wg_all, wd_all) if whole else (wg_all[in_g], wd_all[in_d])
+        dist = (dist_g, dist_d) if whole else (dist_g.take(i_g), dist_d.take(i_d))
+        weight = (wg_all, wd_all) if whole else (wg_all.take(i_g), wd_all.take(i_d))
         det_cols, gt_cols = _match_slice(g, d, nusc, kitti, kitti_bev, dist, weight)
         for key in GT_INDEX_COLUMNS:
             det_cols[key] = np.where(det_cols[key] >= 0, det_cols[key] + gt_offset, -1)

@@ -246,8 +246,8 @@ def summarize(matches: Matches, *, cfg: MetricsConfig) -> DetectionSummary:
     # Each column is gathered once into (slice, class) groups; a group is then a view, not a masked copy.
     det_order, det_bounds = _grouped(d.slice_id, d.class_id, len(matches.slices), n_cls)
     gt_order, gt_bounds = _grouped(g.slice_id, g.class_id, len(matches.slices), n_cls)
-    det_cols = {c: getattr(d, c) if det_order is None else getattr(d, c)[det_order] for c in _DET_COLUMNS}
-    gt_weight = g.weight if gt_order is None else g.weight[gt_order]
+    det_cols = {c: getattr(d, c) if det_order is None else getattr(d, c).take(det_order) for c in _DET_COLUMNS}
+    gt_weight = g.weight if gt_order is None else g.weight.take(gt_order)
     rows: list[MetricRow] = []
     for sid, label in enumerate(matches.slices):
         per_class = []
