@@ -137,9 +137,9 @@ class BoxSet:
 
     def take(self, index: NDArrayInt | NDArrayBool) -> BoxSet:
         """The boxes selected by an index array or boolean mask."""
-        idx = np.asarray(index)
+        given = np.asarray(index)
         # One index for the five arrays, and np.take: a boolean mask or fancy index of (N, 7) rows is 2-4x slower.
-        idx = np.flatnonzero(idx) if idx.dtype == bool else idx.astype(np.intp, copy=False)
+        idx: NDArrayInt = np.flatnonzero(given) if given.dtype == bool else given.astype(np.intp, copy=False)
         return BoxSet(
             frame_idx=self.frame_idx.take(idx),
             class_id=self.class_id.take(idx),
