@@ -152,16 +152,16 @@ def kitti_ap(
         tp_idx = np.flatnonzero(pass1_tp)
         tp_order = tp_idx[devkit_order(score[tp_idx])]
     else:
-        tp_order = order[pass1_tp[order]]
-    w = np.ones(len(tp_order)) if gt_weight is None or pass1_weight is None else pass1_weight[tp_order] / scale
+        tp_order = order.take(np.flatnonzero(pass1_tp.take(order)))
+    w = np.ones(len(tp_order)) if gt_weight is None or pass1_weight is None else pass1_weight.take(tp_order) / scale
     recall = np.cumsum(w) / num_gt
-    thresholds = get_thresholds(score[tp_order], recall, num_sample_pts)
+    thresholds = get_thresholds(score.take(tp_order), recall, num_sample_pts)
     if len(thresholds) == 0:
         return KittiResult(ap=0.0, aos=0.0, ap_r11=empty_r11, aos_r11=empty_r11, precision=zeros,
                            thresholds=thresholds, has_gt=True)
     if by_score is None:
         by_score = np.argsort(score)  # sums over score >= t: the order among equal scores is irrelevant
-    s_sorted = score[by_score]
+    s_sorted = score.take(by_score)
     start = np.searchsorted(s_sorted, thresholds, side="left")
     # Totals over the detections with score >= t: running sums of the deltas from the highest score down, one
     # contiguous cumsum per count (the additions, in their order, of a suffix sum over the ascending order);
@@ -170,7 +170,7 @@ def kitti_ap(
     top_k = len(score) - start
 
     def total(delta: NDArrayFloat) -> NDArrayFloat:
-        run: NDArrayFloat = np.concatenate([np.zeros(1), np.cumsum(delta[down])])
+        run: NDArrayFloat = np.concatenate([np.zeros(1), np.cumsum(delta.take(down))])
         at: NDArrayFloat = run[top_k]
         return at
 

@@ -155,14 +155,15 @@ def nusc_ap_and_errors(
         return _no_predictions(False)
     if order is None:
         order = devkit_order(score)
-    tp_sorted = is_tp[order]
+    # np.take for the large gathers (a boolean mask once through flatnonzero): faster than fancy indexing.
+    tp_sorted = is_tp.take(order)
     if not tp_sorted.any():
         return _no_predictions(True)
-    conf = score[order]
+    conf = score.take(order)
     if weighted:
-        tp_w = tp_w_in[order]
+        tp_w = tp_w_in.take(order)
         tp = np.cumsum(np.where(tp_sorted, tp_w, 0.0))
-        fp = np.cumsum(np.where(tp_sorted, 0.0, fp_w_in[order]))
+        fp = np.cumsum(np.where(tp_sorted, 0.0, fp_w_in.take(order)))
     else:
         # Counts: the cumulative sums of ones are exact, whichever way they are formed.
         tp = np.cumsum(tp_sorted, dtype=np.float64)
@@ -176,14 +177,15 @@ def nusc_ap_and_errors(
     prec = np.interp(rec_interp, rec, prec, right=0)
     conf_interp = np.interp(rec_interp, rec, conf, right=0)
 
-    match_conf = conf[tp_sorted]
-    weights = tp_w[tp_sorted] if weighted else None
+    matched = np.flatnonzero(tp_sorted)
+    match_conf = conf.take(matched)
+    weights = tp_w.take(matched) if weighted else None
     first_ind = round(100 * min_recall) + 1
     nonzero = np.nonzero(conf_interp)[0]
     last_ind = int(nonzero[-1]) if len(nonzero) else 0
     out = {}
     # take: a column gather of a (4, N) array is ~5x faster than fancy indexing.
-    means = _cummean_rows(np.take(errors, order[tp_sorted], axis=1), weights)
+    means = _cummean_rows(np.take(errors, order.take(matched), axis=1), weights)
     for k, name in enumerate(TP_ERRORS):
         tmp = means[k]
         curve = np.interp(conf_interp[::-1], match_conf[::-1], tmp[::-1])[::-1]
