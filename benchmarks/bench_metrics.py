@@ -277,7 +277,7 @@ def main() -> None:
     t_nus, _ = _best(lambda: nuscenes_family(gt, det, cfg), args.repeat)
     t_kit, _ = _best(lambda: kitti_family(gt, det, cfg), args.repeat)
     t_kit_bev, _ = _best(lambda: kitti_3d_bev_family(gt, det, cfg), args.repeat)
-    t_all, _ = _best(lambda: evaluate_episode(gt, det, cfg=cfg), 1)
+    t_all, _ = _best(lambda: evaluate_episode(gt, det, cfg=cfg), args.repeat)
     matches = match_episode(gt, det, cfg=cfg)
     t_sum, summary = _best(lambda: summarize(matches, cfg=cfg), args.repeat)
 
