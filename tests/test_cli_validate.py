@@ -23,7 +23,8 @@ def test_every_error_and_warning_line_names_its_file(tmp_path: Path, make_episod
     res = CliRunner().invoke(cli, ["validate", str(good), str(garbage), str(truncated)])
     assert res.exit_code == 1, res.output
     lines = res.output.splitlines()
-    assert any(line.startswith(f"ok    {good} (pointpillars@80h route 3): 20 frames, ") for line in lines), lines
+    assert any(line.startswith(f"ok    {good} (pointpillars@80h, RouteScenario_3): 20 frames, ") for line in lines), \
+        lines
     i = lines.index(f"FAIL  {garbage}: 0 frames, 0 messages")
     assert lines[i + 1] == f"{garbage}: error: not an MCAP file (bad magic bytes)"
     cut = [line for line in lines if line.startswith(f"{truncated}: ")]

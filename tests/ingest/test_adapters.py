@@ -44,7 +44,7 @@ def _check(root: Path, frames: int) -> None:
     assert (car["score"], ped["score"]) == (0.9, 0.4)
     assert [r["frame_idx"] for r in rows[::2]] == list(range(frames))
     eps = open_store(root).sql("select model, route_id, source, n_frames from episodes").to_pylist()
-    assert eps == [{"model": "detA", "route_id": 4, "source": "foreign", "n_frames": frames}]
+    assert eps == [{"model": "detA", "route_id": "RouteScenario_4", "source": "foreign", "n_frames": frames}]
 
 
 def test_foxglove_protobuf(tmp_path: Path) -> None:

@@ -52,7 +52,8 @@ def test_row_counts_equal_message_contents(tmp_path: Path, logs_dir: tuple[Path,
     # Per-frame counts and LiDAR sizes line up frame by frame (first episode has LiDAR).
     w = written[0]
     rows = store.sql("select frame_idx, n_ground_truth, n_detections, n_tracks, lidar_points, lidar_bytes "
-                     "from frames where model = 'pointpillars@80h' and route_id = 0 order by frame_idx").to_pylist()
+                     "from frames where model = 'pointpillars@80h' and route_id = 'RouteScenario_0' "
+                     "order by frame_idx").to_pylist()
     assert [r["n_ground_truth"] for r in rows] == list(w.n_gt)
     assert [r["n_detections"] for r in rows] == list(w.n_det)
     assert [r["n_tracks"] for r in rows] == list(w.n_tracks)
@@ -60,7 +61,7 @@ def test_row_counts_equal_message_contents(tmp_path: Path, logs_dir: tuple[Path,
     assert all(r["lidar_bytes"] > 16 * r["lidar_points"] for r in rows)
     # Values round-trip in frame order; unknown detector velocities are null.
     det = store.table("detections").collect()
-    det = det.filter((det["model"] == "pointpillars@80h") & (det["route_id"] == 0))
+    det = det.filter((det["model"] == "pointpillars@80h") & (det["route_id"] == "RouteScenario_0"))
     np.testing.assert_array_equal(det["x_m"].to_numpy(), np.array(w.det_x))
     assert det["vx_mps"].null_count() > 0
     assert report.rows["detections"] == sum(sum(x.n_det) for x in written)

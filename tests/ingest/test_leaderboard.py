@@ -55,7 +55,8 @@ def results_json() -> dict[str, Any]:
 def test_parse_one_row_per_record_with_collisions_summed() -> None:
     table, summary = parse_leaderboard(results_json(), "r.json", "pp@1", "h", 0)
     rows = table.to_pylist()
-    assert [(r["route_id"], r["repetition"]) for r in rows] == [(0, 0), (1, 0), (0, 1)]
+    assert [(r["route_id"], r["repetition"]) for r in rows] == [("RouteScenario_0", 0), ("RouteScenario_1", 0),
+                                                                ("RouteScenario_0", 1)]
     assert [r["collisions"] for r in rows] == [1, 2, 0]
     assert rows[1]["collisions_static"] == 1 and rows[1]["blocked"] == 1
     assert rows[1]["driving_score"] == 16.25 and rows[1]["route_completion"] == 50.0
@@ -79,9 +80,10 @@ def test_import_matches_ingested_episodes(tmp_path: Path, make_episode: Any) -> 
     rows = store.sql("select o.route_id, o.repetition, o.episode_id = e.episode_id as matched, o.collisions "
                      "from outcomes o left join episodes e on o.episode_id = e.episode_id "
                      "where o.origin = 'leaderboard' order by o.route_id, o.repetition").to_pylist()
-    assert rows == [{"route_id": 0, "repetition": 0, "matched": True, "collisions": 1},
-                    {"route_id": 0, "repetition": 1, "matched": None, "collisions": 0},
-                    {"route_id": 1, "repetition": 0, "matched": None, "collisions": 2}]
+    # The log's route index 0 and the leaderboard's RouteScenario_0 are one route (loopgap.routes).
+    assert rows == [{"route_id": "RouteScenario_0", "repetition": 0, "matched": True, "collisions": 1},
+                    {"route_id": "RouteScenario_0", "repetition": 1, "matched": None, "collisions": 0},
+                    {"route_id": "RouteScenario_1", "repetition": 0, "matched": None, "collisions": 2}]
     assert store.sql("select distinct model from outcomes").to_pylist() == [{"model": "pointpillars@80h"}]
     lb = next(f for f in report.files if f.kind == "leaderboard")
     assert "DS 58.750" in lb.notes[0] and "1 of 3 records matched" in lb.notes[1]
@@ -99,3 +101,47 @@ def test_model_flag_and_bad_records(tmp_path: Path) -> None:
     assert [f.action for f in bad.files] == ["quarantined", "quarantined"]
     assert "record 1: route_id 'Route7'" in bad.files[0].error
     assert "not valid JSON" in bad.files[1].error
+
+
+def test_string_route_ids_end_to_end_with_the_leaderboard(tmp_path: Path, make_episode: Any) -> None:
+    """Logs named by the leaderboard's route names, and one by an eval set's name: the leaderboard's records
+    pair with the logs of the same name, the outcome view has one row per episode, and every loopgap listing
+    sorts the routes naturally (RouteScenario_2 before RouteScenario_10), joins included."""
+    from loopgap.config import AppConfig
+    from loopgap.pipeline.runner import recompute
+    from loopgap.queries import run_named
+
+    model_dir = tmp_path / "runs" / "pointpillars@80h"
+    model_dir.mkdir(parents=True)
+    for k, route in enumerate(("RouteScenario_10", "RouteScenario_2", "route_a")):
+        make_episode(model_dir / f"ep{k}.mcap", route_id=route, seed=k, driving_score=10.0 * (k + 1))
+    doc = results_json()
+    doc["_checkpoint"]["records"] = [
+        {**_record(0, 0, 30.0, 100.0, 0.3, collisions_vehicle=2), "route_id": "RouteScenario_10"},
+        {**_record(0, 1, 70.0, 100.0, 0.7), "route_id": "RouteScenario_2_rep0"},
+        {**_record(0, 2, 90.0, 100.0, 0.9), "route_id": "RouteScenario_2_rep1"},  # no such log
+    ]
+    (model_dir / "results.json").write_text(json.dumps(doc))
+    root = tmp_path / "store"
+    ingest_paths([tmp_path / "runs"], root)
+    store = open_store(root)
+    rows = store.sql("select o.route_id, o.repetition, o.episode_id is not null as matched, o.driving_score "
+                     "from outcomes o where o.origin = 'leaderboard' "
+                     "order by route_key(o.route_id), o.repetition").to_pylist()
+    assert rows == [{"route_id": "RouteScenario_2", "repetition": 0, "matched": True, "driving_score": 70.0},
+                    {"route_id": "RouteScenario_2", "repetition": 1, "matched": False, "driving_score": 90.0},
+                    {"route_id": "RouteScenario_10", "repetition": 0, "matched": True, "driving_score": 30.0}]
+    # One outcome per episode: the leaderboard's over the log's; route_a has only its log's.
+    won = store.sql("select e.route_id, o.origin, o.driving_score from episodes e join outcome o "
+                    "using (model, route_id, repetition) order by route_key(e.route_id)").to_pylist()
+    assert won == [{"route_id": "RouteScenario_2", "origin": "leaderboard", "driving_score": 70.0},
+                   {"route_id": "RouteScenario_10", "origin": "leaderboard", "driving_score": 30.0},
+                   {"route_id": "route_a", "origin": "log", "driving_score": 30.0}]
+    report = recompute(root, AppConfig(), jobs=1)
+    assert report.computed == 3
+    per_route = run_named(root, "metric_vs_ds", {"metric": "AP", "class": "all", "distance_bin": "all"})
+    assert per_route.column("route_id").to_pylist() == ["RouteScenario_2", "RouteScenario_10", "route_a"]
+    assert per_route.column("DS").to_pylist() == [70.0, 30.0, 30.0]
+    worst = run_named(root, "worst_routes", {"n": 3})
+    assert worst.column("route_id").to_pylist() == ["RouteScenario_10", "route_a", "RouteScenario_2"], \
+        "DS 30 twice: natural order breaks the tie"

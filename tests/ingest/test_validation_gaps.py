@@ -92,7 +92,8 @@ CASES: dict[str, tuple[Callable[[Messages], None] | None, dict[str, str], int, s
     **{f"hz_{v}": (None, {"hz": v}, 0, f"metadata record 'loopgap.episode': bad or missing key 'hz' = '{v}' "
                    "(must be a finite number > 0)") for v in ("nan", "inf", "0", "-10")},
     **{f"negative_{k}": (None, {k: "-1"}, 0, f"metadata record 'loopgap.episode': bad or missing key '{k}' = '-1' "
-                         f"(must be an integer >= {1 if k == 'contract_version' else 0})")
+                         + ("(must be a string or an integer >= 0, got -1)" if k == "route_id" else
+                            f"(must be an integer >= {1 if k == 'contract_version' else 0})"))
        for k in ("route_id", "repetition", "contract_version")},
     "fractional_frame": (_set(c.EGO_STATE.topic, 2, "frame_idx", 2.5), {}, 0,
                          "message does not match its schema: /ego/state field 'frame_idx': expected integers"),

@@ -39,10 +39,10 @@ def _assert_same(a: Matches, b: Matches) -> None:
             assert u.tobytes() == v.tobytes(), (side, f.name)
 
 
-def _one_episode(root: Path) -> tuple[str, str, int]:
+def _one_episode(root: Path) -> tuple[str, str, str]:
     eps = open_store(root).table("episodes").sort("model", "route_id").collect()
     eid, model, route = eps.select("episode_id", "model", "route_id").row(eps.height - 1)
-    return eid, model, int(route)
+    return eid, model, route
 
 
 def test_rows_agree_with_the_kernels_evidence(recomputed: tuple[Path, RecomputeReport]) -> None:
@@ -128,7 +128,7 @@ def test_edge_cases_round_trip(case: str) -> None:
 
     classes = ["car", "pedestrian", "bicycle" if case == "unevaluated" else "car"]
     gt_cls = [classes[i % 3] for i in range(n_gt)]
-    gt = _table({"episode_id": ["e"] * n_gt, "model": ["m"] * n_gt, "route_id": [0] * n_gt, "frame_idx": frames_gt,
+    gt = _table({"episode_id": ["e"] * n_gt, "model": ["m"] * n_gt, "route_id": ["r"] * n_gt, "frame_idx": frames_gt,
                  "timestamp_ns": frames_gt, "id": np.arange(n_gt) + 100, "class": gt_cls, **boxes(n_gt)},
                 "ground_truth")
     det_b = boxes(n_det)
@@ -137,10 +137,11 @@ def test_edge_cases_round_trip(case: str) -> None:
         det_b["x_m"][:k] = gt.column("x_m").to_numpy()[:k] + 0.1  # type: ignore[index]
         det_b["y_m"][:k] = gt.column("y_m").to_numpy()[:k]  # type: ignore[index]
         frames_det[:k] = frames_gt[:k]
-    det = _table({"episode_id": ["e"] * n_det, "model": ["m"] * n_det, "route_id": [0] * n_det,
+    det = _table({"episode_id": ["e"] * n_det, "model": ["m"] * n_det, "route_id": ["r"] * n_det,
                   "frame_idx": frames_det, "timestamp_ns": frames_det, "class": [classes[i % 3] for i in range(n_det)],
                   "score": rng.uniform(0.1, 1.0, n_det), **det_b}, "detections")
-    rows = stages.match_stage(episode_id="e", model="m", route_id=0, ground_truth=gt, detections=det, cfg=CFG)
+    rows = stages.match_stage(episode_id="e", model="m", route_id="r", ground_truth=gt,
+                              detections=det, cfg=CFG)
     assert rows.schema == spec("matches").schema
     want = match_episode(stages.box_set(gt, CFG, scored=False), stages.box_set(det, CFG, scored=True), cfg=CFG)
     _assert_same(stages.stored_matches(rows, CFG), want)

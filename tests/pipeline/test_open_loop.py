@@ -261,7 +261,8 @@ def test_truncated_episodes_leave_model_metrics_and_are_counted(recomputed: tupl
 
     inputs: dict[str, Any] = _store_inputs(store, stage("aggregate").inputs, pipeline_cfg, {})
     episodes = inputs["episodes"]
-    victim = episodes.filter((pl.col("model") == MODELS[1]) & (pl.col("route_id") == 0))["episode_id"][0]
+    victim = episodes.filter((pl.col("model") == MODELS[1])
+                             & (pl.col("route_id") == "RouteScenario_0"))["episode_id"][0]
     marked = episodes.with_columns(
         pl.when(pl.col("episode_id") == victim).then(True).otherwise(pl.col("truncated")).alias("truncated"),
         pl.when(pl.col("episode_id") == victim).then(pl.lit("incomplete")).otherwise(pl.col("status")).alias("status"))

@@ -32,9 +32,11 @@ def _episode_metrics(store_root: Path, model: str) -> dict[tuple[str, str, str],
 
     cfg = AppConfig().metrics
     # The pipeline's own two stages: match, then the metrics summarised from the stored matches.
-    matches = stages.match_stage(episode_id=eid, model=model, route_id=0, ground_truth=part("ground_truth").to_arrow(),
+    matches = stages.match_stage(episode_id=eid, model=model, route_id="RouteScenario_0",
+                                 ground_truth=part("ground_truth").to_arrow(),
                                  detections=part("detections").to_arrow(), cfg=cfg)
-    rows = pl.from_arrow(stages.metrics_stage(episode_id=eid, model=model, route_id=0, matches=matches,
+    rows = pl.from_arrow(stages.metrics_stage(episode_id=eid, model=model, route_id="RouteScenario_0",
+                                              matches=matches,
                                               waypoints=part("waypoints").to_arrow(), cfg=cfg))
     assert isinstance(rows, pl.DataFrame)
     return {(r["metric"], r["class"], r["distance_bin"]): r["value"] for r in rows.iter_rows(named=True)}

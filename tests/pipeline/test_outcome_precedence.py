@@ -14,6 +14,7 @@ from urllib.parse import unquote
 import pandas as pd
 import polars as pl
 import pyarrow as pa
+import pyarrow.compute
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
@@ -93,7 +94,7 @@ def test_log_outcome_plus_two_leaderboard_runs_give_one_outcome_the_newest_run(s
     assert dup.num_rows == 0, "exactly one outcome row per (model, route, repetition)"
     won = store.sql("select route_id, source, driving_score, candidates from outcome where model = 'm0@72h' "
                     "order by route_id").to_pylist()
-    assert won == [{"route_id": r, "source": "leaderboard", "driving_score": ds, "candidates": 3}
+    assert won == [{"route_id": f"RouteScenario_{r}", "source": "leaderboard", "driving_score": ds, "candidates": 3}
                    for r, ds in ((0, 40.0), (1, 50.0), (2, 60.0))]
     # The aggregates choose by the same rule as the view users query.
     view = store.sql("select model, route_id, repetition, source_id from outcome order by all")
@@ -125,7 +126,8 @@ def test_a_rerun_log_replaces_the_old_one_and_its_outcome_counts(tmp_path: Path,
                                  "recorded_at": datetime.fromtimestamp(T0 + 3600, UTC)}]
 
 
-_KEYS = st.tuples(st.sampled_from(["m0", "m1"]), st.integers(0, 1), st.integers(0, 1))
+_KEYS = st.tuples(st.sampled_from(["m0", "m1"]), st.sampled_from(["RouteScenario_2", "RouteScenario_10"]),
+                  st.integers(0, 1))
 _ROW = st.tuples(_KEYS, st.sampled_from(["log", "leaderboard"]), st.integers(0, 3), st.sampled_from("abcdef"),
                  st.floats(0, 100))
 
@@ -165,6 +167,63 @@ def test_choose_outcomes_follows_the_documented_rule(rows: list[tuple[Any, ...]]
     assert choose_outcomes(df.reverse()).equals(got), "independent of row order"
 
 
+def _integer_routes(t: pa.Table) -> pa.Table:
+    """A table as store schema 2 and older held it: the route as the integer index (RouteScenario_N -> N)."""
+    i = t.schema.get_field_index("route_id")
+    index = pa.compute.cast(pa.compute.replace_substring(t.column(i), "RouteScenario_", ""), pa.int32())
+    return t.set_column(i, pa.field("route_id", pa.int32()), index)
+
+
+def test_a_version_2_store_gets_string_route_ids_in_place(study_store: Path, pipeline_cfg: Any) -> None:
+    """Schema 3 made route ids strings: a packed, recomputed v2 store is rewritten in place (every file, loose or
+    pack, row groups and pack footers kept), nothing is recomputed, and every row reads as before."""
+    from loopgap.store import packs
+    from loopgap.store.schemas import TABLES
+
+    recompute(study_store, pipeline_cfg)
+    packs.compact(study_store, min_loose=1)
+    store = open_store(study_store)
+    before = {t: store.table(t).collect() for t in TABLES}
+    members = {t: {m: packs.read(loc, t).to_pylist() for m, loc in packs.locations(study_store, t).items()}
+               for t in packs.PACKED_TABLES}
+    groups = {}
+    for t in TABLES:
+        for path in table_files(study_store, t):
+            f = pq.ParquetFile(path)
+            if "route_id" not in f.schema_arrow.names:
+                continue
+            groups[path] = [f.metadata.row_group(g).num_rows for g in range(f.metadata.num_row_groups)]
+            footer = f.metadata.metadata
+            w = pq.ParquetWriter(path.with_suffix(".v2"), _integer_routes(f.schema_arrow.empty_table()).schema)
+            for g in range(f.metadata.num_row_groups):
+                w.write_table(_integer_routes(f.read_row_group(g)))
+            w.add_key_value_metadata({k: v for k, v in footer.items() if k != b"ARROW:schema"})
+            w.close()
+            path.with_suffix(".v2").replace(path)
+    manifest = Manifest(study_store)
+    for e in manifest.entries.values():
+        manifest.put(type(e)(**{**e.__dict__, "schema_version": 2}))
+        raw = json.loads((study_store / "manifest" / f"{e.source_id}.json").read_text())
+        if isinstance(raw.get("route_id"), str):  # as v2 wrote it: the index
+            raw["route_id"] = int(raw["route_id"].removeprefix("RouteScenario_"))
+            (study_store / "manifest" / f"{e.source_id}.json").write_text(json.dumps(raw))
+    assert "written by store schema v2 (this loopgap writes v3: string route ids" in \
+        store_status(study_store, pipeline_cfg).upgrade
+    done = recompute(study_store, pipeline_cfg)
+    assert (done.upgraded, done.computed) == (len(manifest.entries), 0)
+    store = open_store(study_store)
+    for t in TABLES:
+        assert store.table(t).collect().equals(before[t]), t
+    for t in packs.PACKED_TABLES:
+        assert {m: packs.read(loc, t).to_pylist() for m, loc in packs.locations(study_store, t).items()} == \
+            members[t], t
+    for path, sizes in groups.items():
+        meta = pq.ParquetFile(path).metadata
+        assert [meta.row_group(g).num_rows for g in range(meta.num_row_groups)] == sizes, path
+    assert {e.route_id for e in Manifest(study_store).entries.values() if e.route_id} <= \
+        set(before["episodes"]["route_id"].to_list())
+
+
 def test_a_version_1_store_is_upgraded_not_read_with_nulls(study_store: Path, pipeline_cfg: Any) -> None:
     """A store written before outcomes.recorded_at: read-only commands refuse it with one line, recompute
     (like ingest) fills the column from the manifest's mtime_ns and marks the entries current."""
@@ -173,10 +232,11 @@ def test_a_version_1_store_is_upgraded_not_read_with_nulls(study_store: Path, pi
         path = part_path(study_store, "outcomes", e.source_id, {"model": e.model or ""})
         pq.write_table(pq.read_table(path).drop_columns(["recorded_at"]), path)  # the v1 layout
         manifest.put(type(e)(**{**e.__dict__, "schema_version": 1}))
-    # v1 also kept the partition column inside every file, beside the model=<m> directory name.
+    # v1 also kept the partition column inside every file, beside the model=<m> directory name, and, like v2,
+    # the route as an integer index.
     for table in BASE_TABLES:
         for path in table_files(study_store, table):
-            t = pq.read_table(path)
+            t = _integer_routes(pq.read_table(path))
             model = unquote(path.parent.name.partition("=")[2])
             pq.write_table(t.add_column(0, "model", pa.array([model] * t.num_rows, pa.string())), path)
     with pytest.raises(QueryError, match="schema v1.*upgrade the store in place"):
@@ -190,7 +250,9 @@ def test_a_version_1_store_is_upgraded_not_read_with_nulls(study_store: Path, pi
     done = recompute(study_store, pipeline_cfg)
     assert done.upgraded == 15
     after = Manifest(study_store)
-    assert {x.schema_version for x in after.entries.values()} == {2}
+    assert {x.schema_version for x in after.entries.values()} == {3}
+    assert open_store(study_store).sql("select distinct route_id from episodes order by route_key(route_id)"
+                                       ).column(0).to_pylist()[:2] == ["RouteScenario_0", "RouteScenario_1"]
     rows = open_store(study_store).table("outcomes").collect()
     assert rows["recorded_at"].null_count() == 0
     want = {x.source_id: datetime.fromtimestamp(x.mtime_ns // 1000 / 1e6, UTC) for x in after.entries.values()}

@@ -21,7 +21,8 @@ from loopgap.store.schemas import TABLES
 
 CFG = AppConfig(correlate=CorrelateConfig(n_resamples=200))
 DOC = Path(__file__).resolve().parents[2] / "docs" / "architecture.md"
-EPISODES = pl.DataFrame({"episode_id": ["b", "a", "c"], "model": ["m1", "m0", "m0"], "route_id": [0, 0, 1]})
+EPISODES = pl.DataFrame({"episode_id": ["b", "a", "c"], "model": ["m1", "m0", "m0"],
+                         "route_id": ["RouteScenario_0", "RouteScenario_0", "RouteScenario_1"]})
 
 
 def test_docs_architecture_shows_the_stage_and_table_registries() -> None:

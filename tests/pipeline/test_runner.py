@@ -75,7 +75,7 @@ def test_episode_rows_equal_the_kernel_on_the_log_itself(recomputed: tuple[Path,
                                 cfg=CFG.metrics).as_dict()
     store = open_store(study_store)
     got = (store.table("episode_metrics")
-           .filter((pl.col("model") == "m2@72h") & (pl.col("route_id") == 1)).collect())
+           .filter((pl.col("model") == "m2@72h") & (pl.col("route_id") == "RouteScenario_1")).collect())
     assert got.height > 0
     for row in got.filter(~pl.col("metric").is_in(["ADE", "FDE"])).iter_rows(named=True):
         want = expected[(row["metric"], row["class"], row["distance_bin"])]
@@ -89,7 +89,7 @@ def test_ade_fde_from_the_logged_plans(recomputed: tuple[Path, RecomputeReport])
     study_store = recomputed[0]
     store = open_store(study_store)
     rows = store.sql_polars("select model, metric, value from episode_metrics where metric in ('ADE', 'FDE') "
-                            "and route_id = 0")
+                            "and route_id = 'RouteScenario_0'")
     got = {(r["model"], r["metric"]): r["value"] for r in rows.iter_rows(named=True)}
     # The perception plan is the ground-truth plan shifted by noise * (k % 3) in x at every waypoint,
     # so ADE = FDE = noise * mean(k % 3 for k in 0..19) = noise * (7 * 0 + 7 * 1 + 6 * 2) / 20 = noise * 0.95.
@@ -153,8 +153,8 @@ def test_incomplete_and_outcome_less_episodes_are_excluded(study_store: Path, tm
     recompute(study_store, CFG)
     study = build_study(study_store, CFG)
     assert [(e.model, e.route, e.reason) for e in study.aggregates.excluded] == [
-        ("m4@72h", "3", "no outcome")]
-    rows = open_store(study_store).table("episode_metrics").filter(pl.col("route_id") == 3).collect()
+        ("m4@72h", "RouteScenario_3", "no outcome")]
+    rows = open_store(study_store).table("episode_metrics").filter(pl.col("route_id") == "RouteScenario_3").collect()
     assert rows.height > 0, "its offline metrics are still computed"
     assert study.aggregates.models.n_models == 5
 

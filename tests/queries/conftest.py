@@ -27,6 +27,9 @@ from loopgap.store import TABLES, write_table
 MODELS = ("a@1", "b@2")
 EPISODES = (("a@1", 0, 0), ("a@1", 1, 0), ("a@1", 2, 0), ("a@1", 2, 1), ("b@2", 0, 0), ("b@2", 1, 0),
             ("b@2", 2, 0))
+#: Route ids by the index EPISODES uses: names whose natural order (2, 9, 10) is not their text order, so
+#: that every query's ORDER BY route_key(route_id) is checked against route_order() in the tests.
+ROUTES = ("RouteScenario_2", "RouteScenario_10", "RouteScenario_9")
 HZ = 10.0
 N_FRAMES = 40
 START_NS = 1_000_000_000
@@ -52,7 +55,7 @@ def _episode(rng: np.random.Generator, model: str, route: int, rep: int, eid: st
              bev_rng: np.random.Generator) -> dict[str, list[dict]]:
     rows: dict[str, list[dict]] = {t: [] for t in ("frames", "ground_truth", "detections", "matches", "tracks",
                                                     "events")}
-    base = {"episode_id": eid, "model": model, "route_id": route}
+    base = {"episode_id": eid, "model": model, "route_id": ROUTES[route]}
     speed = rng.uniform(0.0, 10.0, N_FRAMES)
     speed[rng.random(N_FRAMES) < 0.2] = 0.3  # some braking at a standstill
     brake = rng.choice([0.0, 0.3, 0.6, 1.0], N_FRAMES)
@@ -133,7 +136,7 @@ def _episode(rng: np.random.Generator, model: str, route: int, rep: int, eid: st
 
 def _outcome(model: str, route: int, rep: int, eid: str | None, origin: str, source_id: str, at: datetime,
              ds: float, rc: float, collisions: int) -> dict:
-    return {"episode_id": eid, "model": model, "route_id": route, "repetition": rep, "origin": origin,
+    return {"episode_id": eid, "model": model, "route_id": ROUTES[route], "repetition": rep, "origin": origin,
             "source_id": source_id, "recorded_at": at, "status": "Completed" if rc == 100 else "Failed",
             "driving_score": ds, "route_completion": rc, "infraction_penalty": ds / rc,
             "collisions_vehicle": collisions, "collisions_pedestrian": 0, "collisions_static": 0,
@@ -157,7 +160,7 @@ def build(root: Path, seed: int = 13) -> Fixture:
     for k, (model, route, rep) in enumerate(EPISODES):
         eid = f"{model[0]}{route}{rep}" + "0" * 61
         rows = _episode(rng, model, route, rep, eid, bev_rng)
-        rows["episodes"] = [{"episode_id": eid, "model": model, "route_id": route, "town": "Town05",
+        rows["episodes"] = [{"episode_id": eid, "model": model, "route_id": ROUTES[route], "town": "Town05",
                              "repetition": rep, "hz": HZ, "detector": model.split("@")[0], "planner": "p",
                              "source": "test", "seed": k, "contract_version": 1, "status": "ok",
                              "truncated": False, "has_outcome": True, "n_frames": N_FRAMES,
@@ -173,7 +176,7 @@ def build(root: Path, seed: int = 13) -> Fixture:
                 _outcome(model, route, rep, eid, "leaderboard", "f" * 64, t0 + timedelta(days=2), 12.5, 50.0, 3),
                 _outcome(model, route, rep, eid, "leaderboard", "e" * 64, t0 + timedelta(days=1), 99.0, 100.0, 0)]
         rows["episode_metrics"] = [
-            {"episode_id": eid, "model": model, "route_id": route, "metric": metric, "class": cls,
+            {"episode_id": eid, "model": model, "route_id": ROUTES[route], "metric": metric, "class": cls,
              "distance_bin": b, "value": float(rng.uniform()), "config_hash": "c"}
             for metric in ("NDS", "AP", "ID-NDS") for cls in ("all", "car", "pedestrian")
             for b in ("all", "0-20m", "20-40m")]

@@ -15,6 +15,7 @@ import pytest
 from polars.testing import assert_frame_equal
 
 from loopgap.queries import catalog, run_named
+from loopgap.routes import route_order
 
 COLLISION = pl.col("type").str.starts_with("collision")
 
@@ -63,7 +64,7 @@ def test_outcomes_per_model(named_store: Any) -> None:
     rows = {r["model"]: r for r in result.to_pylist()}
     assert (rows["a@1"]["episodes"], rows["b@2"]["episodes"], rows["b@2"]["from_leaderboard"]) == (4, 3, 1)
     logs_b = named_store.tables["outcomes"].filter(pl.col("model") == "b@2", pl.col("origin") == "log",
-                                                   pl.col("route_id") != 1)
+                                                   pl.col("route_id") != "RouteScenario_10")  # conftest ROUTES[1]
     assert rows["b@2"]["DS"] == pytest.approx((logs_b["driving_score"].sum() + 12.5) / 3)
     only_b = run_named(named_store.root, "outcomes_per_model", {"model": "b@2"})
     _same(only_b, expected.filter(pl.col("model") == "b@2"))
@@ -100,7 +101,7 @@ def test_worst_routes(named_store: Any) -> None:
         pl.col("route_completion").mean().alias("RC"), pl.col("infraction_penalty").mean().alias("IS"),
         pl.col("collisions").sum(), pl.col("status").unique().sort().str.join("; "),
         pl.col("origin").unique().sort().str.join(", ").alias("source"))
-    expected = (per_route.sort("model", "DS", "route_id")
+    expected = (per_route.sort(["model", "DS", *route_order()])
                 .with_columns(pl.int_range(1, pl.len() + 1).over("model").alias("rank"))
                 .filter(pl.col("rank") <= 2)
                 .select("model", "rank", "route_id", "repetitions", "DS", "RC", "IS", "collisions", "status",
@@ -120,7 +121,7 @@ def test_metric_vs_ds(named_store: Any) -> None:
                     on=["model", "route_id", "repetition"]))
     expected = joined.group_by("model", "route_id").agg(
         pl.len().alias("episodes"), pl.col("metric").first(), pl.col("value").mean(),
-        pl.col("driving_score").mean().alias("DS")).sort("model", "route_id")
+        pl.col("driving_score").mean().alias("DS")).sort(["model", *route_order()])
     params = {"metric": "AP", "class": "car", "distance_bin": "0-20m"}
     _same(run_named(named_store.root, "metric_vs_ds", params), expected)
 
@@ -186,7 +187,7 @@ def test_corridor_false_positives(named_store: Any) -> None:
     params = {"min_brake": "0.8", "min_speed_mps": "2", "half_width_m": "1.0", "ahead_m": "25",
               "protocol": "kitti"}
     _same(run_named(named_store.root, "corridor_false_positives", params),
-          expected.sort("model", "route_id", "episode_id", "frame_idx", "x_m"))
+          expected.sort(["model", *route_order(), "episode_id", "frame_idx", "x_m"]))
 
 
 def test_track_age(named_store: Any) -> None:
@@ -254,4 +255,4 @@ def test_collision_actor_detections(named_store: Any) -> None:
                                                     "mean_iou": pl.Float64, "mean_center_dist_m": pl.Float64})
     assert expected.filter(pl.col("frames_detected") > 0).height > 0
     result = run_named(named_store.root, "collision_actor_detections", {"window_s": 1.5, "protocol": "kitti"})
-    _same(result, expected.sort("model", "route_id", "episode_id", "collision_frame", "actor_id"))
+    _same(result, expected.sort(["model", *route_order(), "episode_id", "collision_frame", "actor_id"]))

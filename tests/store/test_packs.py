@@ -275,9 +275,9 @@ def _matches_part(rng: np.random.Generator, eid: str, *, interleaved: bool) -> p
             cols[f.name] = pa.array([k[0] for k in keys], f.type)
         elif f.name == "distance_bin":
             cols[f.name] = pa.array([k[1] for k in keys], f.type)
-        elif f.name in ("episode_id", "model", "config_hash", "side", "class"):
-            value = {"episode_id": eid, "model": "pp@1", "config_hash": "c" * 16, "side": "detection",
-                     "class": "car"}[f.name]
+        elif f.name in ("episode_id", "model", "route_id", "config_hash", "side", "class"):
+            value = {"episode_id": eid, "model": "pp@1", "route_id": "RouteScenario_1", "config_hash": "c" * 16,
+                     "side": "detection", "class": "car"}[f.name]
             cols[f.name] = pa.array([value] * n, f.type)
         elif pa.types.is_boolean(f.type):
             cols[f.name] = pa.array(rng.random(n) < 0.5, f.type)

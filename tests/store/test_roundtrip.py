@@ -25,7 +25,7 @@ finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 def test_detections_round_trip(n: int, data: st.DataObject) -> None:
     cols = {
         "episode_id": ["e" * 64] * n, "model": [data.draw(st.text(min_size=1, max_size=12))] * n,
-        "route_id": pa.array([7] * n, pa.int32()),
+        "route_id": ["RouteScenario_7"] * n,
         "frame_idx": data.draw(st.lists(st.integers(0, 2**40), min_size=n, max_size=n)),
         "timestamp_ns": data.draw(st.lists(st.integers(0, 2**62), min_size=n, max_size=n)),
         "class": data.draw(st.lists(st.sampled_from(["car", "pedestrian"]), min_size=n, max_size=n)),
@@ -55,7 +55,7 @@ def test_compression_goes_where_it_pays(tmp_path: Path) -> None:
     # skip it, every other column is compressed.
     n = 500
     rng = np.random.default_rng(0)
-    cols = {"episode_id": ["e" * 64] * n, "model": ["m"] * n, "route_id": pa.array([7] * n, pa.int32()),
+    cols = {"episode_id": ["e" * 64] * n, "model": ["m"] * n, "route_id": ["RouteScenario_7"] * n,
             "frame_idx": np.arange(n), "timestamp_ns": np.arange(n) * 100, "class": ["car"] * n,
             **{name: rng.normal(size=n) for name in ("x_m", "y_m", "z_m", "length_m", "width_m", "height_m",
                                                        "yaw_rad", "score", "vx_mps", "vy_mps")}}
@@ -77,7 +77,7 @@ def test_encode_parquet_gives_the_bytes_write_parquet_writes(tmp_path: Path) -> 
 
     n = 50
     table = conform(pa.table({
-        "episode_id": ["e" * 64] * n, "model": ["m"] * n, "route_id": pa.array([7] * n, pa.int32()),
+        "episode_id": ["e" * 64] * n, "model": ["m"] * n, "route_id": ["RouteScenario_7"] * n,
         "frame_idx": np.arange(n), "timestamp_ns": np.arange(n) * 100, "class": ["car"] * n,
         **{c: np.linspace(0.1, 2.0, n) for c in ("x_m", "y_m", "z_m", "length_m", "width_m", "height_m",
                                                    "yaw_rad", "score", "vx_mps", "vy_mps")}}), "detections")

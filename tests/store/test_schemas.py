@@ -56,11 +56,12 @@ def test_every_field_has_unit_frame_doc_and_version(name: str) -> None:
 def test_conform_casts_safely_and_refuses_the_rest() -> None:
     n = 2
     data = {f.name: pa.array([None] * n, f.type) for f in TABLES["events"].schema}
-    ok = pa.table({**data, "episode_id": ["e", "e"], "model": ["m", "m"], "route_id": pa.array([1, 2], pa.int64()),
-                   "frame_idx": [0, 1], "timestamp_ns": [0, 1], "type": ["red_light"] * 2, "actor_id": [-1, -1],
+    ok = pa.table({**data, "episode_id": ["e", "e"], "model": ["m", "m"], "route_id": ["r1", "r2"],
+                   "frame_idx": pa.array([0, 1], pa.int32()), "timestamp_ns": [0, 1], "type": ["red_light"] * 2,
+                   "actor_id": [-1, -1],
                    "x_m": [0.0, 1.0], "y_m": [0.0, 1.0], "penalty": [0.7, 1.0], "description": ["", ""]})
     out = conform(ok.select(list(reversed(ok.schema.names))), "events")
-    assert out.schema == TABLES["events"].schema  # order, int64 -> int32 and metadata restored
+    assert out.schema == TABLES["events"].schema  # order, int32 -> int64 and metadata restored
     with pytest.raises(SchemaMismatchError, match="missing columns x_m"):
         conform(ok.drop_columns(["x_m"]), "events")
     with pytest.raises(SchemaMismatchError, match="unexpected columns extra"):
@@ -70,7 +71,10 @@ def test_conform_casts_safely_and_refuses_the_rest() -> None:
     with pytest.raises(SchemaMismatchError, match="nulls in a non-nullable column"):
         conform(ok.set_column(ok.schema.get_field_index("x_m"), "x_m", pa.array([1.0, None])), "events")
     with pytest.raises(SchemaMismatchError, match="cannot cast"):
-        conform(ok.set_column(ok.schema.get_field_index("route_id"), "route_id", pa.array([1, 2**40])), "events")
+        conform(ok.set_column(ok.schema.get_field_index("actor_id"), "actor_id", pa.array([1.5, 2.0])), "events")
+    # A route index is not a route id: it must go through loopgap.routes, not become the text "1".
+    with pytest.raises(SchemaMismatchError, match="column route_id: cannot cast int64 to string"):
+        conform(ok.set_column(ok.schema.get_field_index("route_id"), "route_id", pa.array([1, 2])), "events")
     with pytest.raises(SchemaMismatchError, match="unknown table"):
         conform(ok, "nope")
     # Already in the schema's order and types (the fast path): the null check still applies.

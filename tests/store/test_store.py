@@ -14,7 +14,7 @@ from loopgap.store.schemas import TABLES
 
 
 def _metrics(n: int, model: str) -> pa.Table:
-    return pa.table({"episode_id": ["e1"] * n, "model": [model] * n, "route_id": pa.array([0] * n, pa.int32()),
+    return pa.table({"episode_id": ["e1"] * n, "model": [model] * n, "route_id": ["RouteScenario_0"] * n,
                      "metric": ["AP"] * n, "class": ["car"] * n, "distance_bin": ["all"] * n,
                      "value": [0.5 + i for i in range(n)], "config_hash": ["c"] * n})
 

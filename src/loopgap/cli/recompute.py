@@ -52,7 +52,7 @@ def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, for
               f"{len(p.removed)} removed (metric config {p.config_hash})")
     if report.dry_run:
         for t in p.tasks[:20]:
-            out.print(f"  would compute {t.model} route {t.route_id} ({t.episode_id[:12]}): {', '.join(t.stages)}")
+            out.print(f"  would compute {t.model} {t.route_id} ({t.episode_id[:12]}): {', '.join(t.stages)}")
         if len(p.tasks) > 20:
             out.print(f"  ... and {len(p.tasks) - 20} more")
         # The lines after the episodes' (and the removed ones') are the store-wide stages'.

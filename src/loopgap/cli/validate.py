@@ -20,7 +20,7 @@ def report_lines(r: FileReport) -> list[Text]:
     """One file's lines: ``ok``/``FAIL`` with its model, route and counts, then one line per error and per
     warning, each starting with the file's path (``runs/a.mcap: error: missing outcome``), as a compiler
     writes them, so that ``grep error:`` or an editor's error list names the file of every line."""
-    who = f" ({r.model} route {r.route_id})" if r.model is not None else ""
+    who = f" ({r.model}, {r.route_id})" if r.model is not None else ""
     head = Text.assemble(("ok  " if r.ok else "FAIL", "green" if r.ok else "red"),
                          f"  {r.path}{who}: {r.frames} frames, {r.messages} messages")
     lines = [head]

@@ -16,6 +16,7 @@ import orjson
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from loopgap import routes
 from loopgap.errors import CorruptLogError, LogFormatError
 from loopgap.ingest.adapters import ADAPTERS, adapter_for
 from loopgap.ingest.columns import Decoded, decode_topic
@@ -74,7 +75,8 @@ def _foreign_meta(path: str) -> c.EpisodeMeta:
     """Identity of a log without a ``loopgap.episode`` record: model from its directory, route from its name."""
     p = Path(path)
     m = _ROUTE_IN_NAME.search(p.stem)
-    return c.EpisodeMeta(model=p.parent.name or "unknown", route_id=int(m.group(1)) if m else 0, town="",
+    route = routes.route_id(int(m.group(1)) if m else 0)  # the digits in its name, as an index
+    return c.EpisodeMeta(model=p.parent.name or "unknown", route_id=route, town="",
                          hz=10.0, planner="", source="foreign")
 
 
@@ -89,7 +91,7 @@ def _const(value: object, n: int, t: pa.DataType) -> pa.Array:
 def _with_keys(table: pa.Table, episode_id: str, meta: c.EpisodeMeta) -> pa.Table:
     n = table.num_rows
     keys = {"episode_id": _const(episode_id, n, pa.string()), "model": _const(meta.model, n, pa.string()),
-            "route_id": pa.array(np.full(n, meta.route_id, dtype=np.int32))}
+            "route_id": _const(meta.route_id, n, pa.string())}
     cols = {**keys, **{name: table.column(name) for name in table.schema.names if name not in keys}}
     return pa.table(cols)
 
@@ -237,7 +239,11 @@ def _sorted_payloads(raw: RawLog, topic: str) -> list[bytes]:
 
 def _build(raw: RawLog, out: EpisodeTables, episode_id: str, adapted: dict[str, str], path: str) -> None:
     meta = out.meta
-    decoded = {spec.topic: decode_topic(spec, _sorted_payloads(raw, spec.topic)) for spec in DECODED_TOPICS}
+    # The route's id comes from the metadata record (``meta``), where it is checked; the /route message's copy,
+    # a string or an older log's integer, is not parsed (the validator checks it).
+    decoded = {spec.topic: decode_topic(spec, _sorted_payloads(raw, spec.topic),
+                                        skip=frozenset({"route_id"}) if spec is c.ROUTE else frozenset())
+               for spec in DECODED_TOPICS}
     for topic, d in decoded.items():
         _check_log_times(topic, d, raw.log_times.get(topic, []))
     if raw.truncated:
@@ -406,7 +412,7 @@ def _outcome_row(outcome: pa.Table, events: pa.Table, episode_id: str, meta: c.E
         outside = int(pc.sum(pc.equal(events.column("type"), "outside_route_lanes")).as_py() or 0)
     collisions = pc.add(pc.add(row["collisions_vehicle"], row["collisions_pedestrian"]), row["collisions_static"])
     return pa.table({
-        "episode_id": [episode_id], "model": [meta.model], "route_id": pa.array([meta.route_id], pa.int32()),
+        "episode_id": [episode_id], "model": [meta.model], "route_id": pa.array([meta.route_id], pa.string()),
         "repetition": pa.array([meta.repetition], pa.int32()), "origin": ["log"], "source_id": [episode_id],
         **row, "collisions": collisions, "outside_route_lanes": pa.array([outside], pa.int64()),
     })
@@ -418,7 +424,7 @@ def _episode_row(raw: RawLog, out: EpisodeTables, episode_id: str, n_frames: int
     route_len = route.messages.column("length_m")[0].as_py() if route.num_messages else None
     vertices = int(route.lengths[0]) if route.num_messages else 0
     return pa.table({
-        "episode_id": [episode_id], "model": [m.model], "route_id": pa.array([m.route_id], pa.int32()),
+        "episode_id": [episode_id], "model": [m.model], "route_id": pa.array([m.route_id], pa.string()),
         "town": [m.town], "repetition": pa.array([m.repetition], pa.int32()), "hz": [float(m.hz)],
         "detector": [m.detector], "planner": [m.planner], "source": [m.source], "seed": [m.seed],
         "contract_version": pa.array([out.contract_version], pa.int32()), "status": [out.status],

@@ -3,10 +3,11 @@
 One row per record (FIELD-NOTES §4): ``scores.score_composed`` (DS), ``score_route`` (RC), ``score_penalty``
 (IS); the infraction counts are the lengths of the ``infractions`` lists, with #collisions =
 ``collisions_vehicle + collisions_pedestrian + collisions_layout``. The route comes from ``route_id``
-(``RouteScenario_N``, 2.x adds ``_repK``); a route seen again in the same file is the next repetition. The
-model comes from the caller (``--model``) or the file's directory name. Global figures are recomputed from
-the records (the global DS is the mean of per-route DS; per-km rates from Σ infractions / Σ km driven),
-never taken from ``global_record``, whose per-km rates are wrong in the transfuser/PlanT copies.
+(``RouteScenario_<id>``, kept whole as the route id; 2.x adds ``_repK``); a route seen again in the same file
+is the next repetition. The model comes from the caller (``--model``) or the file's directory name. Global
+figures are recomputed from the records (the global DS is the mean of per-route DS; per-km rates from
+Σ infractions / Σ km driven), never taken from ``global_record``, whose per-km rates are wrong in the
+transfuser/PlanT copies.
 
 Every row carries ``recorded_at``, the file's modification time when it was ingested: a checkpoint has no
 time of its own (``checkpoint_tools`` rewrites the whole file after each route), so of two runs of one
@@ -24,10 +25,13 @@ from typing import Any
 import orjson
 import pyarrow as pa
 
+from loopgap import routes
 from loopgap.errors import CorruptLogError
 from loopgap.ingest.outcome import with_recorded_at
 
-_ROUTE = re.compile(r"^RouteScenario_(\d+)(?:_rep(\d+))?$")
+#: ``RouteScenario_<id>`` with 2.x's ``_rep<k>``: the route id is the name without the repetition suffix, as the
+#: leaderboard names the route (loopgap.routes: a log's route index 12 reads as RouteScenario_12 and pairs).
+_ROUTE = re.compile(r"^(RouteScenario_.+?)(?:_rep(\d+))?$", re.DOTALL)
 #: outcomes column <- leaderboard infraction list.
 INFRACTIONS = {
     "collisions_vehicle": "collisions_vehicle",
@@ -92,14 +96,18 @@ def parse_leaderboard(doc: dict[str, Any], path: str, model: str, source_id: str
     cols: dict[str, list[Any]] = {k: [] for k in (
         "route_id", "repetition", "status", "driving_score", "route_completion", "infraction_penalty",
         *INFRACTIONS, "collisions", "route_length_m", "duration_s")}
-    seen: dict[int, int] = {}
+    seen: dict[str, int] = {}
     for i, rec in enumerate(records):
         if not isinstance(rec, dict):
             raise CorruptLogError(path, f"record {i}: not an object")
         m = _ROUTE.match(str(rec.get("route_id", "")))
         if m is None:
-            raise CorruptLogError(path, f"record {i}: route_id {rec.get('route_id')!r} is not 'RouteScenario_N'")
-        route = int(m.group(1))
+            raise CorruptLogError(path, f"record {i}: route_id {rec.get('route_id')!r} is not "
+                                  "'RouteScenario_<id>'")
+        try:
+            route = routes.route_id(m.group(1))
+        except routes.RouteIdError as exc:
+            raise CorruptLogError(path, f"record {i}: route_id {rec.get('route_id')!r}: {exc}") from None
         rep = int(m.group(2)) if m.group(2) is not None else seen.get(route, 0)
         seen[route] = rep + 1
         infractions = rec.get("infractions")
@@ -125,7 +133,7 @@ def parse_leaderboard(doc: dict[str, Any], path: str, model: str, source_id: str
     n = len(records)
     table = pa.table({
         "episode_id": pa.nulls(n, pa.string()), "model": [model] * n,
-        "route_id": pa.array(cols["route_id"], pa.int32()), "repetition": pa.array(cols["repetition"], pa.int32()),
+        "route_id": pa.array(cols["route_id"], pa.string()), "repetition": pa.array(cols["repetition"], pa.int32()),
         "origin": ["leaderboard"] * n, "source_id": [source_id] * n,
         **{k: v for k, v in cols.items() if k not in ("route_id", "repetition")},
     })

@@ -65,7 +65,7 @@ class FileOutcome:
     rows: dict[str, int] = field(default_factory=dict)
     size_bytes: int = 0
     model: str | None = None
-    route_id: int | None = None
+    route_id: str | None = None
     notes: tuple[str, ...] = ()
 
 

@@ -8,7 +8,10 @@ version-2 ingest records), so each such part is rewritten with it, and only then
 current version: a run killed in between leaves the entry old, and the next run rewrites the part again
 with the same value. Version 2 also keeps the partition column (``model``) out of the files, in the
 ``model=<m>`` directory names only, so every part that still holds it is rewritten without it (rows
-unchanged). Nothing else changes; episode ids and fingerprints stay, so no episode is recomputed.
+unchanged). Version 2 -> 3 made route ids strings: every file of every table with an integer ``route_id``
+is rewritten with the id the index reads as (``RouteScenario_N``, :mod:`loopgap.routes`), rows, row groups and
+pack footers unchanged, and the manifest entries' integers read as the same ids. Nothing else changes; episode
+ids and fingerprints stay, so no episode is recomputed.
 
 Commands that only read (``status``, ``report``, the store-wide stages) refuse an older store with a one-line
 message instead (:func:`outdated_message`).
@@ -21,10 +24,10 @@ from pathlib import Path
 
 from loopgap.errors import StoreError
 from loopgap.ingest.outcome import with_recorded_at
-from loopgap.store.io import commit, rewrite_without_partitions, stage
+from loopgap.store.io import commit, rewrite_route_ids, rewrite_without_partitions, stage
 from loopgap.store.layout import part_path, table_files
 from loopgap.store.manifest import Manifest, outdated, outdated_message
-from loopgap.store.schemas import DERIVED_TABLES, SCHEMA_VERSION
+from loopgap.store.schemas import DERIVED_TABLES, SCHEMA_VERSION, TABLES
 
 __all__ = ["outdated", "outdated_message", "upgrade_store"]
 
@@ -50,6 +53,16 @@ def upgrade_store(root: str | Path, manifest: Manifest | None = None) -> int:
     old = outdated(manifest)
     if not old:
         return 0
+    # Version 3: string route ids, in every file (loose or pack) first, since every later read conforms to the
+    # current schema. Each file is rewritten atomically and skipped once done, so a killed run comes back here.
+    for table in TABLES:
+        for path in table_files(root, table):
+            rewrite_route_ids(path, table)
+    v1 = [e for e in old if e.schema_version < 2]
+    if not v1:
+        for entry in old:
+            manifest.put(dataclasses.replace(entry, schema_version=SCHEMA_VERSION))
+        return len(old)
     # Derived parts have no manifest entries: those of the older layout are rewritten first, while the
     # entries still say v1, so an interrupted upgrade comes back here.
     for table in DERIVED_TABLES:
@@ -61,7 +74,7 @@ def upgrade_store(root: str | Path, manifest: Manifest | None = None) -> int:
 
     # Store(...) and not open_store: opening checks the catalog, whose outcome view needs the column added here.
     rows = Store(root).table("outcomes").collect()
-    for entry in old:
+    for entry in v1:
         if any(table == "outcomes" for table, _ in entry.parts):
             part = rows.filter(pl.col("source_id") == entry.source_id).drop("recorded_at").to_arrow()
             model = next(m for t, m in entry.parts if t == "outcomes")
@@ -73,4 +86,7 @@ def upgrade_store(root: str | Path, manifest: Manifest | None = None) -> int:
             if path.is_file():
                 rewrite_without_partitions(path, table)
         manifest.put(dataclasses.replace(entry, schema_version=SCHEMA_VERSION))
+    for entry in old:
+        if entry.schema_version >= 2:
+            manifest.put(dataclasses.replace(entry, schema_version=SCHEMA_VERSION))
     return len(old)

@@ -43,7 +43,7 @@ class Work:
     error: str = ""
     status: str = ""
     model: str | None = None
-    route_id: int | None = None
+    route_id: str | None = None
     repetition: int | None = None
     parts: list[StagedPart] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)

@@ -30,6 +30,8 @@ from typing import Final, Literal
 
 import numpy as np
 
+from loopgap import routes
+
 #: Version of the contract as a whole; written into the metadata record and the MCAP header library string.
 CONTRACT_VERSION: Final = 1
 #: MCAP header ``library`` string. Fixed (no package version) so that the writer's output is reproducible.
@@ -70,7 +72,8 @@ STATUSES: Final = (
 )
 
 DType = Literal["int", "float", "str", "bool"]
-Check = Literal["", "positive", "nonneg", "unit", "signed_unit", "angle", "class", "event", "status", "percent"]
+Check = Literal["", "positive", "nonneg", "unit", "signed_unit", "angle", "class", "event", "status", "percent",
+                "route_id"]
 
 #: How far past pi a yaw may be: (-pi, pi] has to survive the float round trip of a wrapped angle.
 ANGLE_TOLERANCE_RAD: Final = 1e-9
@@ -230,7 +233,9 @@ EGO_STATE = TopicSpec(
 ROUTE = TopicSpec(
     "/route", "loopgap.Route", 1, "episode", True, "Route polyline in the world frame with target speeds.",
     _header() + (
-        FieldSpec("route_id", "int", "1", "", "Route index (Longest6: 0-35).", check="nonneg"),
+        FieldSpec("route_id", "str", "", "", "Route id (RouteScenario_12, route_000, ...); a route index, an integer "
+                  ">= 0 as older logs hold, reads as RouteScenario_<index> (docs/log-format.md, Route ids).",
+                  check="route_id"),
         FieldSpec("town", "str", "", "", "Town (map) name."),
         FieldSpec("length_m", "float", "m", "", "Route length along the polyline.", check="positive"),
         FieldSpec("x_m", "float", "m", "world", "Polyline vertex, world x.", column=True),
@@ -350,7 +355,8 @@ class EpisodeMeta:
 
     Attributes:
         model: Detector profile name, ``<architecture>@<checkpoint>`` (e.g. ``pointpillars@36h``).
-        route_id: Route index.
+        route_id: Route id (:func:`loopgap.routes.route_id`: a route index given here, 3 or "3", is kept as
+            ``RouteScenario_3``).
         town: Town (map) name.
         repetition: Repetition index of this (model, route).
         hz: Frame rate in Hz.
@@ -361,7 +367,7 @@ class EpisodeMeta:
     """
 
     model: str
-    route_id: int
+    route_id: str
     town: str
     repetition: int = 0
     hz: float = 10.0
@@ -369,6 +375,12 @@ class EpisodeMeta:
     planner: str = "loopgap-rule"
     source: str = "loopgap-sim"
     seed: int = -1
+
+    def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "route_id", routes.route_id(self.route_id))
+        except routes.RouteIdError as exc:
+            raise ValueError(f"'route_id' = {self.route_id!r} ({exc})") from None
 
     def to_metadata(self) -> dict[str, str]:
         """The metadata record's string map."""
@@ -403,7 +415,7 @@ class EpisodeMeta:
             raise ValueError(f"'hz' = {hz!r} (must be a finite number > 0)")
         return cls(
             model=data["model"],
-            route_id=_metadata_int(data, "route_id", None, 0),
+            route_id=data["route_id"],
             town=data.get("town", ""),
             repetition=_metadata_int(data, "repetition", "0", 0),
             hz=rate,
@@ -443,7 +455,10 @@ def json_schema(spec: TopicSpec) -> dict[str, object]:
     """The JSON Schema registered for a topic (draft 2020-12, with a ``version`` keyword)."""
     props: dict[str, object] = {}
     for f in spec.fields:
-        item: dict[str, object] = {"type": _JSON_TYPES[f.dtype] if not f.nullable else [_JSON_TYPES[f.dtype], "null"]}
+        # A route id may be an older log's integer index (loopgap.routes).
+        types = [_JSON_TYPES[f.dtype], *(["integer"] if f.check == "route_id" else []),
+                 *(["null"] if f.nullable else [])]
+        item: dict[str, object] = {"type": types[0] if len(types) == 1 else types}
         desc = f.doc + (f" Unit: {f.unit}." if f.unit not in ("", "1") else "") + (
             f" Frame: {f.frame}." if f.frame else "")
         if f.column:

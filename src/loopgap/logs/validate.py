@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import orjson
 
+from loopgap import routes
 from loopgap.config import IngestConfig
 from loopgap.errors import LogFormatError, LogReadError
 from loopgap.logs import contract as c
@@ -47,7 +48,7 @@ class FileReport:
     frames: int = 0
     truncated: bool = False
     model: str | None = None
-    route_id: int | None = None
+    route_id: str | None = None
 
     @property
     def ok(self) -> bool:
@@ -223,6 +224,16 @@ def _violations(f: c.FieldSpec, values: list[Any]) -> list[tuple[str, np.ndarray
             if bad.any():
                 out.append((check.problem, bad))
         return out
+    if f.check == "route_id":
+        # A string, or the integer index of an older log (loopgap.routes); one message per episode, so a loop.
+        bad = np.zeros(n, dtype=bool)
+        problem = ""
+        for i, v in enumerate(values):
+            try:
+                routes.route_id(v)
+            except routes.RouteIdError as exc:
+                bad[i], problem = True, problem or str(exc)
+        return [(problem, bad)] if bad.any() else []
     if f.dtype == "str":
         if types != {str}:
             return [("expected strings", np.fromiter((type(v) is not str for v in values), dtype=bool, count=n))]

@@ -33,6 +33,7 @@ import numpy as np
 import orjson
 from mcap.writer import CompressionType, Writer
 
+from loopgap import routes
 from loopgap.errors import LogFormatError
 from loopgap.logs import contract as c
 
@@ -365,14 +366,15 @@ class EpisodeWriter:
         self,
         frame_idx: int,
         *,
-        route_id: int,
+        route_id: str | int,
         town: str,
         x_m: Sequence[float] | np.ndarray,
         y_m: Sequence[float] | np.ndarray,
         target_speed_mps: Sequence[float] | np.ndarray,
         length_m: float | None = None,
     ) -> None:
-        """Write the route polyline (world frame). ``length_m`` defaults to the polyline's length."""
+        """Write the route polyline (world frame). ``length_m`` defaults to the polyline's length; ``route_id``
+        is written as :func:`loopgap.routes.route_id` reads it (an index 3 as ``RouteScenario_3``)."""
         spec = c.ROUTE
         frame_idx = self._frame(spec, frame_idx)
         x = _as_float_array(spec.topic, frame_idx, "x_m", x_m, ())
@@ -389,9 +391,11 @@ class EpisodeWriter:
             raise _fail(spec.topic, frame_idx, "target_speed_mps", f"{_ROUTE_SPEED.problem} {_first(speed_bad)}")
         length = _finite(spec, frame_idx, "length_m",
                          np.hypot(np.diff(x), np.diff(y)).sum() if length_m is None else length_m)
-        if isinstance(route_id, bool) or int(route_id) < 0:
-            raise _fail(spec.topic, frame_idx, "route_id", f"must be an integer >= 0, got {route_id!r}")
-        self._emit(spec, frame_idx, {"route_id": int(route_id), "town": str(town), "length_m": length,
+        try:
+            route = routes.route_id(route_id)
+        except routes.RouteIdError as exc:
+            raise _fail(spec.topic, frame_idx, "route_id", str(exc)) from None
+        self._emit(spec, frame_idx, {"route_id": route, "town": str(town), "length_m": length,
                                      "x_m": x.tolist(), "y_m": y.tolist(), "target_speed_mps": v.tolist()})
 
     def write_ego(

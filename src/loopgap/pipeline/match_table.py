@@ -88,7 +88,7 @@ def matches_table(
     *,
     episode_id: str,
     model: str,
-    route_id: int,
+    route_id: str,
     config_hash: str,
     det_rows: NDArrayInt,
     gt_rows: NDArrayInt,
@@ -168,12 +168,10 @@ def matches_table(
     total = len(PROTOCOLS) * (n + k)
     columns: dict[str, pa.Array] = {}
     for f in schema:
-        if f.name in ("episode_id", "model", "config_hash"):
-            value = {"episode_id": episode_id, "model": model, "config_hash": config_hash}[f.name]
-            columns[f.name] = pa.array([value] * total, f.type)
-            continue
-        if f.name == "route_id":
-            columns[f.name] = pa.array(np.full(total, route_id, np.int32), f.type)
+        if f.name in ("episode_id", "model", "route_id", "config_hash"):
+            value = {"episode_id": episode_id, "model": model, "route_id": route_id,
+                     "config_hash": config_hash}[f.name]
+            columns[f.name] = pa.repeat(pa.scalar(value, f.type), total)
             continue
         parts = [_as_arrow(b[f.name], f.type) if f.name in b else pa.nulls(_len(b), f.type) for b in blocks]
         columns[f.name] = pa.concat_arrays(parts) if parts else pa.array([], f.type)

@@ -37,6 +37,7 @@ import pyarrow as pa
 from loopgap.config import AppConfig, CorrelateConfig, MetricsConfig
 from loopgap.pipeline import stages
 from loopgap.pipeline.correlations import CorrelationStudy, run_study
+from loopgap.routes import route_order
 from loopgap.store.schemas import BASE_TABLES, TABLES, spec
 
 Scope = Literal["episode", "store"]
@@ -211,7 +212,7 @@ class Task:
 
     episode_id: str
     model: str
-    route_id: int
+    route_id: str
     stages: tuple[str, ...]
     fingerprints: Mapping[str, str]
 
@@ -294,7 +295,7 @@ def plan(
     tasks = []
     ids = set()
     for eid, model, route in (episodes.select("episode_id", "model", "route_id")
-                              .sort("model", "route_id", "episode_id").iter_rows()):
+                              .sort(["model", *route_order(), "episode_id"]).iter_rows()):
         ids.add(eid)
         produced: dict[str, str] = {}
         run: list[str] = []
@@ -309,7 +310,7 @@ def plan(
                 run.append(s.name)
                 fps[s.name] = fp
         if run:
-            tasks.append(Task(eid, model, int(route), tuple(run), fps))
+            tasks.append(Task(eid, model, str(route), tuple(run), fps))
     known: set[str] = set().union(*(recorded.get(s.name, {}) for s in per_episode),
                                   *(present.get(s.output, set()) for s in per_episode))
     removed = tuple(sorted(known - ids))

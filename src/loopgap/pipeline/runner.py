@@ -46,7 +46,7 @@ from loopgap.store.io import group_starts, row_groups_of
 from loopgap.store.layout import legacy_derived_paths, table_files
 from loopgap.store.lock import store_lock
 from loopgap.store.manifest import DerivedState, Manifest
-from loopgap.store.schemas import spec
+from loopgap.store.schemas import polars_schema, spec
 
 ProgressFn = Callable[[int, int], None]
 
@@ -322,13 +322,15 @@ def store_status(root: str | Path, cfg: AppConfig) -> StoreStatus:
     for e in entries:
         by_status[e.status] = by_status.get(e.status, 0) + 1
     quarantined = tuple(sorted((e.path, e.error) for e in entries if e.status == "quarantined"))
-    episodes = _episodes(root)
-    the_plan = _plan(root, episodes, cfg) if episodes.height else None
-    rows = store.row_counts()
+    # An older store's tables read with the wrong types (integer route ids before schema 3): no plan, only the
+    # line that says to upgrade it.
     upgrade = outdated_message(store.manifest())
+    episodes = None if upgrade else _episodes(root)
+    the_plan = _plan(root, episodes, cfg) if episodes is not None and episodes.height else None
+    rows = store.row_counts()
     return StoreStatus(root, rows, by_status, quarantined, the_plan, rows.get("correlations", 0) > 0,
                        upgrade, packs.file_counts(root),
-                       None if upgrade or not rows.get("episode_metrics") else _coverage(store, episodes, cfg))
+                       None if episodes is None or not rows.get("episode_metrics") else _coverage(store, episodes, cfg))
 
 
 def _coverage(store: Store, episodes: pl.DataFrame, cfg: AppConfig) -> Coverage | None:
@@ -371,14 +373,18 @@ def recompute(
     if not root.is_dir():
         raise StoreError(root, "no such store; create it with `loopgap ingest LOGS --store ...`")
     with store_lock(root):
+        note = outdated_message(Manifest(root))
+        if dry_run and note:
+            # An older store's tables do not read as this schema's (integer route ids before v3): what would
+            # be computed is known only after the upgrade the run does first.
+            empty = pl.DataFrame(schema=polars_schema("episodes"))
+            return RecomputeReport(plan=_plan(root, empty, cfg, force=force), dry_run=True, note=note)
+        upgraded = 0 if dry_run else upgrade_store(root)
         episodes = _episodes(root)
         if episodes.is_empty():
             raise StoreError(root, "the store holds no episodes; run `loopgap ingest` first")
         if dry_run:
-            report = RecomputeReport(plan=_plan(root, episodes, cfg, force=force), dry_run=True)
-            report.note = outdated_message(Manifest(root))
-            return report
-        upgraded = upgrade_store(root)
+            return RecomputeReport(plan=_plan(root, episodes, cfg, force=force), dry_run=True)
         the_plan = _plan(root, episodes, cfg, force=force)
         report = RecomputeReport(plan=the_plan, upgraded=upgraded)
         heal_derived(root)

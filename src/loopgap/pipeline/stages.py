@@ -46,6 +46,7 @@ from loopgap.pipeline.metrics import (
     summarize,
 )
 from loopgap.pipeline.metrics.names import column_name
+from loopgap.routes import route_order
 from loopgap.store.views import OUTCOME_KEY, outcome_sql
 
 #: Bump when a stage's output would change for the same inputs and configuration; it forces a recompute.
@@ -125,14 +126,14 @@ def plans(waypoints: pa.Table) -> tuple[np.ndarray, np.ndarray, np.ndarray] | No
     return out["perception"], out["ground_truth"], valid
 
 
-def _metric_rows(rows: Sequence[MetricRow], *, episode_id: str, model: str, route_id: int,
+def _metric_rows(rows: Sequence[MetricRow], *, episode_id: str, model: str, route_id: str,
                  cfg: MetricsConfig) -> pa.Table:
     """Kernel rows as ``episode_metrics`` rows (NaN stored as null)."""
     n = len(rows)
     return pa.table({
         "episode_id": [episode_id] * n,
         "model": [model] * n,
-        "route_id": pa.array([route_id] * n, pa.int32()),
+        "route_id": pa.array([route_id] * n, pa.string()),
         "metric": [r.metric for r in rows],
         "class": [r.class_name for r in rows],
         "distance_bin": [r.distance_bin for r in rows],
@@ -141,7 +142,7 @@ def _metric_rows(rows: Sequence[MetricRow], *, episode_id: str, model: str, rout
     })
 
 
-def match_stage(*, episode_id: str, model: str, route_id: int, ground_truth: pa.Table, detections: pa.Table,
+def match_stage(*, episode_id: str, model: str, route_id: str, ground_truth: pa.Table, detections: pa.Table,
                 cfg: MetricsConfig) -> pa.Table:
     """The ``match`` stage: one episode's ground truth and detections -> its ``matches`` rows.
 
@@ -162,7 +163,7 @@ def stored_matches(rows: pa.Table, cfg: MetricsConfig) -> Matches:
     return matches_from_table(rows, slices=slice_labels(cfg), classes=tuple(cfg.classes))
 
 
-def metrics_stage(*, episode_id: str, model: str, route_id: int, matches: pa.Table, waypoints: pa.Table,
+def metrics_stage(*, episode_id: str, model: str, route_id: str, matches: pa.Table, waypoints: pa.Table,
                   cfg: MetricsConfig) -> pa.Table:
     """The ``episode_metrics`` stage: one episode's matches and plans -> its ``episode_metrics`` rows.
 
@@ -282,7 +283,7 @@ def aggregate(
     roles = roles_of(episodes, outcomes)
     excluded = tuple(ExcludedEpisode(episode_id=row["episode_id"], model=row["model"], route=str(row["route_id"]),
                                      reason=row["reason"])
-                     for row in roles.filter(~pl.col("correlated")).sort("model", "route_id", "repetition")
+                     for row in roles.filter(~pl.col("correlated")).sort(["model", *route_order(), "repetition"])
                      .iter_rows(named=True))
     usable_ids = roles.filter(pl.col("correlated"))["episode_id"].to_list()
     complete_ids = roles.filter(pl.col("complete"))["episode_id"].to_list()

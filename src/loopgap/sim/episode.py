@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from loopgap import routes
 from loopgap.agent.controller import BicycleModel, ControllerConfig, PlantController, VehicleConfig
 from loopgap.agent.planner import ROUTE_POINTS, ROUTE_SPACING_M, WAYPOINT_DT_S, Planner
 from loopgap.agent.postprocess import PostprocessConfig, bev_overlap, postprocess
@@ -454,7 +455,8 @@ def _make_state(setup: _Setup, seed: int, planner_name: str) -> _State:
     keep = np.unique(np.append(np.arange(0, route.s.size, ROUTE_LOG_STEP), route.s.size - 1))
     for sp in specs:
         sp.path.parent.mkdir(parents=True, exist_ok=True)
-        w = EpisodeWriter(sp.path, EpisodeMeta(model=sp.model, route_id=route.route_id, town=route.town.name,
+        w = EpisodeWriter(sp.path, EpisodeMeta(model=sp.model, route_id=routes.route_id(route.route_id),
+                                               town=route.town.name,
                                                repetition=sp.repetition, hz=sim.hz,
                                                detector=get_profile(sp.model).architecture,
                                                planner=planner_name, seed=seed))

@@ -8,7 +8,7 @@ new one when parts were added or removed since (a directory listing's modificati
 ::
 
     with loopgap.open_store("loopgap-store") as store:
-        store.sql("select model, driving_score from outcome where route_id = $r", {"r": 3})
+        store.sql("select model, driving_score from outcome where route_id = $r", {"r": "RouteScenario_3"})
 """
 
 from __future__ import annotations

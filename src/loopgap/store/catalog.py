@@ -38,6 +38,7 @@ import duckdb
 import orjson
 import pyarrow as pa
 
+from loopgap.routes import ROUTE_KEY_MACRO
 from loopgap.store.io import atomic_write_bytes
 from loopgap.store.layout import (
     CATALOG_FILE,
@@ -61,7 +62,7 @@ STORAGE_COMPATIBILITY = "v1.4.0"
 _MANIFEST_COLUMNS = {
     "source_id": "VARCHAR", "kind": "VARCHAR", "path": "VARCHAR", "size_bytes": "BIGINT", "mtime_ns": "BIGINT",
     "schema_version": "INTEGER", "status": "VARCHAR", "error": "VARCHAR", "ingested_at": "VARCHAR",
-    "model": "VARCHAR", "route_id": "INTEGER", "repetition": "INTEGER", "rows": "JSON", "parts": "JSON",
+    "model": "VARCHAR", "route_id": "VARCHAR", "repetition": "INTEGER", "rows": "JSON", "parts": "JSON",
     "replaces": "VARCHAR",
 }
 
@@ -159,7 +160,8 @@ def _state(root: str | Path) -> dict[str, object]:
 
 def create_views(con: duckdb.DuckDBPyConnection, sources: Mapping[str, Source],
                  only: Collection[str] | None = None, guard: str | None = None) -> None:
-    """Create (or replace) the view of every table, ``manifest`` and the store's views on a connection.
+    """Create (or replace) the view of every table, ``manifest`` and the store's views on a connection, and
+    (``only`` None) the ``route_key`` macro.
 
     Args:
         con: The connection.
@@ -177,6 +179,8 @@ def create_views(con: duckdb.DuckDBPyConnection, sources: Mapping[str, Source],
     for view in VIEWS.values():
         if only is None or view.name in only:
             con.execute(f"CREATE OR REPLACE VIEW {_ident(view.name)} AS {view.sql}")
+    if only is None:
+        con.execute(ROUTE_KEY_MACRO)  # ORDER BY route_key(route_id): routes in natural order (loopgap.routes)
 
 
 def catalog_sources(root: str | Path, present: Mapping[str, bool]) -> dict[str, Source]:

@@ -27,6 +27,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from loopgap.routes import ROUTE_PREFIX
 from loopgap.store.layout import TMP_SUFFIX, part_path, partition_values, table_dir, temp_path
 from loopgap.store.schemas import TABLES, conform, spec
 
@@ -204,6 +205,45 @@ def rewrite_without_partitions(path: str | Path, table: str) -> bool:
     tmp = temp_path(path)
     try:
         write_parquet(_without_partition(data, table, values), tmp, table)
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return True
+
+
+def rewrite_route_ids(path: str | Path, table: str) -> bool:
+    """Rewrite one file of store schema 2 or older, whose ``route_id`` is an integer index, atomically with the
+    string id it reads as (:func:`loopgap.routes.route_id`: N is ``RouteScenario_N``).
+
+    Only that column changes: every other column (an older layout's too), the row groups (a clustered pack's
+    segments) and the footer's key-value metadata (a pack's members) are kept. Call it with the lock of
+    whoever writes the table held.
+
+    Returns:
+        Whether the file had to be rewritten.
+    """
+    path = Path(path)
+    part = pq.ParquetFile(path)
+    schema = part.schema_arrow
+    i = schema.get_field_index("route_id")
+    if i < 0 or not pa.types.is_integer(schema.field(i).type):
+        return False
+    field = schema.field(i).with_type(pa.string())
+    new_schema = schema.set(i, field)
+    extra = {k: v for k, v in (part.metadata.metadata or {}).items() if k != b"ARROW:schema"}
+    tmp = temp_path(path)
+    try:
+        writer = open_writer(tmp, table, new_schema)
+        try:
+            for g in range(part.metadata.num_row_groups):
+                data = part.read_row_group(g, use_threads=False)
+                ids = pc.binary_join_element_wise(ROUTE_PREFIX, pc.cast(data.column(i), pa.string()), "")
+                writer.write_table(data.set_column(i, field, ids), row_group_size=max(data.num_rows, 1))
+            if extra:
+                writer.add_key_value_metadata(extra)
+        finally:
+            writer.close()
         tmp.replace(path)
     except BaseException:
         tmp.unlink(missing_ok=True)

@@ -20,6 +20,7 @@ from typing import Any, Literal
 
 import orjson
 
+from loopgap import routes
 from loopgap.store.io import atomic_write_bytes
 from loopgap.store.layout import derived_state_path, manifest_dir, manifest_files
 from loopgap.store.schemas import SCHEMA_VERSION
@@ -60,14 +61,14 @@ class ManifestEntry:
     error: str = ""
     ingested_at: str = ""
     model: str | None = None
-    route_id: int | None = None
+    route_id: str | None = None
     repetition: int | None = None
     rows: dict[str, int] = field(default_factory=dict)
     parts: list[list[str]] = field(default_factory=list)
     replaces: str | None = None
 
     @property
-    def identity(self) -> tuple[str, int, int] | None:
+    def identity(self) -> tuple[str, str, int] | None:
         """(model, route_id, repetition) of an episode, else None."""
         if self.kind != "mcap" or self.model is None or self.route_id is None or self.repetition is None:
             return None
@@ -82,6 +83,9 @@ class ManifestEntry:
         """Parse an entry file (unknown keys are ignored, for forward compatibility)."""
         raw: dict[str, Any] = orjson.loads(data)
         names = {f.name for f in dataclasses.fields(cls)}
+        # An entry of store schema 2 or older holds the route as an integer index (loopgap.routes).
+        if isinstance(raw.get("route_id"), int):
+            raw["route_id"] = routes.route_id(raw["route_id"])
         return cls(**{k: v for k, v in raw.items() if k in names})
 
 
@@ -129,7 +133,7 @@ class Manifest:
             out[e.path] = e
         return out
 
-    def by_identity(self) -> dict[tuple[str, int, int], ManifestEntry]:
+    def by_identity(self) -> dict[tuple[str, str, int], ManifestEntry]:
         """Stored (not quarantined) episodes by (model, route_id, repetition); kept up to date by put/remove."""
         return self._identities
 
@@ -188,6 +192,7 @@ def outdated_message(manifest: Manifest) -> str:
         return ""
     versions = ", ".join(f"v{v}" for v in sorted({e.schema_version for e in old}))
     return (f"{len(old)} manifest entr{'y' if len(old) == 1 else 'ies'} written by store schema {versions} (this "
-            f"loopgap writes v{SCHEMA_VERSION}: outcomes.recorded_at, model in directory names only); run "
+            f"loopgap writes v{SCHEMA_VERSION}: string route ids, outcomes.recorded_at, model in directory names "
+            "only); run "
             "`loopgap recompute` or `loopgap "
             "ingest` to upgrade the store in place")

@@ -27,7 +27,7 @@ if TYPE_CHECKING:
 
 #: Version of the store's table layout. Bump it when a column changes meaning or type. 2: outcomes.recorded_at
 #: (a store of version 1 is upgraded in place by ingest and recompute, :mod:`loopgap.ingest.upgrade`).
-SCHEMA_VERSION: Final = 2
+SCHEMA_VERSION: Final = 3
 
 Kind = Literal["base", "derived"]
 
@@ -39,6 +39,8 @@ def _f(name: str, dtype: pa.DataType, unit: str, doc: str, *, frame: str = "", c
 
 
 _STR = pa.string()
+_ROUTE_DOC = ("Route id: the leaderboard's RouteScenario_<id>, an eval set's route_000, any name; listed in natural "
+              "order, ORDER BY route_key(route_id) (docs/log-format.md, Route ids).")
 _F64 = pa.float64()
 _I64 = pa.int64()
 _I32 = pa.int32()
@@ -48,7 +50,7 @@ def _keys() -> list[pa.Field]:
     return [
         _f("episode_id", _STR, "", "SHA-256 (hex) of the MCAP file's bytes.", categorical=True),
         _f("model", _STR, "", "Detector profile, '<architecture>@<checkpoint>'.", categorical=True),
-        _f("route_id", _I32, "1", "Route index (Longest6: 0-35)."),
+        _f("route_id", _STR, "", _ROUTE_DOC, categorical=True),
     ]
 
 
@@ -184,7 +186,7 @@ OUTCOMES = _schema(
         _f("episode_id", _STR, "", "The episode's id; null for an unmatched leaderboard record.", categorical=True,
            nullable=True),
         _f("model", _STR, "", "Detector profile, '<architecture>@<checkpoint>'.", categorical=True),
-        _f("route_id", _I32, "1", "Route index (Longest6: 0-35)."),
+        _f("route_id", _STR, "", _ROUTE_DOC, categorical=True),
         _f("repetition", _I32, "1", "Repetition index of this (model, route)."),
         _f("origin", _STR, "", "log (/episode/outcome) or leaderboard (results JSON).", categorical=True),
         _f("source_id", _STR, "", "SHA-256 of the file the row came from.", categorical=True),
@@ -203,7 +205,7 @@ OUTCOMES = _schema(
 EPISODE_METRICS = _schema("Offline metrics per episode, long format (written by the pipeline).", [
     _f("episode_id", _STR, "", "SHA-256 (hex) of the MCAP file's bytes.", categorical=True),
     _f("model", _STR, "", "Detector profile.", categorical=True),
-    _f("route_id", _I32, "1", "Route index."),
+    _f("route_id", _STR, "", _ROUTE_DOC, categorical=True),
     _f("metric", _STR, "", "Metric name (AP, AOS, NDS, ID-AP, ATE, ADE, ...).", categorical=True),
     _f("class", _STR, "", "Object class, or 'all' for the class mean.", categorical=True),
     _f("distance_bin", _STR, "", "Range bin such as '0-20m', or 'all'.", categorical=True),
@@ -218,7 +220,7 @@ MATCHES = _schema(
     "appears in the 'all' bin and in the bin of its distance, if it is evaluated (known class, within range).", [
         _f("episode_id", _STR, "", "SHA-256 (hex) of the MCAP file's bytes.", categorical=True),
         _f("model", _STR, "", "Detector profile.", categorical=True),
-        _f("route_id", _I32, "1", "Route index."),
+        _f("route_id", _STR, "", _ROUTE_DOC, categorical=True),
         _f("protocol", _STR, "", "kitti (ground truth takes the free detection of largest 3D IoU, in array "
            "order, every detection admitted), kitti_bev (the same with the rotated BEV IoU of the footprints: "
            "KITTI's BEV metric; its rows have the kitti columns) or nuscenes (detections by descending score "
@@ -429,6 +431,12 @@ def conform(data: pa.Table, name: str) -> pa.Table:
             continue
         col = data.column(f.name)
         if col.type != f.type:
+            # Numbers would cast to text without a word: a route index 7 would become the id "7", not the
+            # RouteScenario_7 it reads as (loopgap.routes), and a number in a label column is a mistake.
+            if pa.types.is_string(f.type) and not (pa.types.is_string(col.type) or pa.types.is_large_string(col.type)
+                                                   or pa.types.is_dictionary(col.type) or pa.types.is_null(col.type)):
+                raise SchemaMismatchError(name, f"column {f.name}: cannot cast {col.type} to {f.type} (a string "
+                                          "column takes strings)")
             try:
                 col = col.cast(f.type, safe=True)
             except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:

@@ -30,5 +30,6 @@ SELECT c.model, c.route_id, c.episode_id, c.frame_idx AS collision_frame, c.type
        avg(a.center_dist_m) FILTER (WHERE a.side = 'detection') AS mean_center_dist_m
 FROM collisions c
 LEFT JOIN actor a ON a.episode_id = c.episode_id AND a.collision_frame = c.frame_idx AND a.type = c.type
-GROUP BY ALL
-ORDER BY c.model, c.route_id, c.episode_id, c.frame_idx, c.actor_id
+-- The groups spelled out, not GROUP BY ALL: with ALL, DuckDB refuses route_key(route_id) in the ORDER BY.
+GROUP BY c.model, c.route_id, c.episode_id, c.frame_idx, c.type, c.actor_id
+ORDER BY c.model, route_key(c.route_id), c.episode_id, c.frame_idx, c.actor_id

@@ -24,4 +24,4 @@ JOIN unmatched u
   ON u.episode_id = d.episode_id AND u.frame_idx = d.frame_idx AND u.class = d.class AND u.score = d.score
 -- -w < y < w rather than abs(y) < w (the same test): DuckDB pushes a range into the scan, not abs().
 WHERE d.x_m > 0 AND d.x_m <= $ahead_m AND d.y_m > -$half_width_m AND d.y_m < $half_width_m
-ORDER BY h.model, h.route_id, h.episode_id, h.frame_idx, d.x_m
+ORDER BY h.model, route_key(h.route_id), h.episode_id, h.frame_idx, d.x_m

@@ -15,4 +15,4 @@ JOIN outcome o ON o.model = ep.model AND o.route_id = ep.route_id AND o.repetiti
 WHERE e.metric = $metric AND e.class = $class AND e.distance_bin = $distance_bin
   AND ($model IS NULL OR e.model = $model)
 GROUP BY e.model, e.route_id
-ORDER BY e.model, e.route_id
+ORDER BY e.model, route_key(e.route_id)

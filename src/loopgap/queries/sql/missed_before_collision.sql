@@ -35,6 +35,8 @@ SELECT n.model, n.route_id, n.episode_id, n.collision_frame, n.collision_type, n
        min(n.dist_m) AS min_dist_m
 FROM near n
 LEFT JOIN found f ON f.episode_id = n.episode_id AND f.frame_idx = n.frame_idx AND f.gt_id = n.gt_id
-GROUP BY ALL
+-- The groups spelled out, not GROUP BY ALL: with ALL, DuckDB refuses route_key(route_id) in the ORDER BY.
+GROUP BY n.model, n.route_id, n.episode_id, n.collision_frame, n.collision_type, n.collision_actor_id, n.gt_id,
+         n.class
 HAVING count(*) FILTER (WHERE f.gt_id IS NULL) > 0
-ORDER BY n.model, n.route_id, n.episode_id, n.collision_frame, n.gt_id
+ORDER BY n.model, route_key(n.route_id), n.episode_id, n.collision_frame, n.gt_id

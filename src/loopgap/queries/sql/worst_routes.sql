@@ -1,5 +1,5 @@
 -- name: worst_routes
--- description: The n routes of lowest driving score of each model (outcome view; a route's DS is the mean over its repetitions; ties go to the lower route_id).
+-- description: The n routes of lowest driving score of each model (outcome view; a route's DS is the mean over its repetitions; ties go to the route first in natural order, RouteScenario_2 before RouteScenario_10).
 -- param: n INTEGER = 5  routes per model
 -- param: model VARCHAR = NULL  only this detector profile (NULL: every model)
 WITH per_route AS (
@@ -15,7 +15,7 @@ WITH per_route AS (
     WHERE $model IS NULL OR model = $model
     GROUP BY model, route_id
 ), ranked AS (
-    SELECT *, row_number() OVER (PARTITION BY model ORDER BY ds, route_id) AS rank
+    SELECT *, row_number() OVER (PARTITION BY model ORDER BY ds, route_key(route_id)) AS rank
     FROM per_route
 )
 SELECT model, rank, route_id, repetitions, ds AS "DS", rc AS "RC", infraction_score AS "IS", collisions, status,
