@@ -209,6 +209,12 @@ def test_a_version_2_store_gets_string_route_ids_in_place(study_store: Path, pip
             (study_store / "manifest" / f"{e.source_id}.json").write_text(json.dumps(raw))
     assert "written by store schema v2 (this loopgap writes v3: string route ids" in \
         store_status(study_store, pipeline_cfg).upgrade
+    # Reading it before the upgrade: one line that says what to do, through polars and through SQL.
+    with pytest.raises(StoreError, match="episodes: integer route ids of store schema 2 or older.*upgrade"):
+        open_store(study_store).table("episodes")
+    res = CliRunner().invoke(cli, ["query", "select route_id from episodes order by route_key(route_id)",
+                                   "--store", str(study_store)])
+    assert res.exit_code == 1 and res.output.count("\n") == 1 and "upgrade the store in place" in res.output
     done = recompute(study_store, pipeline_cfg)
     assert (done.upgraded, done.computed) == (len(manifest.entries), 0)
     store = open_store(study_store)

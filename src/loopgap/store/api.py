@@ -20,6 +20,7 @@ from types import TracebackType
 
 import polars as pl
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from loopgap.config import QueryConfig
 from loopgap.errors import StoreError
@@ -27,7 +28,7 @@ from loopgap.store.layout import CATALOG_FILE, PACK_INDEX_DIR, manifest_dir, tab
 from loopgap.store.manifest import Manifest
 from loopgap.store.packs import live_files
 from loopgap.store.sandbox import SandboxedConnection
-from loopgap.store.schemas import TABLES, polars_schema, spec
+from loopgap.store.schemas import SCHEMA_VERSION, TABLES, polars_schema, spec
 
 
 class Store:
@@ -67,12 +68,20 @@ class Store:
 
         Raises:
             UnknownTableError: No such table (a ``KeyError``; the message lists the known ones).
+            StoreError: The table's files are of store schema 2 or older (integer route ids), which this schema
+                does not read; the next ingest or recompute upgrades them.
         """
         s = spec(name)
         schema = polars_schema(name)
         files = live_files(self.root, name)
         if not files:
             return pl.LazyFrame(schema=schema)
+        # One footer: polars would otherwise fail on collect, with a traceback, on the first integer route id.
+        first = pq.read_schema(files[0])
+        if "route_id" in first.names and pa.types.is_integer(first.field("route_id").type):
+            raise StoreError(self.root, f"{name}: integer route ids of store schema 2 or older (this loopgap "
+                             f"reads schema {SCHEMA_VERSION}: string route ids); run `loopgap recompute` or "
+                             "`loopgap ingest` to upgrade the store in place")
         # The files themselves, not a glob: a root such as ``st[ab]`` would glob another store's parts.
         # Partition columns come from the directory names; a part of an older store that also holds them
         # in the file reads the same (the file's copy is ignored).

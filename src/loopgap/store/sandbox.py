@@ -222,7 +222,9 @@ class SandboxedConnection:
             return self._sql(query, params, timeout_s)
         except QueryError as exc:
             # A store of an older schema version fails in DuckDB's words (a column not found); say why.
-            stale = outdated_message(Manifest(self.root)) if "Binder Error" in exc.problem else ""
+            # ... or reads a column of another type (integer route ids before schema 3) as this schema's.
+            older = ("Binder Error", "Conversion Error", "Mismatch Type Error")
+            stale = outdated_message(Manifest(self.root)) if any(k in exc.problem for k in older) else ""
             if stale:
                 raise QueryError(f"{exc.problem}; {stale}") from None
             raise
