@@ -149,6 +149,28 @@ def test_edge_cases_round_trip(case: str) -> None:
         assert want.det.kitti_tp.any()
 
 
+def test_rows_in_another_order_rebuild_the_same_matches(recomputed: tuple[Path, RecomputeReport]) -> None:
+    """The rebuild slices each (side, protocol) run as the match stage writes them; rows in any other order
+    (runs split and interleaved, each block's own order kept) take the filtering path and give the same."""
+    from loopgap.pipeline.match_table import _blocks
+
+    root = recomputed[0]
+    eid, model, _ = _one_episode(root)
+    rows = _part(root, "matches", model, eid)
+    want = stages.stored_matches(rows, CFG)
+    # The blocks dealt out like cards: the first row of every block, then every block's second row, ...; each
+    # block keeps its own order, but no block is a run any more.
+    block = np.array([f"{a}/{b}" for a, b in zip(rows.column("side").to_pylist(), rows.column("protocol").to_pylist(),
+                                                  strict=True)])
+    rank = np.zeros(len(block), dtype=np.int64)
+    for name in np.unique(block):
+        where = np.flatnonzero(block == name)
+        rank[where] = np.arange(len(where))
+    shuffled = rows.take(np.argsort(rank, kind="stable"))
+    _assert_same(stages.stored_matches(shuffled, CFG), want)
+    assert all(b.num_rows for b in _blocks(rows).values()), "the written order: one run per block, sliced"
+
+
 def test_stored_matches_refuse_rows_of_another_configuration(recomputed: tuple[Path, RecomputeReport]) -> None:
     root = recomputed[0]
     eid, model, _ = _one_episode(root)

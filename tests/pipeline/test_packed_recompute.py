@@ -95,3 +95,30 @@ def test_cli_recompute_says_what_it_packed(study_store: Path, tmp_path: Path, mo
     assert "packed" not in res.output, "nothing left to pack"
     res = CliRunner().invoke(cli, ["status", "--store", str(study_store)])
     assert re.search(r"│ frames +│ +300 │ 5 packs │", res.output), res.output
+
+
+def test_the_aggregate_decodes_each_matches_row_group_once(study_store: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The aggregate stage reads every episode's matches from the packs in storage order: with the models'
+    packs clustered into small groups, each group is decoded once. In episode-id order (hashes: the models in
+    turn) every group was decoded several times, 101 of the stage's 110 s on a Longest6-scale store."""
+    import pyarrow.parquet as pq
+
+    from loopgap.pipeline.runner import build_aggregates
+
+    monkeypatch.setattr(packs, "MIN_LOOSE", 1)
+    monkeypatch.setattr(packs, "MIN_CLUSTERED_GROUP_ROWS", 64)  # many groups per pack, as at scale
+    monkeypatch.setattr(packs, "TARGET_GROUP_ROWS", 64)
+    recompute(study_store, CFG)
+    files = table_files(study_store, "matches")
+    assert len(files) > 1 and all(is_pack(f) for f in files)
+    groups = sum(pq.ParquetFile(f).metadata.num_row_groups for f in files)
+    decoded: list[tuple[str, int]] = []
+    real = pq.ParquetFile.read_row_group
+
+    def counting(self: pq.ParquetFile, i: int, *args: object, **kwargs: object) -> object:
+        decoded.append((str(self.metadata.num_rows), i))
+        return real(self, i, *args, **kwargs)
+
+    monkeypatch.setattr(pq.ParquetFile, "read_row_group", counting)
+    build_aggregates(study_store, CFG)
+    assert len(decoded) == groups > 2 * len(files)

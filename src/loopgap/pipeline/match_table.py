@@ -218,6 +218,27 @@ def _block(t: pa.Table, side: str, protocol: str) -> pa.Table:
     return t.filter(mask)
 
 
+def _blocks(t: pa.Table) -> dict[tuple[str, str], pa.Table]:
+    """Each (side, protocol)'s rows, in order: a zero-copy slice where they are one run, as
+    :func:`matches_table` writes them and a pack gives them back, else filtered (any other order). Six
+    filters of the whole table cost 0.06 s per 10,000 frames of a Longest6 episode, the slices nothing."""
+    wanted = [(side, p) for side in ("detection", "ground_truth") for p in PROTOCOLS]
+    n = t.num_rows
+    if n == 0:
+        return {k: t for k in wanted}
+    side, proto = t.column("side"), t.column("protocol")
+    change = np.zeros(n, dtype=bool)
+    change[0] = True
+    for col in (side, proto):
+        change[1:] |= pc.fill_null(pc.not_equal(col.slice(1), col.slice(0, n - 1)), True).to_numpy(
+            zero_copy_only=False)
+    starts = np.flatnonzero(change).tolist()
+    runs = {(side[a].as_py(), proto[a].as_py()): (a, b) for a, b in zip(starts, [*starts[1:], n], strict=True)}
+    if len(runs) != len(starts):  # a (side, protocol) in two runs: not the written order
+        return {k: _block(t, *k) for k in wanted}
+    return {k: t.slice(runs[k][0], runs[k][1] - runs[k][0]) if k in runs else t.slice(0, 0) for k in wanted}
+
+
 def _codes(col: pa.ChunkedArray, labels: tuple[str, ...], what: str) -> NDArrayInt:
     codes = pc.index_in(col, value_set=pa.array(list(labels), pa.string()))
     if codes.null_count:
@@ -262,8 +283,9 @@ def matches_from_table(t: pa.Table, *, slices: tuple[str, ...], classes: tuple[s
         ValueError: Rows of a bin or class the configuration does not have, or the protocols' rows of
             a side disagree (not one episode's rows, or out of order).
     """
-    dk, db, dn = (_block(t, "detection", p) for p in PROTOCOLS)
-    gk, gb, gn = (_block(t, "ground_truth", p) for p in PROTOCOLS)
+    blocks = _blocks(t)
+    dk, db, dn = (blocks["detection", p] for p in PROTOCOLS)
+    gk, gb, gn = (blocks["ground_truth", p] for p in PROTOCOLS)
     for a, others in ((dk, (db, dn)), (gk, (gb, gn))):
         for b in others:
             if a.num_rows != b.num_rows or not (a.column("frame_idx").equals(b.column("frame_idx"))

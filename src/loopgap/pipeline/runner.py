@@ -207,10 +207,13 @@ def _store_inputs(root: Path, names: tuple[str, ...], cfg: AppConfig, made: Mapp
 class _Parts(Mapping[str, pa.Table]):
     """Per-episode rows by episode id, each read when it is looked up, so that a stage that turns every
     episode's rows into something smaller (the aggregate stage rebuilds the matches) never holds all of them.
-    Looked up in order, a pack's row groups are each decoded once (:class:`~loopgap.store.packs.Reader`)."""
+    Iterated in storage order, file by file and each file's members in id order, a pack's row groups are each
+    decoded once (:class:`~loopgap.store.packs.Reader`)."""
 
     def __init__(self, where: Mapping[str, packs.Location], columns: tuple[str, ...], table: str = "matches") -> None:
-        self._where = dict(sorted(where.items()))
+        # Not in id order: ids are hashes, so that order visits the models' packs in turn, and a clustered
+        # pack's groups were decoded five times over (101 s of the aggregate stage on a Longest6 store).
+        self._where = dict(sorted(where.items(), key=lambda kv: (str(kv[1].path), kv[0])))
         self._reader = packs.Reader(table, columns)
 
     def __getitem__(self, key: str) -> pa.Table:

@@ -261,7 +261,7 @@ class Reader:
         key = (path, g)
         data = self._groups.get(key)
         if data is None:
-            data = self._groups[key] = part.read_row_group(g, columns=columns, use_threads=False)
+            data = self._groups[key] = part.read_row_group(g, columns=columns, use_threads=True)
         self._groups.move_to_end(key)
         return data
 
