@@ -366,7 +366,7 @@ def _write_clustered(writer: pq.ParquetWriter, rows: Iterator[tuple[str, pa.Tabl
     spills: dict[tuple[object, ...], tuple[Path, pa.ipc.RecordBatchFileWriter]] = {}
     layout: dict[tuple[object, ...], list[tuple[str, int, int]]] = {}  # value -> (member, run, rows)
     runs_of: dict[str, int] = {}
-    options = pa.ipc.IpcWriteOptions(compression="lz4")
+    options = pa.ipc.IpcWriteOptions(compression=_SPILL_COMPRESSION)
     try:
         for m, data in rows:
             data = data if data.schema.equals(schema) else data.cast(schema)
@@ -405,6 +405,11 @@ def _write_clustered(writer: pq.ParquetWriter, rows: Iterator[tuple[str, pa.Tabl
     # A member with no rows has no runs: an empty range keeps it a member.
     return {m: tuple(r) if r else ((offset, offset),) for m, r in sorted(ranges.items())}
 
+
+#: Compression of the segments a clustered pack spills while it is written: none, since they are read back at
+#: once, memory-mapped. One Longest6 model's matches (36 episodes, 5 M rows) packed in 3.9-4.2 s so, 4.7-5.4 s
+#: with lz4 (plain, unclustered: 2.3-2.9 s); the price is their uncompressed size on disk while it runs.
+_SPILL_COMPRESSION: str | None = None
 
 #: Loose parts decoded ahead of the pack writer (bounds the memory a compaction holds).
 _READ_AHEAD = 4
