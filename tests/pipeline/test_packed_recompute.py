@@ -122,3 +122,33 @@ def test_the_aggregate_decodes_each_matches_row_group_once(study_store: Path, mo
     monkeypatch.setattr(pq.ParquetFile, "read_row_group", counting)
     build_aggregates(study_store, CFG)
     assert len(decoded) == groups > 2 * len(files)
+
+
+def test_the_episode_stages_decode_each_input_row_group_once(study_store: Path,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """The per-episode stages read their inputs in storage order through one reader per table: with the base
+    tables packed into small groups, a recompute of every episode decodes each of their groups once, where a
+    read per episode decoded each group once per member it holds."""
+    import pyarrow.parquet as pq
+
+    monkeypatch.setattr(packs, "MIN_LOOSE", 1)
+    monkeypatch.setattr(packs, "TARGET_GROUP_ROWS", 250)  # groups of two or three of a model's episodes
+    recompute(study_store, CFG)
+    inputs = ("ground_truth", "detections", "waypoints")
+    groups = {t: sum(pq.ParquetFile(f).metadata.num_row_groups for f in table_files(study_store, t)) for t in inputs}
+    assert all(is_pack(f) for t in inputs for f in table_files(study_store, t))
+    decoded: list[tuple[str, int]] = []
+    real = packs.Reader._group
+
+    def counting(self: packs.Reader, path: Path, part: pq.ParquetFile, g: int, columns: list[str]) -> object:
+        if (path, g) not in self._groups:
+            decoded.append((str(path), g))
+        return real(self, path, part, g, columns)
+
+    monkeypatch.setattr(packs.Reader, "_group", counting)
+    report = recompute(study_store, OTHER, jobs=1)  # another max_range_m: every episode is matched again
+    assert report.computed == len(open_store(study_store).table("episodes").collect())
+    for t in inputs:
+        mine = [d for d in decoded if f"/{t}/" in d[0]]
+        assert len(mine) == len(set(mine)) == groups[t], t
+    assert sum(groups.values()) < 3 * len(report.plan.tasks), "groups shared by episodes, as at scale"

@@ -21,7 +21,7 @@ from __future__ import annotations
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -96,17 +96,19 @@ class RecomputeReport:
 # --- per-episode stages -----------------------------------------------------------------------------------
 
 
-def _run_task(root: str, task: Task, cfg: AppConfig, stored: Mapping[str, packs.Location | None]) -> int:
+def _run_task(root: str, task: Task, cfg: AppConfig, stored: Mapping[str, packs.Location | None],
+              readers: dict[str, packs.Reader] | None = None) -> int:
     """Run one episode's stages in order, writing each output part; returns the rows written.
 
     A stage reads the outputs of the stages before it in this task from memory, anything else from where
-    ``stored`` says the episode's rows of that table are (None: the episode has none).
+    ``stored`` says the episode's rows of that table are (None: the episode has none), through ``readers``
+    (one per table, kept across the tasks of a batch) if given.
     """
     made: dict[str, pa.Table] = {}
     rows = 0
     for name in task.stages:
         st = stage(name)
-        inputs = {t: made[t] if t in made else _read_stored(t, stored.get(t)) for t in st.inputs}
+        inputs = {t: made[t] if t in made else _read_stored(t, stored.get(t), readers) for t in st.inputs}
         out = st.fn(episode_id=task.episode_id, model=task.model, route_id=task.route_id,
                     cfg=getattr(cfg, st.config_slice), **inputs)
         write_table(root, st.output, out, name=task.episode_id, partition={"model": task.model})
@@ -115,8 +117,31 @@ def _run_task(root: str, task: Task, cfg: AppConfig, stored: Mapping[str, packs.
     return rows
 
 
-def _read_stored(table: str, loc: packs.Location | None) -> pa.Table:
-    return spec(table).schema.empty_table() if loc is None else packs.read(loc, table)
+def _read_stored(table: str, loc: packs.Location | None, readers: dict[str, packs.Reader] | None = None
+                 ) -> pa.Table:
+    if loc is None:
+        return spec(table).schema.empty_table()
+    if readers is None:
+        return packs.read(loc, table)
+    if table not in readers:
+        readers[table] = packs.Reader(table)
+    return readers[table].read(loc)
+
+
+def _run_batch(root: str, batch: Sequence[tuple[Task, Mapping[str, packs.Location | None]]], cfg: AppConfig) -> int:
+    """Run tasks one after another with one reader per table: tasks in storage order decode each of their
+    packs' row groups once, where one task each decoded its whole group (about ten episodes' rows of a
+    Longest6 store's base tables) for its own."""
+    readers: dict[str, packs.Reader] = {}
+    return sum(_run_task(root, task, cfg, inputs, readers) for task, inputs in batch)
+
+
+def _storage_order(task: Task, inputs: Mapping[str, packs.Location | None]) -> tuple[str, int, str]:
+    """Where a task's first input lies: its pack (or loose part) and its first row there."""
+    loc = next((inputs[t] for t in sorted(inputs) if inputs[t] is not None), None)
+    if loc is None:
+        return ("", 0, task.episode_id)
+    return (str(loc.path), loc.rows[0][0] if loc.rows else 0, task.episode_id)
 
 
 def _task_inputs(root: Path, tasks: list[Task]) -> list[dict[str, packs.Location | None]]:
@@ -447,17 +472,23 @@ def recompute(
 
 
 def _execute(root: str, tasks: list[Task], cfg: AppConfig, jobs: int) -> Iterator[Task]:
-    """Run the tasks, here or in worker processes; yields each task once its parts are written, in order."""
+    """Run the tasks, here or in worker processes, in batches in storage order; yields each task once its parts
+    are written."""
     workers = jobs if jobs > 0 else (os.cpu_count() or 1)
-    stored = _task_inputs(Path(root), tasks)
-    if workers <= 1 or len(tasks) <= 1:
-        for t, inputs in zip(tasks, stored, strict=True):
-            _run_task(root, t, cfg, inputs)
+    # In storage order, so that a batch's tasks read neighbouring rows of the same packs.
+    pending = sorted(zip(tasks, _task_inputs(Path(root), tasks), strict=True), key=lambda ti: _storage_order(*ti))
+    if workers <= 1 or len(pending) <= 1:
+        readers: dict[str, packs.Reader] = {}
+        for t, inputs in pending:
+            _run_task(root, t, cfg, inputs, readers)
             yield t
         return
+    # Four batches per worker: long enough runs of one pack, short enough to balance the workers.
+    size = max(1, -(-len(pending) // (4 * workers)))
+    batches = [pending[i:i + size] for i in range(0, len(pending), size)]
     # The parent holds polars and DuckDB thread pools: process_pool never forks it (see loopgap._procs).
-    with process_pool(min(workers, len(tasks)), preload=["loopgap.pipeline.runner"]) as pool:
-        futures = {pool.submit(_run_task, root, t, cfg, inputs): t for t, inputs in zip(tasks, stored, strict=True)}
-        for fut, t in futures.items():
+    with process_pool(min(workers, len(batches)), preload=["loopgap.pipeline.runner"]) as pool:
+        futures = [(pool.submit(_run_batch, root, batch, cfg), batch) for batch in batches]
+        for fut, batch in futures:
             fut.result()
-            yield t
+            yield from (t for t, _ in batch)
