@@ -15,6 +15,8 @@ DUCKDB_CLI_PREV = $(DUCKDB_CLI_PREV_DIR)/duckdb_cli/duckdb
 # comes with the dev extras (pyproject.toml).
 AV2_NO_DEPS = av2
 PYTEST_ARGS ?=
+# Test processes for `make test` (pytest-xdist; 0 runs in this process, for a debugger).
+PYTEST_WORKERS ?= 2
 
 .PHONY: install install-dev demo test fuzz bench lint clean
 
@@ -48,7 +50,7 @@ demo: $(STAMP)
 # pytest exits 5 when it collects no test; that is a failure of the suite, not a pass, so it is reported.
 # The catalog-compatibility test finds the previous line's DuckDB CLI through LOOPGAP_DUCKDB_CLI_PREV.
 test: $(DEV_STAMP)
-	@LOOPGAP_DUCKDB_CLI_PREV=$(abspath $(DUCKDB_CLI_PREV)) $(BIN)/python -m pytest $(PYTEST_ARGS); rc=$$?; \
+	@LOOPGAP_DUCKDB_CLI_PREV=$(abspath $(DUCKDB_CLI_PREV)) $(BIN)/python -m pytest -n $(PYTEST_WORKERS) $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 # The fuzz suite and the kill test at full size (1,200 damaged logs, 50 kills; CI runs a few hundred cases

@@ -238,3 +238,38 @@ def make_episode() -> Callable[..., Written]:
 def write_log_fixture() -> Callable[..., None]:
     """:func:`write_log`: the one writer of test logs, for a package's own scene."""
     return write_log
+
+
+# --- the fuzz suite's totals (tests/fuzz/conftest.py counts them) -------------------------------------------
+
+#: Totals by test from pytest-xdist workers, as each worker goes down (controller side).
+_FUZZ_FROM_WORKERS: dict[str, dict[str, int]] = {}
+
+
+def pytest_testnodedown(node: Any, error: object) -> None:
+    for test, counts in getattr(node, "workeroutput", {}).get("loopgap_fuzz_totals", {}).items():
+        mine = _FUZZ_FROM_WORKERS.setdefault(test, {})
+        for k, v in counts.items():
+            mine[k] = mine.get(k, 0) + v
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter, config: pytest.Config) -> None:
+    """Print the fuzz suite's totals (and write them to LOOPGAP_FUZZ_REPORT), in one process or from workers."""
+    import orjson
+
+    by_test: dict[str, dict[str, int]] = getattr(config, "loopgap_fuzz_totals", None) or _FUZZ_FROM_WORKERS
+    if not by_test:
+        return
+    size = "full" if os.environ.get("LOOPGAP_FUZZ", "ci").lower() == "full" else "ci"
+    terminalreporter.section(f"loopgap fuzz totals ({size} size)")
+    grand: dict[str, int] = {}
+    for test, c in sorted(by_test.items()):
+        for k, v in c.items():
+            grand[k] = grand.get(k, 0) + v
+        terminalreporter.write_line(f"{test}: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
+    terminalreporter.write_line("all: " + ", ".join(f"{k} {v}" for k, v in sorted(grand.items())))
+    out = os.environ.get("LOOPGAP_FUZZ_REPORT")
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_bytes(orjson.dumps({"size": size, "all": grand, "by_test": by_test},
+                                           option=orjson.OPT_INDENT_2))

@@ -65,20 +65,16 @@ class Totals:
 TOTALS = Totals()
 
 
-def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
-    if not TOTALS.by_test:
-        return
-    terminalreporter.section(f"loopgap fuzz totals ({'full' if FULL else 'ci'} size)")
-    grand: Counter[str] = Counter()
-    for test, c in sorted(TOTALS.by_test.items()):
-        grand.update(c)
-        terminalreporter.write_line(f"{test}: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
-    terminalreporter.write_line("all: " + ", ".join(f"{k} {v}" for k, v in sorted(grand.items())))
-    out = os.environ.get("LOOPGAP_FUZZ_REPORT")
-    if out:
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
-        Path(out).write_bytes(orjson.dumps({"size": "full" if FULL else "ci", "all": grand,
-                                            "by_test": TOTALS.by_test}, option=orjson.OPT_INDENT_2))
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    """Hand the session's totals to tests/conftest.py, which prints them: through the config, or, in a
+    pytest-xdist worker (make test runs two), through the output the controller receives. The controller
+    never collects tests/fuzz, so this conftest is not loaded there."""
+    totals = {t: dict(c) for t, c in TOTALS.by_test.items()}
+    output = getattr(session.config, "workeroutput", None)
+    if output is not None:
+        output["loopgap_fuzz_totals"] = totals
+    else:
+        session.config.loopgap_fuzz_totals = totals  # type: ignore[attr-defined]
 
 
 # --- logs -----------------------------------------------------------------------------------------------------
