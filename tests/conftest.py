@@ -242,13 +242,17 @@ def write_log_fixture() -> Callable[..., None]:
 
 # --- the fuzz suite's totals (tests/fuzz/conftest.py counts them) -------------------------------------------
 
-#: Totals by test from pytest-xdist workers, as each worker goes down (controller side).
-_FUZZ_FROM_WORKERS: dict[str, dict[str, int]] = {}
+#: The size and the totals by test from pytest-xdist workers, as each worker goes down (controller side).
+_FUZZ_FROM_WORKERS: dict[str, Any] = {}
 
 
 def pytest_testnodedown(node: Any, error: object) -> None:
-    for test, counts in getattr(node, "workeroutput", {}).get("loopgap_fuzz_totals", {}).items():
-        mine = _FUZZ_FROM_WORKERS.setdefault(test, {})
+    theirs = getattr(node, "workeroutput", {}).get("loopgap_fuzz_totals")
+    if theirs is None:
+        return
+    _FUZZ_FROM_WORKERS["size"] = theirs["size"]
+    for test, counts in theirs["by_test"].items():
+        mine = _FUZZ_FROM_WORKERS.setdefault("by_test", {}).setdefault(test, {})
         for k, v in counts.items():
             mine[k] = mine.get(k, 0) + v
 
@@ -257,10 +261,10 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter, config: p
     """Print the fuzz suite's totals (and write them to LOOPGAP_FUZZ_REPORT), in one process or from workers."""
     import orjson
 
-    by_test: dict[str, dict[str, int]] = getattr(config, "loopgap_fuzz_totals", None) or _FUZZ_FROM_WORKERS
-    if not by_test:
+    totals: dict[str, Any] = getattr(config, "loopgap_fuzz_totals", None) or _FUZZ_FROM_WORKERS
+    if not totals:
         return
-    size = "full" if os.environ.get("LOOPGAP_FUZZ", "ci").lower() == "full" else "ci"
+    size, by_test = totals["size"], totals["by_test"]
     terminalreporter.section(f"loopgap fuzz totals ({size} size)")
     grand: dict[str, int] = {}
     for test, c in sorted(by_test.items()):

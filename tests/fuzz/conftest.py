@@ -69,7 +69,9 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
     """Hand the session's totals to tests/conftest.py, which prints them: through the config, or, in a
     pytest-xdist worker (make test runs two), through the output the controller receives. The controller
     never collects tests/fuzz, so this conftest is not loaded there."""
-    totals = {t: dict(c) for t, c in TOTALS.by_test.items()}
+    if not TOTALS.by_test:
+        return
+    totals = {"size": "full" if FULL else "ci", "by_test": {t: dict(c) for t, c in TOTALS.by_test.items()}}
     output = getattr(session.config, "workeroutput", None)
     if output is not None:
         output["loopgap_fuzz_totals"] = totals

@@ -26,7 +26,7 @@ from loopgap.errors import StoreError
 from loopgap.ingest.outcome import with_recorded_at
 from loopgap.store.io import commit, rewrite_route_ids, rewrite_without_partitions, stage
 from loopgap.store.layout import part_path, table_files
-from loopgap.store.manifest import Manifest, outdated, outdated_message
+from loopgap.store.manifest import Manifest, ManifestEntry, outdated, outdated_message
 from loopgap.store.schemas import DERIVED_TABLES, SCHEMA_VERSION, TABLES
 
 __all__ = ["outdated", "outdated_message", "upgrade_store"]
@@ -59,10 +59,16 @@ def upgrade_store(root: str | Path, manifest: Manifest | None = None) -> int:
         for path in table_files(root, table):
             rewrite_route_ids(path, table)
     v1 = [e for e in old if e.schema_version < 2]
-    if not v1:
-        for entry in old:
+    if v1:
+        _upgrade_v1(root, manifest, v1)
+    for entry in old:
+        if entry.schema_version >= 2:
             manifest.put(dataclasses.replace(entry, schema_version=SCHEMA_VERSION))
-        return len(old)
+    return len(old)
+
+
+def _upgrade_v1(root: Path, manifest: Manifest, v1: list[ManifestEntry]) -> None:
+    """Version 1 -> 2 for these entries, each marked current once its parts are rewritten."""
     # Derived parts have no manifest entries: those of the older layout are rewritten first, while the
     # entries still say v1, so an interrupted upgrade comes back here.
     for table in DERIVED_TABLES:
@@ -86,7 +92,3 @@ def upgrade_store(root: str | Path, manifest: Manifest | None = None) -> int:
             if path.is_file():
                 rewrite_without_partitions(path, table)
         manifest.put(dataclasses.replace(entry, schema_version=SCHEMA_VERSION))
-    for entry in old:
-        if entry.schema_version >= 2:
-            manifest.put(dataclasses.replace(entry, schema_version=SCHEMA_VERSION))
-    return len(old)

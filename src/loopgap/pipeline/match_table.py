@@ -30,6 +30,7 @@ from loopgap._typing import NDArrayAny, NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics import BoxSet, Matches
 from loopgap.pipeline.metrics.matching import DetMatches, GtMatches, slice_masks
+from loopgap.store.io import key_runs
 from loopgap.store.schemas import spec
 
 PROTOCOLS = ("kitti", "kitti_bev", "nuscenes")
@@ -223,18 +224,9 @@ def _blocks(t: pa.Table) -> dict[tuple[str, str], pa.Table]:
     :func:`matches_table` writes them and a pack gives them back, else filtered (any other order). Six
     filters of the whole table cost 0.06 s per 10,000 frames of a Longest6 episode, the slices nothing."""
     wanted = [(side, p) for side in ("detection", "ground_truth") for p in PROTOCOLS]
-    n = t.num_rows
-    if n == 0:
-        return {k: t for k in wanted}
-    side, proto = t.column("side"), t.column("protocol")
-    change = np.zeros(n, dtype=bool)
-    change[0] = True
-    for col in (side, proto):
-        change[1:] |= pc.fill_null(pc.not_equal(col.slice(1), col.slice(0, n - 1)), True).to_numpy(
-            zero_copy_only=False)
-    starts = np.flatnonzero(change).tolist()
-    runs = {(side[a].as_py(), proto[a].as_py()): (a, b) for a, b in zip(starts, [*starts[1:], n], strict=True)}
-    if len(runs) != len(starts):  # a (side, protocol) in two runs: not the written order
+    found = key_runs(t, ("side", "protocol"))
+    runs = {value: (a, b) for value, a, b in found}
+    if len(runs) != len(found):  # a (side, protocol) in two runs: not the written order
         return {k: _block(t, *k) for k in wanted}
     return {k: t.slice(runs[k][0], runs[k][1] - runs[k][0]) if k in runs else t.slice(0, 0) for k in wanted}
 

@@ -136,12 +136,10 @@ def _run_batch(root: str, batch: Sequence[tuple[Task, Mapping[str, packs.Locatio
     return sum(_run_task(root, task, cfg, inputs, readers) for task, inputs in batch)
 
 
-def _storage_order(task: Task, inputs: Mapping[str, packs.Location | None]) -> tuple[str, int, str]:
-    """Where a task's first input lies: its pack (or loose part) and its first row there."""
-    loc = next((inputs[t] for t in sorted(inputs) if inputs[t] is not None), None)
-    if loc is None:
-        return ("", 0, task.episode_id)
-    return (str(loc.path), loc.rows[0][0] if loc.rows else 0, task.episode_id)
+def _storage_order(task: Task, inputs: Mapping[str, packs.Location | None]) -> tuple[str, str]:
+    """Where a task's first input lies (:func:`~loopgap.store.packs.storage_order`)."""
+    return packs.storage_order(task.episode_id, next((inputs[t] for t in sorted(inputs) if inputs[t] is not None),
+                                                     None))
 
 
 def _task_inputs(root: Path, tasks: list[Task]) -> list[dict[str, packs.Location | None]]:
@@ -238,7 +236,7 @@ class _Parts(Mapping[str, pa.Table]):
     def __init__(self, where: Mapping[str, packs.Location], columns: tuple[str, ...], table: str = "matches") -> None:
         # Not in id order: ids are hashes, so that order visits the models' packs in turn, and a clustered
         # pack's groups were decoded five times over (101 s of the aggregate stage on a Longest6 store).
-        self._where = dict(sorted(where.items(), key=lambda kv: (str(kv[1].path), kv[0])))
+        self._where = dict(sorted(where.items(), key=lambda kv: packs.storage_order(*kv)))
         self._reader = packs.Reader(table, columns)
 
     def __getitem__(self, key: str) -> pa.Table:

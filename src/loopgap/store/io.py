@@ -27,7 +27,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from loopgap.routes import ROUTE_PREFIX
+from loopgap import routes
 from loopgap.store.layout import TMP_SUFFIX, part_path, partition_values, table_dir, temp_path
 from loopgap.store.schemas import TABLES, conform, spec
 
@@ -170,6 +170,23 @@ def row_groups_of(starts: Sequence[int], start: int, stop: int) -> range:
     return range(first, last + 1)
 
 
+def key_runs(data: pa.Table, keys: Sequence[str]) -> list[tuple[tuple[object, ...], int, int]]:
+    """The maximal runs of rows with equal ``keys`` values: ``(values, start, stop)`` in row order."""
+    n = data.num_rows
+    if n == 0:
+        return []
+    change = np.zeros(n, dtype=bool)
+    change[0] = True
+    for k in keys:
+        col = data.column(k)
+        # A null beside anything counts as a change: runs of nulls are then one row each, and still exact.
+        differs = pc.fill_null(pc.not_equal(col.slice(1), col.slice(0, n - 1)), True)
+        change[1:] |= differs.to_numpy(zero_copy_only=False).astype(bool)
+    starts = np.flatnonzero(change).tolist()
+    cols = [data.column(k) for k in keys]
+    return [(tuple(c[a].as_py() for c in cols), a, b) for a, b in zip(starts, [*starts[1:], n], strict=True)]
+
+
 def with_partition_columns(data: pa.Table, path: str | Path, table: str, wanted: Sequence[str]) -> pa.Table:
     """``data`` (read from ``path``) with the partition columns taken from the path, in ``wanted``'s order."""
     s = spec(table)
@@ -238,7 +255,11 @@ def rewrite_route_ids(path: str | Path, table: str) -> bool:
         try:
             for g in range(part.metadata.num_row_groups):
                 data = part.read_row_group(g, use_threads=False)
-                ids = pc.binary_join_element_wise(ROUTE_PREFIX, pc.cast(data.column(i), pa.string()), "")
+                # Each distinct index through the one rule (loopgap.routes), then a take: a group holds a few.
+                index = data.column(i)
+                distinct = pc.unique(index)
+                names = pa.array([routes.route_id(v) for v in distinct.to_pylist()], pa.string())
+                ids = names.take(pc.index_in(index, value_set=distinct))
                 writer.write_table(data.set_column(i, field, ids), row_group_size=max(data.num_rows, 1))
             if extra:
                 writer.add_key_value_metadata(extra)

@@ -193,6 +193,4 @@ def outdated_message(manifest: Manifest) -> str:
     versions = ", ".join(f"v{v}" for v in sorted({e.schema_version for e in old}))
     return (f"{len(old)} manifest entr{'y' if len(old) == 1 else 'ies'} written by store schema {versions} (this "
             f"loopgap writes v{SCHEMA_VERSION}: string route ids, outcomes.recorded_at, model in directory names "
-            "only); run "
-            "`loopgap recompute` or `loopgap "
-            "ingest` to upgrade the store in place")
+            "only); run `loopgap recompute` or `loopgap ingest` to upgrade the store in place")

@@ -56,10 +56,8 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import orjson
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.ipc
 import pyarrow.parquet as pq
 
@@ -68,6 +66,7 @@ from loopgap.store.io import (
     ROW_GROUP_SIZE,
     atomic_write_bytes,
     group_starts,
+    key_runs,
     open_writer,
     read_part,
     row_groups_of,
@@ -266,6 +265,12 @@ class Reader:
         return data
 
 
+def storage_order(member: str, loc: Location | None) -> tuple[str, str]:
+    """A sort key that lists members file by file, a pack's in the order they lie in it (id order): read in
+    that order through one :class:`Reader`, every row group is decoded once."""
+    return ("" if loc is None else str(loc.path), member)
+
+
 def read(loc: Location, table: str, columns: Iterable[str] | None = None) -> pa.Table:
     """One member's rows, with the partition columns (see :class:`Reader` to read many)."""
     return read_part(loc.path, table, list(columns) if columns is not None else None, loc.rows)
@@ -335,23 +340,6 @@ def _write_plain(writer: pq.ParquetWriter, rows: Iterator[tuple[str, pa.Table]],
     return members
 
 
-def _runs(data: pa.Table, keys: Sequence[str]) -> list[tuple[tuple[object, ...], int, int]]:
-    """The maximal runs of rows with equal ``keys`` values: ``(values, start, stop)`` in row order."""
-    n = data.num_rows
-    if n == 0:
-        return []
-    change = np.zeros(n, dtype=bool)
-    change[0] = True
-    for k in keys:
-        col = data.column(k)
-        # A null beside anything counts as a change: runs of nulls are then one row each, and still exact.
-        differs = pc.fill_null(pc.not_equal(col.slice(1), col.slice(0, n - 1)), True)
-        change[1:] |= differs.to_numpy(zero_copy_only=False).astype(bool)
-    starts = np.flatnonzero(change).tolist()
-    cols = [data.column(k) for k in keys]
-    return [(tuple(c[a].as_py() for c in cols), a, b) for a, b in zip(starts, [*starts[1:], n], strict=True)]
-
-
 def _segment_order(value: tuple[object, ...]) -> tuple[tuple[bool, str], ...]:
     return tuple((v is None, "" if v is None else str(v)) for v in value)
 
@@ -370,7 +358,7 @@ def _write_clustered(writer: pq.ParquetWriter, rows: Iterator[tuple[str, pa.Tabl
     try:
         for m, data in rows:
             data = data if data.schema.equals(schema) else data.cast(schema)
-            found = _runs(data, keys)
+            found = key_runs(data, keys)
             runs_of[m] = len(found)
             for i, (value, a, b) in enumerate(found):
                 if value not in spills:
@@ -460,16 +448,15 @@ def compact(root: str | Path, tables: Iterable[str] = PACKED_TABLES, *, min_loos
             if not is_pack(f):
                 loose.setdefault(f.parent.name, []).append(f)
         # A pack of another layout than its table's (written before the table was clustered) is packed again.
-        for part, pack in index.items():
-            if pack.cluster_by != spec(table).cluster_by:
-                loose.setdefault(part, [])
+        relayout = {part for part, pack in index.items() if pack.cluster_by != spec(table).cluster_by}
+        for part in relayout:
+            loose.setdefault(part, [])
         new_index = dict(index)
         superseded = list(stale)
         reader = Reader(table, _stored_schema(table).names)
         for part, files in sorted(loose.items()):
             old = index.get(part)
-            relayout = old is not None and old.cluster_by != spec(table).cluster_by
-            if len(files) < (min_loose if min_loose is not None else _threshold(old)) and not relayout:
+            if len(files) < (min_loose if min_loose is not None else _threshold(old)) and part not in relayout:
                 continue
             if not pack_index_path(root, table).exists():
                 # An index first, even empty: a pack written before its table had one would otherwise be
