@@ -98,7 +98,7 @@ def summarise(res: dict[str, object]) -> dict[str, float]:
     lat = np.array([get_profile(m).latency_frames for m in wide["model"]], dtype=float)
     if np.ptp(lat) > 0:
         print(f"  Spearman(AP, detector latency) = {stats.spearmanr(wide['AP'], lat).statistic:+.3f} "
-              "(a 100 ms lag moves a car at 10 m/s by 1 m, and its IoU falls below 0.7)")
+              "(latency reaches only the planner: the logged boxes are their sensor frame's)")
     cor = res["correlations"]
     assert isinstance(cor, pl.DataFrame)
     t1 = (cor.filter(pl.col("outcome").is_in(["DS", "collisions"]) & pl.col("metric").is_in(

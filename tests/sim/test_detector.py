@@ -15,6 +15,7 @@ from loopgap.sim.detector import (
     DetectorProfile,
     DetectorState,
     Phantoms,
+    PlannerDelay,
     detect,
     get_profile,
     max_abs_spearman,
@@ -37,7 +38,7 @@ def _scene(b: int, xs: list[float], ys: list[float] | None = None) -> dict[str, 
     gt[..., 0] = xs
     gt[..., 1] = ys if ys is not None else 0.0
     gt[..., 2], gt[..., 3:6], gt[..., 6] = 0.75, (4.5, 1.9, 1.5), 0.3
-    return {"gt_boxes": gt, "gt_vel": np.zeros((b, a, 2)), "gt_cls": np.zeros(a, dtype=np.int64),
+    return {"gt_boxes": gt, "gt_cls": np.zeros(a, dtype=np.int64),
             "gt_valid": np.ones((b, a), dtype=bool), "ghost_boxes": np.zeros((b, 0, 7)),
             "ghost_cls": np.zeros(0, dtype=np.int64), "actor_cols": np.arange(a), "ghost_cols": np.zeros(0, int)}
 
@@ -112,7 +113,6 @@ def test_over_and_under_confidence_as_documented() -> None:
 def test_perfect_is_the_ground_truth_with_constant_score_at_equal_visibility() -> None:
     # Four unoccluded cars at 20 m in four directions: equal visibility, equal scores.
     scene = _scene(1, [20.0, 0.0, -20.0, 0.0], [0.0, 20.0, 0.0, -20.0])
-    scene["gt_vel"][..., 0] = 7.0  # no latency: velocity does not matter
     ph = np.zeros((1, 1, 7))
     ph[0, 0, :] = [15.0, 1.0, 0.75, 4.5, 1.9, 1.5, 0.0]
     state = _state([PERFECT], [5], 4, 0, [1])
@@ -141,13 +141,71 @@ def test_reference_profiles_have_no_false_positives_noise_latency_or_dropouts() 
 # ---------------------------------------------------------------------------------------- latency, dropout
 
 
-def test_latency_moves_a_moving_box_back_along_its_velocity() -> None:
-    lag = dataclasses.replace(PERFECT, latency_frames=2)
+def test_latency_leaves_the_boxes_on_their_own_frame() -> None:
+    # A late detector's boxes still describe the frame whose sensor data they came from (that frame's
+    # ground truth is what offline metrics compare them with); only the planner gets them late.
+    lag = dataclasses.replace(PERFECT, latency_frames=3)
     scene = _scene(1, [20.0, 30.0], [0.0, 5.0])
-    scene["gt_vel"][0] = [[5.0, -1.0], [0.0, 0.0]]
-    boxes, *_ = _run(_state([lag], [0], 2), scene, dt_s=0.05)
-    np.testing.assert_allclose(boxes[0, :2], [20.0 - 5.0 * 2 * 0.05, 0.0 + 1.0 * 2 * 0.05])
-    np.testing.assert_allclose(boxes[1, :2], [30.0, 5.0])
+    boxes, *_ = _run(_state([lag], [0], 2), scene)
+    np.testing.assert_array_equal(boxes, scene["gt_boxes"][0])
+
+
+def _rows(xs: list[float], vx: float = 0.0) -> np.ndarray:
+    """Planner rows ``[x, y, yaw, l, w, vx, vy, cls]`` of cars at ``(x, 0)`` heading along the ego's x axis."""
+    r = np.zeros((len(xs), 8))
+    r[:, 0], r[:, 3], r[:, 4], r[:, 5] = xs, 4.5, 1.9, vx
+    return r
+
+
+def test_the_planner_receives_a_late_detectors_tracks_late_where_the_objects_were() -> None:
+    # Episode 0 has no latency, episode 1 two frames. The egos drive along world x at 1 m per frame and
+    # each sees one car; the tracks are in each ego frame. Frame k: ego at (k, 0), car at (20 + 2k, 0) in the
+    # world, so the car is at 20 + k in the ego frame and moves at 20 m/s (2 m per 0.1 s frame).
+    delay = PlannerDelay([PERFECT, dataclasses.replace(PERFECT, latency_frames=2)])
+    ia = np.array([0, 1])
+    got = []
+    for k in range(4):
+        poses = np.array([[k, 0.0, 0.0], [k, 0.0, 0.0]])
+        rows, slot = delay.step(np.concatenate([_rows([20.0 + k], 20.0), _rows([20.0 + k], 20.0)]),
+                                np.array([0, 1]), ia, poses)
+        got.append((rows, slot))
+    # Episode 0 sees the car of the current frame; episode 1 nothing in frames 0 and 1, then frame k - 2's
+    # car: world x = 20 + 2(k - 2), seen from the ego at x = k, i.e. 20 + 2k - 4 - k = 16 + k.
+    for k, (rows, slot) in enumerate(got):
+        np.testing.assert_allclose(rows[slot == 0][:, 0], [20.0 + k])
+        late = rows[slot == 1]
+        if k < 2:
+            assert late.shape == (0, 8)
+        else:
+            np.testing.assert_allclose(late[:, [0, 1, 2, 5, 6]], [[16.0 + k, 0.0, 0.0, 20.0, 0.0]], atol=1e-12)
+
+
+def test_a_late_track_is_seen_from_the_turned_ego_and_keeps_its_world_heading() -> None:
+    # The ego turns by 90 degrees between the frames: a car 10 m ahead (world (10, 0), heading and moving
+    # along world x) is then 10 m to the ego's right, heading right, moving right.
+    delay = PlannerDelay([dataclasses.replace(PERFECT, latency_frames=1)])
+    ia, slot = np.array([0]), np.array([0])
+    delay.step(_rows([10.0], 5.0), slot, ia, np.array([[0.0, 0.0, 0.0]]))
+    rows, s = delay.step(np.zeros((0, 8)), np.zeros(0, np.int64), ia, np.array([[0.0, 0.0, np.pi / 2]]))
+    np.testing.assert_array_equal(s, [0])
+    np.testing.assert_allclose(rows[0, [0, 1, 2, 5, 6]], [0.0, -10.0, -np.pi / 2, 0.0, -5.0], atol=1e-12)
+
+
+def test_without_latency_the_planner_rows_pass_through_untouched() -> None:
+    delay = PlannerDelay([PERFECT, PERFECT])
+    rows, slot = _rows([5.0, 7.0, 9.0]), np.array([0, 0, 1])
+    got_rows, got_slot = delay.step(rows, slot, np.array([0, 3]), np.zeros((2, 3)))
+    assert got_rows is rows and got_slot is slot
+
+
+def test_a_stopped_episode_drops_out_of_the_delay() -> None:
+    # Episode 1 (lag 1) stops after frame 0; at frame 1 only episode 0 runs, and frame 0's rows of episode 1
+    # must not reach episode 0.
+    delay = PlannerDelay([dataclasses.replace(PERFECT, latency_frames=1)] * 2)
+    delay.step(_rows([5.0, 6.0]), np.array([0, 1]), np.array([0, 1]), np.zeros((2, 3)))
+    rows, slot = delay.step(_rows([8.0]), np.array([0]), np.array([0]), np.zeros((1, 3)))
+    np.testing.assert_allclose(rows[:, 0], [5.0])
+    np.testing.assert_array_equal(slot, [0])
 
 
 def test_dropout_one_gives_no_detections_at_all() -> None:
@@ -252,16 +310,15 @@ def test_episode_stream_does_not_depend_on_its_batch() -> None:
     batch = _state([others[0], x, others[1]], [7, 42, 9], 4, 2, [7, 3, 0])
     for k in range(12):
         scene = _scene(1, xs, ys)
-        scene["gt_vel"][..., 0] = 3.0
         scene["ghost_boxes"] = np.tile([[[12.0, -3.0, 0.75, 4.5, 1.9, 1.5, 0.0]]], (1, 1, 1))
         scene["ghost_cls"], scene["ghost_cols"] = np.zeros(1, int), np.array([1])
         win = np.array([[True, k % 3 != 0, True]])
         box, pcls, plog = phantoms(1, 3)
         got = detect(alone, np.array([0]), **scene, phantom_boxes=box, phantom_cls=pcls, phantom_logit=plog,
-                     phantom_valid=win, dt_s=0.1)  # type: ignore[arg-type]
+                     phantom_valid=win)  # type: ignore[arg-type]
         idx = np.array([0, 1, 2]) if k % 2 == 0 else np.array([1, 2])
         b = idx.size
-        big = {key: (np.repeat(v, b, axis=0) if key in ("gt_boxes", "gt_vel", "gt_valid", "ghost_boxes") else v)
+        big = {key: (np.repeat(v, b, axis=0) if key in ("gt_boxes", "gt_valid", "ghost_boxes") else v)
                for key, v in scene.items()}
         bbox, bcls, blog = phantoms(b, 7)
         bbox[..., 0] += rng.uniform(0, 5, (b, 7))  # other episodes' phantoms elsewhere
@@ -270,7 +327,7 @@ def test_episode_stream_does_not_depend_on_its_batch() -> None:
         valid[idx == 1, :3] = win
         bbox[idx == 1, :3] = box[0]
         both = detect(batch, idx, **big, phantom_boxes=bbox, phantom_cls=bcls, phantom_logit=blog,
-                      phantom_valid=valid, dt_s=0.1)  # type: ignore[arg-type]
+                      phantom_valid=valid)  # type: ignore[arg-type]
         mine = both[3] == int(np.flatnonzero(idx == 1)[0])
         for g, w in zip(got[:3], both[:3], strict=True):
             np.testing.assert_array_equal(g, w[mine])

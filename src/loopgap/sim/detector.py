@@ -16,8 +16,9 @@ factors vary independently of each other (see ``PRIOR`` and ``docs/detector-prof
   fires in most frames (``phantom_fire``, with a temporally correlated latent) at a nearly fixed place, so
   that the tracker confirms it (it needs consecutive hits) and the planner reacts to it;
 * **duplicates**: a second, shifted, lower-scored box for some detections;
-* **latency**: detections describe the world ``latency_frames`` frames ago (each box centre moves back by
-  ``velocity * latency_frames * dt``); **dropouts**: whole frames without any detection, in bursts;
+* **latency**: a frame's detections describe that frame's world, and are logged with it, but reach the planner
+  ``latency_frames`` frames later (``PlannerDelay``); **dropouts**: whole frames without any detection, in
+  bursts;
 * **scores** never look at the box's true error. A true detection is scored from *observable* visibility
   cues only (range, occlusion, class; ``visibility_logit``) through the profile's calibration:
   ``sigmoid(score_bias + score_temperature * visibility_logit + score_noise * eps)``. A positive bias is
@@ -49,6 +50,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import re
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Final
@@ -58,7 +60,16 @@ from scipy.special import ndtr, ndtri
 from scipy.stats import rankdata
 
 from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
-from loopgap.geometry import BOX_YAW, wrap_angle
+from loopgap.geometry import (
+    BOX_YAW,
+    ego_to_world_points,
+    ego_to_world_velocities,
+    ego_to_world_yaws,
+    world_to_ego_points,
+    world_to_ego_velocities,
+    world_to_ego_yaws,
+    wrap_angle,
+)
 
 __all__ = [
     "DEFAULT_MODELS",
@@ -67,6 +78,7 @@ __all__ = [
     "DetectorProfile",
     "DetectorState",
     "Phantoms",
+    "PlannerDelay",
     "PriorFactor",
     "detect",
     "get_profile",
@@ -119,7 +131,7 @@ class DetectorProfile:
         phantom_score: Mean score logit of phantoms (each site adds its own offset).
         dup_prob: Probability of a duplicate box per detection.
         dup_offset_m: Centre offset scale of duplicates.
-        latency_frames: Detections describe the world this many frames ago.
+        latency_frames: The planner receives a frame's tracks this many frames later (``PlannerDelay``).
         dropout_prob: Probability that a frame has no detection at all (correlated in time: bursts).
         score_bias: Logit offset of true detections (> 0 over-confident, < 0 under-confident).
         score_temperature: Factor on the visibility cue (> 1 sharp, < 1 flat).
@@ -704,7 +716,6 @@ def detect(
     state: DetectorState,
     idx: NDArrayInt,
     gt_boxes: NDArrayFloat,
-    gt_vel: NDArrayFloat,
     gt_cls: NDArrayInt,
     gt_valid: NDArrayBool,
     ghost_boxes: NDArrayFloat,
@@ -715,7 +726,6 @@ def detect(
     phantom_cls: NDArrayInt | None = None,
     phantom_logit: NDArrayFloat | None = None,
     phantom_valid: NDArrayBool | None = None,
-    dt_s: float = 0.1,
 ) -> tuple[NDArrayFloat, NDArrayInt, NDArrayFloat, NDArrayInt]:
     """Raw detections of ``B`` episodes for one frame (advances their latents by one frame).
 
@@ -725,7 +735,6 @@ def detect(
         state: Latents and profiles.
         idx: ``(B,)`` which of the state's episodes these are.
         gt_boxes: ``(B, A, 7)`` ground truth.
-        gt_vel: ``(B, A, 2)`` ground-truth velocity over ground in ego axes (for latency).
         gt_cls: ``(A,)`` class codes.
         gt_valid: ``(B, A)`` present objects.
         ghost_boxes: ``(B, G, 7)`` ghost sites.
@@ -738,7 +747,6 @@ def detect(
         phantom_cls: ``(B, P)`` their class codes.
         phantom_logit: ``(B, P)`` their sites' score offsets (``Phantoms.score_logit``).
         phantom_valid: ``(B, P)`` inside the visibility window (False for padding).
-        dt_s: Frame period, for latency.
 
     Returns:
         ``(boxes (D, 7), classes (D,), scores (D,), episode (D,))`` of every episode, concatenated, sorted by
@@ -781,9 +789,8 @@ def detect(
     occ = _occluded_fraction(gt_boxes[..., :2], half_w, gt_valid)
     prob = prob * (1.0 - p["occlusion"] * occ)
     seen = live & gt_valid & (d <= p["max_range_m"]) & (ndtr(latent[:, :a, 4]) < prob)
-    # Latency: the box shows where the object was latency_frames ago.
+    # No latency here: a box describes the frame whose sensor data it came from (PlannerDelay delays it).
     boxes = gt_boxes.copy()
-    boxes[..., :2] -= gt_vel * (p["latency_frames"] * dt_s)[..., None]
     # Localisation noise, growing with range; radial/tangential in the sensor's polar frame.
     sig = p["centre_sigma_m"] + p["centre_sigma_per_m"] * d
     er, et = sig * latent[:, :a, 0], 0.5 * sig * latent[:, :a, 1]
@@ -866,3 +873,68 @@ DEFAULT_MODELS: tuple[str, ...] = tuple(p.name for p in _FULL)
 #: Every named profile (the 16 study models and the reference profiles); ``get_profile`` also resolves
 #: ``prior-s<seed>-<index>``.
 PROFILES: dict[str, DetectorProfile] = {p.name: p for p in (*_FULL, *_REFERENCE)}
+
+
+class PlannerDelay:
+    """Each profile's latency, where a real stack has it: between perception and the planner.
+
+    A detector computes frame ``t``'s boxes from frame ``t``'s sensor data; they are tracked and logged with
+    that frame, as a recorder stamps a detection with its sensor time, so offline metrics compare them with the
+    ground truth the detector saw (the study's detectors ran synchronously in CARLA; nuScenes and KITTI evaluate
+    per sample, where latency cannot show). The planner, though, receives them ``latency_frames`` frames
+    later: at frame ``t`` it plans on the confirmed tracks of frame ``t - latency_frames``, where those objects
+    were then (world-anchored, seen from the ego's pose now), and nothing in an episode's first frames.
+
+    Args:
+        profiles: ``B`` profiles, one per episode.
+    """
+
+    #: Columns of a planner row that hold a position, a heading and a velocity (``[x, y, yaw, l, w, vx, vy,
+    #: cls]``, the rows ``sim.episode`` hands the planner).
+    _XY, _YAW, _VEL = slice(0, 2), 2, slice(5, 7)
+
+    def __init__(self, profiles: Sequence[DetectorProfile]) -> None:
+        self.lag: NDArrayInt = np.array([p.latency_frames for p in profiles], dtype=np.int64)
+        # One entry per frame (rows in world axes, their episodes); the oldest one any episode needs is kept.
+        self._hist: deque[tuple[NDArrayFloat, NDArrayInt]] = deque(maxlen=int(self.lag.max(initial=0)) + 1)
+
+    def step(self, rows: NDArrayFloat, slot: NDArrayInt, ia: NDArrayInt, poses: NDArrayFloat
+             ) -> tuple[NDArrayFloat, NDArrayInt]:
+        """Record this frame's planner rows and return the ones each episode's planner receives now.
+
+        Args:
+            rows: ``(M, 8)`` this frame's planner rows ``[x, y, yaw, length, width, vx, vy, class]`` in each
+                episode's ego frame, sorted by ``slot``.
+            slot: ``(M,)`` each row's position in ``ia``.
+            ia: ``(S,)`` the running episodes (indices into ``profiles``), ascending.
+            poses: ``(S, 3)`` their ego poses ``(x, y, yaw)`` in the world.
+
+        Returns:
+            The rows the planners receive, in the same layout, sorted by slot (each episode's rows in their
+            recorded order).
+        """
+        if self._hist.maxlen == 1:  # no profile has latency: nothing to convert
+            return rows, slot
+        world = rows.copy()
+        world[:, self._XY] = ego_to_world_points(rows[:, self._XY], poses[slot])
+        world[:, self._YAW] = ego_to_world_yaws(rows[:, self._YAW], poses[slot])
+        world[:, self._VEL] = ego_to_world_velocities(rows[:, self._VEL], poses[slot])
+        self._hist.append((world, ia[slot]))
+        slot_of = np.full(self.lag.size, -1, dtype=np.int64)
+        slot_of[ia] = np.arange(ia.size)
+        now = self.lag[ia[slot]] == 0
+        out_rows, out_slot = [rows[now]], [slot[now]]
+        for lag in np.unique(self.lag[ia]).tolist():
+            if lag == 0 or lag >= len(self._hist):
+                continue
+            old, ep = self._hist[-1 - lag]
+            keep = (self.lag[ep] == lag) & (slot_of[ep] >= 0)
+            r, s = old[keep].copy(), slot_of[ep[keep]]
+            r[:, self._XY] = world_to_ego_points(r[:, self._XY], poses[s])
+            r[:, self._YAW] = world_to_ego_yaws(r[:, self._YAW], poses[s])
+            r[:, self._VEL] = world_to_ego_velocities(r[:, self._VEL], poses[s])
+            out_rows.append(r)
+            out_slot.append(s)
+        all_slot = np.concatenate(out_slot)
+        order = np.argsort(all_slot, kind="stable")
+        return np.concatenate(out_rows)[order], all_slot[order]

@@ -38,7 +38,7 @@ from loopgap.geometry import (
 from loopgap.logs import EpisodeMeta, EpisodeWriter
 from loopgap.logs.contract import CLASSES
 from loopgap.sim import foxglove as fox
-from loopgap.sim.detector import DetectorState, Phantoms, detect, get_profile, phantom_sites
+from loopgap.sim.detector import DetectorState, Phantoms, PlannerDelay, detect, get_profile, phantom_sites
 from loopgap.sim.lidar import synth_cloud
 from loopgap.sim.routes import CONTROL_LIGHT, CONTROL_STOP, GREEN, LANE_WIDTH_M, RED, STOP_ZONE_M, YELLOW, Route
 from loopgap.sim.scoring import (
@@ -278,6 +278,7 @@ class _State:
 
     det_state: DetectorState
     tracker: Tracker
+    delay: PlannerDelay
     controller: PlantController
     ego: BicycleModel
     followers: _FollowerState
@@ -468,7 +469,8 @@ def _make_state(setup: _Setup, seed: int, planner_name: str) -> _State:
     return _State(
         det_state=DetectorState([get_profile(sp.model) for sp in specs], rngs, setup.n_act,
                                 setup.traffic.ghost_xy.shape[0], setup.phantoms.counts),
-        tracker=Tracker(trk_cfg, setup.dt, n_scenes=b), controller=PlantController(ControllerConfig(), b),
+        tracker=Tracker(trk_cfg, setup.dt, n_scenes=b), delay=PlannerDelay([get_profile(sp.model) for sp in specs]),
+        controller=PlantController(ControllerConfig(), b),
         ego=BicycleModel(VehicleConfig(), np.full(b, route.xy[0, 0]), np.full(b, route.xy[0, 1]),
                          np.full(b, route.heading[0]), np.zeros(b)),
         followers=_FollowerState(setup.traffic.followers, b, setup.dt),
@@ -628,8 +630,8 @@ def _perceive(setup: _Setup, st: _State, fr: _Frame) -> _Perception:
     phantoms = setup.phantoms
     pboxes, p_valid = phantoms.boxes(ia, pose)
     raw_boxes, raw_cls, raw_scores, raw_ep = detect(
-        st.det_state, ia, fr.gt[:, acols], fr.rvel[:, acols], setup.cls_all[acols], fr.near[:, acols], gh,
-        traffic.ghost_cls[gcols], acols, gcols, pboxes, phantoms.cls[ia], phantoms.logit[ia], p_valid, setup.dt)
+        st.det_state, ia, fr.gt[:, acols], setup.cls_all[acols], fr.near[:, acols], gh,
+        traffic.ghost_cls[gcols], acols, gcols, pboxes, phantoms.cls[ia], phantoms.logit[ia], p_valid)
     keep = postprocess(raw_boxes, raw_scores, raw_cls, setup.post_cfg, groups=raw_ep)
     d_boxes, d_cls, d_scores, d_ep = raw_boxes[keep], raw_cls[keep], raw_scores[keep], raw_ep[keep]
     flat, t_slot = st.tracker.update_batch_flat(d_boxes, d_cls, ia[d_ep], ia, np.stack(pose, axis=1))
@@ -675,8 +677,10 @@ def _plan(setup: _Setup, st: _State, fr: _Frame, perc: _Perception, stand: np.nd
     route_ahead = torch.from_numpy(ahead_np.astype(np.float32))
     shown = perc.shown
     vis = visible[shown.classes]
+    rows, slot = st.delay.step(_planner_rows(shown.boxes[vis], shown.velocities[vis], shown.classes[vis]),
+                               perc.s_slot[vis], ia, np.stack(fr.pose, axis=1))
     objs_np, mask_np = _pack_planner_inputs(
-        _planner_rows(shown.boxes[vis], shown.velocities[vis], shown.classes[vis]), perc.s_slot[vis],
+        rows, slot,
         fr.gt, fr.rvel, setup.cls_all, fr.near & visible[setup.cls_all][None, :])
     objs, mask = torch.from_numpy(objs_np), torch.from_numpy(mask_np)
     with torch.no_grad():
