@@ -1,7 +1,7 @@
 """ARCHITECTURE.md's layer order, enforced on the import graph (walked with ``ast``).
 
 Layers, low to high: geometry, logs, tabular (the one table renderer) -> agent, pipeline.metrics, pipeline.stats ->
-ingest, store -> pipeline -> queries, report, sim -> cli. A module may import its own layer or lower ones, never
+ingest, store -> pipeline -> queries, report, sim -> cli, batch (the batch job and its schedule), demo. A module may import its own layer or lower ones, never
 higher. The pure-computation packages (geometry, pipeline.metrics with the metric-name registry, pipeline.stats
 with the correlation and bootstrap kernels) import no IO library. No module under pipeline/ holds more than 500
 lines (issue 12).
@@ -22,7 +22,7 @@ LAYER = {
     "ingest": 2, "store": 2,
     "pipeline": 3,
     "queries": 4, "report": 4, "sim": 4,
-    "cli": 5, "demo": 5, "__main__": 5, "__init__": 5,
+    "cli": 5, "demo": 5, "batch": 5, "__main__": 5, "__init__": 5,
 }
 IO_LIBRARIES = {"pyarrow", "polars", "duckdb", "mcap", "orjson", "json", "pathlib", "os", "shutil", "io",
                 "matplotlib", "dask", "distributed", "fsspec", "sqlite3"}

@@ -51,6 +51,11 @@ class IngestConfig:
 
     #: Worker processes for ``loopgap ingest``; 0 means one per core.
     jobs: int = 0
+    #: Log directories the batch job (``loopgap recompute``, ``loopgap schedule``) ingests from before it
+    #: recomputes: new and changed logs are ingested, unchanged ones skipped by path, size and mtime. Relative
+    #: paths are relative to the working directory; a cron job should name absolute ones. Empty: the job only
+    #: recomputes what ``loopgap ingest`` stored.
+    log_dirs: tuple[str, ...] = ()
     #: Topic table for logs not written by loopgap: table name -> topic in the foreign log.
     adapter_topics: dict[str, str] = field(default_factory=dict)
     #: Largest uncompressed size a chunk may declare, in MiB: what one file may make a worker allocate.

@@ -265,7 +265,7 @@ def plan(
     present: Mapping[str, Set[str]],
     cfg: AppConfig,
     *,
-    force: bool = False,
+    force: bool | str = False,
     all_stages: tuple[Stage, ...] | None = None,
     sources: Mapping[str, Mapping[str, str]] | None = None,
     store_state: Mapping[str, Mapping[str, str]] | None = None,
@@ -278,7 +278,8 @@ def plan(
         present: Per output table, the names of its parts that exist (episode ids; a store-wide table's
             part is named after the table).
         cfg: The configuration.
-        force: Rerun every stage for every episode.
+        force: Rerun every stage (True) or the stage of that name (for every episode, if it is per episode);
+            what reads its output follows as usual.
         all_stages: The stage list (default :data:`STAGES`).
         sources: Per base table, its parts' state by source id (the manifest's); None: not known, every
             store-wide stage runs.
@@ -289,6 +290,7 @@ def plan(
         The plan.
     """
     all_stages = STAGES if all_stages is None else all_stages
+    forced = forced_stages(force, all_stages)
     per_episode = tuple(s for s in all_stages if s.scope == "episode")
     hashes = {s.name: config_slice_hash(s, cfg) for s in per_episode}
     every: dict[str, dict[str, str]] = {s.name: {} for s in per_episode}
@@ -305,7 +307,7 @@ def plan(
             produced[s.output] = fp
             every[s.name][eid] = fp
             upstream_runs = any(stage_of(t, all_stages) in run for t in s.inputs)
-            if (force or upstream_runs or recorded.get(s.name, {}).get(eid) != fp
+            if (s.name in forced or upstream_runs or recorded.get(s.name, {}).get(eid) != fp
                     or eid not in present.get(s.output, set())):
                 run.append(s.name)
                 fps[s.name] = fp
@@ -314,8 +316,7 @@ def plan(
     known: set[str] = set().union(*(recorded.get(s.name, {}) for s in per_episode),
                                   *(present.get(s.output, set()) for s in per_episode))
     removed = tuple(sorted(known - ids))
-    inputs, stale = _store_plan(all_stages, cfg, every, sources, store_state or {}, present,
-                                force=force or sources is None)
+    inputs, stale = _store_plan(all_stages, cfg, every, sources, store_state or {}, present, forced=forced)
     order = [s.name for s in all_stages if s.scope == "store"]
     to_run = set(stale)
     for st in reversed([st for st in all_stages if st.scope == "store"]):
@@ -325,6 +326,22 @@ def plan(
                 config_hash=stages.config_hash(cfg.metrics), store_stages=tuple(n for n in order if n in to_run),
                 stale=tuple(StaleStage(name=n, reasons=stale[n]) for n in order if n in stale),
                 store_inputs=inputs)
+
+
+def forced_stages(force: bool | str, all_stages: tuple[Stage, ...] | None = None) -> frozenset[str]:
+    """The stage names ``force`` names: all of them (True), none (False) or the one called ``force``.
+
+    Raises:
+        KeyError: ``force`` names no stage (the message lists them).
+    """
+    names = [s.name for s in (STAGES if all_stages is None else all_stages)]
+    if force is True:
+        return frozenset(names)
+    if force is False or force == "":
+        return frozenset()
+    if force not in names:
+        raise KeyError(f"no stage {force!r}; stages: {', '.join(names)}")
+    return frozenset({force})
 
 
 def _digest(state: Mapping[str, str]) -> str:
@@ -363,7 +380,7 @@ def store_inputs(s: Stage, cfg: AppConfig, episode_fps: Mapping[str, Mapping[str
 
 def _store_plan(all_stages: tuple[Stage, ...], cfg: AppConfig, episode_fps: Mapping[str, Mapping[str, str]],
                 sources: Mapping[str, Mapping[str, str]] | None, state: Mapping[str, Mapping[str, str]],
-                present: Mapping[str, Set[str]], *, force: bool,
+                present: Mapping[str, Set[str]], *, forced: Set[str],
                 ) -> tuple[dict[str, dict[str, str]], dict[str, tuple[str, ...]]]:
     """Each store-wide stage's input map, and the stale ones with their reasons."""
     inputs: dict[str, dict[str, str]] = {}
@@ -371,8 +388,10 @@ def _store_plan(all_stages: tuple[Stage, ...], cfg: AppConfig, episode_fps: Mapp
     for s in (s for s in all_stages if s.scope == "store"):
         now = inputs[s.name] = store_inputs(s, cfg, episode_fps, sources or {}, inputs, all_stages)
         old = {k: v for k, v in state.get(s.name, {}).items() if k != "output"}
-        if force:
-            stale[s.name] = ("forced" if sources is not None else "inputs not known",)
+        if sources is None:
+            stale[s.name] = ("inputs not known",)
+        elif s.name in forced:
+            stale[s.name] = ("forced",)
         elif not old:
             stale[s.name] = ("no inputs recorded by an earlier recompute",)
         elif state[s.name].get("output") != "none" and s.output not in present.get(s.output, set()):

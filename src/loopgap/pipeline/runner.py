@@ -46,6 +46,7 @@ from loopgap.store.io import group_starts, row_groups_of
 from loopgap.store.layout import legacy_derived_paths, table_files
 from loopgap.store.lock import store_lock
 from loopgap.store.manifest import DerivedState, Manifest
+from loopgap.store.runs import RunRecord, read_runs
 from loopgap.store.schemas import polars_schema, spec
 
 ProgressFn = Callable[[int, int], None]
@@ -91,6 +92,8 @@ class RecomputeReport:
     analysis: Analysis | None = None
     #: What the aggregates rest on (None when the aggregate stage did not run).
     coverage: Coverage | None = None
+    #: ``should_stop`` ended the run early; these store-wide stages were left for the next run.
+    stopped: tuple[str, ...] = ()
 
 
 # --- per-episode stages -----------------------------------------------------------------------------------
@@ -175,7 +178,7 @@ def _sources(manifest: Manifest) -> dict[str, dict[str, str]]:
     return out
 
 
-def _plan(root: Path, episodes: pl.DataFrame, cfg: AppConfig, *, force: bool = False) -> Plan:
+def _plan(root: Path, episodes: pl.DataFrame, cfg: AppConfig, *, force: bool | str = False) -> Plan:
     present = {t: set(parts) for t, parts in _present(root).items()}
     state = DerivedState(root)
     store = [s for s in STAGES if s.scope == "store"]
@@ -331,6 +334,7 @@ class StoreStatus:
     #: How many episodes and models have offline metrics and outcomes now (None: no episode metrics of the
     #: current configuration, or the store must be upgraded first).
     coverage: Coverage | None = None
+    runs: tuple[RunRecord, ...] = ()  #: The batch job's last runs, newest first (:mod:`loopgap.store.runs`).
 
 
 def store_status(root: str | Path, cfg: AppConfig) -> StoreStatus:
@@ -356,7 +360,8 @@ def store_status(root: str | Path, cfg: AppConfig) -> StoreStatus:
     rows = store.row_counts()
     return StoreStatus(root, rows, by_status, quarantined, the_plan, rows.get("correlations", 0) > 0,
                        upgrade, packs.file_counts(root),
-                       None if episodes is None or not rows.get("episode_metrics") else _coverage(store, episodes, cfg))
+                       None if episodes is None or not rows.get("episode_metrics") else _coverage(store, episodes, cfg),
+                       tuple(read_runs(root, limit=5)))
 
 
 def _coverage(store: Store, episodes: pl.DataFrame, cfg: AppConfig) -> Coverage | None:
@@ -375,8 +380,9 @@ def recompute(
     *,
     jobs: int = 1,
     dry_run: bool = False,
-    force: bool = False,
+    force: bool | str = False,
     progress: ProgressFn | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> RecomputeReport:
     """Bring every derived table up to date: ``matches``, ``episode_metrics``, ``model_metrics``, ``correlations``.
 
@@ -385,8 +391,11 @@ def recompute(
         cfg: The configuration.
         jobs: Worker processes for the per-episode stages; 0 means one per core.
         dry_run: Only plan.
-        force: Recompute every episode.
+        force: Rerun every stage (True) or the stage of that name, even if up to date.
         progress: Called as ``progress(done, total)`` after each episode.
+        should_stop: Asked after the per-episode stages and after each store-wide stage; when it says True
+            the run ends there (``RecomputeReport.stopped``), with everything finished so far recorded, so
+            the next run goes on from there.
 
     Returns:
         What was planned and done.
@@ -443,7 +452,10 @@ def recompute(
         report.computed = done
 
         made: dict[str, Any] = {}
-        for name in the_plan.store_stages:
+        for i, name in enumerate(the_plan.store_stages):
+            if should_stop is not None and should_stop():
+                report.stopped = the_plan.store_stages[i:]
+                break
             st = stage(name)
             result = _run_store_stage(root, name, cfg, made)
             if result is not None:
@@ -461,7 +473,7 @@ def recompute(
             if corr is not None:
                 report.analysis = Analysis(aggregates=agg, result=corr)
                 report.correlations = report.rows["correlations"]
-            elif "correlate" in the_plan.store_stages:
+            elif "correlate" in the_plan.store_stages and "correlate" not in report.stopped:
                 report.note = agg.coverage.lines(MIN_MODELS)[-1]
         report.packed = packs.compact(root)
         refresh_catalog(root)
