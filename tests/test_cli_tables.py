@@ -79,13 +79,13 @@ def test_ingest_summary_is_markup_free_and_right_aligned(tmp_path: Path,
 
 
 def test_status_rows_and_quarantine_reasons(monkeypatch: pytest.MonkeyPatch) -> None:
-    from loopgap.pipeline import runner
+    from loopgap.pipeline import status as pipeline_status
 
-    status = runner.StoreStatus(root=Path("/s"), rows={"episodes": 1234, "frames": 5},
+    status = pipeline_status.StoreStatus(root=Path("/s"), rows={"episodes": 1234, "frames": 5},
                                 files_by_status={"quarantined": 1},
                                 quarantined=(("/logs/[a].mcap", "box column length mismatch [3 != 4]"),),
                                 plan=None, has_correlations=False)
-    monkeypatch.setattr(runner, "store_status", lambda root, cfg: status)
+    monkeypatch.setattr(pipeline_status, "store_status", lambda root, cfg: status)
     res = CliRunner().invoke(cli, ["status", "--store", "/s"])
     assert res.exit_code == 0, res.output
     lines = _lines(res.output)
@@ -108,12 +108,12 @@ def test_simulate_summary_says_1_route_not_1_routes() -> None:
 
 
 def test_status_shows_the_files_a_query_opens(monkeypatch: pytest.MonkeyPatch) -> None:
-    from loopgap.pipeline import runner
+    from loopgap.pipeline import status as pipeline_status
 
-    status = runner.StoreStatus(root=Path("/s"), rows={"episodes": 40, "frames": 5, "model_metrics": 1},
+    status = pipeline_status.StoreStatus(root=Path("/s"), rows={"episodes": 40, "frames": 5, "model_metrics": 1},
                                 files_by_status={"ok": 40}, quarantined=(), plan=None, has_correlations=False,
                                 files={"episodes": (2, 1), "frames": (0, 5), "model_metrics": (0, 1)})
-    monkeypatch.setattr(runner, "store_status", lambda root, cfg: status)
+    monkeypatch.setattr(pipeline_status, "store_status", lambda root, cfg: status)
     res = CliRunner().invoke(cli, ["status", "--store", "/s"])
     assert res.exit_code == 0, res.output
     assert re.search(r"│ episodes +│ +40 │ 2 packs, 1 part +│", res.output), res.output

@@ -25,7 +25,8 @@ from loopgap.ingest import ingest_paths
 from loopgap.pipeline import stages
 from loopgap.pipeline.coverage import Coverage, episode_roles, exclusion_reason
 from loopgap.pipeline.plan import MIN_MODELS
-from loopgap.pipeline.runner import RecomputeReport, build_aggregates, build_study, store_status
+from loopgap.pipeline.runner import RecomputeReport, build_aggregates, build_study
+from loopgap.pipeline.status import store_status
 from loopgap.queries import run_named
 from loopgap.store import open_store
 

@@ -20,6 +20,7 @@ appends one record to ``<store>/runs/`` (:mod:`loopgap.store.runs`), also when i
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -43,9 +44,10 @@ from loopgap.pipeline.stages import Aggregates
 from loopgap.report import ReportFiles, render_offline_report, render_report
 from loopgap.store.lock import store_lock
 from loopgap.store.manifest import DerivedState, Manifest
-from loopgap.store.runs import RunRecord, append_run, new_run_id
+from loopgap.store.runs import RunRecord, append_run, new_run_id, utc_stamp
 
-__all__ = ["JOB_STAGES", "REPORT_VERSION", "JobReport", "StoreReport", "publish_dir", "run_job", "write_store_report"]
+__all__ = ["JOB_STAGES", "REPORT_VERSION", "JobReport", "StoreReport", "publish_dir", "run_job", "sweep_unpublished",
+           "write_store_report"]
 
 #: The job's stages in order; ``--force`` takes any of them but ingest (a log's content is its identity).
 JOB_STAGES = ("ingest", "match", "episode_metrics", "aggregate", "correlate", "report")
@@ -60,7 +62,8 @@ class JobReport:
     Attributes:
         status: ``ok``, or ``stopped`` when ``should_stop`` ended it between two stages.
         ran: The stages that ran, in order.
-        record: The run record appended to ``<store>/runs/`` (not written on a dry run).
+        record: The run record appended to ``<store>/runs/`` (on a dry run one with status ``dry-run``, not
+            written).
         ingest: The ingest step's report (None without ``[ingest] log_dirs``).
         recompute: The recompute step's report (None if the run stopped before it).
         report_dir: Where the report is published (None if it was not written in this run).
@@ -69,8 +72,8 @@ class JobReport:
     """
 
     status: str
-    ran: tuple[str, ...]
     record: RunRecord
+    ran: tuple[str, ...] = ()
     ingest: IngestReport | None = None
     recompute: RecomputeReport | None = None
     report_dir: Path | None = None
@@ -112,7 +115,7 @@ def write_store_report(root: str | Path, cfg: AppConfig, out_dir: str | Path, *,
         corr = stage("correlate").fn(model_metrics=agg, cfg=cfg.correlate)
         study = None if corr is None else corr.value
     else:
-        agg, study = analysis.aggregates, analysis.result.value
+        agg, study = analysis.aggregates, analysis.result
     plan = current_plan(root, cfg)
     stale = stale_lines(plan) if plan is not None else []
     if study is None:
@@ -140,16 +143,27 @@ def publish_dir(target: Path, build: Callable[[Path], object]) -> None:
     version = parent / f".{target.name}.{tag}"
     build(version)
     link = parent / f".{target.name}.link-{tag}"
-    os.symlink(version.name, link)
+    link.symlink_to(version.name)
     if target.is_dir() and not target.is_symlink():
         target.rename(parent / f".{target.name}.old-{tag}")
-    os.replace(link, target)
-    for old in parent.glob(f".{target.name}.*"):
-        if old != version:
-            if old.is_symlink() or old.is_file():
-                old.unlink(missing_ok=True)
-            else:
-                shutil.rmtree(old, ignore_errors=True)
+    link.replace(target)
+    sweep_unpublished(target)
+
+
+def sweep_unpublished(target: Path) -> int:
+    """Remove the hidden siblings of ``target`` that it does not point to: older versions, and the builds,
+    links and set-aside directories of a killed :func:`publish_dir`. Returns how many went."""
+    current = target.resolve() if target.is_symlink() else None
+    gone = 0
+    for old in target.parent.glob(f".{target.name}.*"):
+        if old == current:
+            continue
+        if old.is_symlink() or old.is_file():
+            old.unlink(missing_ok=True)
+        else:
+            shutil.rmtree(old, ignore_errors=True)
+        gone += 1
+    return gone
 
 
 def _report_fingerprint(root: Path, cfg: AppConfig) -> str:
@@ -168,11 +182,7 @@ def _log_dirs(cfg: AppConfig) -> list[Path]:
 
 
 def _now() -> datetime:
-    return datetime.now(UTC).replace(microsecond=0)
-
-
-def _iso(t: datetime) -> str:
-    return t.strftime("%Y-%m-%dT%H:%M:%SZ")
+    return datetime.now(UTC)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -215,9 +225,9 @@ def run_job(root: str | Path, cfg: AppConfig, *, jobs: int = 1, force: str | Non
         raise StoreError(root, "no such store; ingest logs first (`loopgap ingest LOGS --store ...`) or name log "
                                "directories in [ingest] log_dirs")
     if dry_run:
-        return _dry_run(root, cfg, dirs, t0, trigger, force)
+        return _dry_run(root, cfg, dirs, t0, force)
     started = _now()
-    out = JobReport(status="ok", ran=(), record=_record(started, trigger, "ok", (), {}, 0, None))
+    out = JobReport(status="ok", record=_record(started, trigger, "running", (), {}, 0, None))
     ran: list[str] = []
     rows: dict[str, int] = {}
     error: str | None = None
@@ -235,7 +245,7 @@ def run_job(root: str | Path, cfg: AppConfig, *, jobs: int = 1, force: str | Non
                 out.status = "stopped"
             else:
                 rc = out.recompute = recompute(
-                    root, cfg, jobs=jobs, force=True if force == "all" else (force or False),
+                    root, cfg, jobs=jobs, force=_pipeline_force(force),
                     progress=None if progress is None else (lambda d, t: progress("recompute", d, t)),
                     should_stop=should_stop)
                 if rc.computed:
@@ -253,8 +263,9 @@ def run_job(root: str | Path, cfg: AppConfig, *, jobs: int = 1, force: str | Non
             raise
         finally:
             computed = 0 if out.recompute is None else out.recompute.computed
-            out.record = _record(started, trigger, "failed" if error else out.status, tuple(ran), rows, computed,
-                                 error)
+            out.record = dataclasses.replace(out.record, ended_at=utc_stamp(_now()),
+                                             status="failed" if error else out.status, ran=tuple(ran), rows=dict(rows),
+                                             ingested=rows.get("ingested", 0), computed=computed, error=error)
             out.ran = tuple(ran)
             out.seconds = time.perf_counter() - t0
             append_run(root, out.record)
@@ -263,20 +274,28 @@ def run_job(root: str | Path, cfg: AppConfig, *, jobs: int = 1, force: str | Non
 
 def _record(started: datetime, trigger: str, status: str, ran: tuple[str, ...], rows: dict[str, int],
             computed: int, error: str | None) -> RunRecord:
-    return RunRecord(run_id=new_run_id(started), trigger=trigger, started_at=_iso(started), ended_at=_iso(_now()),
-                     status=status, ran=ran, rows=dict(rows), ingested=rows.get("ingested", 0), computed=computed,
-                     error=error, host=socket.gethostname(), pid=os.getpid())
+    return RunRecord(run_id=new_run_id(started), trigger=trigger, started_at=utc_stamp(started),
+                     ended_at=utc_stamp(_now()), status=status, ran=ran, rows=dict(rows),
+                     ingested=rows.get("ingested", 0), computed=computed, error=error, host=socket.gethostname(),
+                     pid=os.getpid())
 
 
-def _dry_run(root: Path, cfg: AppConfig, dirs: list[Path], t0: float, trigger: str, force: str | None) -> JobReport:
+def _pipeline_force(force: str | None) -> bool | str:
+    """What ``recompute`` is told to force: every stage, one of its stages, or none (``report`` is the job's)."""
+    if force == "all":
+        return True
+    return force if force is not None and force not in ("ingest", "report") else False
+
+
+def _dry_run(root: Path, cfg: AppConfig, dirs: list[Path], t0: float, force: str | None) -> JobReport:
     """What a run would do; writes nothing (not even a lock file into a store that does not exist yet)."""
-    out = JobReport(status="ok", ran=(), record=_record(_now(), trigger, "dry-run", (), {}, 0, None))
+    out = JobReport(status="ok", record=_record(_now(), "dry-run", "dry-run", (), {}, 0, None))
     if dirs:
         known = Manifest(root).by_path() if root.is_dir() else {}
         inputs = sort_inputs(walk(list(dirs)), known)
         out.pending = len(inputs.logs) + len(inputs.boards)
     if root.is_dir() and Manifest(root).entries:
-        out.recompute = recompute(root, cfg, dry_run=True, force=True if force == "all" else (force or False))
+        out.recompute = recompute(root, cfg, dry_run=True, force=_pipeline_force(force))
     out.seconds = time.perf_counter() - t0
     return out
 
@@ -287,6 +306,7 @@ def _report_stage(root: Path, cfg: AppConfig, rc: RecomputeReport, *, force: boo
     state = DerivedState(root)
     fp = _report_fingerprint(root, cfg)
     if not force and state.read("report").get("fingerprint") == fp and (target / "report.html").is_file():
+        sweep_unpublished(target)  # what a run killed while publishing left
         return None
     publish_dir(target, lambda d: write_store_report(root, cfg, d, analysis=rc.analysis))
     state.write("report", {"fingerprint": fp})

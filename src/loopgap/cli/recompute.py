@@ -1,4 +1,4 @@
-"""``loopgap recompute``: offline metrics per episode, per-model aggregates, correlations."""
+"""``loopgap recompute``: the batch job (new logs, offline metrics per episode, aggregates, correlations, report)."""
 
 from __future__ import annotations
 
@@ -13,12 +13,17 @@ from loopgap.cli._common import JOBS, loaded_config, make_console
 @click.option("--jobs", "-j", type=JOBS, default=1, show_default=True,
               help="Worker processes for the per-episode metrics (0 = one per core).")
 @click.option("--dry-run", is_flag=True, help="Print what would be recomputed and stop.")
-@click.option("--force", is_flag=True, help="Recompute every episode, even if up to date.")
+@click.option("--force", "force", is_flag=False, flag_value="all", default=None, metavar="[STAGE]",
+              help="Rerun a stage even if up to date: match, episode_metrics, aggregate, correlate or report; "
+                   "alone, every stage.")
+@click.option("--wait", is_flag=True, help="Wait for another loopgap process writing the store, instead of "
+                                           "exiting at once.")
 @click.pass_context
-def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, force: bool) -> None:
-    """Recompute the offline metrics of every ingested episode, then aggregate and correlate.
+def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, force: str | None, wait: bool) -> None:
+    """Bring the store up to date: ingest new logs, recompute what is stale, publish the report.
 
-    Per episode: the matches of detections to ground truth under KITTI's 3D and BEV IoU and nuScenes'
+    First the new and changed logs of [ingest] log_dirs are ingested (if it names any). Per
+    episode: the matches of detections to ground truth under KITTI's 3D and BEV IoU and nuScenes'
     centre distance (table matches), then KITTI AP and AOS (3D and BEV IoU, R40 and R11), ID-AP,
     nuScenes AP and TP errors at 1 m, NDS (both weightings) and its ablations, ID-NDS, ADE/FDE, per
     class and distance bin (table episode_metrics). Then the per-model means over routes
@@ -26,27 +31,45 @@ def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, for
     #collisions, RC and IS over the models with outcomes, for the class means and the classes of
     [metrics] correlated_classes (correlations; none for logs without outcomes, open-loop
     evaluation, which the summary line says). Last, each table's loose parts are packed into one
-    file per model once there are enough (loopgap status shows them). Stages whose fingerprint
-    (inputs, code version, configuration) is unchanged are skipped; running it twice is safe.
+    file per model once there are enough (loopgap status shows them). Then the report is written
+    to <store>/report ([report] out_dir) and published whole (readers see the old one or the new
+    one). Stages whose fingerprint (inputs, code version, configuration) is unchanged are skipped;
+    running it twice is safe. One writer at a time: a second run exits naming the one running,
+    or waits with --wait. Each run is recorded under <store>/runs (loopgap status shows the last
+    ones). See docs/operations.md for cron and systemd.
 
     \b
     Example:
       loopgap recompute --store loopgap-store --jobs 2
       loopgap recompute --dry-run                  # what is stale
+      loopgap recompute --force correlate          # rerun one stage (and what reads it)
       loopgap query "select * from correlations where method = 'pearson' order by abs_r desc limit 5"
     """
     # Imported here, not at module level: `loopgap --help` should not pay for torch and matplotlib.
+    from loopgap.batch.job import run_job
     from loopgap.pipeline.plan import stale_lines
-    from loopgap.pipeline.runner import recompute
     cfg = loaded_config(ctx).config
     root = store or cfg.store.root
     console = make_console(stderr=True)
-    with Progress(TextColumn("recompute"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=console, transient=True, disable=not console.is_terminal) as bar:
-        task = bar.add_task("episodes", total=None)
-        report = recompute(root, cfg, jobs=jobs, dry_run=dry_run, force=force,
-                           progress=lambda done, total: bar.update(task, completed=done, total=total))
+        task = bar.add_task("recompute", total=None)
+        job = run_job(root, cfg, jobs=jobs, dry_run=dry_run, force=force, wait=wait,
+                      progress=lambda step, done, total: bar.update(task, description=step, completed=done,
+                                                                    total=total))
     out = make_console()
+    if job.pending:
+        out.print(f"would ingest {job.pending} new or changed file(s) from {', '.join(cfg.ingest.log_dirs)}")
+    elif job.ingest is not None:
+        ing = job.ingest
+        stored = ing.count("ingested") + ing.count("replaced")
+        out.print(f"ingested {stored} new or changed log(s) from {', '.join(cfg.ingest.log_dirs)} "
+                  f"({ing.count('skipped')} unchanged, {ing.count('quarantined')} quarantined)")
+    report = job.recompute
+    if report is None:
+        if job.status == "stopped":
+            out.print("stopped before recompute")
+        return
     p = report.plan
     out.print(f"store {root}: {len(p.tasks)} episode(s) to compute, {p.up_to_date} up to date, "
               f"{len(p.removed)} removed (metric config {p.config_hash})")
@@ -84,3 +107,7 @@ def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, for
         out.print(f"packed {report.packed} table partition(s) (their parts merged into one file each)")
     if report.note:
         out.print(f"[yellow]note[/yellow]: {report.note}", soft_wrap=True)
+    if job.report_dir is not None:
+        out.print(f"report: {job.report_dir / 'report.html'}", soft_wrap=True)
+    if job.status == "stopped":
+        out.print(f"stopped after {', '.join(job.ran) or 'nothing'}; the next run goes on from there")

@@ -33,45 +33,37 @@ def command(ctx: click.Context, store: str | None, out: str | None) -> None:
     # Imported here, not at module level: `loopgap --help` should not pay for torch and matplotlib.
     from rich.markup import escape
 
-    from loopgap.pipeline.plan import MIN_MODELS, stage, stale_lines
-    from loopgap.pipeline.runner import build_aggregates, current_plan
-    from loopgap.report import model_metrics_rich, render_offline_report, render_report, table1_rich
+    from loopgap.batch.job import write_store_report
+    from loopgap.pipeline.plan import MIN_MODELS
+    from loopgap.report import model_metrics_rich, table1_rich
     from loopgap.report.html import STALE_HEADLINE
     from loopgap.tabular import fit_width
     cfg = loaded_config(ctx).config
     root = Path(store or cfg.store.root)
-    agg = build_aggregates(root, cfg)
-    # The correlate stage itself, on these aggregates: None without outcomes for enough models.
-    corr = stage("correlate").fn(model_metrics=agg, cfg=cfg.correlate)
-    plan = current_plan(root, cfg)
-    stale = stale_lines(plan) if plan is not None else []
+    out_dir = Path(out) if out else root / cfg.report.out_dir
+    written = write_store_report(root, cfg, out_dir)
+    agg, study, stale, files = written.aggregates, written.study, written.stale, written.files
     if stale:
         # One line on stderr, for a script or a cron job's mail; the banners below are for the reader.
         make_console(stderr=True).print(f"loopgap: warning: {root}: not recomputed ({'; '.join(stale)}); run `loopgap "
                                         "recompute`", soft_wrap=True, markup=False)
-    out_dir = Path(out) if out else root / cfg.report.out_dir
     console = make_console()
     if stale:
         console.print(f"[bold yellow]{escape(STALE_HEADLINE)}[/bold yellow]")
         for line in stale:
             console.print(f"  [yellow]{escape(line)}[/yellow]")
-    if corr is None:
-        # Open-loop evaluation (no outcomes) or too few models with one: the offline metrics, and why alone.
-        files = render_offline_report(agg.evaluated, agg.coverage, out_dir, min_models=MIN_MODELS,
-                                      excluded=agg.excluded, stale=stale)
+    if study is None:
         for line in agg.coverage.lines(MIN_MODELS):
             console.print(escape(line), soft_wrap=not console.is_terminal)
         view = model_metrics_rich(agg.evaluated)
     else:
-        files = render_report(agg.models, corr.value, out_dir, cfg.report, excluded=agg.excluded,
-                              correlate_cfg=cfg.correlate, stale=stale, evaluated=agg.evaluated)
-        view = table1_rich(corr.value, cfg.report)
+        view = table1_rich(study, cfg.report)
     fit_width(console, view)
     console.print(view)
-    if corr is not None and agg.excluded:
+    if study is not None and agg.excluded:
         console.print(f"{len(agg.excluded)} episode(s) excluded from the correlations "
                       "(incomplete or without outcome); see the report.")
-    if corr is not None and agg.evaluated.n_models > agg.models.n_models:
+    if study is not None and agg.evaluated.n_models > agg.models.n_models:
         console.print(f"{agg.evaluated.n_models - agg.models.n_models} model(s) without outcomes have offline "
                       "metrics only (in model_metrics and the report's 'Offline metrics of every model').")
     console.print(f"report: {files.html}")

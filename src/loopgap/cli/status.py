@@ -111,7 +111,8 @@ def command(ctx: click.Context, store: str | None) -> None:
       loopgap status --store loopgap-store
       loopgap status && loopgap recompute      # bring everything up to date
     """
-    from loopgap.pipeline.runner import MIN_MODELS, store_status
+    from loopgap.pipeline.plan import MIN_MODELS
+    from loopgap.pipeline.status import store_status
     from loopgap.store.catalog import ensure_catalog
 
     cfg = loaded_config(ctx).config

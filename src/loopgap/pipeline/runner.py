@@ -37,22 +37,21 @@ from loopgap.errors import StoreError
 from loopgap.ingest.upgrade import outdated_message, upgrade_store
 from loopgap.pipeline import stages
 from loopgap.pipeline.correlations import CorrelationStudy
-from loopgap.pipeline.coverage import Coverage, coverage
+from loopgap.pipeline.coverage import Coverage
 from loopgap.pipeline.match_table import REBUILD_COLUMNS
 from loopgap.pipeline.plan import MIN_MODELS, STAGES, Plan, StageResult, Task, episode_stages, plan, stage
-from loopgap.store import Store, open_store, packs, refresh_catalog, write_table
+from loopgap.store import open_store, packs, refresh_catalog, write_table
 from loopgap.store.heal import heal_derived
 from loopgap.store.io import group_starts, row_groups_of
 from loopgap.store.layout import legacy_derived_paths, table_files
 from loopgap.store.lock import store_lock
 from loopgap.store.manifest import DerivedState, Manifest
-from loopgap.store.runs import RunRecord, read_runs
 from loopgap.store.schemas import polars_schema, spec
 
 ProgressFn = Callable[[int, int], None]
 
-__all__ = ["MIN_MODELS", "Analysis", "Plan", "RecomputeReport", "StoreStatus", "Task", "build_aggregates",
-           "build_study", "current_plan", "recompute", "store_status"]
+__all__ = ["MIN_MODELS", "Analysis", "Plan", "RecomputeReport", "Task", "build_aggregates", "build_study",
+           "current_plan", "recompute", "store_plan", "stored_episodes"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -162,7 +161,8 @@ def _present(root: Path) -> dict[str, dict[str, packs.Location]]:
     return {s.output: packs.locations(root, s.output) for s in episode_stages()}
 
 
-def _episodes(root: Path) -> pl.DataFrame:
+def stored_episodes(root: Path) -> pl.DataFrame:
+    """The store's ``episodes`` table."""
     store = open_store(root)
     return store.table("episodes").collect()
 
@@ -178,7 +178,8 @@ def _sources(manifest: Manifest) -> dict[str, dict[str, str]]:
     return out
 
 
-def _plan(root: Path, episodes: pl.DataFrame, cfg: AppConfig, *, force: bool | str = False) -> Plan:
+def store_plan(root: Path, episodes: pl.DataFrame, cfg: AppConfig, *, force: bool | str = False) -> Plan:
+    """The plan of a recompute of ``episodes`` now (reads the store's state, writes nothing)."""
     present = {t: set(parts) for t, parts in _present(root).items()}
     state = DerivedState(root)
     store = [s for s in STAGES if s.scope == "store"]
@@ -313,65 +314,8 @@ def build_study(root: str | Path, cfg: AppConfig) -> Analysis:
 
 def current_plan(root: str | Path, cfg: AppConfig) -> Plan | None:
     """What ``loopgap recompute`` would do now (None for a store without episodes); reads, never writes."""
-    episodes = _episodes(Path(root))
-    return _plan(Path(root), episodes, cfg) if episodes.height else None
-
-
-@dataclass(frozen=True)
-class StoreStatus:
-    """What is in a store and what is stale (``loopgap status``)."""
-
-    root: Path
-    rows: dict[str, int]
-    files_by_status: dict[str, int]
-    quarantined: tuple[tuple[str, str], ...]
-    plan: Plan | None
-    has_correlations: bool
-    #: Why the store must be upgraded before its outcomes can be read (empty when it is current).
-    upgrade: str = ""
-    #: Per table, the packs and the loose parts its readers open (:func:`loopgap.store.packs.file_counts`).
-    files: dict[str, tuple[int, int]] = field(default_factory=dict)
-    #: How many episodes and models have offline metrics and outcomes now (None: no episode metrics of the
-    #: current configuration, or the store must be upgraded first).
-    coverage: Coverage | None = None
-    runs: tuple[RunRecord, ...] = ()  #: The batch job's last runs, newest first (:mod:`loopgap.store.runs`).
-
-
-def store_status(root: str | Path, cfg: AppConfig) -> StoreStatus:
-    """Row counts, manifest statuses and the recompute plan, without writing anything.
-
-    Raises:
-        StoreError: No such store.
-    """
-    root = Path(root)
-    if not root.is_dir():
-        raise StoreError(root, "no such store; create it with `loopgap ingest LOGS --store ...`")
-    store = open_store(root)
-    entries = store.manifest().entries.values()
-    by_status: dict[str, int] = {}
-    for e in entries:
-        by_status[e.status] = by_status.get(e.status, 0) + 1
-    quarantined = tuple(sorted((e.path, e.error) for e in entries if e.status == "quarantined"))
-    # An older store's tables read with the wrong types (integer route ids before schema 3): no plan, only the
-    # line that says to upgrade it.
-    upgrade = outdated_message(store.manifest())
-    episodes = None if upgrade else _episodes(root)
-    the_plan = _plan(root, episodes, cfg) if episodes is not None and episodes.height else None
-    rows = store.row_counts()
-    return StoreStatus(root, rows, by_status, quarantined, the_plan, rows.get("correlations", 0) > 0,
-                       upgrade, packs.file_counts(root),
-                       None if episodes is None or not rows.get("episode_metrics") else _coverage(store, episodes, cfg),
-                       tuple(read_runs(root, limit=5)))
-
-
-def _coverage(store: Store, episodes: pl.DataFrame, cfg: AppConfig) -> Coverage | None:
-    """What the store's episodes have now, by the aggregate stage's rule (:mod:`loopgap.pipeline.coverage`)."""
-    chash = stages.config_hash(cfg.metrics)
-    with_metrics = (store.table("episode_metrics").filter(pl.col("config_hash") == chash).select("episode_id")
-                    .unique().collect()["episode_id"].to_list())
-    if not with_metrics:
-        return None
-    return coverage(stages.roles_of(episodes, store.table("outcomes").collect()), with_metrics)
+    episodes = stored_episodes(Path(root))
+    return store_plan(Path(root), episodes, cfg) if episodes.height else None
 
 
 def recompute(
@@ -413,14 +357,14 @@ def recompute(
             # An older store's tables do not read as this schema's (integer route ids before v3): what would
             # be computed is known only after the upgrade the run does first.
             empty = pl.DataFrame(schema=polars_schema("episodes"))
-            return RecomputeReport(plan=_plan(root, empty, cfg, force=force), dry_run=True, note=note)
+            return RecomputeReport(plan=store_plan(root, empty, cfg, force=force), dry_run=True, note=note)
         upgraded = 0 if dry_run else upgrade_store(root)
-        episodes = _episodes(root)
+        episodes = stored_episodes(root)
         if episodes.is_empty():
             raise StoreError(root, "the store holds no episodes; run `loopgap ingest` first")
         if dry_run:
-            return RecomputeReport(plan=_plan(root, episodes, cfg, force=force), dry_run=True)
-        the_plan = _plan(root, episodes, cfg, force=force)
+            return RecomputeReport(plan=store_plan(root, episodes, cfg, force=force), dry_run=True)
+        the_plan = store_plan(root, episodes, cfg, force=force)
         report = RecomputeReport(plan=the_plan, upgraded=upgraded)
         heal_derived(root)
         for old in legacy_derived_paths(root):
