@@ -110,8 +110,9 @@ def cli(ctx: click.Context, config_path: str | None) -> None:
 
 def _register() -> None:
     from loopgap.cli import config, demo, eval, ingest, query, recompute, report, schema, simulate, status, validate
+    from loopgap.cli import schedule as schedule_  # a line of its own: the one above is at 120 columns
 
-    for module in (demo, simulate, validate, ingest, recompute, query, report, eval, schema, status, config):
+    for module in (demo, simulate, validate, ingest, recompute, schedule_, query, report, eval, schema, status, config):
         cli.add_command(module.command)
 
 
