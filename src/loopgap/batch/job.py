@@ -32,6 +32,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from loopgap.config import AppConfig
 from loopgap.errors import ConfigError, LoopgapError, StoreError
@@ -41,10 +42,12 @@ from loopgap.pipeline.correlations import CorrelationStudy
 from loopgap.pipeline.plan import MIN_MODELS, stage, stale_lines
 from loopgap.pipeline.runner import Analysis, RecomputeReport, build_aggregates, current_plan, recompute
 from loopgap.pipeline.stages import Aggregates
-from loopgap.report import ReportFiles, render_offline_report, render_report
 from loopgap.store.lock import store_lock
 from loopgap.store.manifest import DerivedState, Manifest
 from loopgap.store.runs import RunRecord, append_run, new_run_id, utc_stamp
+
+if TYPE_CHECKING:
+    from loopgap.report import ReportFiles
 
 __all__ = ["JOB_STAGES", "REPORT_VERSION", "JobReport", "StoreReport", "publish_dir", "run_job", "sweep_unpublished",
            "write_store_report"]
@@ -109,6 +112,9 @@ def write_store_report(root: str | Path, cfg: AppConfig, out_dir: str | Path, *,
         analysis: The aggregates and correlations a recompute of this run made; None reads and computes them
             from the store.
     """
+    # Here, not at module level: a run with nothing to publish should not pay for matplotlib.
+    from loopgap.report import render_offline_report, render_report
+
     root = Path(root)
     if analysis is None:
         agg = build_aggregates(root, cfg)
