@@ -186,3 +186,15 @@ def test_a_bare_flock_elsewhere_really_blocks(tmp_path: Path) -> None:
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
         assert not _free_elsewhere(root)
     assert _free_elsewhere(root)
+
+
+def test_ingest_waits_with_wait_and_refuses_without(tmp_path: Path, holder: SimpleNamespace,
+                                                    store_kit: SimpleNamespace) -> None:
+    # The lock message says "pass --wait"; ingest takes it as recompute does.
+    root, logs = tmp_path / "store", store_kit.make_logs(tmp_path / "logs")
+    holder.start(root, 60)
+    code, out = store_kit.cli("ingest", str(logs), "--store", str(root))
+    assert code == 1 and "pass --wait to wait for it" in out, out
+    holder.start(tmp_path / "store2", 1.0)
+    code, out = store_kit.cli("ingest", str(logs), "--store", str(tmp_path / "store2"), "--wait")
+    assert code == 0 and (tmp_path / "releasing").exists(), out

@@ -133,3 +133,16 @@ def test_status_shows_the_last_runs(tmp_path: Path, store_kit: SimpleNamespace) 
                                                                  for t in ("07:01", "06:46", "06:31", "06:16")]
     assert re.search(r"│ +8 s │ schedule  │ ok +│", body[1]), body[1]
     assert "ingest, match, episode_metrics, aggregate, correlate, report" in body[1]
+
+
+def test_a_killed_record_write_is_swept_by_the_next_recompute(tmp_path: Path) -> None:
+    # A run killed inside append_run leaves its temporary (never a half record: the rename did not happen);
+    # heal_derived, which every recompute calls under the lock, removes it and leaves the records.
+    from loopgap.store.heal import heal_derived
+    from loopgap.store.layout import temp_path
+
+    kept = append_run(tmp_path, _run(T0))
+    half = temp_path(runs_dir(tmp_path) / "20261220T060000Z-1-abcd.json")
+    half.write_bytes(b'{"run_id": "2026')
+    assert heal_derived(tmp_path) == 1
+    assert not half.exists() and kept.exists() and len(read_runs(tmp_path)) == 1

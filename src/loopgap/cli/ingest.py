@@ -45,9 +45,11 @@ def rows_written_spec(report: IngestReport) -> TableSpec:
               help="Replace a stored episode whose (model, route, repetition) arrives with different content.")
 @click.option("--model", default=None,
               help="Model of CARLA leaderboard results files (default: the file's directory name).")
+@click.option("--wait", is_flag=True, help="Wait for another loopgap process writing the store, instead of "
+                                           "exiting at once.")
 @click.pass_context
 def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs: int | None, replace: bool,
-            model: str | None) -> None:
+            model: str | None, wait: bool) -> None:
     """Ingest MCAP episode logs (and CARLA leaderboard results JSON) into the Parquet store.
 
     PATHS are files or directories, searched recursively for *.mcap and *.json. Files already in the
@@ -85,7 +87,7 @@ def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs:
 
         report = ingest_paths(list(paths), root, jobs=cfg.ingest.jobs if jobs is None else jobs, replace=replace,
                               model=model, adapter_topics=cfg.ingest.adapter_topics, limits=cfg.ingest,
-                              progress=progress)
+                              progress=progress, wait=wait)
     for line in report.unreadable:
         console.print(f"[yellow]unreadable[/yellow] {escape(line)}", soft_wrap=True)
     for d in report.empty:

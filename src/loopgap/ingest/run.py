@@ -47,6 +47,7 @@ def ingest_paths(
     adapter_topics: dict[str, str] | None = None,
     limits: IngestConfig | None = None,
     progress: ProgressFn | None = None,
+    wait: bool = False,
 ) -> IngestReport:
     """Ingest MCAP episode logs and CARLA leaderboard results into a store.
 
@@ -59,12 +60,13 @@ def ingest_paths(
         adapter_topics: ``[ingest] adapter_topics``.
         limits: ``[ingest]`` settings bounding a chunk's declared size (defaults when None).
         progress: Called after each file as ``progress(done, total, outcome)``.
+        wait: Wait for another process holding the store's lock instead of failing.
 
     Returns:
         What happened to every file.
 
     Raises:
-        StoreError: Another process holds the store's lock.
+        StoreError: Another process holds the store's lock (and ``wait`` is False).
     """
     t0 = time.perf_counter()
     root = Path(root)
@@ -72,7 +74,7 @@ def ingest_paths(
     outcomes: list[FileOutcome] = []
     total = len(found.files) + len(found.refused)
     bytes_read = 0
-    with store_lock(root):
+    with store_lock(root, wait=wait):
         healed = heal(root)
         manifest = Manifest(root)
         upgraded = upgrade_store(root, manifest)

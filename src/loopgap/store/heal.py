@@ -23,6 +23,7 @@ from loopgap.store.layout import (
     manifest_dir,
 )
 from loopgap.store.manifest import Manifest, ManifestEntry
+from loopgap.store.runs import runs_dir
 from loopgap.store.schemas import BASE_TABLES, DERIVED_TABLES
 
 
@@ -77,7 +78,8 @@ def heal(root: str | Path) -> int:
 
 
 def heal_derived(root: str | Path) -> int:
-    """Remove the temporaries a killed recompute left (derived tables, pipeline state); returns how many.
+    """Remove the temporaries a killed recompute left (derived tables, pipeline state, the run log); returns
+    how many.
 
     Parts of the derived tables are not removed here, but for those a pack supersedes (a killed compaction):
     recompute replaces or removes them from its plan, and the fingerprints recorded after them say which are
@@ -85,5 +87,5 @@ def heal_derived(root: str | Path) -> int:
     """
     root = Path(root)
     n = sweep_temporaries(root, DERIVED_TABLES) + _sweep_dir(manifest_dir(root) / DERIVED_STATE_DIR)
-    n += _sweep_dir(manifest_dir(root) / PACK_INDEX_DIR)
+    n += _sweep_dir(manifest_dir(root) / PACK_INDEX_DIR) + _sweep_dir(runs_dir(root))
     return n + sum(packs.heal(root, table) for table in DERIVED_TABLES if table in packs.PACKED_TABLES)
