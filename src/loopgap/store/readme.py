@@ -72,5 +72,13 @@ def store_readme() -> str:
         "with `outcome`, not `outcomes`: `outcomes` keeps every source's outcome (a log's own and each imported",
         "leaderboard run), `outcome` the one that counts.",
         "",
+        "## Also here",
+        "",
+        "- `report/`: the report `loopgap recompute` publishes (`report/report.html`); a symlink to a hidden",
+        "  `.report.<id>/` folder, swapped whole when a new report is ready.",
+        "- `runs/`: one JSON record per run of the batch job (`loopgap recompute`, `loopgap schedule`): start,",
+        "  end, status, the stages that ran; `loopgap status` shows the last ones.",
+        "- `manifest/`: the ingested files and the pipeline's fingerprints; `.lock`: the one-writer lock.",
+        "",
     ]
     return "\n".join(lines)
