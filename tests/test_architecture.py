@@ -18,6 +18,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "loopgap"
 
 LAYER = {
     "_typing": 0, "_procs": 0, "errors": 0, "config": 0, "geometry": 0, "logs": 0, "tabular": 0, "routes": 0,
+    "executors": 0,
     "agent": 1, "pipeline.metrics": 1, "pipeline.stats": 1,
     "ingest": 2, "store": 2,
     "pipeline": 3,

@@ -33,6 +33,8 @@ from loopgap.errors import ConfigError, LoopgapError
 
 #: Environment variable that overrides ``store.root``.
 STORE_ENV = "LOOPGAP_STORE"
+#: Environment variable that fills an empty ``executor.scheduler``.
+DASK_SCHEDULER_ENV = "LOOPGAP_DASK_SCHEDULER"
 #: Configuration file looked up in the working directory when none is given.
 DEFAULT_CONFIG_FILE = "loopgap.toml"
 
@@ -377,6 +379,46 @@ class QueryConfig:
                                  f"{', '.join(MEMORY_UNITS)}), got {self.memory_limit!r}")
 
 
+#: Executors of ``[executor] kind`` (see :mod:`loopgap.executors`).
+EXECUTOR_KINDS = ("local", "dask")
+#: Address schemes a Dask scheduler listens on (``distributed.comm``'s: tcp, tls, websockets, UCX).
+SCHEDULER_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")
+
+
+@dataclass(frozen=True)
+class ExecutorConfig:
+    """Where ingest and the per-episode stages run (docs/scale-out.md); the store-wide stages always run here."""
+
+    #: "local": a pool of worker processes on this machine (``--jobs``); "dask": the workers of a Dask
+    #: distributed cluster (``pip install 'loopgap[dask]'``), which decide the parallelism. Every worker must
+    #: reach the store at the same path (a shared filesystem).
+    kind: str = "local"
+    #: The Dask scheduler's address, ``tcp://HOST:PORT`` (``dask scheduler`` prints it). ``$LOOPGAP_DASK_SCHEDULER``
+    #: fills an empty one.
+    scheduler: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in EXECUTOR_KINDS:
+            raise ValueError(f"kind must be one of {', '.join(map(repr, EXECUTOR_KINDS))}, got {self.kind!r}")
+        if self.scheduler:
+            check_scheduler(self.scheduler)
+
+
+def check_scheduler(address: str) -> str:
+    """A Dask scheduler address as given, if it reads as one (``tcp://HOST:PORT``).
+
+    Raises:
+        ValueError: One line naming the address and the form expected.
+    """
+    scheme, sep, rest = address.partition("://")
+    host, colon, port = rest.rpartition(":")
+    if not (sep and scheme in SCHEDULER_SCHEMES and colon and host.strip("[]") and port.isdigit()
+            and 0 < int(port) < 65536):
+        raise ValueError(f"scheduler must be an address such as tcp://HOST:8786 (schemes: "
+                         f"{', '.join(SCHEDULER_SCHEMES)}), got {address!r}")
+    return address
+
+
 @dataclass(frozen=True)
 class AppConfig:
     """The whole configuration; the CLI builds it once and passes slices down."""
@@ -389,6 +431,7 @@ class AppConfig:
     correlate: CorrelateConfig = field(default_factory=CorrelateConfig)
     report: ReportConfig = field(default_factory=ReportConfig)
     query: QueryConfig = field(default_factory=QueryConfig)
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
 
 
 @dataclass(frozen=True)
@@ -515,6 +558,14 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> LoadedConf
     if env_root:
         config = dataclasses.replace(config, store=dataclasses.replace(config.store, root=env_root))
         sources["store.root"] = f"${STORE_ENV}"
+    env_scheduler = os.environ.get(DASK_SCHEDULER_ENV)
+    if env_scheduler and not config.executor.scheduler:
+        try:
+            executor = dataclasses.replace(config.executor, scheduler=env_scheduler)
+        except ValueError as exc:
+            raise ConfigError("executor.scheduler", str(exc), f"${DASK_SCHEDULER_ENV}") from None
+        config = dataclasses.replace(config, executor=executor)
+        sources["executor.scheduler"] = f"${DASK_SCHEDULER_ENV}"
     for section in sections:
         for f in dataclasses.fields(hints[section]):
             sources.setdefault(f"{section}.{f.name}", "default")

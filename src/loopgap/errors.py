@@ -113,6 +113,19 @@ class QueryError(LoopgapError):
         super().__init__(f"query failed: {problem}")
 
 
+# --- executors (loopgap.executors: where ingest and the per-episode stages run) ------------------------------
+
+
+class ExecutorError(LoopgapError):
+    """The executor cannot run the work: a Dask scheduler out of reach, workers that cannot run loopgap or do
+    not see the store, a task whose workers kept dying."""
+
+    def __init__(self, where: str, problem: str) -> None:
+        self.where = where
+        self.problem = problem
+        super().__init__(f"{where}: {problem}")
+
+
 # --- sim (the closed-loop simulator) ------------------------------------------------------------------------
 
 

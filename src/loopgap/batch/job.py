@@ -241,7 +241,8 @@ def run_job(root: str | Path, cfg: AppConfig, *, jobs: int = 1, force: str | Non
         try:
             if dirs:
                 out.ingest = ingest_paths(list(dirs), root, jobs=jobs, adapter_topics=cfg.ingest.adapter_topics,
-                                          limits=cfg.ingest, progress=None if progress is None else
+                                          limits=cfg.ingest, executor=cfg.executor,
+                                          progress=None if progress is None else
                                           (lambda done, total, _o: progress("ingest", done, total)))
                 stored = out.ingest.count("ingested") + out.ingest.count("replaced")
                 if stored:

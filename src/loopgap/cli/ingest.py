@@ -7,6 +7,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from loopgap.cli._common import JOBS, loaded_config, make_console
+from loopgap.cli._executor import executor_options, with_executor
 from loopgap.errors import IngestError
 from loopgap.ingest import FileOutcome, IngestReport, ingest_paths
 from loopgap.tabular import Column, TableSpec, fit_width, to_rich
@@ -47,24 +48,27 @@ def rows_written_spec(report: IngestReport) -> TableSpec:
               help="Model of CARLA leaderboard results files (default: the file's directory name).")
 @click.option("--wait", is_flag=True, help="Wait for another loopgap process writing the store, instead of "
                                            "exiting at once.")
+@executor_options
 @click.pass_context
 def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs: int | None, replace: bool,
-            model: str | None, wait: bool) -> None:
+            model: str | None, wait: bool, executor: str | None, scheduler: str | None) -> None:
     """Ingest MCAP episode logs (and CARLA leaderboard results JSON) into the Parquet store.
 
     PATHS are files or directories, searched recursively for *.mcap and *.json. Files already in the
     store (same content hash) are skipped, and so are copies of a file given in the same run (each named
     as a duplicate of the first). A bad file gets one line saying what is wrong and is quarantined; the
     batch goes on. Exits 3 when any file was quarantined or vanished during the run, or a directory could
-    not be read.
+    not be read. With --executor dask the files are converted on a Dask cluster's workers, which
+    must see the logs and the store at the same paths (docs/scale-out.md).
 
     \b
     Example:
       loopgap ingest runs/ --store loopgap-store --jobs 2
       loopgap ingest results/pointpillars@36h/results.json      # leaderboard outcomes
       loopgap ingest runs/ --replace                             # re-recorded episodes win
+      loopgap ingest /shared/runs --executor dask --scheduler tcp://10.0.0.5:8786
     """
-    cfg = loaded_config(ctx).config
+    cfg = with_executor(loaded_config(ctx).config, executor, scheduler)
     root = store or cfg.store.root
     console = make_console(stderr=True)
     problems: list[FileOutcome] = []
@@ -87,7 +91,7 @@ def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs:
 
         report = ingest_paths(list(paths), root, jobs=cfg.ingest.jobs if jobs is None else jobs, replace=replace,
                               model=model, adapter_topics=cfg.ingest.adapter_topics, limits=cfg.ingest,
-                              progress=progress, wait=wait)
+                              progress=progress, wait=wait, executor=cfg.executor)
     for line in report.unreadable:
         console.print(f"[yellow]unreadable[/yellow] {escape(line)}", soft_wrap=True)
     for d in report.empty:

@@ -6,6 +6,7 @@ import click
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from loopgap.cli._common import JOBS, loaded_config, make_console
+from loopgap.cli._executor import executor_options, with_executor
 
 
 @click.command(name="recompute")
@@ -18,8 +19,10 @@ from loopgap.cli._common import JOBS, loaded_config, make_console
                    "alone, every stage.")
 @click.option("--wait", is_flag=True, help="Wait for another loopgap process writing the store, instead of "
                                            "exiting at once.")
+@executor_options
 @click.pass_context
-def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, force: str | None, wait: bool) -> None:
+def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, force: str | None, wait: bool,
+            executor: str | None, scheduler: str | None) -> None:
     """Bring the store up to date: ingest new logs, recompute what is stale, publish the report.
 
     First the new and changed logs of [ingest] log_dirs are ingested (if it names any). Per
@@ -36,19 +39,22 @@ def command(ctx: click.Context, store: str | None, jobs: int, dry_run: bool, for
     one). Stages whose fingerprint (inputs, code version, configuration) is unchanged are skipped;
     running it twice is safe. One writer at a time: a second run exits naming the one running,
     or waits with --wait. Each run is recorded under <store>/runs (loopgap status shows the last
-    ones). See docs/operations.md for cron and systemd.
+    ones). See docs/operations.md for cron and systemd. With --executor dask the logs and episodes
+    are converted and computed on a Dask cluster's workers, which must see the store at the same
+    path (docs/scale-out.md); the store-wide stages run here.
 
     \b
     Example:
       loopgap recompute --store loopgap-store --jobs 2
       loopgap recompute --dry-run                  # what is stale
       loopgap recompute --force correlate          # rerun one stage (and what reads it)
+      loopgap recompute --executor dask --scheduler tcp://10.0.0.5:8786
       loopgap query "select * from correlations where method = 'pearson' order by abs_r desc limit 5"
     """
     # Imported here, not at module level: `loopgap --help` should not pay for torch and matplotlib.
     from loopgap.batch.job import run_job
     from loopgap.pipeline.plan import stale_lines
-    cfg = loaded_config(ctx).config
+    cfg = with_executor(loaded_config(ctx).config, executor, scheduler)
     root = store or cfg.store.root
     console = make_console(stderr=True)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),

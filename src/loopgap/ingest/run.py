@@ -26,7 +26,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from loopgap.config import IngestConfig
+from loopgap.config import ExecutorConfig, IngestConfig
 from loopgap.ingest.commit import Committer
 from loopgap.ingest.outcome import FileOutcome, IngestReport, ProgressFn, duplicate
 from loopgap.ingest.plan import bytes_id, copies, log_id, sort_inputs, walk
@@ -48,6 +48,7 @@ def ingest_paths(
     limits: IngestConfig | None = None,
     progress: ProgressFn | None = None,
     wait: bool = False,
+    executor: ExecutorConfig | None = None,
 ) -> IngestReport:
     """Ingest MCAP episode logs and CARLA leaderboard results into a store.
 
@@ -61,12 +62,16 @@ def ingest_paths(
         limits: ``[ingest]`` settings bounding a chunk's declared size (defaults when None).
         progress: Called after each file as ``progress(done, total, outcome)``.
         wait: Wait for another process holding the store's lock instead of failing.
+        executor: ``[executor]``: where the logs are converted (None: worker processes here, ``jobs`` of them);
+            the commit, in path order, is always this process's.
 
     Returns:
         What happened to every file.
 
     Raises:
         StoreError: Another process holds the store's lock (and ``wait`` is False).
+        ExecutorError: A Dask executor that cannot run the work (scheduler out of reach, workers that do not
+            see the store).
     """
     t0 = time.perf_counter()
     root = Path(root)
@@ -99,7 +104,7 @@ def ingest_paths(
             known = frozenset(e.source_id for e in manifest.entries.values() if e.status != "quarantined")
             result: dict[str, FileOutcome] = {}
             for work in run_workers([f for f in logs if f not in same], root, known, dict(adapter_topics or {}),
-                                    jobs, limits):
+                                    jobs, limits, executor):
                 if not work.skipped:
                     bytes_read += work.size
                 result[work.path] = done(committer.commit_episode(work))

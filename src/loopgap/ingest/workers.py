@@ -11,17 +11,16 @@ from __future__ import annotations
 import hashlib
 import os
 from collections.abc import Iterator
-from concurrent.futures import Future
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import BrokenExecutor, Future
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
 import pyarrow as pa
 
-from loopgap._procs import process_pool
-from loopgap.config import IngestConfig
+from loopgap.config import ExecutorConfig, IngestConfig
 from loopgap.errors import LoopgapError
+from loopgap.executors import WorkerDied, open_executor, uses_cluster
 from loopgap.ingest.episode import HEAVY_TOPICS, convert
 from loopgap.ingest.outcome import with_recorded_at
 from loopgap.logs.reader import LogFile
@@ -134,38 +133,49 @@ def _process_in_worker(path: str, root: str, adapter_topics: dict[str, str], lim
 
 
 def run_workers(logs: list[Path], root: Path, known: frozenset[str], adapter_topics: dict[str, str],
-                jobs: int, limits: IngestConfig | None) -> Iterator[Work]:
-    """Each log's :class:`Work`, in path order; at most ``2 * jobs`` files in flight, so memory is bounded.
+                jobs: int, limits: IngestConfig | None, executor: ExecutorConfig | None = None) -> Iterator[Work]:
+    """Each log's :class:`Work`, in path order; at most ``2 * jobs`` files in flight (twice the cluster's worker
+    threads on Dask), so memory is bounded.
 
     Args:
         logs: The logs, in path order.
         root: Store root.
         known: Content hashes already stored.
         adapter_topics: ``[ingest] adapter_topics``.
-        jobs: Worker processes; 0 means one per core, 1 (or a single log) converts in this process.
+        jobs: Worker processes; 0 means one per core, 1 (or a single log) converts in this process (but on a
+            Dask cluster, which decides the parallelism itself).
         limits: ``[ingest]`` limits.
+        executor: ``[executor]``: local worker processes (None) or a Dask cluster.
     """
     jobs = jobs or (os.cpu_count() or 1)
-    if jobs <= 1 or len(logs) <= 1:
+    if not logs:
+        return
+    if not uses_cluster(executor) and (jobs <= 1 or len(logs) <= 1):
         for p in logs:
             yield process(str(p), str(root), known, adapter_topics, limits)
         return
     # The forkserver imports this module once (pyarrow, mcap; not polars or DuckDB) and forks each worker.
-    with process_pool(min(jobs, len(logs)), initializer=_init_worker, initargs=(known,),
-                      preload=[__name__]) as pool:
+    with open_executor(executor, min(jobs, len(logs)), initializer=_init_worker, initargs=(known,),
+                       preload=[__name__], root=root) as pool:
         pending: dict[int, Future[Work]] = {}
         nxt = 0
-        window = 2 * jobs
+        window = 2 * pool.slots
         died = ""
         for i in range(len(logs)):
             if not died:
                 try:
                     while len(pending) < window and nxt < len(logs):
-                        pending[nxt] = pool.submit(_process_in_worker, str(logs[nxt]), str(root), adapter_topics,
-                                                    limits)
+                        pending[nxt] = pool.executor.submit(_process_in_worker, str(logs[nxt]), str(root),
+                                                            adapter_topics, limits)
                         nxt += 1
                     work = pending.pop(i).result()
-                except BrokenProcessPool as exc:
+                except WorkerDied as exc:
+                    # On a cluster only this file's task is lost (its workers kept dying under it: a file that
+                    # takes every worker that opens it down); the others go on.
+                    yield Work(path=str(logs[i]), size=0, mtime_ns=0,
+                               error=f"{logs[i]}: not converted: {exc.problem}; retried on the next run")
+                    continue
+                except BrokenExecutor as exc:
                     # A worker killed (the OOM killer, a signal) takes the pool with it. What is committed stays;
                     # the files not converted yet are reported, recorded nowhere, and retried by the next run.
                     died = f"not converted: a worker process died ({exc}); retried on the next run"

@@ -31,9 +31,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from loopgap._procs import process_pool
 from loopgap.config import AppConfig
 from loopgap.errors import StoreError
+from loopgap.executors import open_executor, uses_cluster
 from loopgap.ingest.upgrade import outdated_message, upgrade_store
 from loopgap.pipeline import stages
 from loopgap.pipeline.correlations import CorrelationStudy
@@ -426,23 +426,26 @@ def recompute(
 
 
 def _execute(root: str, tasks: list[Task], cfg: AppConfig, jobs: int) -> Iterator[Task]:
-    """Run the tasks, here or in worker processes, in batches in storage order; yields each task once its parts
-    are written."""
+    """Run the tasks, here or on the executor of ``cfg.executor`` (worker processes, a Dask cluster), in batches
+    in storage order; yields each task once its parts are written."""
     workers = jobs if jobs > 0 else (os.cpu_count() or 1)
     # In storage order, so that a batch's tasks read neighbouring rows of the same packs.
     pending = sorted(zip(tasks, _task_inputs(Path(root), tasks), strict=True), key=lambda ti: _storage_order(*ti))
-    if workers <= 1 or len(pending) <= 1:
+    if not pending:
+        return
+    if not uses_cluster(cfg.executor) and (workers <= 1 or len(pending) <= 1):
         readers: dict[str, packs.Reader] = {}
         for t, inputs in pending:
             _run_task(root, t, cfg, inputs, readers)
             yield t
         return
-    # Four batches per worker: long enough runs of one pack, short enough to balance the workers.
-    size = max(1, -(-len(pending) // (4 * workers)))
-    batches = [pending[i:i + size] for i in range(0, len(pending), size)]
     # The parent holds polars and DuckDB thread pools: process_pool never forks it (see loopgap._procs).
-    with process_pool(min(workers, len(batches)), preload=["loopgap.pipeline.runner"]) as pool:
-        futures = [(pool.submit(_run_batch, root, batch, cfg), batch) for batch in batches]
+    with open_executor(cfg.executor, min(workers, len(pending)), preload=["loopgap.pipeline.runner"],
+                       root=root) as pool:
+        # Four batches per worker: long enough runs of one pack, short enough to balance the workers.
+        size = max(1, -(-len(pending) // (4 * pool.slots)))
+        batches = [pending[i:i + size] for i in range(0, len(pending), size)]
+        futures = [(pool.executor.submit(_run_batch, root, batch, cfg), batch) for batch in batches]
         for fut, batch in futures:
             fut.result()
             yield from (t for t, _ in batch)
