@@ -21,11 +21,12 @@ from __future__ import annotations
 
 import os
 import select
+import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
+from multiprocessing import forkserver, get_context, resource_tracker
 from typing import Any
 
 #: How often a worker looks for its command where the kernel cannot tell it (no pidfd), in s.
@@ -62,6 +63,11 @@ def die_with(pid: int) -> None:
 
 
 def _start_worker(command_pid: int, initializer: Callable[..., object] | None, initargs: tuple[Any, ...]) -> None:
+    # Ctrl-C reaches the terminal's whole process group, and systemd's stop signals the whole service: a worker
+    # that died of it broke the pool, so the command failed where it should have stopped after its current
+    # stage (loopgap schedule). The command decides; a worker ends with it (die_with) or with SIGKILL.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     die_with(command_pid)
     if initializer is not None:
         initializer(*initargs)
@@ -86,5 +92,34 @@ def process_pool(jobs: int, *, initializer: Callable[..., object] | None = None,
     """
     ctx = get_context(START_METHOD)
     ctx.set_forkserver_preload(list(preload))
-    return ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_start_worker,
-                               initargs=(os.getpid(), initializer, initargs))
+    _start_servers()
+    return _Pool(max_workers=jobs, mp_context=ctx, initializer=_start_worker,
+                 initargs=(os.getpid(), initializer, initargs))
+
+
+def _start_servers() -> None:
+    """Start the forkserver and the resource tracker (once per command) with SIGINT and SIGTERM ignored.
+
+    They are exec'd children of the command, in its process group: Ctrl-C or systemd's stop killed them with
+    the command's own signal, and with them the pool (BrokenProcessPool), although the command was meant to
+    stop after its current stage. An ignored disposition survives exec (a Python handler does not), and the
+    workers the forkserver forks inherit it; every one of them still ends with the command (:func:`die_with`,
+    the forkserver's and the tracker's pipes).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return  # signal.signal works only there; a pool made elsewhere keeps the default dispositions
+    old = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        resource_tracker.ensure_running()
+        forkserver.ensure_running()
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
+class _Pool(ProcessPoolExecutor):
+    """A pool that, left by an exception (Ctrl-C in the command), cancels the tasks not started yet instead of
+    running every queued one first; the running ones finish (their workers ignore the signal)."""
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        self.shutdown(wait=True, cancel_futures=exc_type is not None)

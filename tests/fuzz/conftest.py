@@ -208,13 +208,20 @@ def snapshot(root: Path, *, derived: bool = True) -> dict[str, bytes]:
     """A store's content for a byte-for-byte comparison, without what is legitimately run-specific.
 
     Every file byte for byte (Parquet parts, the matches cache, the recompute state), except: ``episodes``
-    parts without ``ingested_at``; manifest entries without ``ingested_at``; and the catalog, which is rebuilt
-    from the parts (a DuckDB file's bytes are not meant to repeat), with its state file and the lock.
+    parts without ``ingested_at``; manifest entries without ``ingested_at``; the catalog, which is rebuilt
+    from the parts (a DuckDB file's bytes are not meant to repeat), with its state file and the lock; and the
+    run records (``runs/``: times and pids). The published report counts under ``report/`` whatever hidden
+    version folder the symlink names (a random one per publish).
     """
     out: dict[str, bytes] = {}
+    report = root / "report"
+    if report.is_symlink():
+        out |= {f"report/{p.relative_to(report)}": p.read_bytes() for p in sorted(report.rglob("*")) if p.is_file()}
     for p in sorted(root.rglob("*")):
         rel = str(p.relative_to(root))
         if not p.is_file() or rel in (".lock", ".catalog.json", "catalog.duckdb"):
+            continue
+        if rel.startswith((".report.", "report/", "runs/")):
             continue
         if rel.startswith("derived") and not derived:
             continue

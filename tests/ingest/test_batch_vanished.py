@@ -10,7 +10,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -63,14 +62,14 @@ def _remove_when_handed_out(monkeypatch: pytest.MonkeyPatch, victims: set[str], 
         monkeypatch.setattr(ingest_workers, "process", process)
         return
 
-    class RemovingPool(ProcessPoolExecutor):
+    class RemovingPool(_procs._Pool):
         def submit(self, fn: Any, /, *args: Any, **kwargs: Any) -> Any:
             for v in list(victims):
                 Path(v).unlink()
                 victims.discard(v)
             return super().submit(fn, *args, **kwargs)
 
-    monkeypatch.setattr(_procs, "ProcessPoolExecutor", RemovingPool)
+    monkeypatch.setattr(_procs, "_Pool", RemovingPool)
 
 
 def _check(report: Any, root: Path, gone: list[Path], ingested: list[str]) -> None:
@@ -140,7 +139,7 @@ def test_file_removed_after_the_walk_11(tmp_path: Path, batch: Path, monkeypatch
 def test_a_killed_worker_ends_no_batch_11(tmp_path: Path, batch: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # The same path as a vanished file's error once was: whatever a worker raises reaches the parent. A worker
     # killed outright breaks the pool; the files it leaves are reported and the next run ingests them.
-    class KillingPool(ProcessPoolExecutor):
+    class KillingPool(_procs._Pool):
         submitted = 0
 
         def submit(self, fn: Any, /, *args: Any, **kwargs: Any) -> Any:
@@ -149,7 +148,7 @@ def test_a_killed_worker_ends_no_batch_11(tmp_path: Path, batch: Path, monkeypat
                 os.kill(next(iter(self._processes)), signal.SIGKILL)
             return super().submit(fn, *args, **kwargs)
 
-    monkeypatch.setattr(_procs, "ProcessPoolExecutor", KillingPool)
+    monkeypatch.setattr(_procs, "_Pool", KillingPool)
     root = tmp_path / "store"
     res = CliRunner().invoke(cli, ["ingest", str(batch.parent), "--store", str(root), "--jobs", "2"])
     assert res.exception is None or isinstance(res.exception, SystemExit), res.output

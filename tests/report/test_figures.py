@@ -162,3 +162,17 @@ def test_bar_value_labels_are_never_cut_off_nor_crossed(make_table: Callable[...
         assert bb.x0 > right_of_one
         assert not any(bb.overlaps(b) for b in bars)
         assert t.get_color() != "white"
+
+
+def test_an_svg_is_the_same_bytes_in_two_processes(tmp_path: Path) -> None:
+    # matplotlib draws an SVG's clip-path ids from a per-process random salt unless svg.hashsalt is set: the
+    # same report differed between two runs (the kill fuzz test compares a rerun with a clean run).
+    import subprocess
+    import sys
+
+    code = ("import sys; from pathlib import Path; from matplotlib.figure import Figure; "
+            "from loopgap.report.figures import save_figure; fig = Figure(); ax = fig.subplots(); "
+            "ax.plot([0, 1], [1, 0]); ax.set_title('r'); save_figure(fig, Path(sys.argv[1]), ['svg'], 72)")
+    for name in ("a", "b"):
+        subprocess.run([sys.executable, "-c", code, str(tmp_path / name)], check=True, timeout=120)
+    assert (tmp_path / "a.svg").read_bytes() == (tmp_path / "b.svg").read_bytes()

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -356,6 +357,9 @@ def save_figure(fig: Figure, stem: Path, formats: Sequence[str], dpi: int) -> li
     for fmt in formats:
         path = stem.with_suffix(f".{fmt}")
         meta = {"Date": None} if fmt == "svg" else ({"CreationDate": None} if fmt == "pdf" else {})
-        fig.savefig(path, format=fmt, dpi=dpi, metadata=meta)
+        # Without a salt an SVG's clip-path and glyph ids come from a random one per process, so the same
+        # figure differed byte for byte between two runs (found by the kill fuzz test's rerun comparison).
+        with matplotlib.rc_context({"svg.hashsalt": "loopgap"}):
+            fig.savefig(path, format=fmt, dpi=dpi, metadata=meta)
         out.append(path)
     return out
