@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from loopgap.batch import job as job_mod
-from loopgap.batch.job import publish_dir, run_job
+from loopgap.batch.job import publish_dir, report_line, run_job
 from loopgap.config import AppConfig
 from loopgap.errors import ConfigError, StoreError
 from loopgap.store.runs import read_runs
@@ -59,6 +59,9 @@ def test_a_correlate_setting_recomputes_no_episode(
         log_dir: Path, job_cfg: Callable[..., AppConfig], tmp_path: Path) -> None:
     store = tmp_path / "store"
     run_job(store, job_cfg(log_dir))
+    assert report_line(store, job_cfg(log_dir)).endswith("report.html (up to date)")
+    # status says the report is older than the results the new setting gives, before the run renews it.
+    assert "is older than the store's results" in report_line(store, job_cfg(log_dir, n_resamples=120))
     changed = run_job(store, job_cfg(log_dir, n_resamples=120))
     # No episode is computed again. The aggregate stage is executed again only as correlate's in-memory
     # input (pipeline/plan.py: a stage that runs brings the store-wide stages it reads along).
@@ -82,6 +85,7 @@ def test_force_names_one_stage(log_dir: Path, job_cfg: Callable[..., AppConfig],
 
 def test_dry_run_writes_nothing(log_dir: Path, job_cfg: Callable[..., AppConfig], tmp_path: Path) -> None:
     store = tmp_path / "store"
+    assert report_line(tmp_path, job_cfg(log_dir)).startswith("report: not published yet")
     plan = run_job(store, job_cfg(log_dir), dry_run=True)
     assert plan.pending == 8 and plan.recompute is None and not store.exists()
     run_job(store, job_cfg(log_dir))

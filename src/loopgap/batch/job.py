@@ -49,8 +49,8 @@ from loopgap.store.runs import RunRecord, append_run, new_run_id, utc_stamp
 if TYPE_CHECKING:
     from loopgap.report import ReportFiles
 
-__all__ = ["JOB_STAGES", "REPORT_VERSION", "JobReport", "StoreReport", "publish_dir", "run_job", "sweep_unpublished",
-           "write_store_report"]
+__all__ = ["JOB_STAGES", "REPORT_VERSION", "JobReport", "StoreReport", "publish_dir", "report_line", "run_job",
+           "sweep_unpublished", "write_store_report"]
 
 #: The job's stages in order; ``--force`` takes any of them but ingest (a log's content is its identity).
 JOB_STAGES = ("ingest", "match", "episode_metrics", "aggregate", "correlate", "report")
@@ -305,6 +305,18 @@ def _dry_run(root: Path, cfg: AppConfig, dirs: list[Path], t0: float, force: str
         out.recompute = recompute(root, cfg, dry_run=True, force=_pipeline_force(force))
     out.seconds = time.perf_counter() - t0
     return out
+
+
+def report_line(root: str | Path, cfg: AppConfig) -> str:
+    """One line on the published report for ``loopgap status``: where it is, and whether the next run of the
+    job writes it again (reads only)."""
+    root = Path(root)
+    target = root / cfg.report.out_dir
+    if not (target / "report.html").is_file():
+        return f"report: not published yet ({target}); `loopgap recompute` writes it"
+    if DerivedState(root).read("report").get("fingerprint") != _report_fingerprint(root, cfg):
+        return f"report: {target / 'report.html'} is older than the store's results; `loopgap recompute` renews it"
+    return f"report: {target / 'report.html'} (up to date)"
 
 
 def _report_stage(root: Path, cfg: AppConfig, rc: RecomputeReport, *, force: bool) -> Path | None:

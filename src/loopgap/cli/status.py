@@ -57,7 +57,8 @@ def runs_spec(runs: Sequence[RunRecord]) -> TableSpec:
     return TableSpec(name="store_runs", title="last run" if len(runs) == 1 else f"last {len(runs)} runs",
                      caption="", columns=tuple(cols),
                      rows=tuple({"started": r.started_at, "seconds": r.seconds, "trigger": r.trigger,
-                                 "status": r.status, "ran": ", ".join(r.ran), "error": r.error} for r in runs))
+                                 "status": r.status, "ran": ", ".join(r.ran) or "nothing (up to date)",
+                                 "error": r.error} for r in runs))
 
 
 def _started(stamp: str) -> str:
@@ -111,6 +112,7 @@ def command(ctx: click.Context, store: str | None) -> None:
       loopgap status --store loopgap-store
       loopgap status && loopgap recompute      # bring everything up to date
     """
+    from loopgap.batch.job import report_line
     from loopgap.pipeline.plan import MIN_MODELS
     from loopgap.pipeline.status import store_status
     from loopgap.store.catalog import ensure_catalog
@@ -136,6 +138,7 @@ def command(ctx: click.Context, store: str | None) -> None:
         console.print("no episodes yet: run `loopgap ingest`")
     else:
         _print_plan(console, st.plan, st.coverage, MIN_MODELS)
+        console.print(escape(report_line(st.root, cfg)), soft_wrap=True)
     if st.runs:
         runs = to_rich(runs_spec(st.runs))
         fit_width(console, runs)
