@@ -107,6 +107,29 @@ def test_truncated_file_is_salvaged_as_incomplete(tmp_path: Path, make_episode: 
     assert _count(tmp_path / "store", "select count(*) from outcomes") == [(0,)]
 
 
+def test_a_log_caught_mid_write_is_replaced_by_its_finished_self(tmp_path: Path, make_episode: Any) -> None:
+    # A scheduled run that lists the log directory while a recorder still writes a log stores what is there
+    # (truncated, incomplete); the next run must take the finished file, not quarantine it as a second file
+    # of the same identity. A truncated log from another path still needs --replace.
+    src = tmp_path / "logs" / "ep.mcap"
+    src.parent.mkdir()
+    make_episode(src, frames=60, flush_every_frames=10, seed=5)
+    whole = src.read_bytes()
+    src.write_bytes(whole[: int(len(whole) * 0.6)])
+    root = tmp_path / "store"
+    (first,) = ingest_paths([src.parent], root).files
+    assert (first.action, first.status) == ("ingested", "incomplete")
+    src.write_bytes(whole)
+    (done,) = ingest_paths([src.parent], root).files
+    assert (done.action, done.status) == ("replaced", "ok"), done
+    assert _count(root, "select status, truncated from episodes") == [("ok", False)]
+    other = tmp_path / "elsewhere" / "ep.mcap"
+    other.parent.mkdir()
+    other.write_bytes(whole[: int(len(whole) * 0.5)])
+    (refused,) = ingest_paths([other], root).files
+    assert refused.action == "quarantined" and "use --replace" in refused.error
+
+
 def test_truncated_lidar_log_keeps_cloud_sizes(tmp_path: Path, make_episode: Any) -> None:
     src = tmp_path / "crash.mcap"
     w = make_episode(src, frames=30, flush_every_frames=5, lidar=True, seed=9)

@@ -87,7 +87,10 @@ class Committer:
             return self.skip(work)
         ident = (work.model, work.route_id, work.repetition)
         old = self.manifest.by_identity().get(ident)  # type: ignore[arg-type]
-        if old is not None and old.source_id != work.source_id and not self.replace:
+        # A log stored truncated from this very path was caught while it was still being written (a batch
+        # job listing the log directory mid-write): its finished content replaces it without --replace.
+        grown = old is not None and old.path == work.path and old.status == "incomplete" and "truncated" in old.error
+        if old is not None and old.source_id != work.source_id and not (self.replace or grown):
             return self.quarantine(work, f"{work.path}: same episode identity (model {work.model}, route "
                                    f"{work.route_id}, repetition {work.repetition}) as the stored {old.path} but "
                                    "different content; kept the stored one (use --replace to replace it)")
