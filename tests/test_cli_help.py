@@ -43,3 +43,15 @@ def test_subcommand_help_has_an_example(path: tuple[str, ...]) -> None:
 def test_usage_error_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["no-such-command"]) == 2
     assert main(["validate"]) == 2
+
+
+def test_the_cli_imports_no_engine_before_a_command_runs() -> None:
+    # `loopgap --help` and a scheduled `loopgap recompute` with nothing to do paid 0.7 s at start for modules
+    # only `eval` and `ingest` use: their command modules imported the engine at module level.
+    import subprocess
+    import sys
+
+    code = ("import sys; import loopgap.cli; print(sorted(m for m in ('loopgap.pipeline.eval', 'loopgap.ingest', "
+            "'torch', 'matplotlib', 'scipy.stats') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == "[]"

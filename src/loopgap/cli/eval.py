@@ -5,15 +5,15 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from loopgap.cli._common import loaded_config, make_console
-from loopgap.pipeline.eval import TP_METRICS, EvalResult, evaluate
 from loopgap.tabular import Column, TableSpec, fit_width, plain, to_rich
 
-_TP_LABELS = dict(zip(TP_METRICS, ("ATE", "ASE", "AOE", "AVE", "AAE"), strict=True))
+#: Short labels of the devkit's TP errors (its TP_METRICS order: trans, scale, orient, vel, attr).
+_TP_LABELS = {"trans_err": "ATE", "scale_err": "ASE", "orient_err": "AOE", "vel_err": "AVE", "attr_err": "AAE"}
 
 
 def _floats(text: str, option: str) -> list[float]:
@@ -41,8 +41,14 @@ def _range(text: str | None) -> float | str | dict[str, float] | None:
         return text  # a preset name; an unknown one is reported by the configuration check
 
 
+if TYPE_CHECKING:  # the command imports the engine when it runs: `loopgap --help` should not pay for it
+    from loopgap.pipeline.eval import EvalResult
+
+
 def class_spec(res: EvalResult) -> TableSpec:
     """One row per class: the devkit's AP per threshold, its mean and TP errors, and loopgap's KITTI AP/AOS."""
+    from loopgap.pipeline.eval import TP_METRICS
+
     s = res.summary
     ths = [str(t) for t in s["cfg"]["dist_ths"]]
     kitti = {(r["class"], r["metric"]): r["value"] for r in res.rows
@@ -113,6 +119,8 @@ def command(ctx: click.Context, ground_truth: str, detections: str, out_dir: str
       loopgap eval --gt gt.parquet --det det.parquet --classes car,pedestrian --range devkit
       loopgap eval --gt gt.json --det results.json --group-by scene_token --thresholds 1 --tp-threshold 1
     """
+    from loopgap.pipeline.eval import evaluate
+
     ths = _floats(thresholds, "--thresholds")
     if tp_threshold not in ths:
         raise click.BadParameter(f"{tp_threshold:g} is not one of --thresholds ({thresholds})",

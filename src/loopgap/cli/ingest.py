@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import click
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -9,8 +11,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from loopgap.cli._common import JOBS, loaded_config, make_console
 from loopgap.cli._executor import executor_options, with_executor
 from loopgap.errors import IngestError
-from loopgap.ingest import FileOutcome, IngestReport, ingest_paths
 from loopgap.tabular import Column, TableSpec, fit_width, to_rich
+
+if TYPE_CHECKING:  # the command imports ingest when it runs: `loopgap --help` should not pay for it
+    from loopgap.ingest import FileOutcome, IngestReport
 
 
 def files_spec(report: IngestReport) -> TableSpec:
@@ -68,6 +72,8 @@ def command(ctx: click.Context, paths: tuple[str, ...], store: str | None, jobs:
       loopgap ingest runs/ --replace                             # re-recorded episodes win
       loopgap ingest /shared/runs --executor dask --scheduler tcp://10.0.0.5:8786
     """
+    from loopgap.ingest import ingest_paths
+
     cfg = with_executor(loaded_config(ctx).config, executor, scheduler)
     root = store or cfg.store.root
     console = make_console(stderr=True)

@@ -37,7 +37,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.pipeline.stats.bootstrap import METHODS, Method, bootstrap_statistic, percentile_ci, resample_counts
@@ -61,14 +60,22 @@ __all__ = [
 ]
 
 
+def _scipy_stats() -> Any:
+    """scipy.stats, imported on first use: it is 0.6 s of every command's start otherwise (a scheduled
+    recompute with nothing to do imports this module to plan, and never correlates)."""
+    from scipy import stats
+
+    return stats
+
+
 def _scipy_correlation(x: NDArrayFloat, y: NDArrayFloat, method: Method) -> tuple[float, float]:
     """(statistic, two-sided p-value) from scipy.stats."""
     if method == "pearson":
-        res = stats.pearsonr(x, y)
+        res = _scipy_stats().pearsonr(x, y)
     elif method == "spearman":
-        res = stats.spearmanr(x, y)
+        res = _scipy_stats().spearmanr(x, y)
     elif method == "kendall":
-        res = stats.kendalltau(x, y)
+        res = _scipy_stats().kendalltau(x, y)
     else:
         raise ValueError(f"unknown correlation method {method!r} (known: {', '.join(METHODS)})")
     return float(res.statistic), float(res.pvalue)
@@ -239,7 +246,7 @@ def williams_test(r12: float, r13: float, r23: float, n: int) -> WilliamsResult:
         same = r12 == r13
         return WilliamsResult(t=0.0 if same else math.copysign(math.inf, r12 - r13), df=df, pvalue=1.0 if same else 0.0)
     t = (r12 - r13) * math.sqrt((n - 1) * (1.0 + r23) / denom)
-    p = float(2.0 * stats.t.sf(abs(t), df))
+    p = float(2.0 * _scipy_stats().t.sf(abs(t), df))
     return WilliamsResult(t=float(t), df=df, pvalue=p)
 
 
@@ -431,7 +438,7 @@ def fisher_z_interval(r: float, n: int, confidence_level: float = 0.95) -> tuple
     """
     if n < 4 or not -1.0 < r < 1.0:
         raise ValueError(f"Fisher-z needs n >= 4 and |r| < 1, got n={n}, r={r}")
-    q = float(stats.norm.ppf(0.5 + confidence_level / 2.0))
+    q = float(_scipy_stats().norm.ppf(0.5 + confidence_level / 2.0))
     z = math.atanh(r)
     se = 1.0 / math.sqrt(n - 3)
     return math.tanh(z - q * se), math.tanh(z + q * se)
