@@ -28,10 +28,10 @@ import numpy as np
 from loopgap._typing import NDArrayAny, NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics import BoxSet, Matches, match_episode, summarize
-from loopgap.pipeline.metrics._greedy import frame_class_keys
+from loopgap.pipeline.metrics._greedy import frame_class_keys, trivial_pairs
 from loopgap.pipeline.metrics._nusc_matching import _nusc_candidates, _nusc_errors, _nusc_resolve
 from loopgap.pipeline.metrics.matching import GT_INDEX_COLUMNS, DetMatches, GtMatches, slice_labels, slice_masks
-from loopgap.pipeline.metrics.nuscenes import nusc_ap_and_errors
+from loopgap.pipeline.metrics.nuscenes import ap_of_curve, devkit_order, tp_errors_of_curve
 
 __all__ = ["ALL_GROUPS", "NUSCENES_CLASSES", "TP_METRICS", "Prepared", "devkit_fields", "devkit_metrics",
            "loopgap_rows"]
@@ -88,10 +88,67 @@ def _attr_err(gt_attr: NDArrayAny, det_attr: NDArrayAny, matched: NDArrayInt) ->
     return out
 
 
+def _layers(g_masks: list[NDArrayBool], d_masks: list[NDArrayBool]) -> list[list[int]]:
+    """The slices in layers of disjoint ones (normally the whole range, then every distance bin): one matching
+    serves a layer, since no pair of boxes of two of its slices can match."""
+    layers: list[list[int]] = []
+    for s in range(len(g_masks)):
+        for layer in layers:
+            if not any((g_masks[s] & g_masks[o]).any() or (d_masks[s] & d_masks[o]).any() for o in layer):
+                layer.append(s)
+                break
+        else:
+            layers.append([s])
+    return layers
+
+
+def _match_copies(g: BoxSet, d: BoxSet, cgi: NDArrayInt, cdi: NDArrayInt, cdist: NDArrayFloat,
+                  copies: list[NDArrayBool]) -> NDArrayInt:
+    """The devkit's greedy matching of several subsets of one candidate set at once: ``(K, D)`` matched
+    ground truth (-1: none) of each subset (``copies``: ``K x (P,)`` which candidates it keeps).
+
+    Each subset is the matching of some slice at some threshold. A pair that is a whole component of the full
+    candidate graph stays one in every subset that keeps it, so it matches there whatever the order; the
+    other candidates are solved in one call, each subset's boxes renumbered apart (``k * n``, order kept, so
+    the devkit's tie order inside a component is unchanged and no component spans two subsets)."""
+    n_g, n_d, n_k = len(g), len(d), len(copies)
+    matched = np.full((n_k, n_d), -1, dtype=np.int64)
+    triv = trivial_pairs(cgi, cdi, n_g, n_d)
+    rest = np.flatnonzero(~triv)
+    parts_g, parts_d, parts_dist = [], [], []
+    for k, keep in enumerate(copies):
+        t = np.flatnonzero(keep & triv)
+        matched[k, cdi.take(t)] = cgi.take(t)
+        r = rest[keep.take(rest)]
+        parts_g.append(cgi.take(r) + k * n_g)
+        parts_d.append(cdi.take(r) + k * n_d)
+        parts_dist.append(cdist.take(r))
+    rgi = np.concatenate(parts_g) if parts_g else np.zeros(0, dtype=np.int64)
+    if len(rgi):
+        m = _nusc_resolve(n_k * n_g, np.tile(d.score, n_k), rgi, np.concatenate(parts_d),
+                          np.concatenate(parts_dist)).reshape(n_k, n_d)
+        hit = m >= 0
+        matched[hit] = m[hit] - (np.arange(n_k)[:, None] * n_g).repeat(n_d, axis=1)[hit]
+    return matched
+
+
+def _segments(key: NDArrayInt, order: NDArrayInt, n_keys: int) -> list[NDArrayInt]:
+    """Per key ``0..n_keys-1``, the rows holding it in the order ``order`` (key -1: none)."""
+    k = key.take(order)
+    perm = np.argsort(k, kind="stable")
+    bounds = np.searchsorted(k.take(perm), np.arange(-1, n_keys + 1) - 0.5)
+    return [order.take(perm[bounds[i + 1]:bounds[i + 2]]) for i in range(n_keys)]
+
+
 def devkit_metrics(
     prep: Prepared, cfg: MetricsConfig, *, dist_ths: tuple[float, ...], dist_th_tp: float
 ) -> dict[tuple[str, str], dict[str, dict[str, dict[Any, float]]]]:
     """``label_aps`` and ``label_tp_errors`` of every (group, distance bin).
+
+    One candidate search at the largest threshold serves every slice and threshold; each (slice, threshold) is
+    matched afresh (:func:`_match_copies`, one call); the detections are sorted once in the devkit's order
+    (descending score, ties: the later first), and each (slice, class, group) takes its rows in that order, so
+    the curves of all thresholds come from one gather.
 
     Args:
         prep: The boxes.
@@ -103,65 +160,116 @@ def devkit_metrics(
         ``{(group, bin): {"label_aps": {class: {th: ap}}, "label_tp_errors": {class: {metric: err}}}}`` with
         group ``"all"`` for every frame and bin ``"all"`` for the whole range.
     """
-    gt, det = prep.gt, prep.det
     labels = slice_labels(cfg)
     n_cls = len(prep.classes)
     groups = (ALL_GROUPS, *prep.groups)
     has_attr = bool((prep.gt_attribute != "").any())
     mr, mp = cfg.nusc_min_recall, cfg.nusc_min_precision
-    cfg_max = replace(cfg, nusc_dist_th_m=max(dist_ths))
     out: dict[tuple[str, str], dict[str, dict[str, dict[Any, float]]]] = {
         (grp, lab): {"label_aps": {c: {} for c in prep.classes}, "label_tp_errors": {c: {} for c in prep.classes}}
         for grp in groups for lab in labels
     }
-    for sid, (in_g, in_d) in enumerate(zip(slice_masks(gt.dist_m, gt.class_id, cfg),
-                                            slice_masks(det.dist_m, det.class_id, cfg), strict=True)):
-        gi, di = np.flatnonzero(in_g), np.flatnonzero(in_d)
-        g, d = gt.take(gi), det.take(di)
-        keys_g, keys_d = frame_class_keys(g.frame_idx, g.class_id, d.frame_idx, d.class_id, n_cls)
-        cgi, cdi, cdist = _nusc_candidates(g, d, keys_g, keys_d, cfg_max)
-        # Per class (and group), the rows in canonical order: the devkit's tie order depends on it.
-        d_sel = [[d.class_id == c] for c in range(n_cls)]
-        g_sel = [[g.class_id == c] for c in range(n_cls)]
+    g_masks = slice_masks(prep.gt.dist_m, prep.gt.class_id, cfg)
+    d_masks = slice_masks(prep.det.dist_m, prep.det.class_id, cfg)
+    layers = _layers(g_masks, d_masks)
+    gi = np.flatnonzero(np.logical_or.reduce(g_masks))
+    di = np.flatnonzero(np.logical_or.reduce(d_masks))
+    g, d = prep.gt.take(gi), prep.det.take(di)
+    # Per layer, the slice of each box (-1: in none of the layer's slices).
+    g_slice = np.full((len(layers), len(g)), -1, dtype=np.int64)
+    d_slice = np.full((len(layers), len(d)), -1, dtype=np.int64)
+    for k, layer in enumerate(layers):
+        for s in layer:
+            g_slice[k, g_masks[s].take(gi)] = s
+            d_slice[k, d_masks[s].take(di)] = s
+    keys_g, keys_d = frame_class_keys(g.frame_idx, g.class_id, d.frame_idx, d.class_id, n_cls)
+    cgi, cdi, cdist = _nusc_candidates(g, d, keys_g, keys_d, replace(cfg, nusc_dist_th_m=max(dist_ths)))
+    ths = tuple(dict.fromkeys(dist_ths))
+    same = [(g_slice[k].take(cgi) == d_slice[k].take(cdi)) & (d_slice[k].take(cdi) >= 0) for k in range(len(layers))]
+    matched = _match_copies(g, d, cgi, cdi, cdist, [(cdist < th) & sm for th in ths for sm in same])
+    matched = matched.reshape(len(ths), len(layers), len(d))
+    tp = matched >= 0
+    t_tp = ths.index(dist_th_tp)
+    order = devkit_order(d.score)
+    n_grp = len(groups)
+    # Group 0 is every frame; group k + 1 the frames of prep.groups[k].
+    d_grp = prep.frame_group.take(d.frame_idx) + 1 if prep.groups else np.zeros(len(d), dtype=np.int64)
+    g_grp = prep.frame_group.take(g.frame_idx) + 1 if prep.groups else np.zeros(len(g), dtype=np.int64)
+    attr_g, attr_d = prep.gt_attribute[gi], prep.det_attribute[di]
+    for k, layer in enumerate(layers):
+        m_tp = matched[t_tp, k]
+        e = _nusc_errors(g, d, m_tp)
+        errors = np.stack([e["trans_err_m"], e["scale_err"], e["orient_err_rad"], e["vel_err_mps"]]
+                          + ([_attr_err(attr_g, attr_d, m_tp)] if has_attr else []))
+        if "barrier" in prep.classes:
+            rows, value = _orient_period_pi(g, d, m_tp, d.class_id == prep.classes.index("barrier"))
+            errors[2, rows] = value
+        # Segment key of each box: (slice, class, group), -1 outside the layer; the whole-frame group 0 apart
+        # from the others so that every box is in one segment of each.
+        in_d, in_g = d_slice[k] >= 0, g_slice[k] >= 0
+        base_d = (d_slice[k] * n_cls + d.class_id) * n_grp
+        base_g = (g_slice[k] * n_cls + g.class_id) * n_grp
+        n_slices = int(max(layer)) + 1
+        n_keys = n_slices * n_cls * n_grp
+        seg_all = _segments(np.where(in_d, base_d, -1), order, n_keys)
+        npos_all = np.bincount(base_g[in_g], minlength=n_keys)
         if prep.groups:
-            d_grp, g_grp = prep.frame_group[d.frame_idx], prep.frame_group[g.frame_idx]
-            for c in range(n_cls):
-                d_sel[c] += [d_sel[c][0] & (d_grp == k) for k in range(len(prep.groups))]
-                g_sel[c] += [g_sel[c][0] & (g_grp == k) for k in range(len(prep.groups))]
-        for th in dist_ths:
-            near = cdist < th
-            matched = _nusc_resolve(len(g), d.score, cgi[near], cdi[near], cdist[near])
-            tp = matched >= 0
-            if th == dist_th_tp:
-                e = _nusc_errors(g, d, matched)
-                errors = np.stack([e["trans_err_m"], e["scale_err"], e["orient_err_rad"], e["vel_err_mps"]])
-                if "barrier" in prep.classes:
-                    rows, value = _orient_period_pi(g, d, matched, d.class_id == prep.classes.index("barrier"))
-                    errors[2, rows] = value
-                attr = _attr_err(prep.gt_attribute[gi], prep.det_attribute[di], matched) if has_attr else None
-            else:
-                errors = np.zeros((4, len(d)))
+            seg_grp = _segments(np.where(in_d, base_d + d_grp, -1), order, n_keys)
+            npos_grp = np.bincount((base_g + g_grp)[in_g], minlength=n_keys)
+        for s in layer:
             for c, cname in enumerate(prep.classes):
-                for k, grp in enumerate(groups):
-                    ds, gs = d_sel[c][k], g_sel[c][k]
-                    npos = float(gs.sum())
-                    r = nusc_ap_and_errors(d.score[ds], tp[ds], errors[:, ds], npos, min_recall=mr, min_precision=mp)
-                    block = out[(grp, labels[sid])]
-                    block["label_aps"][cname][th] = r.ap
-                    if th != dist_th_tp:
-                        continue
-                    tp_err = dict(zip(TP_METRICS[:4], (r.errors[t] for t in ("ATE", "ASE", "AOE", "AVE")),
-                                      strict=True))
-                    if attr is None:
+                for j, grp in enumerate(groups):
+                    key = (s * n_cls + c) * n_grp + j
+                    rows_d = seg_all[key] if j == 0 else seg_grp[key]
+                    npos = float(npos_all[key] if j == 0 else npos_grp[key])
+                    block = out[(grp, labels[s])]
+                    aps, tp_err = _class_values(d.score, tp[:, k], errors, rows_d, npos, t_tp, mr, mp)
+                    for th in dist_ths:
+                        block["label_aps"][cname][th] = aps[ths.index(th)]
+                    if not has_attr:
                         tp_err["attr_err"] = 1.0  # every attribute NaN: the devkit's cummean gives ones
-                    else:
-                        a = nusc_ap_and_errors(d.score[ds], tp[ds], np.broadcast_to(attr[ds], (4, int(ds.sum()))),
-                                               npos, min_recall=mr, min_precision=mp)
-                        tp_err["attr_err"] = a.errors["ATE"]
                     for name in _NAN_TP.get(cname, ()):
                         tp_err[name] = float("nan")
                     block["label_tp_errors"][cname] = {m: tp_err[m] for m in TP_METRICS}
     return out
+
+
+def _class_values(score: NDArrayFloat, tp: NDArrayBool, errors: NDArrayFloat, rows: NDArrayInt, npos: float,
+                  t_tp: int, min_recall: float, min_precision: float) -> tuple[list[float], dict[str, float]]:
+    """AP at every threshold and the TP errors at ``t_tp`` of one (slice, class, group), as
+    :func:`~loopgap.pipeline.metrics.nuscenes.nusc_ap_and_errors` computes them.
+
+    Args:
+        score: ``(D,)`` detection scores.
+        tp: ``(T, D)`` matched flags per threshold.
+        errors: ``(4 or 5, D)`` ATE, ASE, AOE, AVE (and the attribute error) at ``t_tp``.
+        rows: The detections of the group, in the devkit's order.
+        npos: Its ground truths.
+        t_tp: The threshold (row of ``tp``) of the TP errors.
+        min_recall: Recall below which nothing is averaged.
+        min_precision: Precision subtracted before averaging.
+
+    Returns:
+        The AP per threshold and the TP errors by the devkit's names (``attr_err`` only with its row).
+    """
+    n_th = len(tp)
+    no_tp = dict.fromkeys(TP_METRICS, 1.0)
+    if npos == 0:
+        return [0.0] * n_th, no_tp
+    flags = np.take(tp, rows, axis=1)
+    # Counts: the cumulative sums of ones are exact, whichever way they are formed.
+    tps = np.cumsum(flags, axis=1, dtype=np.float64)
+    fps = np.cumsum(~flags, axis=1, dtype=np.float64)
+    prec = tps / (fps + tps)
+    rec = tps / float(npos)
+    aps = [ap_of_curve(rec[t], prec[t], min_recall=min_recall, min_precision=min_precision) if flags[t].any()
+           else 0.0 for t in range(n_th)]
+    if not flags[t_tp].any():
+        return aps, no_tp
+    hits = np.flatnonzero(flags[t_tp])
+    means = tp_errors_of_curve(rec[t_tp], score.take(rows), hits, np.take(errors, rows.take(hits), axis=1), None,
+                               min_recall=min_recall)
+    return aps, dict(zip(TP_METRICS, means.tolist(), strict=False))
 
 
 def devkit_fields(label_aps: dict[str, dict[Any, float]], label_tp_errors: dict[str, dict[str, float]],

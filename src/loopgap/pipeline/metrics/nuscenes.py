@@ -26,10 +26,12 @@ import numpy as np
 
 from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
-__all__ = ["NuscResult", "cummean", "devkit_order", "nusc_ap_and_errors"]
+__all__ = ["NuscResult", "ap_of_curve", "cummean", "devkit_order", "nusc_ap_and_errors", "tp_errors_of_curve"]
 
 #: Recall sampling of the devkit (``DetectionMetricData.nelem``).
 _NELEM = 101
+#: The recall points of the resampled curves (the devkit's ``np.linspace(0, 1, nelem)``).
+_REC_INTERP = np.linspace(0, 1, _NELEM)
 #: Names of the TP errors in the order of the ``errors`` argument.
 TP_ERRORS = ("ATE", "ASE", "AOE", "AVE")
 
@@ -173,25 +175,62 @@ def nusc_ap_and_errors(
     if weighted:
         # Summed in another order, the weights of all ground truths can miss 1 by an ulp; recall 1 must stay 1.
         rec[np.abs(rec - 1.0) <= 1e-12] = 1.0
-    rec_interp = np.linspace(0, 1, _NELEM)
-    prec = np.interp(rec_interp, rec, prec, right=0)
-    conf_interp = np.interp(rec_interp, rec, conf, right=0)
-
     matched = np.flatnonzero(tp_sorted)
-    match_conf = conf.take(matched)
     weights = tp_w.take(matched) if weighted else None
+    # take: a column gather of a (4, N) array is ~5x faster than fancy indexing.
+    means = tp_errors_of_curve(rec, conf, matched, np.take(errors, order.take(matched), axis=1), weights,
+                               min_recall=min_recall)
+    out = dict(zip(TP_ERRORS, means.tolist(), strict=True))
+    ap = ap_of_curve(rec, prec, min_recall=min_recall, min_precision=min_precision)
+    return NuscResult(ap=ap, errors=out, has_gt=True)
+
+
+def ap_of_curve(rec: NDArrayFloat, prec: NDArrayFloat, *, min_recall: float, min_precision: float) -> float:
+    """The devkit's ``calc_ap`` of a precision/recall curve in descending score order (the tail of
+    :func:`nusc_ap_and_errors`, for callers that form the cumulative counts of several matchings at once).
+
+    Args:
+        rec: ``(N,)`` recall after each detection (``tp / npos``).
+        prec: ``(N,)`` precision after each detection (``tp / (tp + fp)``).
+        min_recall: Recall below which nothing is averaged.
+        min_precision: Precision subtracted before averaging.
+
+    Returns:
+        The AP.
+    """
+    prec = np.interp(_REC_INTERP, rec, prec, right=0)
+    clipped = prec[round(100 * min_recall) + 1 :] - min_precision
+    clipped[clipped < 0] = 0
+    return float(np.mean(clipped)) / (1.0 - min_precision)
+
+
+def tp_errors_of_curve(rec: NDArrayFloat, conf: NDArrayFloat, matched: NDArrayInt, errors: NDArrayFloat,
+                       weights: NDArrayFloat | None, *, min_recall: float) -> NDArrayFloat:
+    """The devkit's ``calc_tp`` of ``K`` error rows at once (the tail of :func:`nusc_ap_and_errors`).
+
+    Args:
+        rec: ``(N,)`` recall after each detection, in descending score order.
+        conf: ``(N,)`` scores in that order.
+        matched: ``(T,)`` positions of the true positives in that order (at least one).
+        errors: ``(K, T)`` errors of those true positives (NaN = skip).
+        weights: ``(T,)`` weights of their cumulative mean, or ``None`` for the devkit's.
+        min_recall: Recall below which nothing is averaged.
+
+    Returns:
+        ``(K,)`` mean error of each row over the recall bins above ``min_recall`` (1 where the curve ends
+        below it).
+    """
+    conf_interp = np.interp(_REC_INTERP, rec, conf, right=0)
+    match_conf = conf.take(matched)
     first_ind = round(100 * min_recall) + 1
     nonzero = np.nonzero(conf_interp)[0]
     last_ind = int(nonzero[-1]) if len(nonzero) else 0
-    out = {}
-    # take: a column gather of a (4, N) array is ~5x faster than fancy indexing.
-    means = _cummean_rows(np.take(errors, order.take(matched), axis=1), weights)
-    for k, name in enumerate(TP_ERRORS):
+    out = np.ones(len(errors))
+    if last_ind < first_ind:
+        return out
+    means = _cummean_rows(errors, weights)
+    for k in range(len(errors)):
         tmp = means[k]
         curve = np.interp(conf_interp[::-1], match_conf[::-1], tmp[::-1])[::-1]
-        out[name] = 1.0 if last_ind < first_ind else float(np.mean(curve[first_ind : last_ind + 1]))
-
-    clipped = prec[round(100 * min_recall) + 1 :] - min_precision
-    clipped[clipped < 0] = 0
-    ap = float(np.mean(clipped)) / (1.0 - min_precision)
-    return NuscResult(ap=ap, errors=out, has_gt=True)
+        out[k] = float(np.mean(curve[first_ind : last_ind + 1]))
+    return out
