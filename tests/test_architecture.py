@@ -1,10 +1,10 @@
 """ARCHITECTURE.md's layer order, enforced on the import graph (walked with ``ast``).
 
 Layers, low to high: geometry, logs, tabular (the one table renderer) -> agent, pipeline.metrics, pipeline.stats ->
-ingest, store -> pipeline -> queries, report, sim -> cli, batch (the batch job and its schedule), demo. A module may import its own layer or lower ones, never
-higher. The pure-computation packages (geometry, pipeline.metrics with the metric-name registry, pipeline.stats
-with the correlation and bootstrap kernels) import no IO library. No module under pipeline/ holds more than 500
-lines (issue 12).
+ingest, store -> pipeline -> queries, report, sim -> cli, batch (the batch job and its schedule), demo. A module
+may import its own layer or lower ones, never higher. The pure-computation packages (geometry, pipeline.metrics
+with the metric-name registry, pipeline.stats with the correlation and bootstrap kernels) import no IO library.
+No module under pipeline/ holds more than 500 lines (issue 12).
 """
 
 from __future__ import annotations

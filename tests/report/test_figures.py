@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pathlib
 from collections.abc import Callable
 from dataclasses import replace
 
@@ -164,7 +165,7 @@ def test_bar_value_labels_are_never_cut_off_nor_crossed(make_table: Callable[...
         assert t.get_color() != "white"
 
 
-def test_an_svg_is_the_same_bytes_in_two_processes(tmp_path: Path) -> None:
+def test_an_svg_is_the_same_bytes_in_two_processes(tmp_path: pathlib.Path) -> None:
     # matplotlib draws an SVG's clip-path ids from a per-process random salt unless svg.hashsalt is set: the
     # same report differed between two runs (the kill fuzz test compares a rerun with a clean run).
     import subprocess
