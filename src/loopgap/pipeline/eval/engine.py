@@ -28,8 +28,8 @@ import numpy as np
 from loopgap._typing import NDArrayAny, NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics import BoxSet, Matches, match_episode, summarize
-from loopgap.pipeline.metrics._greedy import frame_class_keys, trivial_pairs
-from loopgap.pipeline.metrics._nusc_matching import _nusc_candidates, _nusc_errors, _nusc_resolve
+from loopgap.pipeline.metrics._greedy import frame_class_keys
+from loopgap.pipeline.metrics._nusc_matching import _nusc_candidates, _nusc_pair_errors, _nusc_resolve_subsets
 from loopgap.pipeline.metrics.matching import GT_INDEX_COLUMNS, DetMatches, GtMatches, slice_labels, slice_masks
 from loopgap.pipeline.metrics.nuscenes import ap_of_curve, devkit_order, tp_errors_of_curve
 
@@ -70,22 +70,24 @@ class Prepared:
     classes: tuple[str, ...]
 
 
-def _orient_period_pi(g: BoxSet, d: BoxSet, matched: NDArrayInt, sel: NDArrayBool) -> tuple[NDArrayInt, NDArrayFloat]:
-    """The devkit's ``yaw_diff(..., period=pi)`` of the matched detections in ``sel`` (its barrier rule):
-    their rows and errors."""
-    m = np.flatnonzero(sel & (matched >= 0))
-    diff = (g.boxes[matched[m], 6] - d.boxes[m, 6] + np.pi / 2) % np.pi - np.pi / 2
-    return m, np.abs(diff)
+def _tp_errors(g: BoxSet, d: BoxSet, gi: NDArrayInt, di: NDArrayInt, prep: Prepared, gt_rows: NDArrayInt,
+               det_rows: NDArrayInt, has_attr: bool) -> NDArrayFloat:
+    """``(4, P)`` ATE, ASE, AOE, AVE of the matched pairs ``(gi, di)`` of ``g`` and ``d`` (plus ``1 - attr_acc``
+    as a fifth row with attributes), with the devkit's barrier rule: ``yaw_diff(..., period=pi)``.
 
-
-def _attr_err(gt_attr: NDArrayAny, det_attr: NDArrayAny, matched: NDArrayInt) -> NDArrayFloat:
-    """``1 - attr_acc`` of each matched detection (NaN where the ground truth has no attribute, and elsewhere)."""
-    out = np.full(len(matched), np.nan)
-    m = np.flatnonzero(matched >= 0)
-    ga = gt_attr[matched[m]]
-    acc = np.where(ga == "", np.nan, (ga == det_attr[m]).astype(np.float64))
-    out[m] = 1.0 - acc
-    return out
+    ``gt_rows``/``det_rows`` map ``g``/``d`` to the rows of ``prep``'s attributes.
+    """
+    e = _nusc_pair_errors(g, d, gi, di)
+    if "barrier" in prep.classes:
+        m = np.flatnonzero(d.class_id.take(di) == prep.classes.index("barrier"))
+        diff = (g.boxes[gi[m], 6] - d.boxes[di[m], 6] + np.pi / 2) % np.pi - np.pi / 2
+        e[2, m] = np.abs(diff)
+    if not has_attr:
+        return e
+    # NaN where the ground truth has no attribute.
+    ga = prep.gt_attribute[gt_rows[gi]]
+    acc = np.where(ga == "", np.nan, (ga == prep.det_attribute[det_rows[di]]).astype(np.float64))
+    return np.vstack([e, 1.0 - acc])
 
 
 def _layers(g_masks: list[NDArrayBool], d_masks: list[NDArrayBool]) -> list[list[int]]:
@@ -102,36 +104,6 @@ def _layers(g_masks: list[NDArrayBool], d_masks: list[NDArrayBool]) -> list[list
     return layers
 
 
-def _match_copies(g: BoxSet, d: BoxSet, cgi: NDArrayInt, cdi: NDArrayInt, cdist: NDArrayFloat,
-                  copies: list[NDArrayBool]) -> NDArrayInt:
-    """The devkit's greedy matching of several subsets of one candidate set at once: ``(K, D)`` matched
-    ground truth (-1: none) of each subset (``copies``: ``K x (P,)`` which candidates it keeps).
-
-    Each subset is the matching of some slice at some threshold. A pair that is a whole component of the full
-    candidate graph stays one in every subset that keeps it, so it matches there whatever the order; the
-    other candidates are solved in one call, each subset's boxes renumbered apart (``k * n``, order kept, so
-    the devkit's tie order inside a component is unchanged and no component spans two subsets)."""
-    n_g, n_d, n_k = len(g), len(d), len(copies)
-    matched = np.full((n_k, n_d), -1, dtype=np.int64)
-    triv = trivial_pairs(cgi, cdi, n_g, n_d)
-    rest = np.flatnonzero(~triv)
-    parts_g, parts_d, parts_dist = [], [], []
-    for k, keep in enumerate(copies):
-        t = np.flatnonzero(keep & triv)
-        matched[k, cdi.take(t)] = cgi.take(t)
-        r = rest[keep.take(rest)]
-        parts_g.append(cgi.take(r) + k * n_g)
-        parts_d.append(cdi.take(r) + k * n_d)
-        parts_dist.append(cdist.take(r))
-    rgi = np.concatenate(parts_g) if parts_g else np.zeros(0, dtype=np.int64)
-    if len(rgi):
-        m = _nusc_resolve(n_k * n_g, np.tile(d.score, n_k), rgi, np.concatenate(parts_d),
-                          np.concatenate(parts_dist)).reshape(n_k, n_d)
-        hit = m >= 0
-        matched[hit] = m[hit] - (np.arange(n_k)[:, None] * n_g).repeat(n_d, axis=1)[hit]
-    return matched
-
-
 def _segments(key: NDArrayInt, order: NDArrayInt, n_keys: int) -> list[NDArrayInt]:
     """Per key ``0..n_keys-1``, the rows holding it in the order ``order`` (key -1: none)."""
     k = key.take(order)
@@ -146,7 +118,7 @@ def devkit_metrics(
     """``label_aps`` and ``label_tp_errors`` of every (group, distance bin).
 
     One candidate search at the largest threshold serves every slice and threshold; each (slice, threshold) is
-    matched afresh (:func:`_match_copies`, one call); the detections are sorted once in the devkit's order
+    matched afresh (``_nusc_resolve_subsets``, one call); the detections are sorted once in the devkit's order
     (descending score, ties: the later first), and each (slice, class, group) takes its rows in that order, so
     the curves of all thresholds come from one gather.
 
@@ -186,7 +158,8 @@ def devkit_metrics(
     cgi, cdi, cdist = _nusc_candidates(g, d, keys_g, keys_d, replace(cfg, nusc_dist_th_m=max(dist_ths)))
     ths = tuple(dict.fromkeys(dist_ths))
     same = [(g_slice[k].take(cgi) == d_slice[k].take(cdi)) & (d_slice[k].take(cdi) >= 0) for k in range(len(layers))]
-    matched = _match_copies(g, d, cgi, cdi, cdist, [(cdist < th) & sm for th in ths for sm in same])
+    matched = _nusc_resolve_subsets(len(g), d.score, cgi, cdi, cdist,
+                                    [(cdist < th) & sm for th in ths for sm in same])
     matched = matched.reshape(len(ths), len(layers), len(d))
     tp = matched >= 0
     t_tp = ths.index(dist_th_tp)
@@ -195,15 +168,21 @@ def devkit_metrics(
     # Group 0 is every frame; group k + 1 the frames of prep.groups[k].
     d_grp = prep.frame_group.take(d.frame_idx) + 1 if prep.groups else np.zeros(len(d), dtype=np.int64)
     g_grp = prep.frame_group.take(g.frame_idx) + 1 if prep.groups else np.zeros(len(g), dtype=np.int64)
-    attr_g, attr_d = prep.gt_attribute[gi], prep.det_attribute[di]
+    n_err = 5 if has_attr else 4
+    errors = np.full((n_err, len(d)), np.nan)
+    prev = np.full(len(d), -1, dtype=np.int64)
     for k, layer in enumerate(layers):
+        # A layer's matches at the TP threshold are mostly the previous layer's: only the others are computed.
         m_tp = matched[t_tp, k]
-        e = _nusc_errors(g, d, m_tp)
-        errors = np.stack([e["trans_err_m"], e["scale_err"], e["orient_err_rad"], e["vel_err_mps"]]
-                          + ([_attr_err(attr_g, attr_d, m_tp)] if has_attr else []))
-        if "barrier" in prep.classes:
-            rows, value = _orient_period_pi(g, d, m_tp, d.class_id == prep.classes.index("barrier"))
-            errors[2, rows] = value
+        changed = np.flatnonzero(m_tp != prev)
+        errors[:, changed] = np.nan
+        new = changed[m_tp.take(changed) >= 0]
+        errors[:, new] = _tp_errors(g, d, m_tp.take(new), new, prep, gi, di, has_attr)
+        prev = m_tp
+        # Bit t of each detection: matched at ths[t].
+        bits = np.zeros(len(d), dtype=np.int64)
+        for t in range(len(ths)):
+            bits |= tp[t, k].astype(np.int64) << t
         # Segment key of each box: (slice, class, group), -1 outside the layer; the whole-frame group 0 apart
         # from the others so that every box is in one segment of each.
         in_d, in_g = d_slice[k] >= 0, g_slice[k] >= 0
@@ -223,7 +202,7 @@ def devkit_metrics(
                     rows_d = seg_all[key] if j == 0 else seg_grp[key]
                     npos = float(npos_all[key] if j == 0 else npos_grp[key])
                     block = out[(grp, labels[s])]
-                    aps, tp_err = _class_values(d.score, tp[:, k], errors, rows_d, npos, t_tp, mr, mp)
+                    aps, tp_err = _class_values(d.score, bits, len(ths), errors, rows_d, npos, t_tp, mr, mp)
                     for th in dist_ths:
                         block["label_aps"][cname][th] = aps[ths.index(th)]
                     if not has_attr:
@@ -234,40 +213,49 @@ def devkit_metrics(
     return out
 
 
-def _class_values(score: NDArrayFloat, tp: NDArrayBool, errors: NDArrayFloat, rows: NDArrayInt, npos: float,
-                  t_tp: int, min_recall: float, min_precision: float) -> tuple[list[float], dict[str, float]]:
+def _class_values(score: NDArrayFloat, bits: NDArrayInt, n_th: int, errors: NDArrayFloat, rows: NDArrayInt,
+                  npos: float, t_tp: int, min_recall: float,
+                  min_precision: float) -> tuple[list[float], dict[str, float]]:
     """AP at every threshold and the TP errors at ``t_tp`` of one (slice, class, group), as
     :func:`~loopgap.pipeline.metrics.nuscenes.nusc_ap_and_errors` computes them.
 
     Args:
         score: ``(D,)`` detection scores.
-        tp: ``(T, D)`` matched flags per threshold.
+        bits: ``(D,)`` bit ``t`` set where the detection is matched at threshold ``t``.
+        n_th: Number of thresholds.
         errors: ``(4 or 5, D)`` ATE, ASE, AOE, AVE (and the attribute error) at ``t_tp``.
         rows: The detections of the group, in the devkit's order.
         npos: Its ground truths.
-        t_tp: The threshold (row of ``tp``) of the TP errors.
+        t_tp: The threshold of the TP errors.
         min_recall: Recall below which nothing is averaged.
         min_precision: Precision subtracted before averaging.
 
     Returns:
         The AP per threshold and the TP errors by the devkit's names (``attr_err`` only with its row).
     """
-    n_th = len(tp)
     no_tp = dict.fromkeys(TP_METRICS, 1.0)
     if npos == 0:
         return [0.0] * n_th, no_tp
-    flags = np.take(tp, rows, axis=1)
-    # Counts: the cumulative sums of ones are exact, whichever way they are formed.
-    tps = np.cumsum(flags, axis=1, dtype=np.float64)
-    fps = np.cumsum(~flags, axis=1, dtype=np.float64)
-    prec = tps / (fps + tps)
-    rec = tps / float(npos)
-    aps = [ap_of_curve(rec[t], prec[t], min_recall=min_recall, min_precision=min_precision) if flags[t].any()
-           else 0.0 for t in range(n_th)]
-    if not flags[t_tp].any():
+    b = bits.take(rows)
+    # Counts are exact in float64, so tp + fp is the position (1-based) and the devkit's tp / (fp + tp) is
+    # tp / position, bit for bit.
+    position = np.arange(1, len(rows) + 1, dtype=np.float64)
+    aps, curves = [], []
+    for t in range(n_th):
+        flags = (b >> t) & 1
+        tps = np.cumsum(flags).astype(np.float64)
+        if len(tps) == 0 or tps[-1] == 0:
+            aps.append(0.0)
+            curves.append((flags, tps))
+            continue
+        rec = tps / float(npos)
+        aps.append(ap_of_curve(rec, tps / position, min_recall=min_recall, min_precision=min_precision))
+        curves.append((flags, rec))
+    flags, rec = curves[t_tp]
+    if len(rows) == 0 or not flags.any():
         return aps, no_tp
-    hits = np.flatnonzero(flags[t_tp])
-    means = tp_errors_of_curve(rec[t_tp], score.take(rows), hits, np.take(errors, rows.take(hits), axis=1), None,
+    hits = np.flatnonzero(flags)
+    means = tp_errors_of_curve(rec, score.take(rows), hits, np.take(errors, rows.take(hits), axis=1), None,
                                min_recall=min_recall)
     return aps, dict(zip(TP_METRICS, means.tolist(), strict=False))
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from loopgap._typing import NDArrayFloat, NDArrayInt
+from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics._greedy import components, greedy_rounds, near_pairs, rank_within, trivial_pairs
 from loopgap.pipeline.metrics.boxes import BoxSet
@@ -55,6 +55,78 @@ def _nusc_resolve(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: NDArrayI
     return matched
 
 
+def _nusc_resolve_subsets(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: NDArrayInt, cdist: NDArrayFloat,
+                          subsets: list[NDArrayBool]) -> NDArrayInt:
+    """:func:`_nusc_resolve` of several subsets of one candidate set at once (``loopgap eval``: every distance
+    bin at every threshold); returns ``(K, D)`` matched ground-truth index or -1 per subset.
+
+    A subset's components lie inside those of the full candidate graph, and two of its components share no
+    box, so the devkit's greedy order inside each full component (descending score, ties: the later
+    detection first), restricted to the subset, resolves all of the subset's components there at once: the
+    components, ranks and the row order by (rank, component, distance, ground truth) are found once for the
+    full graph and each subset keeps its rows in that order. A pair that is a whole component (of the full
+    graph, or of a subset) matches whatever the order.
+
+    Args:
+        n_gt: Number of ground truths.
+        score: ``(D,)`` detection scores.
+        cgi: ``(P,)`` ground truth of each candidate pair.
+        cdi: ``(P,)`` detection of each candidate pair.
+        cdist: ``(P,)`` their distance (lower is preferred).
+        subsets: ``K x (P,)`` which candidates each subset keeps.
+    """
+    n_det, n_k = len(score), len(subsets)
+    matched = np.full((n_k, n_det), -1, dtype=np.int64)
+    triv = trivial_pairs(cgi, cdi, n_gt, n_det)
+    for k, keep in enumerate(subsets):
+        t = np.flatnonzero(keep & triv)
+        matched[k, cdi.take(t)] = cgi.take(t)
+    rest = np.flatnonzero(~triv)
+    if len(rest) == 0:
+        return matched
+    rgi, rdi, rdist = cgi.take(rest), cdi.take(rest), cdist.take(rest)
+    ug, lg = np.unique(rgi, return_inverse=True)
+    ud, ld = np.unique(rdi, return_inverse=True)
+    lg, ld = lg.reshape(-1), ld.reshape(-1)
+    _, comp_d = components(len(ug), len(ud), lg, ld)
+    # ud is ascending, so local order is canonical order (the devkit's ties: the larger index first).
+    rank = rank_within(comp_d, -np.arange(len(ud)), -score.take(ud))
+    row_rank, row_comp = rank.take(ld), comp_d.take(ld)
+    order = np.lexsort((lg, rdist, row_comp, row_rank))
+    rows, copy = [], []
+    for k, keep in enumerate(subsets):
+        r = order[keep.take(rest).take(order)]
+        # Pairs that are whole components of the subset match directly; the rest go through the rounds.
+        g_r, d_r = lg.take(r), ld.take(r)
+        alone = ((np.bincount(g_r, minlength=len(ug)).take(g_r) == 1)
+                 & (np.bincount(d_r, minlength=len(ud)).take(d_r) == 1))
+        matched[k, ud.take(d_r[alone])] = ug.take(g_r[alone])
+        rows.append(r[~alone])
+        copy.append(np.full(int((~alone).sum()), k, dtype=np.int64))
+    r_all, k_all = np.concatenate(rows), np.concatenate(copy)
+    # Round-major; each subset's rows stay in their order inside a round (a stable sort).
+    by_round = np.argsort(row_rank.take(r_all), kind="stable")
+    r_all, k_all = r_all.take(by_round), k_all.take(by_round)
+    inst = row_comp.take(r_all) * n_k + k_all
+    slot = k_all * len(ug) + lg.take(r_all)
+    taken = np.zeros(n_k * len(ug), dtype=bool)
+    chosen = np.zeros(len(r_all), dtype=bool)
+    ranks = row_rank.take(r_all)
+    bounds = np.flatnonzero(np.r_[True, ranks[1:] != ranks[:-1], True])
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        # One driver per instance in a round: it takes its most preferred free ground truth.
+        idx = np.arange(a, b)[~taken[slot[a:b]]]
+        if len(idx) == 0:
+            continue
+        i = inst[idx]
+        first = idx[np.r_[True, i[1:] != i[:-1]]]
+        chosen[first] = True
+        taken[slot[first]] = True
+    c = np.flatnonzero(chosen)
+    matched[k_all[c], ud.take(ld.take(r_all[c]))] = ug.take(lg.take(r_all[c]))
+    return matched
+
+
 def _nusc_match(gt: BoxSet, det: BoxSet, keys_gt: NDArrayInt, keys_det: NDArrayInt, cfg: MetricsConfig) -> NDArrayInt:
     """nuScenes greedy matching of one slice; returns ``(D,)`` matched ground-truth index or -1."""
     return _nusc_resolve(len(gt), det.score, *_nusc_candidates(gt, det, keys_gt, keys_det, cfg))
@@ -63,24 +135,35 @@ def _nusc_match(gt: BoxSet, det: BoxSet, keys_gt: NDArrayInt, keys_det: NDArrayI
 def _nusc_errors(gt: BoxSet, det: BoxSet, matched: NDArrayInt) -> dict[str, NDArrayFloat]:
     """TP error terms of the matched detections (NaN elsewhere), as the devkit's eval/common/utils.py."""
     n = len(det)
-    out = {k: np.full(n, np.nan) for k in ("trans_err_m", "scale_err", "orient_err_rad", "vel_err_mps")}
+    out = {k: np.full(n, np.nan) for k in _ERROR_NAMES}
     m = np.flatnonzero(matched >= 0)
     if len(m) == 0:
         return out
-    mg = matched.take(m)
-    g = gt.boxes.take(mg, axis=0)  # np.take: fancy indexing of (N, 7) rows is ~4x slower
-    d = det.boxes.take(m, axis=0)
+    for k, row in zip(_ERROR_NAMES, _nusc_pair_errors(gt, det, matched.take(m), m), strict=True):
+        out[k][m] = row
+    return out
+
+
+_ERROR_NAMES = ("trans_err_m", "scale_err", "orient_err_rad", "vel_err_mps")
+
+
+def _nusc_pair_errors(gt: BoxSet, det: BoxSet, gi: NDArrayInt, di: NDArrayInt) -> NDArrayFloat:
+    """``(4, P)`` TP error terms (ATE, ASE, AOE, AVE) of the pairs ``(gi, di)``, as the devkit's
+    eval/common/utils.py."""
+    g = gt.boxes.take(gi, axis=0)  # np.take: fancy indexing of (N, 7) rows is ~4x slower
+    d = det.boxes.take(di, axis=0)
+    out = np.empty((4, len(di)))
     dx, dy = d[:, 0] - g[:, 0], d[:, 1] - g[:, 1]
-    out["trans_err_m"][m] = np.sqrt(dx * dx + dy * dy)
+    out[0] = np.sqrt(dx * dx + dy * dy)
     mn = np.minimum(g[:, 3:6], d[:, 3:6])
     inter = mn[:, 0] * mn[:, 1] * mn[:, 2]
     union = g[:, 3] * g[:, 4] * g[:, 5] + d[:, 3] * d[:, 4] * d[:, 5] - inter
     # The devkit asserts sizes > 0; a degenerate size here gives IoU 0 (error 1) instead of a crash.
     iou = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
-    out["scale_err"][m] = 1.0 - iou
+    out[1] = 1.0 - iou
     period = 2 * np.pi
     diff = (g[:, 6] - d[:, 6] + period / 2) % period - period / 2
-    out["orient_err_rad"][m] = np.abs(diff)
-    dv = det.velocity_mps.take(m, axis=0) - gt.velocity_mps.take(mg, axis=0)
-    out["vel_err_mps"][m] = np.sqrt(dv[:, 0] * dv[:, 0] + dv[:, 1] * dv[:, 1])
+    out[2] = np.abs(diff)
+    dv = det.velocity_mps.take(di, axis=0) - gt.velocity_mps.take(gi, axis=0)
+    out[3] = np.sqrt(dv[:, 0] * dv[:, 0] + dv[:, 1] * dv[:, 1])
     return out
