@@ -100,21 +100,31 @@ def _frame_codes(gt: RawBoxes, det: RawBoxes) -> tuple[NDArrayInt, NDArrayInt, p
 
 
 def _class_codes(raw: RawBoxes, code_of: dict[str, int]) -> NDArrayInt:
-    enc = pc.utf8_lower(raw.class_name).dictionary_encode()
-    lookup = np.array([code_of.get(c, -1) for c in enc.dictionary.to_pylist()] + [-1], dtype=np.int64)
-    return lookup[enc.indices.to_numpy(zero_copy_only=False)]
+    # Lower-cased per distinct name, not per box (the same utf8_lower, so the same codes).
+    enc = raw.class_name.dictionary_encode()
+    names = pc.utf8_lower(enc.dictionary).to_pylist()
+    lookup = np.array([code_of.get(c, -1) for c in names] + [-1], dtype=np.int64)
+    return lookup.take(enc.indices.to_numpy(zero_copy_only=False))
 
 
 def _encode(raw: RawBoxes, frames: NDArrayInt, code_of: dict[str, int]) -> tuple[BoxSet, NDArrayAny]:
     cls = _class_codes(raw, code_of)
     keep = (cls >= 0) & (raw.num_pts != 0)  # the devkit drops boxes without LiDAR points (num_pts == 0)
     idx = np.flatnonzero(keep)
-    idx = idx[np.argsort(frames[idx], kind="stable")]
+    f = frames.take(idx)
+    if len(f) > 1 and (f[1:] < f[:-1]).any():
+        perm = np.argsort(f, kind="stable")
+        idx, f = idx.take(perm), f.take(perm)
+    # Every box kept, already in frame order (a table written frame by frame): no gathers (create copies).
+    every = len(idx) == len(cls)
     try:
-        boxes = BoxSet.create(frames[idx], cls[idx], raw.boxes[idx], raw.velocity_mps[idx], raw.score[idx])
+        boxes = BoxSet.create(f, cls if every else cls.take(idx),
+                              raw.boxes if every else raw.boxes.take(idx, axis=0),
+                              raw.velocity_mps if every else raw.velocity_mps.take(idx, axis=0),
+                              raw.score if every else raw.score.take(idx))
     except ValueError as exc:
         raise EvalInputError(raw.source, str(exc)) from None
-    return boxes, raw.attribute[idx]
+    return boxes, raw.attribute if every else raw.attribute[idx]
 
 
 def _names(raw: RawBoxes) -> list[str]:

@@ -107,7 +107,8 @@ def _layers(g_masks: list[NDArrayBool], d_masks: list[NDArrayBool]) -> list[list
 def _segments(key: NDArrayInt, order: NDArrayInt, n_keys: int) -> list[NDArrayInt]:
     """Per key ``0..n_keys-1``, the rows holding it in the order ``order`` (key -1: none)."""
     k = key.take(order)
-    perm = np.argsort(k, kind="stable")
+    # Few keys: as int16 the stable sort is a radix sort.
+    perm = np.argsort(k.astype(np.int16) if n_keys < 2**15 else k, kind="stable")
     bounds = np.searchsorted(k.take(perm), np.arange(-1, n_keys + 1) - 0.5)
     return [order.take(perm[bounds[i + 1]:bounds[i + 2]]) for i in range(n_keys)]
 
@@ -146,10 +147,12 @@ def devkit_metrics(
     layers = _layers(g_masks, d_masks)
     gi = np.flatnonzero(np.logical_or.reduce(g_masks))
     di = np.flatnonzero(np.logical_or.reduce(d_masks))
-    g, d = prep.gt.take(gi), prep.det.take(di)
+    # Every box in range (the usual case): no gathers.
+    g = prep.gt if len(gi) == len(prep.gt) else prep.gt.take(gi)
+    d = prep.det if len(di) == len(prep.det) else prep.det.take(di)
     # Per layer, the slice of each box (-1: in none of the layer's slices).
-    g_slice = np.full((len(layers), len(g)), -1, dtype=np.int64)
-    d_slice = np.full((len(layers), len(d)), -1, dtype=np.int64)
+    g_slice = np.full((len(layers), len(g)), -1, dtype=np.int16 if len(g_masks) < 2**15 else np.int64)
+    d_slice = np.full((len(layers), len(d)), -1, dtype=g_slice.dtype)
     for k, layer in enumerate(layers):
         for s in layer:
             g_slice[k, g_masks[s].take(gi)] = s
@@ -158,8 +161,10 @@ def devkit_metrics(
     cgi, cdi, cdist = _nusc_candidates(g, d, keys_g, keys_d, replace(cfg, nusc_dist_th_m=max(dist_ths)))
     ths = tuple(dict.fromkeys(dist_ths))
     same = [(g_slice[k].take(cgi) == d_slice[k].take(cdi)) & (d_slice[k].take(cdi) >= 0) for k in range(len(layers))]
-    matched = _nusc_resolve_subsets(len(g), d.score, cgi, cdi, cdist,
-                                    [(cdist < th) & sm for th in ths for sm in same])
+    # Subset (threshold, layer); each layer's like the first layer's at its threshold.
+    matched = _nusc_resolve_subsets(len(g), d.score, cgi, cdi, cdist, [(cdist < th) & sm for th in ths for sm in same],
+                                    [None if k == 0 else t * len(layers) for t in range(len(ths))
+                                     for k in range(len(layers))])
     matched = matched.reshape(len(ths), len(layers), len(d))
     tp = matched >= 0
     t_tp = ths.index(dist_th_tp)
@@ -180,9 +185,9 @@ def devkit_metrics(
         errors[:, new] = _tp_errors(g, d, m_tp.take(new), new, prep, gi, di, has_attr)
         prev = m_tp
         # Bit t of each detection: matched at ths[t].
-        bits = np.zeros(len(d), dtype=np.int64)
+        bits: NDArrayInt = np.zeros(len(d), dtype=np.uint8 if len(ths) <= 8 else np.int64)
         for t in range(len(ths)):
-            bits |= tp[t, k].astype(np.int64) << t
+            bits = bits | (tp[t, k].astype(bits.dtype) << t)
         # Segment key of each box: (slice, class, group), -1 outside the layer; the whole-frame group 0 apart
         # from the others so that every box is in one segment of each.
         in_d, in_g = d_slice[k] >= 0, g_slice[k] >= 0
@@ -255,7 +260,9 @@ def _class_values(score: NDArrayFloat, bits: NDArrayInt, n_th: int, errors: NDAr
     if len(rows) == 0 or not flags.any():
         return aps, no_tp
     hits = np.flatnonzero(flags)
-    means = tp_errors_of_curve(rec, score.take(rows), hits, np.take(errors, rows.take(hits), axis=1), None,
+    at = rows.take(hits)
+    # Row by row: a 1-D take is several times faster than one along axis 1 of the (K, D) array.
+    means = tp_errors_of_curve(rec, score.take(rows), hits, np.stack([e.take(at) for e in errors]), None,
                                min_recall=min_recall)
     return aps, dict(zip(TP_METRICS, means.tolist(), strict=False))
 

@@ -56,7 +56,7 @@ def _nusc_resolve(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: NDArrayI
 
 
 def _nusc_resolve_subsets(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: NDArrayInt, cdist: NDArrayFloat,
-                          subsets: list[NDArrayBool]) -> NDArrayInt:
+                          subsets: list[NDArrayBool], like: list[int | None] | None = None) -> NDArrayInt:
     """:func:`_nusc_resolve` of several subsets of one candidate set at once (``loopgap eval``: every distance
     bin at every threshold); returns ``(K, D)`` matched ground-truth index or -1 per subset.
 
@@ -65,7 +65,9 @@ def _nusc_resolve_subsets(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: 
     detection first), restricted to the subset, resolves all of the subset's components there at once: the
     components, ranks and the row order by (rank, component, distance, ground truth) are found once for the
     full graph and each subset keeps its rows in that order. A pair that is a whole component (of the full
-    graph, or of a subset) matches whatever the order.
+    graph, or of a subset) matches whatever the order. A subset that keeps the same pairs as an earlier one
+    (``like``) in a full component has that one's matches there (a distance bin's at a threshold are mostly
+    the whole range's): only the components where they differ are solved for it.
 
     Args:
         n_gt: Number of ground truths.
@@ -74,6 +76,7 @@ def _nusc_resolve_subsets(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: 
         cdi: ``(P,)`` detection of each candidate pair.
         cdist: ``(P,)`` their distance (lower is preferred).
         subsets: ``K x (P,)`` which candidates each subset keeps.
+        like: Per subset, an earlier subset that it mostly equals, or ``None``.
     """
     n_det, n_k = len(score), len(subsets)
     matched = np.full((n_k, n_det), -1, dtype=np.int64)
@@ -90,12 +93,24 @@ def _nusc_resolve_subsets(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: 
     lg, ld = lg.reshape(-1), ld.reshape(-1)
     _, comp_d = components(len(ug), len(ud), lg, ld)
     # ud is ascending, so local order is canonical order (the devkit's ties: the larger index first).
-    rank = rank_within(comp_d, -np.arange(len(ud)), -score.take(ud))
-    row_rank, row_comp = rank.take(ld), comp_d.take(ld)
+    rank = rank_within(comp_d, -np.arange(len(ud)), -score[ud])
+    row_rank, row_comp = rank[ld], comp_d[ld]
     order = np.lexsort((lg, rdist, row_comp, row_rank))
+    kept = [keep.take(rest) for keep in subsets]
+    like = like or [None] * n_k
+    bad: list[NDArrayBool | None] = []
     rows, copy = [], []
-    for k, keep in enumerate(subsets):
-        r = order[keep.take(rest).take(order)]
+    for k, keep in enumerate(kept):
+        j = like[k]
+        if j is None:
+            bad.append(None)
+        else:
+            # The full components in which subset k keeps other pairs than subset j.
+            differ = np.zeros(int(comp_d.max()) + 1, dtype=bool)
+            differ[row_comp[keep != kept[j]]] = True
+            bad.append(differ)
+            keep = keep & differ.take(row_comp)
+        r = order[keep.take(order)]
         # Pairs that are whole components of the subset match directly; the rest go through the rounds.
         g_r, d_r = lg.take(r), ld.take(r)
         alone = ((np.bincount(g_r, minlength=len(ug)).take(g_r) == 1)
@@ -105,13 +120,15 @@ def _nusc_resolve_subsets(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: 
         copy.append(np.full(int((~alone).sum()), k, dtype=np.int64))
     r_all, k_all = np.concatenate(rows), np.concatenate(copy)
     # Round-major; each subset's rows stay in their order inside a round (a stable sort).
-    by_round = np.argsort(row_rank.take(r_all), kind="stable")
+    ranks = row_rank.take(r_all)
+    # Few ranks: as int16 the stable sort is a radix sort.
+    by_round = np.argsort(ranks.astype(np.int16) if len(ranks) and ranks.max() < 2**15 else ranks, kind="stable")
     r_all, k_all = r_all.take(by_round), k_all.take(by_round)
     inst = row_comp.take(r_all) * n_k + k_all
     slot = k_all * len(ug) + lg.take(r_all)
     taken = np.zeros(n_k * len(ug), dtype=bool)
     chosen = np.zeros(len(r_all), dtype=bool)
-    ranks = row_rank.take(r_all)
+    ranks = ranks.take(by_round)
     bounds = np.flatnonzero(np.r_[True, ranks[1:] != ranks[:-1], True])
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
         # One driver per instance in a round: it takes its most preferred free ground truth.
@@ -124,6 +141,11 @@ def _nusc_resolve_subsets(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: 
         taken[slot[first]] = True
     c = np.flatnonzero(chosen)
     matched[k_all[c], ud.take(ld.take(r_all[c]))] = ug.take(lg.take(r_all[c]))
+    for k, j in enumerate(like):
+        in_bad = bad[k]
+        if j is not None and in_bad is not None:
+            same = ud[~in_bad.take(comp_d)]
+            matched[k, same] = matched[j, same]
     return matched
 
 
