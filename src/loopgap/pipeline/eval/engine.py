@@ -160,15 +160,15 @@ def devkit_metrics(
     keys_g, keys_d = frame_class_keys(g.frame_idx, g.class_id, d.frame_idx, d.class_id, n_cls)
     cgi, cdi, cdist = _nusc_candidates(g, d, keys_g, keys_d, replace(cfg, nusc_dist_th_m=max(dist_ths)))
     ths = tuple(dict.fromkeys(dist_ths))
+    order = devkit_order(d.score)
     same = [(g_slice[k].take(cgi) == d_slice[k].take(cdi)) & (d_slice[k].take(cdi) >= 0) for k in range(len(layers))]
     # Subset (threshold, layer); each layer's like the first layer's at its threshold.
     matched = _nusc_resolve_subsets(len(g), d.score, cgi, cdi, cdist, [(cdist < th) & sm for th in ths for sm in same],
                                     [None if k == 0 else t * len(layers) for t in range(len(ths))
-                                     for k in range(len(layers))])
+                                     for k in range(len(layers))], order)
     matched = matched.reshape(len(ths), len(layers), len(d))
     tp = matched >= 0
     t_tp = ths.index(dist_th_tp)
-    order = devkit_order(d.score)
     n_grp = len(groups)
     # Group 0 is every frame; group k + 1 the frames of prep.groups[k].
     d_grp = prep.frame_group.take(d.frame_idx) + 1 if prep.groups else np.zeros(len(d), dtype=np.int64)

@@ -14,6 +14,7 @@ from loopgap._typing import NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics._greedy import components, greedy_rounds, near_pairs, rank_within, trivial_pairs
 from loopgap.pipeline.metrics.boxes import BoxSet
+from loopgap.pipeline.metrics.nuscenes import devkit_order
 
 
 def _nusc_candidates(
@@ -56,7 +57,8 @@ def _nusc_resolve(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: NDArrayI
 
 
 def _nusc_resolve_subsets(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: NDArrayInt, cdist: NDArrayFloat,
-                          subsets: list[NDArrayBool], like: list[int | None] | None = None) -> NDArrayInt:
+                          subsets: list[NDArrayBool], like: list[int | None] | None = None,
+                          order: NDArrayInt | None = None) -> NDArrayInt:
     """:func:`_nusc_resolve` of several subsets of one candidate set at once (``loopgap eval``: every distance
     bin at every threshold); returns ``(K, D)`` matched ground-truth index or -1 per subset.
 
@@ -77,25 +79,35 @@ def _nusc_resolve_subsets(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: 
         cdist: ``(P,)`` their distance (lower is preferred).
         subsets: ``K x (P,)`` which candidates each subset keeps.
         like: Per subset, an earlier subset that it mostly equals, or ``None``.
+        order: ``devkit_order(score)``, when the caller has it.
     """
     n_det, n_k = len(score), len(subsets)
     matched = np.full((n_k, n_det), -1, dtype=np.int64)
     triv = trivial_pairs(cgi, cdi, n_gt, n_det)
+    t_all = np.flatnonzero(triv)
+    t_gi, t_di = cgi.take(t_all), cdi.take(t_all)
     for k, keep in enumerate(subsets):
-        t = np.flatnonzero(keep & triv)
-        matched[k, cdi.take(t)] = cgi.take(t)
+        # A whole-component pair's detection has no other candidate: -1 where the subset leaves it out.
+        matched[k, t_di] = np.where(keep.take(t_all), t_gi, -1)
     rest = np.flatnonzero(~triv)
     if len(rest) == 0:
         return matched
     rgi, rdi, rdist = cgi.take(rest), cdi.take(rest), cdist.take(rest)
-    ug, lg = np.unique(rgi, return_inverse=True)
-    ud, ld = np.unique(rdi, return_inverse=True)
-    lg, ld = lg.reshape(-1), ld.reshape(-1)
+    ug, lg = _dense(rgi, n_gt)
+    ud, ld = _dense(rdi, n_det)
     _, comp_d = components(len(ug), len(ud), lg, ld)
-    # ud is ascending, so local order is canonical order (the devkit's ties: the larger index first).
-    rank = rank_within(comp_d, -np.arange(len(ud)), -score[ud])
-    row_rank, row_comp = rank[ld], comp_d[ld]
-    order = np.lexsort((lg, rdist, row_comp, row_rank))
+    n_comp = int(comp_d.max()) + 1
+    # Rank in the component by the devkit's order (descending score, ties: the later detection first).
+    position = np.empty(n_det, dtype=np.int64)
+    position[devkit_order(score) if order is None else order] = np.arange(n_det)
+    by_comp = np.argsort(comp_d * n_det + position.take(ud))
+    c_sorted = comp_d.take(by_comp)
+    start = np.maximum.accumulate(np.where(np.r_[True, c_sorted[1:] != c_sorted[:-1]], np.arange(len(ud)), 0))
+    rank = np.empty(len(ud), dtype=np.int64)
+    rank[by_comp] = np.arange(len(ud)) - start
+    row_rank, row_comp = rank.take(ld), comp_d.take(ld)
+    # Rows by driver (rank, then component); a driver's own rows in any order: the round picks its nearest.
+    row_order = np.argsort(row_rank * n_comp + row_comp)
     kept = [keep.take(rest) for keep in subsets]
     like = like or [None] * n_k
     bad: list[NDArrayBool | None] = []
@@ -106,11 +118,11 @@ def _nusc_resolve_subsets(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: 
             bad.append(None)
         else:
             # The full components in which subset k keeps other pairs than subset j.
-            differ = np.zeros(int(comp_d.max()) + 1, dtype=bool)
+            differ = np.zeros(n_comp, dtype=bool)
             differ[row_comp[keep != kept[j]]] = True
             bad.append(differ)
             keep = keep & differ.take(row_comp)
-        r = order[keep.take(order)]
+        r = row_order[keep.take(row_order)]
         # Pairs that are whole components of the subset match directly; the rest go through the rounds.
         g_r, d_r = lg.take(r), ld.take(r)
         alone = ((np.bincount(g_r, minlength=len(ug)).take(g_r) == 1)
@@ -119,34 +131,48 @@ def _nusc_resolve_subsets(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: 
         rows.append(r[~alone])
         copy.append(np.full(int((~alone).sum()), k, dtype=np.int64))
     r_all, k_all = np.concatenate(rows), np.concatenate(copy)
-    # Round-major; each subset's rows stay in their order inside a round (a stable sort).
     ranks = row_rank.take(r_all)
-    # Few ranks: as int16 the stable sort is a radix sort.
+    # Round-major, each subset's rows kept in their order inside a round (stable; few ranks: as int16 it is
+    # a radix sort), so that the rows of one (component, subset) instance are contiguous in a round.
     by_round = np.argsort(ranks.astype(np.int16) if len(ranks) and ranks.max() < 2**15 else ranks, kind="stable")
-    r_all, k_all = r_all.take(by_round), k_all.take(by_round)
+    r_all, k_all, ranks = r_all.take(by_round), k_all.take(by_round), ranks.take(by_round)
     inst = row_comp.take(r_all) * n_k + k_all
-    slot = k_all * len(ug) + lg.take(r_all)
+    lg_all = lg.take(r_all)
+    dist_all = rdist.take(r_all)
+    slot = k_all * len(ug) + lg_all
     taken = np.zeros(n_k * len(ug), dtype=bool)
     chosen = np.zeros(len(r_all), dtype=bool)
-    ranks = ranks.take(by_round)
     bounds = np.flatnonzero(np.r_[True, ranks[1:] != ranks[:-1], True])
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-        # One driver per instance in a round: it takes its most preferred free ground truth.
+        # One driver per instance in a round: it takes its nearest free ground truth (ties: the first).
         idx = np.arange(a, b)[~taken[slot[a:b]]]
         if len(idx) == 0:
             continue
-        i = inst[idx]
-        first = idx[np.r_[True, i[1:] != i[:-1]]]
+        i = inst.take(idx)
+        heads = np.flatnonzero(np.r_[True, i[1:] != i[:-1]])
+        size = np.diff(np.r_[heads, len(idx)])
+        dist = dist_all.take(idx)
+        nearest = dist == np.repeat(np.minimum.reduceat(dist, heads), size)
+        g = np.where(nearest, lg_all.take(idx), len(ug))
+        first = idx[nearest & (g == np.repeat(np.minimum.reduceat(g, heads), size))]
         chosen[first] = True
         taken[slot[first]] = True
     c = np.flatnonzero(chosen)
-    matched[k_all[c], ud.take(ld.take(r_all[c]))] = ug.take(lg.take(r_all[c]))
+    matched[k_all[c], ud.take(ld.take(r_all[c]))] = ug.take(lg_all[c])
     for k, j in enumerate(like):
         in_bad = bad[k]
         if j is not None and in_bad is not None:
             same = ud[~in_bad.take(comp_d)]
             matched[k, same] = matched[j, same]
     return matched
+
+
+def _dense(index: NDArrayInt, n: int) -> tuple[NDArrayInt, NDArrayInt]:
+    """``np.unique(index, return_inverse=True)`` of indices below ``n``, without a sort."""
+    present = np.zeros(n, dtype=bool)
+    present[index] = True
+    code = np.cumsum(present) - 1
+    return np.flatnonzero(present), code.take(index)
 
 
 def _nusc_match(gt: BoxSet, det: BoxSet, keys_gt: NDArrayInt, keys_det: NDArrayInt, cfg: MetricsConfig) -> NDArrayInt:
