@@ -1,5 +1,6 @@
 """``loopgap eval``'s fast paths equal the straightforward computation bit for bit.
 
+* ``_nusc_candidates_dense`` finds the pairs ``_nusc_candidates`` finds, with the same distances;
 * ``_nusc_resolve_subsets`` (every slice and threshold from one set of components, ``like`` reusing an
   earlier subset's matches) equals ``_nusc_resolve`` run on each subset's candidates alone;
 * ``devkit_metrics`` (one candidate search, one sort, the thresholds' curves from one gather) equals the
@@ -23,6 +24,7 @@ from loopgap.pipeline.metrics import BoxSet
 from loopgap.pipeline.metrics._greedy import frame_class_keys
 from loopgap.pipeline.metrics._nusc_matching import (
     _nusc_candidates,
+    _nusc_candidates_dense,
     _nusc_errors,
     _nusc_resolve,
     _nusc_resolve_subsets,
@@ -51,6 +53,21 @@ def crowded(seed: int, frames: int = 60, per_frame: int = 14) -> tuple[BoxSet, B
     det = BoxSet.create(frame[src][order], cls[src][order], det_boxes[order], rng.normal(0, 2, (k, 2)),
                         np.round(rng.random(k), 1))  # tied scores
     return gt, det
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("th", [0.5, 4.0, 1e6])  # 1e6: one cell per key, 4 m: the eval's search
+def test_dense_candidates_equal_the_strip_search(seed: int, th: float) -> None:
+    gt, det = crowded(seed)
+    kg, kd = frame_class_keys(gt.frame_idx, gt.class_id, det.frame_idx, det.class_id, 2)
+    want = _nusc_candidates(gt, det, kg, kd, replace(MetricsConfig(), nusc_dist_th_m=th))
+    got = _nusc_candidates_dense(gt, det, kg, kd, th)
+    a, b = np.lexsort((want[1], want[0])), np.lexsort((got[1], got[0]))
+    assert len(want[0]) > 200
+    for w, g in zip(want, got, strict=True):
+        np.testing.assert_array_equal(g[b], w[a])
+    empty = _nusc_candidates_dense(gt.take(np.zeros(0, dtype=np.int64)), det, kg[:0], kd, th)
+    assert all(len(x) == 0 for x in empty)
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -20,7 +20,7 @@ loopgap's own rows (both protocols, ID variants, NDS ablations, at ``MetricsConf
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -29,7 +29,11 @@ from loopgap._typing import NDArrayAny, NDArrayBool, NDArrayFloat, NDArrayInt
 from loopgap.config import MetricsConfig
 from loopgap.pipeline.metrics import BoxSet, Matches, match_episode, summarize
 from loopgap.pipeline.metrics._greedy import frame_class_keys
-from loopgap.pipeline.metrics._nusc_matching import _nusc_candidates, _nusc_pair_errors, _nusc_resolve_subsets
+from loopgap.pipeline.metrics._nusc_matching import (
+    _nusc_candidates_dense,
+    _nusc_pair_errors,
+    _nusc_resolve_subsets,
+)
 from loopgap.pipeline.metrics.matching import GT_INDEX_COLUMNS, DetMatches, GtMatches, slice_labels, slice_masks
 from loopgap.pipeline.metrics.nuscenes import ap_of_curve, devkit_order, tp_errors_of_curve
 
@@ -158,7 +162,7 @@ def devkit_metrics(
             g_slice[k, g_masks[s].take(gi)] = s
             d_slice[k, d_masks[s].take(di)] = s
     keys_g, keys_d = frame_class_keys(g.frame_idx, g.class_id, d.frame_idx, d.class_id, n_cls)
-    cgi, cdi, cdist = _nusc_candidates(g, d, keys_g, keys_d, replace(cfg, nusc_dist_th_m=max(dist_ths)))
+    cgi, cdi, cdist = _nusc_candidates_dense(g, d, keys_g, keys_d, max(dist_ths))
     ths = tuple(dict.fromkeys(dist_ths))
     order = devkit_order(d.score)
     same = [(g_slice[k].take(cgi) == d_slice[k].take(cdi)) & (d_slice[k].take(cdi) >= 0) for k in range(len(layers))]
@@ -248,7 +252,7 @@ def _class_values(score: NDArrayFloat, bits: NDArrayInt, n_th: int, errors: NDAr
     aps, curves = [], []
     for t in range(n_th):
         flags = (b >> t) & 1
-        tps = np.cumsum(flags).astype(np.float64)
+        tps = np.cumsum(flags, dtype=np.float64)
         if len(tps) == 0 or tps[-1] == 0:
             aps.append(0.0)
             curves.append((flags, tps))

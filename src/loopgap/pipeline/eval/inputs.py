@@ -177,6 +177,8 @@ def _column(table: pa.Table, name: str, source: str, fill: float = np.nan) -> ND
     col = table.column(name)
     if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type) or pa.types.is_null(col.type)):
         raise EvalInputError(source, f"column '{name}' must be numeric, got {col.type}")
+    if col.null_count == 0 and pa.types.is_float64(col.type):
+        return np.asarray(col.to_numpy(), dtype=np.float64)  # the common case: no cast, no fill
     return np.asarray(pc.fill_null(col.cast(pa.float64()), fill).to_numpy(zero_copy_only=False), dtype=np.float64)
 
 

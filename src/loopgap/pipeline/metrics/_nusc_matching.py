@@ -34,6 +34,43 @@ def _nusc_candidates(
     return gi.take(cand), di.take(cand), dist.take(cand)
 
 
+def _nusc_candidates_dense(
+    gt: BoxSet, det: BoxSet, keys_gt: NDArrayInt, keys_det: NDArrayInt, th: float
+) -> tuple[NDArrayInt, NDArrayInt, NDArrayFloat]:
+    """:func:`_nusc_candidates` (the same pairs, in another order) for ``loopgap eval``'s one search at its
+    largest threshold: the ground truths sorted by (key, x-cell of ``th / 2``) and each detection's run of the
+    five cells around its own read from the cells' start offsets (a count per cell instead of two binary
+    searches per detection; a 10 m strip at 4 m instead of 12 m). Falls back to :func:`_nusc_candidates`
+    where the cells would outnumber the boxes many times."""
+    xg, yg = np.ascontiguousarray(gt.boxes[:, 0]), np.ascontiguousarray(gt.boxes[:, 1])
+    xd, yd = np.ascontiguousarray(det.boxes[:, 0]), np.ascontiguousarray(det.boxes[:, 1])
+    if len(xg) == 0 or len(xd) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0)
+    cell = th / 2
+    lo = min(float(xg.min()), float(xd.min()))
+    # Columns from 2, with two empty ones on each side, so that a run never reaches into the next key.
+    span = int(np.floor((max(float(xg.max()), float(xd.max())) - lo) / cell)) + 5 if np.isfinite(th) and th > 0 else 0
+    n_cells = (int(max(keys_gt.max(), keys_det.max())) + 1) * span
+    if span == 0 or n_cells > 8 * (len(xg) + len(xd)):
+        return _nusc_candidates(gt, det, keys_gt, keys_det, MetricsConfig(nusc_dist_th_m=th))
+    comp_g = keys_gt * span + np.floor((xg - lo) / cell).astype(np.int64) + 2
+    comp_d = keys_det * span + np.floor((xd - lo) / cell).astype(np.int64) + 2
+    order = np.argsort(comp_g)
+    first = np.zeros(n_cells + 1, dtype=np.int64)
+    np.cumsum(np.bincount(comp_g, minlength=n_cells), out=first[1:])
+    start = first.take(comp_d - 2)
+    counts = first.take(comp_d + 3) - start
+    di = np.repeat(np.arange(len(xd), dtype=np.int64), counts)
+    offset = np.arange(len(di), dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
+    gi = order.take(np.repeat(start, counts) + offset)
+    dx = xg.take(gi) - np.repeat(xd, counts)
+    dy = yg.take(gi) - np.repeat(yd, counts)
+    # sqrt of the sum of squares, as np.linalg.norm in the devkit's center_distance.
+    dist = np.sqrt(dx * dx + dy * dy)
+    cand = np.flatnonzero(dist < th)
+    return gi.take(cand), di.take(cand), dist.take(cand)
+
+
 def _nusc_resolve(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: NDArrayInt, cdist: NDArrayFloat) -> NDArrayInt:
     """nuScenes greedy matching given the candidates; returns ``(D,)`` matched ground-truth index or -1."""
     n_det = len(score)
