@@ -50,7 +50,7 @@ CFG = AppConfig(correlate=CorrelateConfig(n_resamples=100))
 @pytest.fixture(scope="module")
 def cluster() -> Iterator[LocalCluster]:
     with dask.config.set({"distributed.scheduler.allowed-failures": 1}), \
-            LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
+            LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=":0",
                          host="127.0.0.1") as c:
         yield c
 
@@ -236,8 +236,8 @@ def test_a_task_whose_worker_dies_is_rescheduled_until_it_took_too_many(client: 
             pool.executor.submit(_die_always, str(tmp_path / "always")).result()
     # allowed-failures = 1: two workers died under it, then the scheduler gave up.
     assert len((tmp_path / "always").read_text()) == 2
-    assert str(info.value).startswith(f"dask scheduler {dask_cfg.executor.scheduler}: the workers running a task "
-                                      "kept dying") and "\n" not in str(info.value)
+    assert str(info.value).startswith(f"dask scheduler {dask_cfg.executor.scheduler}: 2 workers died running one "
+                                      "task (the last tcp://127.0.0.1:") and "\n" not in str(info.value)
 
 
 def _known() -> frozenset[str]:
@@ -336,3 +336,23 @@ def test_cli_options_are_checked(command: str, tmp_path: Path) -> None:
     kind = runner.invoke(cli, [*args, "--executor", "spark"])
     assert kind.exit_code == 2 and "'local', 'dask'" in kind.output
     assert not (tmp_path / ".lock").exists()  # refused before the store is touched
+
+
+def _sleep(seconds: float) -> float:
+    import time
+
+    time.sleep(seconds)
+    return seconds
+
+
+def test_a_lost_scheduler_is_one_line() -> None:
+    with LocalCluster(n_workers=1, processes=True, threads_per_worker=1, dashboard_address=":0",
+                      host="127.0.0.1") as doomed:
+        cfg = ExecutorConfig(kind="dask", scheduler=doomed.scheduler_address)
+        with open_executor(cfg, 1) as pool:
+            running = pool.executor.submit(_sleep, 2.0)
+            doomed.close()
+            with pytest.raises(ExecutorError) as info:
+                running.result(timeout=60)
+    assert str(info.value) == (f"dask scheduler {cfg.scheduler}: a task was cancelled (the scheduler restarted or "
+                               "the connection was lost); rerun to go on")

@@ -31,6 +31,7 @@ cluster may serve several stores); tasks of one run go on in parallel in a worke
 from __future__ import annotations
 
 import importlib.metadata
+import logging
 import threading
 import uuid
 from collections.abc import Callable, Iterator, Sequence
@@ -53,7 +54,8 @@ RETRIES = 2
 
 
 class WorkerDied(ExecutorError, BrokenExecutor):
-    """A task whose workers kept dying under it (Dask's ``KilledWorker``); what finished is kept."""
+    """A task whose workers kept dying under it (Dask's ``KilledWorker``): ingest reports its file as not
+    converted (the next run tries it again); recompute fails with it, keeping what finished."""
 
 
 @dataclass(frozen=True)
@@ -100,11 +102,10 @@ def open_executor(cfg: ExecutorConfig | None, jobs: int, *, initializer: Callabl
         ExecutorError: The scheduler out of reach, no workers, or workers that cannot run loopgap or do not
             see the store.
     """
-    if not uses_cluster(cfg):
+    if cfg is None or not uses_cluster(cfg):
         with process_pool(jobs, initializer=initializer, initargs=initargs, preload=preload) as pool:
             yield Pool(executor=pool, slots=jobs, kind="local")
         return
-    assert cfg is not None
     with _dask_executor(cfg, initializer, initargs, root) as pool:
         yield pool
 
@@ -125,9 +126,13 @@ def _dask_executor(cfg: ExecutorConfig, initializer: Callable[..., object] | Non
         raise ConfigError("executor.kind", "executor 'dask' needs Dask distributed: pip install 'loopgap[dask]'"
                           ) from None
     where = f"dask scheduler {cfg.scheduler}"
+    # The client logs a lost scheduler as tracebacks on stderr, while the run fails with the one line it should
+    # (ExecutorError); the scheduler's and the workers' own logs keep the details.
+    quiet = _Quiet("distributed")
     try:
         client = distributed.Client(cfg.scheduler, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError) as exc:
+        quiet.close()
         raise ExecutorError(where, f"cannot connect ({_first_line(exc)}); start one with `dask scheduler` and "
                                    "workers with `dask worker ADDRESS` (docs/scale-out.md)") from None
     try:
@@ -145,6 +150,22 @@ def _dask_executor(cfg: ExecutorConfig, initializer: Callable[..., object] | Non
         yield Pool(executor=_DaskExecutor(client, where, init), slots=slots, kind="dask")
     finally:
         client.close()
+        quiet.close()
+
+
+class _Quiet:
+    """A package's loggers raised to CRITICAL until :meth:`close`, which puts their levels back (Dask's logging
+    configuration gives some of them, ``distributed.client`` among them, levels of their own)."""
+
+    def __init__(self, package: str) -> None:
+        names = [n for n in list(logging.root.manager.loggerDict) if n == package or n.startswith(package + ".")]
+        self.levels = {n: logging.getLogger(n).level for n in {package, *names}}
+        for n in self.levels:
+            logging.getLogger(n).setLevel(logging.CRITICAL)
+
+    def close(self) -> None:
+        for n, level in self.levels.items():
+            logging.getLogger(n).setLevel(level)
 
 
 def _first_line(exc: BaseException) -> str:
@@ -255,8 +276,9 @@ class _DaskExecutor(Executor):
         try:
             result = remote.result()
         except distributed.KilledWorker as exc:
-            out.set_exception(WorkerDied(self._where, f"the workers running a task kept dying ({exc}); what "
-                                                      "finished is kept, rerun to go on"))
+            last = getattr(exc.last_worker, "address", exc.last_worker)
+            out.set_exception(WorkerDied(self._where, f"{exc.allowed_failures + 1} workers died running one task "
+                                                      f"(the last {last}; its log says why)"))
         except distributed.CancelledError:
             out.set_exception(ExecutorError(self._where, "a task was cancelled (the scheduler restarted or the "
                                                          "connection was lost); rerun to go on"))
