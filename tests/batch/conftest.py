@@ -11,13 +11,15 @@ from typing import Any
 
 import pytest
 
-from loopgap.config import AppConfig, CorrelateConfig, IngestConfig
+from loopgap.config import AppConfig, CorrelateConfig, IngestConfig, ReportConfig
 from loopgap.sim import simulate_study
 
 MODELS = ("pointpillars@72h", "second@72h", "pvrcnn@72h", "centerpoint@72h")
 LATE = "parta2@72h"
-#: Few bootstrap resamples: the job's logic is under test, not the intervals.
+#: Few bootstrap resamples and a small report (PNG only, 50 dpi, two summary metrics): the job's logic is under
+#: test, not the intervals or the figures (which tests/report checks), and a full report took 10-25 s per run.
 CORRELATE = CorrelateConfig(n_resamples=100)
+REPORT = ReportConfig(figure_dpi=50, figure_formats=("png",), summary_metrics=("NDS", "AP"))
 
 
 @pytest.fixture(scope="session")
@@ -37,7 +39,7 @@ def log_dir(sim_logs: tuple[Path, Path], tmp_path: Path) -> Path:
 
 def _cfg(log_dir: Path | None, **correlate: Any) -> AppConfig:
     return AppConfig(ingest=IngestConfig(log_dirs=(str(log_dir),) if log_dir else ()),
-                     correlate=dataclasses.replace(CORRELATE, **correlate))
+                     correlate=dataclasses.replace(CORRELATE, **correlate), report=REPORT)
 
 
 @pytest.fixture(scope="session")
@@ -45,3 +47,19 @@ def job_cfg() -> Callable[..., AppConfig]:
     """``job_cfg(log_dir, **correlate)``: the default configuration with ``[ingest] log_dirs = [log_dir]``
     and few bootstrap resamples (``correlate`` overrides ``[correlate]`` keys)."""
     return _cfg
+
+
+@pytest.fixture(scope="session")
+def _done_store(sim_logs: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The four models' logs run through the job once, for tests that start from a finished store."""
+    from loopgap.batch.job import run_job
+
+    store = tmp_path_factory.mktemp("batch_done") / "store"
+    run_job(store, _cfg(sim_logs[0]))
+    return store
+
+
+@pytest.fixture
+def done_store(_done_store: Path, tmp_path: Path) -> Path:
+    """A private copy of a store the job has run on once (its logs: ``sim_logs[0]``, which it must not write)."""
+    return Path(shutil.copytree(_done_store, tmp_path / "store", symlinks=True))

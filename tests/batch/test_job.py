@@ -56,22 +56,21 @@ def test_new_logs_are_ingested_and_only_their_episodes_computed(
 
 
 def test_a_correlate_setting_recomputes_no_episode(
-        log_dir: Path, job_cfg: Callable[..., AppConfig], tmp_path: Path) -> None:
-    store = tmp_path / "store"
-    run_job(store, job_cfg(log_dir))
-    assert report_line(store, job_cfg(log_dir)).endswith("report.html (up to date)")
+        done_store: Path, sim_logs: tuple[Path, Path], job_cfg: Callable[..., AppConfig]) -> None:
+    store, logs = done_store, sim_logs[0]
+    assert report_line(store, job_cfg(logs)).endswith("report.html (up to date)")
     # status says the report is older than the results the new setting gives, before the run renews it.
-    assert "is older than the store's results" in report_line(store, job_cfg(log_dir, n_resamples=120))
-    changed = run_job(store, job_cfg(log_dir, n_resamples=120))
+    assert "is older than the store's results" in report_line(store, job_cfg(logs, n_resamples=120))
+    changed = run_job(store, job_cfg(logs, n_resamples=120))
     # No episode is computed again. The aggregate stage is executed again only as correlate's in-memory
     # input (pipeline/plan.py: a stage that runs brings the store-wide stages it reads along).
     assert changed.ran == ("aggregate", "correlate", "report")
     assert changed.record.computed == 0
 
 
-def test_force_names_one_stage(log_dir: Path, job_cfg: Callable[..., AppConfig], tmp_path: Path) -> None:
-    store, cfg = tmp_path / "store", job_cfg(log_dir)
-    run_job(store, cfg)
+def test_force_names_one_stage(done_store: Path, sim_logs: tuple[Path, Path],
+                               job_cfg: Callable[..., AppConfig]) -> None:
+    store, cfg = done_store, job_cfg(sim_logs[0])
     assert run_job(store, cfg, force="report").ran == ("report",)
     # Forcing the episode-level metrics reruns them for every episode, and what reads them follows (the
     # matches they read are not recomputed).
@@ -83,15 +82,15 @@ def test_force_names_one_stage(log_dir: Path, job_cfg: Callable[..., AppConfig],
         run_job(store, cfg, force="nds")
 
 
-def test_dry_run_writes_nothing(log_dir: Path, job_cfg: Callable[..., AppConfig], tmp_path: Path) -> None:
-    store = tmp_path / "store"
-    assert report_line(tmp_path, job_cfg(log_dir)).startswith("report: not published yet")
-    plan = run_job(store, job_cfg(log_dir), dry_run=True)
-    assert plan.pending == 8 and plan.recompute is None and not store.exists()
-    run_job(store, job_cfg(log_dir))
-    again = run_job(store, job_cfg(log_dir), dry_run=True)
+def test_dry_run_writes_nothing(done_store: Path, sim_logs: tuple[Path, Path], job_cfg: Callable[..., AppConfig],
+                                tmp_path: Path) -> None:
+    fresh, cfg = tmp_path / "fresh", job_cfg(sim_logs[0])
+    assert report_line(fresh, cfg).startswith("report: not published yet")
+    plan = run_job(fresh, cfg, dry_run=True)
+    assert plan.pending == 8 and plan.recompute is None and not fresh.exists()
+    again = run_job(done_store, cfg, dry_run=True)
     assert again.pending == 0 and again.recompute is not None and not again.recompute.plan.tasks
-    assert len(read_runs(store)) == 1  # a dry run is not a run
+    assert len(read_runs(done_store)) == 1  # the run that made it; a dry run is not a run
 
 
 def test_should_stop_ends_the_run_between_stages_and_the_next_run_goes_on(
@@ -169,23 +168,24 @@ def test_a_build_that_fails_leaves_the_published_report(tmp_path: Path) -> None:
 
 
 def test_a_run_killed_while_writing_the_report_heals_on_the_next(
-        log_dir: Path, job_cfg: Callable[..., AppConfig], tmp_path: Path) -> None:
+        done_store: Path, sim_logs: tuple[Path, Path], job_cfg: Callable[..., AppConfig]) -> None:
     # A real SIGKILL in the middle of the report stage (after the figures' directory exists, before the
     # symlink swap): the published report stays the old one, the next run publishes and sweeps the leftover.
-    store, cfg = tmp_path / "store", job_cfg(log_dir)
-    run_job(store, cfg)
+    store, log_dir = done_store, sim_logs[0]
+    cfg = job_cfg(log_dir)
     old = _report_target(store)
     script = textwrap.dedent(f"""
         import os, signal
         from pathlib import Path
         from loopgap.batch import job
-        from loopgap.config import AppConfig, IngestConfig, CorrelateConfig
+        from loopgap.config import AppConfig, IngestConfig, CorrelateConfig, ReportConfig
         real = job.write_store_report
         def dying(root, cfg, out_dir, **kw):
             real(root, cfg, out_dir, **kw)
             os.kill(os.getpid(), signal.SIGKILL)
         job.write_store_report = dying
-        cfg = AppConfig(ingest=IngestConfig(log_dirs=({str(log_dir)!r},)), correlate=CorrelateConfig(n_resamples=100))
+        cfg = AppConfig(ingest=IngestConfig(log_dirs=({str(log_dir)!r},)), correlate=CorrelateConfig(n_resamples=100),
+                        report=ReportConfig(figure_dpi=50, figure_formats=("png",), summary_metrics=("NDS", "AP")))
         job.run_job({str(store)!r}, cfg, force="report")
     """)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
