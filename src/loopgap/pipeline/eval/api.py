@@ -99,16 +99,16 @@ def _frame_codes(gt: RawBoxes, det: RawBoxes) -> tuple[NDArrayInt, NDArrayInt, p
     return codes[end - n_gt:], codes[end - n_gt - n_det:end - n_gt], enc.dictionary
 
 
-def _class_codes(raw: RawBoxes, code_of: dict[str, int]) -> NDArrayInt:
+def _class_codes(enc: pa.DictionaryArray, code_of: dict[str, int]) -> NDArrayInt:
     # Lower-cased per distinct name, not per box (the same utf8_lower, so the same codes).
-    enc = raw.class_name.dictionary_encode()
     names = pc.utf8_lower(enc.dictionary).to_pylist()
     lookup = np.array([code_of.get(c, -1) for c in names] + [-1], dtype=np.int64)
     return lookup.take(enc.indices.to_numpy(zero_copy_only=False))
 
 
-def _encode(raw: RawBoxes, frames: NDArrayInt, code_of: dict[str, int]) -> tuple[BoxSet, NDArrayAny]:
-    cls = _class_codes(raw, code_of)
+def _encode(raw: RawBoxes, enc: pa.DictionaryArray, frames: NDArrayInt,
+            code_of: dict[str, int]) -> tuple[BoxSet, NDArrayAny]:
+    cls = _class_codes(enc, code_of)
     keep = (cls >= 0) & (raw.num_pts != 0)  # the devkit drops boxes without LiDAR points (num_pts == 0)
     idx = np.flatnonzero(keep)
     f = frames.take(idx)
@@ -127,21 +127,22 @@ def _encode(raw: RawBoxes, frames: NDArrayInt, code_of: dict[str, int]) -> tuple
     return boxes, raw.attribute if every else raw.attribute[idx]
 
 
-def _names(raw: RawBoxes) -> list[str]:
-    return [str(c) for c in pc.unique(raw.class_name).to_pylist()]
+def _names(enc: pa.DictionaryArray) -> list[str]:
+    return [str(c) for c in enc.dictionary.to_pylist()]
 
 
-def _check_classes(gt: RawBoxes, det: RawBoxes, classes: tuple[str, ...], chosen: bool, fmt: str) -> None:
+def _check_classes(gt: RawBoxes, det: RawBoxes, encoded: tuple[pa.DictionaryArray, pa.DictionaryArray],
+                   classes: tuple[str, ...], chosen: bool, fmt: str) -> None:
     wanted = {c.lower() for c in classes}
     if not chosen:
-        for raw in (gt, det):
-            unknown = sorted(c for c in _names(raw) if c.lower() not in wanted)
+        for raw, enc in zip((gt, det), encoded, strict=True):
+            unknown = sorted(c for c in _names(enc) if c.lower() not in wanted)
             if unknown:
                 known = "nuScenes detection classes" if fmt == "nuscenes-json" else "classes"
                 raise EvalInputError(raw.source, f"unknown class {unknown[0]!r} (evaluated {known}: "
                                                  f"{', '.join(classes)}; choose others with --classes)")
         return
-    seen = {c.lower() for raw in (gt, det) for c in _names(raw)}
+    seen = {c.lower() for enc in encoded for c in _names(enc)}
     absent = [c for c in classes if c.lower() not in seen]
     if absent and not (fmt == "nuscenes-json" and absent[0] in NUSCENES_CLASSES):
         raise EvalInputError(f"{gt.source}, {det.source}", f"unknown class {absent[0]!r}: no box of it in "
@@ -228,13 +229,15 @@ def evaluate(
     cls = tuple(classes) if classes is not None else (NUSCENES_CLASSES if fmt_gt == "nuscenes-json" else base.classes)
     if not cls or len(set(cls)) != len(cls):
         raise EvalInputError("eval", f"classes must be distinct names, got {list(cls)}")
-    _check_classes(gt_raw, det_raw, cls, chosen, fmt_gt)
+    # Class names encoded once per input: the check and the codes read the same dictionary.
+    encoded = (gt_raw.class_name.dictionary_encode(), det_raw.class_name.dictionary_encode())
+    _check_classes(gt_raw, det_raw, encoded, cls, chosen, fmt_gt)
     rng = max_range_m if max_range_m is not None else ("devkit" if fmt_gt == "nuscenes-json" else base.max_range_m)
     cfg = _metrics_config(base, cls, dict(rng) if isinstance(rng, Mapping) else rng)
     gt_frames, det_frames, frames = _frame_codes(gt_raw, det_raw)
     code_of = {c.lower(): i for i, c in enumerate(cls)}
-    gt, gt_attr = _encode(gt_raw, gt_frames, code_of)
-    det, det_attr = _encode(det_raw, det_frames, code_of)
+    gt, gt_attr = _encode(gt_raw, encoded[0], gt_frames, code_of)
+    det, det_attr = _encode(det_raw, encoded[1], det_frames, code_of)
     frame_group, groups = (_groups(gt_raw, det_raw, gt_frames, det_frames, frames, group_by) if group_by is not None
                            else (np.zeros(len(frames), dtype=np.int64), ()))
     prep = Prepared(gt=gt, det=det, gt_attribute=gt_attr, det_attribute=det_attr, frame_group=frame_group,

@@ -60,15 +60,16 @@ def _nusc_candidates_dense(
     np.cumsum(np.bincount(comp_g, minlength=n_cells), out=first[1:])
     start = first.take(comp_d - 2)
     counts = first.take(comp_d + 3) - start
-    di = np.repeat(np.arange(len(xd), dtype=np.int64), counts)
-    offset = np.arange(len(di), dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
-    gi = order.take(np.repeat(start, counts) + offset)
-    dx = xg.take(gi) - np.repeat(xd, counts)
-    dy = yg.take(gi) - np.repeat(yd, counts)
+    # Position in the sorted ground truths of each (detection, ground truth) pair: runs from each start.
+    j = np.repeat(start - (np.cumsum(counts) - counts), counts) + np.arange(int(counts.sum()), dtype=np.int64)
+    # Gathers from the sorted coordinates are nearly sequential; the ground-truth index only for the kept pairs.
+    dx = xg.take(order).take(j) - np.repeat(xd, counts)
+    dy = yg.take(order).take(j) - np.repeat(yd, counts)
     # sqrt of the sum of squares, as np.linalg.norm in the devkit's center_distance.
     dist = np.sqrt(dx * dx + dy * dy)
     cand = np.flatnonzero(dist < th)
-    return gi.take(cand), di.take(cand), dist.take(cand)
+    di = np.repeat(np.arange(len(xd), dtype=np.int64), counts)
+    return order.take(j.take(cand)), di.take(cand), dist.take(cand)
 
 
 def _nusc_resolve(n_gt: int, score: NDArrayFloat, cgi: NDArrayInt, cdi: NDArrayInt, cdist: NDArrayFloat) -> NDArrayInt:
