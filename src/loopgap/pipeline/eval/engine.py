@@ -109,12 +109,12 @@ def _layers(g_masks: list[NDArrayBool], d_masks: list[NDArrayBool]) -> list[list
 
 
 def _segments(key: NDArrayInt, order: NDArrayInt, n_keys: int) -> list[NDArrayInt]:
-    """Per key ``0..n_keys-1``, the rows holding it in the order ``order`` (key -1: none)."""
+    """Per key ``0..n_keys-1``, the positions in ``order`` of the rows holding it, ascending (key -1: none)."""
     k = key.take(order)
     # Few keys: as int16 the stable sort is a radix sort.
     perm = np.argsort(k.astype(np.int16) if n_keys < 2**15 else k, kind="stable")
     bounds = np.searchsorted(k.take(perm), np.arange(-1, n_keys + 1) - 0.5)
-    return [order.take(perm[bounds[i + 1]:bounds[i + 2]]) for i in range(n_keys)]
+    return [perm[bounds[i + 1]:bounds[i + 2]] for i in range(n_keys)]
 
 
 def devkit_metrics(
@@ -174,6 +174,7 @@ def devkit_metrics(
     tp = matched >= 0
     t_tp = ths.index(dist_th_tp)
     n_grp = len(groups)
+    score_o = d.score.take(order)
     # Group 0 is every frame; group k + 1 the frames of prep.groups[k].
     d_grp = prep.frame_group.take(d.frame_idx) + 1 if prep.groups else np.zeros(len(d), dtype=np.int64)
     g_grp = prep.frame_group.take(g.frame_idx) + 1 if prep.groups else np.zeros(len(g), dtype=np.int64)
@@ -199,6 +200,9 @@ def devkit_metrics(
         base_g = (g_slice[k] * n_cls + g.class_id) * n_grp
         n_slices = int(max(layer)) + 1
         n_keys = n_slices * n_cls * n_grp
+        # Everything in the devkit's order once, so that each group's gathers run forwards.
+        bits_o = bits.take(order)
+        errors_o = np.stack([e.take(order) for e in errors])
         seg_all = _segments(np.where(in_d, base_d, -1), order, n_keys)
         npos_all = np.bincount(base_g[in_g], minlength=n_keys)
         if prep.groups:
@@ -211,7 +215,7 @@ def devkit_metrics(
                     rows_d = seg_all[key] if j == 0 else seg_grp[key]
                     npos = float(npos_all[key] if j == 0 else npos_grp[key])
                     block = out[(grp, labels[s])]
-                    aps, tp_err = _class_values(d.score, bits, len(ths), errors, rows_d, npos, t_tp, mr, mp)
+                    aps, tp_err = _class_values(score_o, bits_o, len(ths), errors_o, rows_d, npos, t_tp, mr, mp)
                     for th in dist_ths:
                         block["label_aps"][cname][th] = aps[ths.index(th)]
                     if not has_attr:
@@ -229,11 +233,11 @@ def _class_values(score: NDArrayFloat, bits: NDArrayInt, n_th: int, errors: NDAr
     :func:`~loopgap.pipeline.metrics.nuscenes.nusc_ap_and_errors` computes them.
 
     Args:
-        score: ``(D,)`` detection scores.
+        score: ``(D,)`` detection scores, in the devkit's order (as ``bits`` and ``errors``).
         bits: ``(D,)`` bit ``t`` set where the detection is matched at threshold ``t``.
         n_th: Number of thresholds.
         errors: ``(4 or 5, D)`` ATE, ASE, AOE, AVE (and the attribute error) at ``t_tp``.
-        rows: The detections of the group, in the devkit's order.
+        rows: Positions of the group's detections in that order, ascending.
         npos: Its ground truths.
         t_tp: The threshold of the TP errors.
         min_recall: Recall below which nothing is averaged.
