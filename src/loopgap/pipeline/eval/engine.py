@@ -159,8 +159,8 @@ def devkit_metrics(
     d_slice = np.full((len(layers), len(d)), -1, dtype=g_slice.dtype)
     for k, layer in enumerate(layers):
         for s in layer:
-            g_slice[k, g_masks[s].take(gi)] = s
-            d_slice[k, d_masks[s].take(di)] = s
+            g_slice[k, g_masks[s] if g is prep.gt else g_masks[s].take(gi)] = s
+            d_slice[k, d_masks[s] if d is prep.det else d_masks[s].take(di)] = s
     keys_g, keys_d = frame_class_keys(g.frame_idx, g.class_id, d.frame_idx, d.class_id, n_cls)
     cgi, cdi, cdist = _nusc_candidates_dense(g, d, keys_g, keys_d, max(dist_ths))
     ths = tuple(dict.fromkeys(dist_ths))
@@ -185,9 +185,12 @@ def devkit_metrics(
         # A layer's matches at the TP threshold are mostly the previous layer's: only the others are computed.
         m_tp = matched[t_tp, k]
         changed = np.flatnonzero(m_tp != prev)
-        errors[:, changed] = np.nan
+        if k:  # the first layer starts from NaN everywhere
+            errors[:, changed] = np.nan
         new = changed[m_tp.take(changed) >= 0]
-        errors[:, new] = _tp_errors(g, d, m_tp.take(new), new, prep, gi, di, has_attr)
+        # Row by row: a 1-D scatter is faster than one into columns of the (K, D) array.
+        for row, value in zip(errors, _tp_errors(g, d, m_tp.take(new), new, prep, gi, di, has_attr), strict=True):
+            row[new] = value
         prev = m_tp
         # Bit t of each detection: matched at ths[t].
         bits: NDArrayInt = np.zeros(len(d), dtype=np.uint8 if len(ths) <= 8 else np.int64)
