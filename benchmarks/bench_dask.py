@@ -96,7 +96,8 @@ def all_runs(logs: Path, tmp: Path, cfg: AppConfig, repeat: int
                 store = tmp / f"{name.split()[1]}-{i}"
                 with get_task_stream(client) as stream:
                     runs[name].append(one_run(logs, store, run_cfg, jobs=1))
-                streams[name] = task_stream(stream.data)  # the last round's
+                # The last round's tasks, beside that round's own wall times (not the best ones).
+                streams[name] = {**task_stream(stream.data), "wall": runs[name][-1]}
                 shutil.rmtree(store)
     return {name: best(r) for name, r in runs.items()}, streams
 
@@ -134,14 +135,15 @@ def main() -> None:
                  ("dask 2 worker(s)", "local jobs=2", "2 workers: dask over local"))
         for a, b, label in pairs:
             print(f"{label:<28}" + "".join(f"{c} {results[a][c] / results[b][c]:.2f}  " for c in cols))
-        print("\nwhere a dask run's time goes (task stream: tasks, seconds computing in them, seconds elsewhere)")
+        print("\nwhere a dask run's time goes (the last round's task stream: tasks, seconds computing in them, "
+              "that run's wall time, and the rest)")
         for name, stream in streams.items():
             workers = int(name.split()[1])
             for kind in ("ingest", "episodes"):
                 s = stream.get(kind, {})
                 compute = s.get("compute", 0.0)
                 other = {k: round(v, 3) for k, v in s.items() if k not in ("n", "compute")}
-                wall = results[name][kind]
+                wall = stream["wall"][kind]
                 print(f"{name:<20}{kind:<10} {int(s.get('n', 0)):>4} tasks, {compute:7.2f} s computing "
                       f"({compute / max(n, 1) * 1000:.0f} ms per episode), wall {wall:.2f} s, outside the tasks "
                       f"{wall - compute / workers:.2f} s; {other}")
