@@ -118,6 +118,7 @@ def _tasks(cluster: LocalCluster, prefix: str) -> int:
                if str(entry[0]).startswith(f"loopgap-{prefix}-") and entry[2] == "processing")
 
 
+@pytest.mark.slow  # the simulated study, ingested and recomputed twice (about 25 s on two cores)
 def test_dask_results_are_the_local_executors(cluster: LocalCluster, client: Client, dask_cfg: AppConfig,
                                               logs: Path, local: tuple[IngestReport, dict[str, Any]],
                                               tmp_path: Path) -> None:
@@ -151,6 +152,7 @@ def _rescheduled(cluster: LocalCluster, prefix: str) -> int:
     return sum(n > 1 for n in starts.values())
 
 
+@pytest.mark.slow  # the simulated study, ingested and recomputed twice (about 25 s on two cores)
 def test_a_worker_killed_mid_run_costs_a_retry_not_the_run(cluster: LocalCluster, client: Client,
                                                            dask_cfg: AppConfig, logs: Path,
                                                            local: tuple[IngestReport, dict[str, Any]],
