@@ -261,7 +261,10 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def test_an_unreachable_scheduler_is_one_line(monkeypatch: pytest.MonkeyPatch, logs: Path, tmp_path: Path) -> None:
+def test_an_unreachable_scheduler_is_one_line(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    logs = tmp_path / "in"
+    logs.mkdir()
+    (logs / "a.mcap").write_bytes(b"\x89MCAP0\r\n")  # something to convert, so that the executor is opened
     monkeypatch.setattr(executors, "CONNECT_TIMEOUT_S", 1.0)
     address = f"tcp://127.0.0.1:{_free_port()}"
     with pytest.raises(ExecutorError) as info, open_executor(ExecutorConfig(kind="dask", scheduler=address), 1):
