@@ -11,15 +11,17 @@ from typing import Any
 
 import pytest
 
-from loopgap.config import AppConfig, CorrelateConfig, IngestConfig, ReportConfig
+from loopgap.config import AppConfig, CorrelateConfig, IngestConfig, MetricsConfig, ReportConfig
 from loopgap.sim import simulate_study
 
 MODELS = ("pointpillars@72h", "second@72h", "pvrcnn@72h", "centerpoint@72h")
 LATE = "parta2@72h"
-#: Few bootstrap resamples and a small report (PNG only, 50 dpi, two summary metrics): the job's logic is under
-#: test, not the intervals or the figures (which tests/report checks), and a full report took 10-25 s per run.
-CORRELATE = CorrelateConfig(n_resamples=100)
+#: Few bootstrap resamples, one method, two outcomes, no per-class correlations and a small report (PNG only,
+#: 50 dpi, two summary metrics): the job's logic is under test, not the statistics or the figures (tests/pipeline
+#: and tests/report check those), and the defaults made each run 25-35 s on a loaded machine.
+CORRELATE = CorrelateConfig(n_resamples=100, methods=("pearson",), outcomes=("DS", "collisions"))
 REPORT = ReportConfig(figure_dpi=50, figure_formats=("png",), summary_metrics=("NDS", "AP"))
+METRICS = MetricsConfig(correlated_classes=())
 
 
 @pytest.fixture(scope="session")
@@ -39,7 +41,7 @@ def log_dir(sim_logs: tuple[Path, Path], tmp_path: Path) -> Path:
 
 def _cfg(log_dir: Path | None, **correlate: Any) -> AppConfig:
     return AppConfig(ingest=IngestConfig(log_dirs=(str(log_dir),) if log_dir else ()),
-                     correlate=dataclasses.replace(CORRELATE, **correlate), report=REPORT)
+                     correlate=dataclasses.replace(CORRELATE, **correlate), report=REPORT, metrics=METRICS)
 
 
 @pytest.fixture(scope="session")

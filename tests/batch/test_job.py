@@ -178,14 +178,16 @@ def test_a_run_killed_while_writing_the_report_heals_on_the_next(
         import os, signal
         from pathlib import Path
         from loopgap.batch import job
-        from loopgap.config import AppConfig, IngestConfig, CorrelateConfig, ReportConfig
+        from loopgap.config import AppConfig, IngestConfig, CorrelateConfig, MetricsConfig, ReportConfig
         real = job.write_store_report
         def dying(root, cfg, out_dir, **kw):
             real(root, cfg, out_dir, **kw)
             os.kill(os.getpid(), signal.SIGKILL)
         job.write_store_report = dying
-        cfg = AppConfig(ingest=IngestConfig(log_dirs=({str(log_dir)!r},)), correlate=CorrelateConfig(n_resamples=100),
-                        report=ReportConfig(figure_dpi=50, figure_formats=("png",), summary_metrics=("NDS", "AP")))
+        cfg = AppConfig(ingest=IngestConfig(log_dirs=({str(log_dir)!r},)),
+                        correlate=CorrelateConfig(n_resamples=100, methods=("pearson",), outcomes=("DS", "collisions")),
+                        report=ReportConfig(figure_dpi=50, figure_formats=("png",), summary_metrics=("NDS", "AP")),
+                        metrics=MetricsConfig(correlated_classes=()))
         job.run_job({str(store)!r}, cfg, force="report")
     """)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300,

@@ -368,7 +368,8 @@ def test_loopgap_schedule_runs_twice_picks_up_new_logs_and_stops_on_sigterm(
 
     store = tmp_path / "store"
     config = tmp_path / "loopgap.toml"
-    config.write_text(f'[ingest]\nlog_dirs = ["{log_dir}"]\n[correlate]\nn_resamples = 100\n'
+    config.write_text(f'[ingest]\nlog_dirs = ["{log_dir}"]\n[correlate]\nn_resamples = 100\nmethods = ["pearson"]\n'
+                      'outcomes = ["DS", "collisions"]\n[metrics]\ncorrelated_classes = []\n'
                       '[report]\nfigure_dpi = 50\nfigure_formats = ["png"]\nsummary_metrics = ["NDS", "AP"]\n')
     out, err = tmp_path / "out.txt", tmp_path / "err.txt"
     with out.open("w") as o, err.open("w") as e:

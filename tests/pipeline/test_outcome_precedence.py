@@ -25,8 +25,9 @@ from loopgap.cli import cli
 from loopgap.errors import QueryError, StoreError
 from loopgap.ingest import ingest_paths
 from loopgap.pipeline.plan import stale_lines
-from loopgap.pipeline.runner import build_study, current_plan, recompute, store_status
+from loopgap.pipeline.runner import build_study, current_plan, recompute
 from loopgap.pipeline.stages import choose_outcomes
+from loopgap.pipeline.status import store_status
 from loopgap.store import open_store
 from loopgap.store.io import stored_partition_columns
 from loopgap.store.layout import part_path, table_files
