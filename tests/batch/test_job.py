@@ -153,6 +153,18 @@ def test_publish_swaps_whole_versions_and_replaces_a_plain_directory(tmp_path: P
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".report")) == [target.resolve().name]
 
 
+def test_publishing_under_a_relative_path_keeps_the_published_version(tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    # `loopgap recompute --store loopgap-demo/store` (a relative root, as make demo's store is) published the
+    # report and then swept the version the link named: the sweep compared a resolved path with relative ones.
+    monkeypatch.chdir(tmp_path)
+    target = Path("store") / "report"
+    for text in ("v1", "v2"):
+        publish_dir(target, lambda d, text=text: (d.mkdir(parents=True), (d / "report.html").write_text(text)))
+        assert (target / "report.html").read_text() == text
+    assert [p.name for p in Path("store").iterdir() if p.name.startswith(".report.")] == [target.readlink().name]
+
+
 def test_a_build_that_fails_leaves_the_published_report(tmp_path: Path) -> None:
     target = tmp_path / "report"
     publish_dir(target, lambda d: (d.mkdir(), (d / "report.html").write_text("good")))

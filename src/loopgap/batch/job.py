@@ -159,10 +159,12 @@ def publish_dir(target: Path, build: Callable[[Path], object]) -> None:
 def sweep_unpublished(target: Path) -> int:
     """Remove the hidden siblings of ``target`` that it does not point to: older versions, and the builds,
     links and set-aside directories of a killed :func:`publish_dir`. Returns how many went."""
-    current = target.resolve() if target.is_symlink() else None
+    # Compared as absolute paths, links not followed: glob yields paths as relative as ``target`` is, and a
+    # resolved target never equalled them for a relative store root (the published version was removed).
+    current = (target.parent / target.readlink()).absolute() if target.is_symlink() else None
     gone = 0
     for old in target.parent.glob(f".{target.name}.*"):
-        if old == current:
+        if old.absolute() == current:
             continue
         if old.is_symlink() or old.is_file():
             old.unlink(missing_ok=True)
