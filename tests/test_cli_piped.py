@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from loopgap.config import AppConfig, CorrelateConfig
+from loopgap.config import AppConfig, CorrelateConfig, ReportConfig
 from loopgap.demo import run_demo
 from loopgap.store.schemas import TABLES, describe
 
@@ -32,7 +32,8 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     with warnings.catch_warnings():
         # Short routes: every model may complete them all, making some correlations undefined.
         warnings.simplefilter("ignore")
-        run_demo(out, AppConfig(correlate=CorrelateConfig(n_resamples=100)), jobs=1,
+        run_demo(out, AppConfig(correlate=CorrelateConfig(n_resamples=100),
+                                report=ReportConfig(figure_formats=("png",), figure_dpi=50)), jobs=1,
                  sizes={"models": ["perfect", "poor", "pointpillars@36h"], "routes": 2, "route_length_m": 60.0})
     return out / "store"
 
@@ -86,7 +87,10 @@ def test_schema_piped_keeps_every_description_whole() -> None:
 
 
 def test_report_piped_prints_table1_whole(store: Path, tmp_path: Path) -> None:
-    lines = _piped("report", "--store", str(store), "--out", str(tmp_path / "report"))
+    # Few resamples and one small figure format: the piped text is the test (the defaults took 25 s here).
+    toml = tmp_path / "loopgap.toml"
+    toml.write_text("[correlate]\nn_resamples = 100\n[report]\nfigure_formats = ['png']\nfigure_dpi = 50\n")
+    lines = _piped("--config", str(toml), "report", "--store", str(store), "--out", str(tmp_path / "report"))
     head = next(i for i, line in enumerate(lines) if line.startswith("Table 1"))
     table = lines[head + 1:]
     assert any("nuScenes Detection Score (NDS)" in line for line in table)

@@ -24,7 +24,7 @@ from click.testing import CliRunner
 
 from loopgap import open_store
 from loopgap.cli import cli
-from loopgap.config import AppConfig, CorrelateConfig
+from loopgap.config import AppConfig, CorrelateConfig, ReportConfig
 from loopgap.demo import run_demo
 
 #: A reduced demo study with its report: about 15 s here.
@@ -81,7 +81,8 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     with warnings.catch_warnings():
         # Short routes: every model may complete them all, making some correlations undefined.
         warnings.simplefilter("ignore")
-        run_demo(out, AppConfig(correlate=CorrelateConfig(n_resamples=100)), jobs=1,
+        run_demo(out, AppConfig(correlate=CorrelateConfig(n_resamples=100),
+                                report=ReportConfig(figure_formats=("png",), figure_dpi=50)), jobs=1,
                  sizes={"models": ["perfect", "poor", "pointpillars@36h", "pvrcnnpp@72h"], "routes": 2,
                         "route_length_m": 80.0})
     return out

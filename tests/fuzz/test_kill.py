@@ -43,8 +43,20 @@ def _command(mode: str, store: Path, logs: list[Path]) -> list[str]:
     exe = Path(sys.executable).with_name("loopgap")
     cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "loopgap"]
     if mode == "recompute":
-        return [*cmd, "recompute", "--store", str(store)]
+        return [*cmd, "--config", str(_fast_config(store.parent)), "recompute", "--store", str(store)]
     return [*cmd, "ingest", *map(str, logs), "--store", str(store), *(["--replace"] if mode == "replace" else [])]
+
+
+#: Few resamples and one small figure format: the job's report stage with the defaults was most of each
+#: recompute's time, and what is checked is the store and the report's publication, not the figures.
+FAST_CONFIG = "[correlate]\nn_resamples = 100\n[report]\nfigure_formats = ['png']\nfigure_dpi = 50\n"
+
+
+def _fast_config(folder: Path) -> Path:
+    path = folder / "fast.toml"
+    if not path.is_file():
+        path.write_text(FAST_CONFIG)
+    return path
 
 
 def _alive_in_group(pgid: int) -> list[int]:
@@ -205,7 +217,8 @@ def test_two_forced_recomputes_give_identical_derived_files(fuzz_kit: SimpleName
     store = ks.root / "forced"
     shutil.copytree(ks.root / "clean_recompute", store)
     first = {k: v for k, v in kit.snapshot(store).items() if k.startswith("derived")}
-    r = kit.loopgap_cli("recompute", "--store", str(store), "--force", timeout=300)
+    r = kit.loopgap_cli("--config", str(_fast_config(ks.root)), "recompute", "--store", str(store), "--force",
+                        timeout=300)
     assert r.returncode == 0, r.stderr
     diff = kit.snapshot_diff(first, {k: v for k, v in kit.snapshot(store).items() if k.startswith("derived")})
     assert not diff, diff

@@ -54,7 +54,8 @@ def _build(root: Path, write: Callable[..., None], without: set[tuple[int, int]]
 @pytest.fixture(scope="session")
 def toml(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("cfg") / "loopgap.toml"
-    path.write_text("[correlate]\nn_resamples = 200\n")  # as the conftest's pipeline_cfg
+    # The conftest's pipeline_cfg, and one small figure format: the figures are not what these tests check.
+    path.write_text("[correlate]\nn_resamples = 200\n[report]\nfigure_formats = ['png']\nfigure_dpi = 50\n")
     return path
 
 

@@ -85,7 +85,7 @@ def test_cli_recompute_says_what_it_packed(study_store: Path, tmp_path: Path, mo
     from loopgap.cli import cli
 
     toml = tmp_path / "loopgap.toml"
-    toml.write_text("[correlate]\nn_resamples = 200\n")
+    toml.write_text("[correlate]\nn_resamples = 200\n[report]\nfigure_formats = ['png']\nfigure_dpi = 50\n")
     monkeypatch.setattr(packs, "MIN_LOOSE", 3)  # the study has 3 episodes per model
     res = CliRunner().invoke(cli, ["--config", str(toml), "recompute", "--store", str(study_store)])
     assert res.exit_code == 0, res.output

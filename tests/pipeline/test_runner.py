@@ -190,7 +190,7 @@ def test_errors_are_one_line(tmp_path: Path) -> None:
 def test_cli_recompute_and_report(study_store: Path, tmp_path: Path) -> None:
     runner = CliRunner()
     toml = tmp_path / "loopgap.toml"
-    toml.write_text("[correlate]\nn_resamples = 200\n")
+    toml.write_text("[correlate]\nn_resamples = 200\n[report]\nfigure_formats = ['png']\nfigure_dpi = 50\n")
     res = runner.invoke(cli, ["--config", str(toml), "recompute", "--store", str(study_store)])
     assert res.exit_code == 0, res.output
     assert "computed 15 episode(s)" in res.output

@@ -11,6 +11,7 @@ from typing import Any
 from click.testing import CliRunner
 
 from loopgap.cli import cli
+from loopgap.config import ReportConfig
 from loopgap.ingest import ingest_paths
 from loopgap.report import render_report
 from loopgap.report.html import STALE_HEADLINE
@@ -36,7 +37,7 @@ def _report(root: Path, out: Path, toml: Path) -> Any:
 def test_report_warns_when_the_store_is_not_recomputed(tmp_path: Path, make_episode: Any) -> None:
     root = _store(tmp_path, make_episode)
     toml = tmp_path / "loopgap.toml"
-    toml.write_text("[correlate]\nn_resamples = 50\n")
+    toml.write_text("[correlate]\nn_resamples = 50\n[report]\nfigure_formats = ['png']\nfigure_dpi = 50\n")
     assert CliRunner().invoke(cli, ["--config", str(toml), "recompute", "--store", str(root)]).exit_code == 0
     fresh = _report(root, tmp_path / "r1", toml)
     assert fresh.exit_code == 0, fresh.output
@@ -63,8 +64,9 @@ def test_report_warns_when_the_store_is_not_recomputed(tmp_path: Path, make_epis
 
 
 def test_render_report_banner_only_when_stale(tmp_path: Path, study: Any, table: Any) -> None:
-    render_report(table, study, tmp_path / "a")
-    render_report(table, study, tmp_path / "b", stale=["3 episode(s) to compute (by stage: match 3)"])
+    cfg = ReportConfig(figure_formats=("png",), figure_dpi=50)  # the banner is the test, not the figures
+    render_report(table, study, tmp_path / "a", cfg)
+    render_report(table, study, tmp_path / "b", cfg, stale=["3 episode(s) to compute (by stage: match 3)"])
     assert 'class="stale"' not in (tmp_path / "a" / "report.html").read_text()
     page = (tmp_path / "b" / "report.html").read_text()
     assert page.index('class="stale"') < page.index('id="findings"'), "the banner comes before the findings"

@@ -23,6 +23,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.layout_engine import PlaceHolderLayoutEngine
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 from matplotlib.text import Annotation, Text
@@ -362,4 +363,13 @@ def save_figure(fig: Figure, stem: Path, formats: Sequence[str], dpi: int) -> li
         with matplotlib.rc_context({"svg.hashsalt": "loopgap"}):
             fig.savefig(path, format=fmt, dpi=dpi, metadata=meta)
         out.append(path)
+        # The constrained layout is in figure coordinates, so the first save's holds for every later format;
+        # solving it again for each save was a third of the report's time.
+        freeze_layout(fig)
     return out
+
+
+def freeze_layout(fig: Figure) -> None:
+    """Keep the axes where the last draw's layout put them: later draws skip the layout engine."""
+    if fig.get_layout_engine() is not None and not isinstance(fig.get_layout_engine(), PlaceHolderLayoutEngine):
+        fig.set_layout_engine("none")

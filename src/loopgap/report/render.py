@@ -234,7 +234,10 @@ def render_report(
     for name, fig, caption, embed in figure_specs:
         written_figs[name] = figs.save_figure(fig, fig_dir / name, cfg.figure_formats, cfg.figure_dpi)
         if embed:
-            embedded.append(EmbeddedFigure(name, _png_bytes(fig, cfg.figure_dpi), caption))
+            # The page embeds the PNG just written, when there is one, instead of drawing the figure again.
+            png = next((p for p in written_figs[name] if p.suffix == ".png"), None)
+            data = png.read_bytes() if png is not None else _png_bytes(fig, cfg.figure_dpi)
+            embedded.append(EmbeddedFigure(name, data, caption))
     # One scatter per metric, distance-bin variants excepted (they are in the distance table; with three
     # bins they would quadruple the files).
     for metric in table.offline:

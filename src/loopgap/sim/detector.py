@@ -306,9 +306,13 @@ def sample_profiles(n: int, seed: int) -> tuple[DetectorProfile, ...]:
 _PRIOR_NAME = re.compile(r"prior-s(\d+)-(\d{3,})")
 
 
+def _prior_name(seed: int, i: int) -> str:
+    return f"prior-s{seed}-{i:03d}"
+
+
 @functools.lru_cache(maxsize=4096)
 def _sampled(seed: int, i: int) -> DetectorProfile:
-    return _profile_at(f"prior-s{seed}-{i:03d}", _prior_quantiles(seed, i))
+    return _profile_at(_prior_name(seed, i), _prior_quantiles(seed, i))
 
 
 def model_names(n: int, seed: int) -> tuple[str, ...]:
@@ -322,7 +326,11 @@ def model_names(n: int, seed: int) -> tuple[str, ...]:
         raise ValueError(f"a model count must be >= 1, got {n}")
     if n <= len(DEFAULT_MODELS):
         return DEFAULT_MODELS[:n]
-    return tuple(p.name for p in sample_profiles(n, seed))
+    if seed < 0:
+        raise ValueError(f"a prior seed must be >= 0, got {seed}")
+    # The names alone: a profile is drawn when an episode asks for it (get_profile), so naming 100,000 models
+    # does not sample them all (8.7 s).
+    return tuple(_prior_name(seed, i) for i in range(n))
 
 
 # -------------------------------------------------------------------------------------------- named profiles
