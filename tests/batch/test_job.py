@@ -91,6 +91,8 @@ def test_dry_run_writes_nothing(done_store: Path, sim_logs: tuple[Path, Path], j
     again = run_job(done_store, cfg, dry_run=True)
     assert again.pending == 0 and again.recompute is not None and not again.recompute.plan.tasks
     assert len(read_runs(done_store)) == 1  # the run that made it; a dry run is not a run
+    # Its (unsaved) record names what asked for it, as a real run's does.
+    assert run_job(done_store, cfg, dry_run=True, trigger="schedule").record.trigger == "schedule"
 
 
 def test_should_stop_ends_the_run_between_stages_and_the_next_run_goes_on(

@@ -178,6 +178,8 @@ def test_the_planner_receives_a_late_detectors_tracks_late_where_the_objects_wer
             assert late.shape == (0, 8)
         else:
             np.testing.assert_allclose(late[:, [0, 1, 2, 5, 6]], [[16.0 + k, 0.0, 0.0, 20.0, 0.0]], atol=1e-12)
+    # Only the late episode's rows are kept for later frames (episode 0 never reads any back).
+    assert all(set(ep.tolist()) == {1} for _rows_world, ep in delay._hist)
 
 
 def test_a_late_track_is_seen_from_the_turned_ego_and_keeps_its_world_heading() -> None:

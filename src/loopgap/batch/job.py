@@ -233,7 +233,7 @@ def run_job(root: str | Path, cfg: AppConfig, *, jobs: int = 1, force: str | Non
         raise StoreError(root, "no such store; ingest logs first (`loopgap ingest LOGS --store ...`) or name log "
                                "directories in [ingest] log_dirs")
     if dry_run:
-        return _dry_run(root, cfg, dirs, t0, force)
+        return _dry_run(root, cfg, dirs, t0, force, trigger)
     started = _now()
     out = JobReport(status="ok", record=_record(started, trigger, "running", (), {}, 0, None))
     ran: list[str] = []
@@ -296,9 +296,10 @@ def _pipeline_force(force: str | None) -> bool | str:
     return force if force is not None and force not in ("ingest", "report") else False
 
 
-def _dry_run(root: Path, cfg: AppConfig, dirs: list[Path], t0: float, force: str | None) -> JobReport:
+def _dry_run(root: Path, cfg: AppConfig, dirs: list[Path], t0: float, force: str | None, trigger: str
+             ) -> JobReport:
     """What a run would do; writes nothing (not even a lock file into a store that does not exist yet)."""
-    out = JobReport(status="ok", record=_record(_now(), "dry-run", "dry-run", (), {}, 0, None))
+    out = JobReport(status="ok", record=_record(_now(), trigger, "dry-run", (), {}, 0, None))
     if dirs:
         known = Manifest(root).by_path() if root.is_dir() else {}
         inputs = sort_inputs(walk(list(dirs)), known)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import click
@@ -9,32 +10,27 @@ import click
 from loopgap.cli._common import JOBS, loaded_config
 
 
-def _every(ctx: click.Context, param: click.Parameter, value: str | None) -> Any:
-    from loopgap.batch.schedule import Schedule
+def _schedule_option(make: str) -> Callable[[click.Context, click.Parameter, str | None], Any]:
+    """The callback of ``--every`` or ``--cron``: the value parsed by ``Schedule.<make>``, a bad one a usage
+    error naming the option."""
 
-    if value is None:
-        return None
-    try:
-        return Schedule.every(value)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc), ctx, param) from None
+    def parse(ctx: click.Context, param: click.Parameter, value: str | None) -> Any:
+        from loopgap.batch.schedule import Schedule
 
+        if value is None:
+            return None
+        try:
+            return getattr(Schedule, make)(value)
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), ctx, param) from None
 
-def _cron(ctx: click.Context, param: click.Parameter, value: str | None) -> Any:
-    from loopgap.batch.schedule import Schedule
-
-    if value is None:
-        return None
-    try:
-        return Schedule.from_cron(value)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc), ctx, param) from None
+    return parse
 
 
 @click.command(name="schedule")
-@click.option("--every", "every", metavar="INTERVAL", callback=_every,
+@click.option("--every", "every", metavar="INTERVAL", callback=_schedule_option("every"),
               help="Run now, then at this interval after the first start: 15m, 30s, 2h, 1h30m, 90 (seconds).")
-@click.option("--cron", "cron", metavar="EXPR", callback=_cron,
+@click.option("--cron", "cron", metavar="EXPR", callback=_schedule_option("from_cron"),
               help="Run at the times of this crontab expression (five fields, local time), e.g. '*/15 * * * *'.")
 @click.option("--once", is_flag=True,
               help="Run the job once now and exit (for cron and systemd timers, which do the scheduling).")

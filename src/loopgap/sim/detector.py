@@ -923,14 +923,17 @@ class PlannerDelay:
         """
         if self._hist.maxlen == 1:  # no profile has latency: nothing to convert
             return rows, slot
-        world = rows.copy()
-        world[:, self._XY] = ego_to_world_points(rows[:, self._XY], poses[slot])
-        world[:, self._YAW] = ego_to_world_yaws(rows[:, self._YAW], poses[slot])
-        world[:, self._VEL] = ego_to_world_velocities(rows[:, self._VEL], poses[slot])
-        self._hist.append((world, ia[slot]))
+        now = self.lag[ia[slot]] == 0
+        # Only late episodes' rows are kept: an episode without latency never reads them back.
+        late = ~now
+        world = rows[late]
+        at = poses[slot[late]]
+        world[:, self._XY] = ego_to_world_points(world[:, self._XY], at)
+        world[:, self._YAW] = ego_to_world_yaws(world[:, self._YAW], at)
+        world[:, self._VEL] = ego_to_world_velocities(world[:, self._VEL], at)
+        self._hist.append((world, ia[slot[late]]))
         slot_of = np.full(self.lag.size, -1, dtype=np.int64)
         slot_of[ia] = np.arange(ia.size)
-        now = self.lag[ia[slot]] == 0
         out_rows, out_slot = [rows[now]], [slot[now]]
         for lag in np.unique(self.lag[ia]).tolist():
             if lag == 0 or lag >= len(self._hist):
