@@ -240,6 +240,39 @@ def write_log_fixture() -> Callable[..., None]:
     return write_log
 
 
+@pytest.fixture(scope="session")
+def simulated_logs(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
+    """``simulated_logs(**simulate_study_kwargs)``: the logs of that simulated study, read-only.
+
+    Each distinct study is simulated once per session, whichever pytest-xdist worker asks first (the others
+    wait on its lock and reuse it): packages that need the same small study (tests/batch, tests/test_executors)
+    shared none before, and simulating is most of what they cost. Tests that add files need a copy.
+    """
+    import hashlib
+    import json
+
+    from filelock import FileLock
+
+    from loopgap.sim import simulate_study
+
+    # Above each worker's own base directory: the one folder every worker of this session sees.
+    base = tmp_path_factory.getbasetemp()
+    shared = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "simulated"
+    shared.mkdir(parents=True, exist_ok=True)
+
+    def get(**kwargs: Any) -> Path:
+        key = hashlib.sha256(json.dumps(kwargs, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        out = shared / key
+        with FileLock(str(shared / f"{key}.lock")):
+            if not (out / ".complete").is_file():
+                shutil.rmtree(out, ignore_errors=True)
+                simulate_study(out / "logs", **{"jobs": 1, **kwargs})
+                (out / ".complete").touch()
+        return out / "logs"
+
+    return get
+
+
 # --- the fuzz suite's totals (tests/fuzz/conftest.py counts them) -------------------------------------------
 
 #: The size and the totals by test from pytest-xdist workers, as each worker goes down (controller side).

@@ -12,10 +12,11 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+import shutil
 import signal
 import socket
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +35,6 @@ from loopgap.ingest import IngestReport, ingest_paths
 from loopgap.ingest.workers import _init_worker
 from loopgap.pipeline.plan import STAGES
 from loopgap.pipeline.runner import RecomputeReport, recompute
-from loopgap.sim import simulate_study
 from loopgap.store import open_store
 from loopgap.store.layout import table_files
 from loopgap.store.manifest import DerivedState, Manifest
@@ -69,9 +69,10 @@ def dask_cfg(cluster: LocalCluster) -> AppConfig:
 
 
 @pytest.fixture(scope="module")
-def logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    base = tmp_path_factory.mktemp("executor_logs")
-    simulate_study(base, models=MODELS, routes=2, route_length_m=200, seed=5, jobs=1)
+def logs(tmp_path_factory: pytest.TempPathFactory, simulated_logs: Callable[..., Path]) -> Path:
+    # The study tests/batch uses too (simulated once per session), copied: a corrupt log is added to it.
+    base = Path(shutil.copytree(simulated_logs(models=MODELS, routes=2, route_length_m=200, seed=5),
+                                tmp_path_factory.mktemp("executor_logs") / "logs"))
     # MCAP's magic, then garbage: a corrupt log, quarantined by the worker that reads it.
     (base / "corrupt.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 8)
     return base

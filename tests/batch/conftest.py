@@ -12,7 +12,6 @@ from typing import Any
 import pytest
 
 from loopgap.config import AppConfig, CorrelateConfig, IngestConfig, MetricsConfig, ReportConfig
-from loopgap.sim import simulate_study
 
 MODELS = ("pointpillars@72h", "second@72h", "pvrcnn@72h", "centerpoint@72h")
 LATE = "parta2@72h"
@@ -25,12 +24,11 @@ METRICS = MetricsConfig(correlated_classes=())
 
 
 @pytest.fixture(scope="session")
-def sim_logs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """``(logs, late)``: the four models' logs, and the fifth model's alone."""
-    base = tmp_path_factory.mktemp("batch_logs")
-    simulate_study(base / "logs", models=",".join(MODELS), routes=2, route_length_m=200, seed=5, jobs=1)
-    simulate_study(base / "late", models=LATE, routes=2, route_length_m=200, seed=5, jobs=1)
-    return base / "logs", base / "late"
+def sim_logs(simulated_logs: Callable[..., Path]) -> tuple[Path, Path]:
+    """``(logs, late)``: the four models' logs (the same study as tests/test_executors.py's), and the fifth
+    model's alone; shared, so tests must not write into them."""
+    return (simulated_logs(models=",".join(MODELS), routes=2, route_length_m=200, seed=5),
+            simulated_logs(models=LATE, routes=2, route_length_m=200, seed=5))
 
 
 @pytest.fixture
