@@ -15,8 +15,11 @@ DUCKDB_CLI_PREV = $(DUCKDB_CLI_PREV_DIR)/duckdb_cli/duckdb
 # comes with the dev extras (pyproject.toml).
 AV2_NO_DEPS = av2
 PYTEST_ARGS ?=
-# Test processes for `make test` (pytest-xdist; 0 runs in this process, for a debugger).
-PYTEST_WORKERS ?= 2
+# Test processes for `make test` (pytest-xdist): one more than the CPUs this process may use. Many tests wait on
+# subprocesses, a Dask cluster or a schedule, and with one worker per core the cores idled for a fifth of the run
+# (2 cores: 737 s of wall time for 572 s of CPU each); three workers on two cores took 590 s against 685 s for
+# two, in the same hour. 0 runs the tests in this process, for a debugger.
+PYTEST_WORKERS ?= $(shell $(PYTHON) -c "import os; print(len(os.sched_getaffinity(0)) + 1)")
 
 .PHONY: install install-dev demo test fuzz bench lint clean
 

@@ -273,6 +273,14 @@ def simulated_logs(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Pa
     return get
 
 
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Files with a ``long`` test first, each file's tests kept together (module fixtures are built once per
+    file and worker). pytest-xdist hands tests out in this order; a minute-long test collected late ran alone
+    at the end while the other worker idled (2,075 tests: 737 s of wall time for 572 s of CPU per core)."""
+    long_files = {item.path for item in items if item.get_closest_marker("long") is not None}
+    items.sort(key=lambda item: item.path not in long_files)  # stable: the order within each group stays
+
+
 # --- the fuzz suite's totals (tests/fuzz/conftest.py counts them) -------------------------------------------
 
 #: The size and the totals by test from pytest-xdist workers, as each worker goes down (controller side).

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -33,6 +34,15 @@ from loopgap.geometry import (
     wrap_angle,
 )
 
+#: GEOS's overlay at floating precision returned an empty intersection (a MULTIPOINT) for two nested thin boxes
+#: whose long edges are collinear (hypothesis found it; see test_nested_boxes_with_collinear_edges). Its
+#: snap-rounding overlay on a 1e-12 m grid gets them right, within ~1e-12 of the exact area.
+GRID_M = 1e-12
+
+
+def _inter_area(pa: np.ndarray, pb: np.ndarray) -> float:
+    return float(shapely.intersection(Polygon(pa), Polygon(pb), grid_size=GRID_M).area)
+
 
 def _shapely_bev_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Slow oracle: IoU of each aligned pair via shapely polygons."""
@@ -40,7 +50,7 @@ def _shapely_bev_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out = []
     for pa, pb in zip(ca, cb, strict=True):
         poly_a, poly_b = Polygon(pa), Polygon(pb)
-        inter = poly_a.intersection(poly_b).area
+        inter = _inter_area(pa, pb)
         union = poly_a.area + poly_b.area - inter
         out.append(inter / union if union > 0 else 0.0)
     return np.array(out)
@@ -51,7 +61,7 @@ def _shapely_iou3d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ca, cb = bev_corners(a[:, BEV_OF_BOX]), bev_corners(b[:, BEV_OF_BOX])
     out = []
     for i in range(len(a)):
-        inter_bev = Polygon(ca[i]).intersection(Polygon(cb[i])).area
+        inter_bev = _inter_area(ca[i], cb[i])
         top = min(a[i, 2] + a[i, 5] / 2, b[i, 2] + b[i, 5] / 2)
         bottom = max(a[i, 2] - a[i, 5] / 2, b[i, 2] - b[i, 5] / 2)
         z_ov = max(0.0, top - bottom)
@@ -174,6 +184,18 @@ def test_random_boxes_match_shapely_seeded() -> None:
     a = np.c_[rng.uniform(-3, 3, (n, 2)), rng.uniform(0.1, 5, (n, 2)), rng.uniform(-4, 4, n)]
     b = np.c_[rng.uniform(-3, 3, (n, 2)), rng.uniform(0.1, 5, (n, 2)), rng.uniform(-4, 4, n)]
     np.testing.assert_allclose(bev_iou_pairs(a, b), _shapely_bev_iou(a, b), atol=1e-9, rtol=0)
+
+
+def test_nested_boxes_with_collinear_edges() -> None:
+    # Found by hypothesis, where shapely's plain overlay said 0: two boxes with the same centre, heading and
+    # width, one shorter. The shorter lies inside the longer, so IoU = (la * w) / (lb * w) = la / lb.
+    yaw, w = 1.5337452816492068, 0.142578125
+    a = np.array([[1.5174968635146638e-16, 0.0, 1.9293000863679486, w, yaw]])
+    b = np.array([[1.5174968635146638e-16, 0.0, 3.287109375, w, yaw]])
+    want = 1.9293000863679486 / 3.287109375
+    np.testing.assert_allclose(bev_iou_pairs(a, b), [want], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(bev_iou_matrix(b, a), [[want]], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(_shapely_bev_iou(a, b), [want], rtol=0, atol=1e-9)
 
 
 @pytest.mark.hypothesis

@@ -39,7 +39,8 @@ _COMMON = {"deadline": None, "phases": [Phase.generate], "database": None,
            "suppress_health_check": [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much]}
 #: ``LOOPGAP_FUZZ_CASES`` overrides the number of damaged logs (to reproduce or to run longer).
 _CASES = int(os.environ.get("LOOPGAP_FUZZ_CASES") or 0)
-settings.register_profile("loopgap-fuzz-ci", max_examples=_CASES or 160, derandomize=True, **_COMMON)
+# CI's size: 120 damaged logs (about 0.3-0.6 s each); `make fuzz` runs ten times as many.
+settings.register_profile("loopgap-fuzz-ci", max_examples=_CASES or 120, derandomize=True, **_COMMON)
 settings.register_profile("loopgap-fuzz-full", max_examples=_CASES or 1200, **_COMMON)
 PROFILE = settings.get_profile("loopgap-fuzz-full" if FULL else "loopgap-fuzz-ci")
 

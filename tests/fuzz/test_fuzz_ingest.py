@@ -589,6 +589,7 @@ def _record_totals(kit: SimpleNamespace, test: str, tally: Tally) -> None:
     kit.TOTALS.add(test, **figures)
 
 
+@pytest.mark.long
 def test_damaged_logs_never_lose_data(kit_dirs: tuple[SimpleNamespace, Path], good_logs: list[Any],
                                       sources: list[Source]) -> None:
     """Damaged and hostile logs in the Python API (a sample of them through the CLI, some with --jobs 2)."""

@@ -171,6 +171,7 @@ def kill_setup(fuzz_kit: SimpleNamespace, good_logs: list[Any], tmp_path_factory
     return SimpleNamespace(root=root, base=base, batch=batch, clean=clean, work_s=work_s)
 
 
+@pytest.mark.long
 def test_sigkill_at_random_points_then_rerun_matches_a_clean_run(fuzz_kit: SimpleNamespace,
                                                                  kill_setup: SimpleNamespace) -> None:
     kit, ks = fuzz_kit, kill_setup

@@ -105,6 +105,7 @@ def test_stop_signs_follow_plants_inputs_and_the_benchmarks_penalty(
 
 
 @pytest.mark.slow  # 24 episodes of 300 m: most of this file's time
+@pytest.mark.long
 def test_more_persistent_false_positives_cost_route_completion(tmp_path: Path,
                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     # Two profiles that differ only in their rate of persistent false positives.
