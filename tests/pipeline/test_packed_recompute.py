@@ -23,7 +23,9 @@ from loopgap.store import open_store, packs
 from loopgap.store.layout import is_pack, table_files
 from loopgap.store.schemas import DERIVED_TABLES, TABLES
 
-CFG = AppConfig(correlate=CorrelateConfig(n_resamples=200))  # as the conftest's pipeline_cfg
+# One method on two outcomes with few resamples: packing is under test, and the correlations of the full
+# configuration were most of each recompute's time (tests/pipeline/test_correlate.py checks the statistics).
+CFG = AppConfig(correlate=CorrelateConfig(n_resamples=100, methods=("pearson",), outcomes=("DS", "collisions")))
 OTHER = dataclasses.replace(CFG, metrics=dataclasses.replace(CFG.metrics, max_range_m=40.0))
 pytestmark = pytest.mark.filterwarnings("ignore::loopgap.pipeline.stats.UndefinedCorrelationWarning")
 
@@ -85,7 +87,8 @@ def test_cli_recompute_says_what_it_packed(study_store: Path, tmp_path: Path, mo
     from loopgap.cli import cli
 
     toml = tmp_path / "loopgap.toml"
-    toml.write_text("[correlate]\nn_resamples = 200\n[report]\nfigure_formats = ['png']\nfigure_dpi = 50\n")
+    toml.write_text("[correlate]\nn_resamples = 100\nmethods = ['pearson']\noutcomes = ['DS', 'collisions']\n"
+                    "[report]\nfigure_formats = ['png']\nfigure_dpi = 50\n")
     monkeypatch.setattr(packs, "MIN_LOOSE", 3)  # the study has 3 episodes per model
     res = CliRunner().invoke(cli, ["--config", str(toml), "recompute", "--store", str(study_store)])
     assert res.exit_code == 0, res.output

@@ -19,7 +19,9 @@ from loopgap.store import open_store
 from loopgap.store.layout import table_files
 from loopgap.store.schemas import TABLES
 
-CFG = AppConfig(correlate=CorrelateConfig(n_resamples=200))
+# One method on two outcomes: the plan is under test, and the full configuration's correlations were most of
+# each recompute's time.
+CFG = AppConfig(correlate=CorrelateConfig(n_resamples=100, methods=("pearson",), outcomes=("DS", "collisions")))
 DOC = Path(__file__).resolve().parents[2] / "docs" / "architecture.md"
 EPISODES = pl.DataFrame({"episode_id": ["b", "a", "c"], "model": ["m1", "m0", "m0"],
                          "route_id": ["RouteScenario_0", "RouteScenario_0", "RouteScenario_1"]})

@@ -23,7 +23,13 @@ from loopgap.pipeline.metrics import BoxSet, encode_classes, evaluate_episode
 from loopgap.pipeline.runner import RecomputeReport, build_study, recompute
 from loopgap.store import open_store
 
-CFG = AppConfig(correlate=CorrelateConfig(n_resamples=200))  # as the conftest's pipeline_cfg
+# One method on two outcomes with few resamples: these tests are about the stages, the plan and the CLI, and
+# the correlations of the full configuration were most of each recompute's time (the shared `recomputed` study
+# has them all, for the tests of the statistics; tests/pipeline/test_correlate.py checks them in depth).
+CFG = AppConfig(correlate=CorrelateConfig(n_resamples=100, methods=("pearson",), outcomes=("DS", "collisions")))
+#: ``CFG``'s [correlate] section (and a small report), for the CLI.
+CFG_TOML = ("[correlate]\nn_resamples = 100\nmethods = ['pearson']\noutcomes = ['DS', 'collisions']\n"
+            "[report]\nfigure_formats = ['png']\nfigure_dpi = 50\n")
 UNDEFINED = "ignore::loopgap.pipeline.stats.UndefinedCorrelationWarning"
 
 
@@ -190,7 +196,7 @@ def test_errors_are_one_line(tmp_path: Path) -> None:
 def test_cli_recompute_and_report(study_store: Path, tmp_path: Path) -> None:
     runner = CliRunner()
     toml = tmp_path / "loopgap.toml"
-    toml.write_text("[correlate]\nn_resamples = 200\n[report]\nfigure_formats = ['png']\nfigure_dpi = 50\n")
+    toml.write_text(CFG_TOML)
     res = runner.invoke(cli, ["--config", str(toml), "recompute", "--store", str(study_store)])
     assert res.exit_code == 0, res.output
     assert "computed 15 episode(s)" in res.output
@@ -217,7 +223,7 @@ def test_status_reports_staleness(study_store: Path, tmp_path: Path) -> None:
     runner = CliRunner()
     # The configuration recompute ran with: under another [correlate] section, correlate would be stale.
     toml = tmp_path / "loopgap.toml"
-    toml.write_text(f"[correlate]\nn_resamples = {CFG.correlate.n_resamples}\n")
+    toml.write_text(CFG_TOML)
     before = runner.invoke(cli, ["--config", str(toml), "status", "--store", str(study_store)])
     assert before.exit_code == 0, before.output
     assert "15 ok" in before.output and "stale: 15 episode(s) to compute" in before.output
