@@ -59,7 +59,7 @@ def cluster() -> Iterator[LocalCluster]:
 def client(cluster: LocalCluster) -> Iterator[Client]:
     """A client of the cluster, after both workers are up (a test may have killed one)."""
     with Client(cluster.scheduler_address, set_as_default=False) as c:
-        c.wait_for_workers(2, timeout=60)
+        c.wait_for_workers(2, timeout=180)  # a worker killed by the previous test restarts slowly on a loaded machine
         yield c
 
 

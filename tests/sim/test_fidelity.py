@@ -20,6 +20,7 @@ from loopgap.sim import simulate_study
 from loopgap.sim.detector import DetectorProfile, get_profile
 from loopgap.sim.episode import EpisodeSpec, run_route_batch
 from loopgap.sim.routes import CONTROL_NONE, CONTROL_STOP, make_route
+from loopgap.sim.study import _rule_planner  # the scripted planner a study drives with (1.2x faster)
 from loopgap.sim.traffic import KIND_LEAD, KIND_PARKED, PARKING_OFFSET_M, make_traffic
 
 SRC = Path(__file__).resolve().parents[2] / "src" / "loopgap"
@@ -58,7 +59,7 @@ def test_a_pinned_ego_counts_one_collision(tmp_path: Path, kind: int, counted: s
     # blocked (48 s at 400 m): one continuous contact, counted once by CollisionTest's rules.
     route, traffic = _lone_parked_car(400.0, 60.0, 0.0, kind)
     spec = EpisodeSpec("blind", 0, tmp_path / "pinned.mcap")
-    (out,) = run_route_batch(route, traffic, [spec], seed=0, sim=SIM, agent=AgentConfig(), planner=RulePlanner())
+    (out,) = run_route_batch(route, traffic, [spec], seed=0, sim=SIM, agent=AgentConfig(), planner=_rule_planner())
     assert out.status == "Failed - Agent got blocked"
     counts = {name: getattr(out, name) for name in ("collisions_vehicle", "collisions_pedestrian", "collisions_static")}
     assert counts == {name: int(name == counted) for name in counts}
@@ -69,7 +70,7 @@ def test_the_planner_passes_a_badly_parked_car(tmp_path: Path) -> None:
     # A car standing 1.6 m into the ego lane: the perfect detector's ego moves left around it and completes.
     route, traffic = _lone_parked_car(200.0, 60.0, -1.45)
     spec = EpisodeSpec("perfect", 0, tmp_path / "nudge.mcap")
-    (out,) = run_route_batch(route, traffic, [spec], seed=0, sim=SIM, agent=AgentConfig(), planner=RulePlanner())
+    (out,) = run_route_batch(route, traffic, [spec], seed=0, sim=SIM, agent=AgentConfig(), planner=_rule_planner())
     assert out.status == "Completed" and out.collisions == 0
 
 
@@ -96,7 +97,7 @@ def test_stop_signs_follow_plants_inputs_and_the_benchmarks_penalty(
     sim = dataclasses.replace(SIM, stop_sign_penalty=penalty)
     spec = EpisodeSpec("perfect", 0, tmp_path / "stop.mcap")
     (out,) = run_route_batch(route, traffic, [spec], seed=0, sim=sim, agent=AgentConfig(obey_stop_signs=obey),
-                             planner=RulePlanner())
+                             planner=_rule_planner())
     assert out.status == "Completed" and out.collisions == 0
     counted = _outcome_message(spec.path)["stop_sign"]
     assert counted == (signs if ran else 0)
@@ -124,7 +125,7 @@ def test_more_persistent_false_positives_cost_route_completion(tmp_path: Path,
             traffic = make_traffic(route, seed, frames, 0.1, SIM.traffic_density, SIM.jaywalkers)
             specs = [EpisodeSpec(m, 0, tmp_path / f"{m}_{seed}_{rid}.mcap") for m in known]
             for o in run_route_batch(route, traffic, specs, seed=seed, sim=SIM, agent=AgentConfig(),
-                                     planner=RulePlanner()):
+                                     planner=_rule_planner()):
                 rc[o.model].append(o.route_completion)
     assert np.mean(rc["many@fp"]) < np.mean(rc["few@fp"])
 
