@@ -19,7 +19,8 @@ PYTEST_ARGS ?=
 # subprocesses, a Dask cluster or a schedule, and with one worker per core the cores idled for a fifth of the run
 # (2 cores: 737 s of wall time for 572 s of CPU each); three workers on two cores took 590 s against 685 s for
 # two, in the same hour. 0 runs the tests in this process, for a debugger.
-PYTEST_WORKERS ?= $(shell $(PYTHON) -c "import os; print(len(os.sched_getaffinity(0)) + 1)")
+PYTEST_WORKERS ?= $(shell $(PYTHON) -c "import os; a = getattr(os, 'sched_getaffinity', None); \
+	print((len(a(0)) if a else os.cpu_count() or 1) + 1)")
 
 .PHONY: install install-dev demo test fuzz bench lint clean
 

@@ -40,8 +40,8 @@ from loopgap.geometry import (
 GRID_M = 1e-12
 
 
-def _inter_area(pa: np.ndarray, pb: np.ndarray) -> float:
-    return float(shapely.intersection(Polygon(pa), Polygon(pb), grid_size=GRID_M).area)
+def _inter_area(pa: Polygon, pb: Polygon) -> float:
+    return float(shapely.intersection(pa, pb, grid_size=GRID_M).area)
 
 
 def _shapely_bev_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -50,7 +50,7 @@ def _shapely_bev_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out = []
     for pa, pb in zip(ca, cb, strict=True):
         poly_a, poly_b = Polygon(pa), Polygon(pb)
-        inter = _inter_area(pa, pb)
+        inter = _inter_area(poly_a, poly_b)
         union = poly_a.area + poly_b.area - inter
         out.append(inter / union if union > 0 else 0.0)
     return np.array(out)
@@ -61,7 +61,7 @@ def _shapely_iou3d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ca, cb = bev_corners(a[:, BEV_OF_BOX]), bev_corners(b[:, BEV_OF_BOX])
     out = []
     for i in range(len(a)):
-        inter_bev = _inter_area(ca[i], cb[i])
+        inter_bev = _inter_area(Polygon(ca[i]), Polygon(cb[i]))
         top = min(a[i, 2] + a[i, 5] / 2, b[i, 2] + b[i, 5] / 2)
         bottom = max(a[i, 2] - a[i, 5] / 2, b[i, 2] - b[i, 5] / 2)
         z_ov = max(0.0, top - bottom)

@@ -926,12 +926,12 @@ class PlannerDelay:
         now = self.lag[ia[slot]] == 0
         # Only late episodes' rows are kept: an episode without latency never reads them back.
         late = ~now
-        world = rows[late]
-        at = poses[slot[late]]
+        world, late_slot = rows[late], slot[late]
+        at = poses[late_slot]
         world[:, self._XY] = ego_to_world_points(world[:, self._XY], at)
         world[:, self._YAW] = ego_to_world_yaws(world[:, self._YAW], at)
         world[:, self._VEL] = ego_to_world_velocities(world[:, self._VEL], at)
-        self._hist.append((world, ia[slot[late]]))
+        self._hist.append((world, ia[late_slot]))
         slot_of = np.full(self.lag.size, -1, dtype=np.int64)
         slot_of[ia] = np.arange(ia.size)
         out_rows, out_slot = [rows[now]], [slot[now]]
